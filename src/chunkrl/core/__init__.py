@@ -1,0 +1,25 @@
+"""Foundations every layer may import: errors, seeding, atomic file writes, run folders."""
+
+from chunkrl.core.errors import (
+    CheckpointError,
+    ChunkRLError,
+    ConfigError,
+    DatasetError,
+    EnvError,
+)
+from chunkrl.core.io import atomic_write_bytes, atomic_write_json, read_json
+from chunkrl.core.seeding import rng_state, seed_everything, set_rng_state
+
+__all__ = [
+    "CheckpointError",
+    "ChunkRLError",
+    "ConfigError",
+    "DatasetError",
+    "EnvError",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "read_json",
+    "rng_state",
+    "seed_everything",
+    "set_rng_state",
+]

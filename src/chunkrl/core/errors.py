@@ -1,0 +1,21 @@
+"""Exceptions with one actionable line each. The CLI prints `str(err)` and exits non-zero."""
+
+
+class ChunkRLError(Exception):
+    """Base class: anything a user can fix by changing an input."""
+
+
+class ConfigError(ChunkRLError, ValueError):
+    """An invalid configuration value (the message names the field)."""
+
+
+class EnvError(ChunkRLError, ValueError):
+    """An unknown environment name or an observation/action mismatch."""
+
+
+class DatasetError(ChunkRLError, OSError):
+    """A dataset file that is missing, corrupt, or not in the expected layout."""
+
+
+class CheckpointError(ChunkRLError, OSError):
+    """A checkpoint that is missing, corrupt, or incompatible with the environment."""

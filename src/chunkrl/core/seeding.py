@@ -1,0 +1,62 @@
+"""One seed drives numpy, torch and Python's `random`; RNG state can be saved for resume."""
+
+from __future__ import annotations
+
+import base64
+import random
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def seed_everything(seed: int) -> np.random.Generator:
+    """Seed the global RNGs and return a fresh numpy Generator for explicit use."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def rng_state(np_rng: np.random.Generator | None = None) -> dict[str, Any]:
+    """JSON-serialisable snapshot of every RNG that affects a run (for checkpoints)."""
+    state = {
+        "torch": base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode(),
+        "numpy_global": _encode(np.random.get_state()),
+        "python": _encode(random.getstate()),
+    }
+    if np_rng is not None:
+        state["numpy_generator"] = np_rng.bit_generator.state
+    return state
+
+
+def set_rng_state(state: dict[str, Any], np_rng: np.random.Generator | None = None) -> None:
+    raw = np.frombuffer(base64.b64decode(state["torch"]), dtype=np.uint8).copy()
+    torch.set_rng_state(torch.from_numpy(raw))
+    np.random.set_state(_decode(state["numpy_global"]))
+    random.setstate(_decode(state["python"]))
+    if np_rng is not None and "numpy_generator" in state:
+        np_rng.bit_generator.state = state["numpy_generator"]
+
+
+# Python/numpy global states are tuples of ints and arrays; they never come from a user file,
+# only from our own checkpoints, but we still avoid unpickling by storing them as JSON lists.
+def _encode(state: Any) -> Any:
+    if isinstance(state, tuple):
+        return {"__tuple__": [_encode(s) for s in state]}
+    if isinstance(state, np.ndarray):
+        return {"__ndarray__": state.tolist(), "dtype": str(state.dtype)}
+    return state
+
+
+def _decode(obj: Any) -> Any:
+    if isinstance(obj, dict) and "__tuple__" in obj:
+        return tuple(_decode(s) for s in obj["__tuple__"])
+    if isinstance(obj, dict) and "__ndarray__" in obj:
+        return np.array(obj["__ndarray__"], dtype=obj["dtype"])
+    if isinstance(obj, list):
+        return obj
+    return obj
+
+
+__all__ = ["seed_everything", "rng_state", "set_rng_state"]

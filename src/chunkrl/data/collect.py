@@ -1,0 +1,132 @@
+"""Collect scripted-expert demonstrations into an HDF5 dataset."""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from chunkrl.core.errors import ConfigError
+from chunkrl.data.episodes import EVAL_SEED_BASE, Episode
+from chunkrl.data.hdf5 import write_episodes
+from chunkrl.envs import get_suite, make_env
+from chunkrl.experts import make_expert
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CollectConfig:
+    """`chunkrl collect`: scripted demos, successful episodes only."""
+
+    env: str = "metaworld/mt10"
+    """Env name (`chunkrl envs` lists them)."""
+    out: Path = Path("runs/demos/mt10_10.h5")
+    """HDF5 file to write (robomimic layout)."""
+    episodes_per_task: int = 10
+    """Successful episodes to keep per task."""
+    max_steps: int = 200
+    """An attempt that has not succeeded within this many steps is discarded."""
+    seed: int = 0
+    """First goal seed; attempt j of a task uses goal seed `seed + j`."""
+    max_attempts_factor: int = 4
+    """Give up on a task after `factor * episodes_per_task` attempts."""
+    num_workers: int = 2
+    """Processes collecting tasks in parallel (0 = in-process)."""
+    overwrite: bool = False
+    """Replace `out` if it exists."""
+
+    def validate(self) -> None:
+        if self.episodes_per_task < 1:
+            raise ConfigError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        if self.max_steps < 1:
+            raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        last = self.seed + self.max_attempts_factor * self.episodes_per_task
+        if last >= EVAL_SEED_BASE:
+            raise ConfigError(
+                f"seed range up to {last} overlaps evaluation seeds (>= {EVAL_SEED_BASE})"
+            )
+        if self.out.exists() and not self.overwrite:
+            raise ConfigError(f"out {self.out} exists; pass --overwrite to replace it")
+
+
+def _collect_task(args) -> tuple[list[Episode], int]:
+    env_name, task, n, max_steps, seed, max_attempts = args
+    env = make_env(env_name, task=task, max_episode_steps=max_steps)
+    expert = make_expert(env_name, task)
+    kept, attempts = [], 0
+    while len(kept) < n and attempts < max_attempts:
+        goal_seed = seed + attempts
+        attempts += 1
+        obs, _ = env.reset(seed=goal_seed)
+        obs_l, act_l, rew_l, done_l = [], [], [], []
+        success = False
+        for _ in range(max_steps):
+            action = expert.act(obs)
+            obs_l.append(obs)
+            act_l.append(action)
+            obs, r, term, trunc, info = env.step(action)
+            rew_l.append(r)
+            done_l.append(term)
+            if info["success"]:
+                success = True
+            if term or trunc:
+                break
+        if success:
+            kept.append(Episode(
+                obs=np.stack(obs_l), actions=np.stack(act_l),
+                rewards=np.asarray(rew_l, np.float32), dones=np.asarray(done_l),
+                task=task, task_index=env.task_index, seed=goal_seed, success=True,
+            ))
+    env.close()
+    return kept, attempts
+
+
+def collect_demos(cfg: CollectConfig) -> dict:
+    """Run the scripted expert on every task of `cfg.env`; write successes to `cfg.out`.
+
+    Returns a summary with the expert's per-task success rate (successes / attempts).
+    """
+    cfg.validate()
+    suite = get_suite(cfg.env)
+    jobs = [
+        (cfg.env, t, cfg.episodes_per_task, cfg.max_steps, cfg.seed,
+         cfg.max_attempts_factor * cfg.episodes_per_task)
+        for t in suite.tasks
+    ]
+    results = []
+    bar = tqdm(total=len(jobs), desc=f"collect {cfg.env}", unit="task")
+    if cfg.num_workers > 0 and len(jobs) > 1:
+        with mp.get_context("fork").Pool(min(cfg.num_workers, len(jobs))) as pool:
+            for r in pool.imap(_collect_task, jobs):
+                results.append(r)
+                bar.update()
+    else:
+        for job in jobs:
+            results.append(_collect_task(job))
+            bar.update()
+    bar.close()
+    episodes, per_task = [], {}
+    for task, (kept, attempts) in zip(suite.tasks, results):
+        episodes.extend(kept)
+        per_task[task] = {
+            "kept": len(kept), "attempts": attempts, "expert_success": len(kept) / attempts,
+            "mean_length": float(np.mean([e.length for e in kept])) if kept else None,
+        }
+        if len(kept) < cfg.episodes_per_task:
+            log.warning("%s: only %d/%d successful demos", task, len(kept), cfg.episodes_per_task)
+    env_args = {
+        "env": cfg.env, "tasks": list(suite.tasks), "max_steps": cfg.max_steps,
+        "seed": cfg.seed, "episodes_per_task": cfg.episodes_per_task, "expert": per_task,
+    }
+    write_episodes(cfg.out, episodes, env_args)
+    total_kept = sum(v["kept"] for v in per_task.values())
+    total_att = sum(v["attempts"] for v in per_task.values())
+    return {"out": str(cfg.out), "episodes": len(episodes), "per_task": per_task,
+            "expert_success": total_kept / max(total_att, 1)}

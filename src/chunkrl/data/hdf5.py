@@ -1,0 +1,107 @@
+"""HDF5 datasets in the robomimic layout.
+
+    data/                      attrs: env_args (JSON), total, chunkrl_version
+      demo_0/                  attrs: num_samples, task, task_index, seed, success, length
+        obs      (T, obs_dim)  float32
+        actions  (T, act_dim)  float32
+        rewards  (T,)          float32
+        dones    (T,)          uint8
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chunkrl.core.errors import DatasetError
+from chunkrl.data.episodes import Episode
+
+FORMAT_VERSION = 1
+
+
+def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: dict[str, Any]):
+    """Write episodes atomically: a temp file in the same folder, then rename."""
+    import h5py
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            data.attrs["env_args"] = json.dumps(env_args)
+            data.attrs["total"] = int(sum(e.length for e in episodes))
+            data.attrs["chunkrl_version"] = FORMAT_VERSION
+            for i, ep in enumerate(episodes):
+                g = data.create_group(f"demo_{i}")
+                g.create_dataset("obs", data=ep.obs.astype(np.float32), compression="gzip")
+                g.create_dataset("actions", data=ep.actions.astype(np.float32))
+                g.create_dataset("rewards", data=ep.rewards.astype(np.float32))
+                g.create_dataset("dones", data=ep.dones.astype(np.uint8))
+                g.attrs.update(
+                    num_samples=ep.length, task=ep.task, task_index=ep.task_index,
+                    seed=ep.seed, success=bool(ep.success), length=ep.length,
+                )
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _open(path: str | os.PathLike):
+    import h5py
+
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"dataset {path} does not exist — create it with `chunkrl collect`")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"dataset {path} is not a readable HDF5 file ({e})") from None
+    if "data" not in f:
+        f.close()
+        raise DatasetError(
+            f"dataset {path} has no group data/ — was it written by `chunkrl collect`?"
+        )
+    return f
+
+
+def read_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """The dataset's `env_args` plus counts, without loading the arrays."""
+    with _open(path) as f:
+        try:
+            meta = json.loads(f["data"].attrs["env_args"])
+        except (KeyError, json.JSONDecodeError):
+            raise DatasetError(f"dataset {path}: data/ lacks a valid env_args attribute") from None
+        meta["num_episodes"] = len([k for k in f["data"] if k.startswith("demo_")])
+        return meta
+
+
+def read_episodes(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any]]:
+    """All episodes (in `demo_<i>` order) and the dataset's env_args."""
+    meta = read_meta(path)
+    episodes = []
+    with _open(path) as f:
+        data = f["data"]
+        keys = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k[5:]))
+        if not keys:
+            raise DatasetError(f"dataset {path} holds no demo_<i> groups")
+        for k in keys:
+            g = data[k]
+            try:
+                ep = Episode(
+                    obs=g["obs"][()], actions=g["actions"][()], rewards=g["rewards"][()],
+                    dones=g["dones"][()].astype(bool), task=str(g.attrs["task"]),
+                    task_index=int(g.attrs["task_index"]), seed=int(g.attrs["seed"]),
+                    success=bool(g.attrs["success"]),
+                )
+            except (KeyError, OSError) as e:
+                raise DatasetError(f"dataset {path}: data/{k} is incomplete or corrupt ({e})") from None
+            if not (len(ep.obs) == len(ep.actions) == len(ep.rewards) == len(ep.dones)):
+                raise DatasetError(f"dataset {path}: data/{k} arrays differ in length")
+            episodes.append(ep)
+    return episodes, meta

@@ -1,0 +1,314 @@
+"""Vector env whose workers run whole chunks.
+
+One MetaWorld step costs about as much as a pipe round trip, so one env per process gains
+nothing. Instead each worker process owns several envs and, per call, runs a whole chunk in
+each of them; the policy is queried once per chunk for all envs in one batch.
+`num_workers=0` runs the same code in-process (deterministic, easiest to debug).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from chunkrl.core.errors import EnvError
+
+
+@dataclass
+class VecChunkStep:
+    """Result of one vector chunk step; every array has leading dim `num_envs`.
+
+    `obs` is the observation to act on next: after an auto-reset it is the new episode's
+    first observation, while `final_obs` is where the finished episode ended (use it to
+    bootstrap a truncated episode). `rewards` is `(N, h)`, zero past `steps`.
+    Episode statistics (`episode_*`) are valid where `terminated | truncated`.
+    """
+
+    obs: np.ndarray
+    final_obs: np.ndarray
+    rewards: np.ndarray
+    reward_sum: np.ndarray
+    steps: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    success: np.ndarray
+    episode_return: np.ndarray
+    episode_length: np.ndarray
+    episode_success: np.ndarray
+    frames: dict[int, list[np.ndarray]]
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+class _EnvGroup:
+    """A list of envs stepped chunk by chunk; the unit a worker process owns."""
+
+    def __init__(self, env_fns: Sequence[Callable[[], gym.Env]], gamma: float, autoreset: bool):
+        self.envs = [fn() for fn in env_fns]
+        self.gamma = gamma
+        self.autoreset = autoreset
+        n = len(self.envs)
+        self.ep_return = np.zeros(n)
+        self.ep_length = np.zeros(n, np.int64)
+        self.ep_success = np.zeros(n, bool)
+        self.last_obs = [None] * n
+
+    def spaces(self):
+        env = self.envs[0]
+        attrs = [
+            {"task": getattr(e, "task", None), "task_index": getattr(e, "task_index", 0)}
+            for e in self.envs
+        ]
+        return env.observation_space, env.action_space, attrs
+
+    def reset(self, ids: Sequence[int], seeds: Sequence[int | None]):
+        obs = []
+        for i, s in zip(ids, seeds):
+            o, _ = self.envs[i].reset(seed=None if s is None else int(s))
+            self.ep_return[i] = 0.0
+            self.ep_length[i] = 0
+            self.ep_success[i] = False
+            self.last_obs[i] = o
+            obs.append(o)
+        return np.stack(obs)
+
+    def step(self, chunks: np.ndarray, lengths: np.ndarray, active: np.ndarray, render: set):
+        n, h, _ = chunks.shape
+        obs_dim = self.last_obs[0].shape[0]
+        out = {
+            "obs": np.zeros((n, obs_dim), np.float32),
+            "final_obs": np.zeros((n, obs_dim), np.float32),
+            "rewards": np.zeros((n, h), np.float32),
+            "reward_sum": np.zeros(n, np.float64),
+            "steps": np.zeros(n, np.int64),
+            "terminated": np.zeros(n, bool),
+            "truncated": np.zeros(n, bool),
+            "success": np.zeros(n, bool),
+            "episode_return": np.zeros(n),
+            "episode_length": np.zeros(n, np.int64),
+            "episode_success": np.zeros(n, bool),
+            "frames": {},
+        }
+        discount = self.gamma ** np.arange(h)
+        for i, env in enumerate(self.envs):
+            if not active[i]:
+                out["obs"][i] = out["final_obs"][i] = self.last_obs[i]
+                continue
+            frames = [] if i in render else None
+            obs, term, trunc, k = self.last_obs[i], False, False, 0
+            for k in range(int(lengths[i])):
+                obs, r, term, trunc, info = env.step(chunks[i, k])
+                out["rewards"][i, k] = r
+                if info.get("success", False):
+                    out["success"][i] = True
+                if frames is not None:
+                    frames.append(env.render())
+                if term or trunc:
+                    break
+            steps = k + 1
+            out["steps"][i] = steps
+            out["reward_sum"][i] = float(out["rewards"][i, :steps] @ discount[:steps])
+            self.ep_return[i] += out["rewards"][i, :steps].sum()
+            self.ep_length[i] += steps
+            self.ep_success[i] |= out["success"][i]
+            out["final_obs"][i] = obs
+            out["terminated"][i], out["truncated"][i] = term, trunc
+            if frames is not None:
+                out["frames"][i] = frames
+            if term or trunc:
+                out["episode_return"][i] = self.ep_return[i]
+                out["episode_length"][i] = self.ep_length[i]
+                out["episode_success"][i] = self.ep_success[i]
+                if self.autoreset:
+                    obs = self.reset([i], [None])[0]
+            self.last_obs[i] = obs
+            out["obs"][i] = obs
+        return out
+
+    def render(self, i: int):
+        return self.envs[i].render()
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+def _worker(conn, env_fns, gamma, autoreset):
+    try:
+        group = _EnvGroup(env_fns, gamma, autoreset)
+        conn.send(("ok", None))
+    except BaseException as e:  # report construction errors to the parent
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+        return
+    while True:
+        cmd, args = conn.recv()
+        if cmd == "close":
+            group.close()
+            conn.close()
+            return
+        try:
+            conn.send(("ok", getattr(group, cmd)(*args)))
+        except BaseException as e:
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+class ChunkVecEnv:
+    """`num_envs` envs split over `num_workers` processes (0 = in-process).
+
+    `step(chunks, lengths)` takes `(N, h, action_dim)` chunks and, optionally, how many of
+    each chunk's actions to run (`lengths`, default all `h`) and which envs take part
+    (`active`, default all). With `autoreset` a finished env is reset at once, drawing its
+    next goal from its own generator; otherwise the caller resets it with `reset_envs`.
+    """
+
+    def __init__(
+        self,
+        env_fns: Sequence[Callable[[], gym.Env]],
+        num_workers: int = 0,
+        gamma: float = 0.99,
+        autoreset: bool = True,
+        context: str = "fork",
+    ):
+        if not env_fns:
+            raise EnvError("ChunkVecEnv needs at least one env")
+        self.num_envs = len(env_fns)
+        num_workers = min(num_workers, self.num_envs)
+        self.num_workers = num_workers
+        self.gamma = gamma
+        if num_workers == 0:
+            self._local = _EnvGroup(env_fns, gamma, autoreset)
+            self._slices = [slice(0, self.num_envs)]
+            self._conns = []
+            self._procs = []
+            spaces = [self._local.spaces()]
+        else:
+            self._local = None
+            bounds = np.linspace(0, self.num_envs, num_workers + 1).round().astype(int)
+            self._slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+            ctx = mp.get_context(context)
+            self._conns, self._procs = [], []
+            for sl in self._slices:
+                parent, child = ctx.Pipe()
+                p = ctx.Process(
+                    target=_worker, args=(child, list(env_fns[sl]), gamma, autoreset),
+                    daemon=True,
+                )
+                p.start()
+                child.close()
+                self._conns.append(parent)
+                self._procs.append(p)
+            for conn in self._conns:
+                self._recv(conn)
+            spaces = self._call_all("spaces", [() for _ in self._slices])
+        self.single_observation_space, self.single_action_space = spaces[0][0], spaces[0][1]
+        attrs = [a for s in spaces for a in s[2]]
+        self.tasks = [a["task"] for a in attrs]
+        self.task_indices = np.array([a["task_index"] for a in attrs])
+        self._closed = False
+
+    @staticmethod
+    def _recv(conn):
+        status, payload = conn.recv()
+        if status == "error":
+            raise EnvError(f"vector env worker failed: {payload}")
+        return payload
+
+    def _call_all(self, cmd: str, args_per_group: list[tuple]) -> list[Any]:
+        if self._local is not None:
+            return [getattr(self._local, cmd)(*args_per_group[0])]
+        for conn, args in zip(self._conns, args_per_group):
+            conn.send((cmd, args))
+        return [self._recv(conn) for conn in self._conns]
+
+    def reset(self, seeds: Sequence[int | None] | None = None) -> np.ndarray:
+        """Reset every env; `seeds[i]` fixes env i's goal. Returns `(N, obs_dim)`."""
+        seeds = list(seeds) if seeds is not None else [None] * self.num_envs
+        return self.reset_envs(list(range(self.num_envs)), seeds)
+
+    def reset_envs(self, ids: Sequence[int], seeds: Sequence[int | None]) -> np.ndarray:
+        """Reset a subset of envs with the given seeds; returns their observations."""
+        by_group: list[tuple[list[int], list]] = [([], []) for _ in self._slices]
+        where = []
+        for i, s in zip(ids, seeds):
+            g = self._group_of(i)
+            by_group[g][0].append(i - self._slices[g].start)
+            by_group[g][1].append(s)
+            where.append((g, len(by_group[g][0]) - 1))
+        groups = [g for g, (ids_g, _) in enumerate(by_group) if ids_g]
+        if self._local is not None:
+            results = {0: self._local.reset(*by_group[0])} if groups else {}
+        else:
+            for g in groups:
+                self._conns[g].send(("reset", by_group[g]))
+            results = {g: self._recv(self._conns[g]) for g in groups}
+        return np.stack([results[g][j] for g, j in where]) if where else np.zeros((0,))
+
+    def _group_of(self, i: int) -> int:
+        for g, sl in enumerate(self._slices):
+            if sl.start <= i < sl.stop:
+                return g
+        raise EnvError(f"env index {i} outside [0, {self.num_envs})")
+
+    def step(
+        self,
+        chunks: np.ndarray,
+        lengths: np.ndarray | None = None,
+        active: np.ndarray | None = None,
+        render: Sequence[int] = (),
+    ) -> VecChunkStep:
+        chunks = np.asarray(chunks, dtype=np.float32)
+        if chunks.ndim != 3 or chunks.shape[0] != self.num_envs:
+            raise EnvError(
+                f"chunks must have shape ({self.num_envs}, h, action_dim), got {chunks.shape}"
+            )
+        n, h, _ = chunks.shape
+        lengths = np.full(n, h) if lengths is None else np.asarray(lengths)
+        active = np.ones(n, bool) if active is None else np.asarray(active, bool)
+        render = set(render)
+        args = [
+            (chunks[sl], lengths[sl], active[sl], {i - sl.start for i in render if sl.start <= i < sl.stop})
+            for sl in self._slices
+        ]
+        parts = self._call_all("step", args)
+        merged = {
+            k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "frames"
+        }
+        frames = {}
+        for sl, p in zip(self._slices, parts):
+            for i, f in p["frames"].items():
+                frames[sl.start + i] = f
+        return VecChunkStep(**merged, frames=frames)
+
+    def close(self):
+        if self._closed:
+            return
+        self._closed = True
+        if self._local is not None:
+            self._local.close()
+        for conn in self._conns:
+            try:
+                conn.send(("close", ()))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self._procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
