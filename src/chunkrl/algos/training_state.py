@@ -1,0 +1,74 @@
+"""Training-state checkpoints for resume: modules, optimisers, RNGs and counters in one
+safetensors file (+ JSON metadata inside it). Written atomically; never pickled."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from chunkrl.core.errors import CheckpointError
+from chunkrl.policies import load_tensors, save_tensors
+
+
+def save_training_state(
+    path: str | os.PathLike,
+    modules: dict[str, nn.Module],
+    optimizers: dict[str, torch.optim.Optimizer],
+    generators: dict[str, torch.Generator],
+    meta: dict[str, Any],
+    extra_tensors: dict[str, torch.Tensor] | None = None,
+) -> None:
+    tensors: dict[str, torch.Tensor] = {}
+    opt_meta = {}
+    for name, m in modules.items():
+        tensors.update({f"module.{name}.{k}": v for k, v in m.state_dict().items()})
+    for name, opt in optimizers.items():
+        sd = opt.state_dict()
+        for pid, st in sd["state"].items():
+            for k, v in st.items():
+                tensors[f"optim.{name}.{pid}.{k}"] = torch.as_tensor(v)
+        opt_meta[name] = sd["param_groups"]
+    for name, g in generators.items():
+        tensors[f"generator.{name}"] = g.get_state()
+    for k, v in (extra_tensors or {}).items():
+        tensors[f"extra.{k}"] = v
+    save_tensors(path, tensors, {"format": "chunkrl.train_state.v1", "optim": opt_meta, **meta})
+
+
+def load_training_state(
+    path: str | os.PathLike,
+    modules: dict[str, nn.Module],
+    optimizers: dict[str, torch.optim.Optimizer],
+    generators: dict[str, torch.Generator],
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Restore in place; returns the metadata and the extra tensors."""
+    tensors, meta = load_tensors(path)
+    if meta.get("format") != "chunkrl.train_state.v1":
+        raise CheckpointError(f"{path} is not a chunkrl training state")
+    try:
+        for name, m in modules.items():
+            p = f"module.{name}."
+            m.load_state_dict({k[len(p):]: v for k, v in tensors.items() if k.startswith(p)})
+        for name, opt in optimizers.items():
+            p = f"optim.{name}."
+            state: dict[int, dict[str, torch.Tensor]] = {}
+            for k, v in tensors.items():
+                if k.startswith(p):
+                    pid, key = k[len(p):].split(".", 1)
+                    state.setdefault(int(pid), {})[key] = v
+            opt.load_state_dict({"state": state, "param_groups": meta["optim"][name]})
+        for name, g in generators.items():
+            g.set_state(tensors[f"generator.{name}"])
+    except (KeyError, RuntimeError, ValueError) as e:
+        raise CheckpointError(f"training state {path} does not match this run: {str(e).splitlines()[0]}") from None
+    extra = {k[6:]: v for k, v in tensors.items() if k.startswith("extra.")}
+    return meta, extra
+
+
+def latest_state(run_dir: str | os.PathLike) -> Path | None:
+    p = Path(run_dir) / "checkpoints" / "last_state.safetensors"
+    return p if p.exists() else None

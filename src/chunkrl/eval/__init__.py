@@ -1,0 +1,16 @@
+"""Rollouts over fixed seeds, metrics, tables, plots and videos."""
+
+from chunkrl.eval.metrics import bootstrap_ci, shortest_fraction_mean, summarize
+from chunkrl.eval.report import markdown_table, summarize_results, write_report
+from chunkrl.eval.rollout import EpisodeResult, evaluate
+
+__all__ = [
+    "EpisodeResult",
+    "bootstrap_ci",
+    "evaluate",
+    "markdown_table",
+    "shortest_fraction_mean",
+    "summarize",
+    "summarize_results",
+    "write_report",
+]

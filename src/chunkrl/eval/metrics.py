@@ -1,0 +1,50 @@
+"""Evaluation metrics (SPEC §4): success with bootstrap CI, return, and the trajectory-length
+statistics of seed 000 — computed over successful episodes only."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def bootstrap_ci(values, n_boot: int = 10_000, level: float = 0.95, seed: int = 0):
+    """Percentile bootstrap CI of the mean. Returns `(low, high)`; `(nan, nan)` if empty."""
+    x = np.asarray(values, dtype=np.float64)
+    if len(x) == 0:
+        return (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, len(x), (n_boot, len(x)))].mean(1)
+    alpha = (1 - level) / 2
+    return (float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha)))
+
+
+def shortest_fraction_mean(lengths, fraction: float = 0.1) -> float:
+    """Mean of the shortest `fraction` of lengths (at least one)."""
+    x = np.sort(np.asarray(lengths, dtype=np.float64))
+    if len(x) == 0:
+        return math.nan
+    k = max(1, math.ceil(fraction * len(x)))
+    return float(x[:k].mean())
+
+
+def summarize(successes, returns, lengths, queries=None, seconds=None) -> dict:
+    """Per-group metrics. `lengths` are episode lengths (steps to success for successes)."""
+    s = np.asarray(successes, bool)
+    lengths = np.asarray(lengths, dtype=np.float64)
+    ok = lengths[s]
+    lo, hi = bootstrap_ci(s.astype(float))
+    out = {
+        "episodes": int(len(s)),
+        "success": float(s.mean()) if len(s) else math.nan,
+        "success_ci95": [lo, hi],
+        "return": float(np.mean(returns)) if len(s) else math.nan,
+        "length_success": float(ok.mean()) if len(ok) else math.nan,
+        "length_p10": float(np.percentile(ok, 10)) if len(ok) else math.nan,
+        "length_shortest10_mean": shortest_fraction_mean(ok),
+    }
+    if queries is not None:
+        out["queries_per_episode"] = float(np.mean(queries))
+    if seconds is not None and lengths.sum() > 0:
+        out["ms_per_step"] = 1000.0 * float(np.sum(seconds)) / float(lengths.sum())
+    return out

@@ -1,0 +1,117 @@
+"""Turn episode results into metrics, JSON, a Markdown table, a bar chart and MP4s."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from chunkrl.core.io import atomic_write_json
+from chunkrl.eval.metrics import summarize
+from chunkrl.eval.rollout import EpisodeResult
+
+log = logging.getLogger(__name__)
+
+
+def summarize_results(results: list[EpisodeResult]) -> dict:
+    """`{"tasks": {task: metrics}, "mean": metrics}`. The mean row averages per-task success
+    (tasks weigh equally) and pools lengths across tasks."""
+    tasks: dict[str, list[EpisodeResult]] = {}
+    for r in results:
+        tasks.setdefault(r.task, []).append(r)
+    per_task = {t: _summ(rs) for t, rs in tasks.items()}
+    pooled = _summ(results)
+    pooled["success"] = float(np.mean([m["success"] for m in per_task.values()]))
+    return {"tasks": per_task, "mean": pooled}
+
+
+def _summ(rs: list[EpisodeResult]) -> dict:
+    return summarize([r.success for r in rs], [r.ret for r in rs], [r.length for r in rs],
+                     [r.queries for r in rs], [r.seconds for r in rs])
+
+
+def markdown_table(summary: dict, title: str | None = None) -> str:
+    rows = list(summary["tasks"].items()) + [("**mean**", summary["mean"])]
+    lines = [f"### {title}", ""] if title else []
+    lines += [
+        "| task | episodes | success | 95 % CI | return | len (succ.) | len p10 | shortest-10 % |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in rows:
+        lo, hi = m["success_ci95"]
+        lines.append(
+            f"| {name} | {m['episodes']} | {m['success']:.3f} | {_f(lo)}–{_f(hi)} | "
+            f"{m['return']:.1f} | {_f(m['length_success'], 1)} | {_f(m['length_p10'], 1)} | "
+            f"{_f(m['length_shortest10_mean'], 1)} |"
+        )
+    return "\n".join(lines)
+
+
+def _f(x: float, nd: int = 3) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def write_report(results: list[EpisodeResult], out_dir: str | Path, meta: dict,
+                 fps: int = 40) -> dict:
+    """Write `results.json`, `results.md`, `success.png` and `videos/*.mp4` into `out_dir`."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize_results(results)
+    episodes = [
+        {"task": r.task, "seed": r.seed, "success": r.success, "return": r.ret,
+         "length": r.length, "queries": r.queries}
+        for r in results
+    ]
+    atomic_write_json(out / "results.json", {"meta": meta, "summary": summary, "episodes": episodes})
+    table = markdown_table(summary, meta.get("title"))
+    (out / "results.md").write_text(table + "\n")
+    plot_success(summary, out / "success.png", meta.get("title", ""))
+    videos = []
+    for r in results:
+        if r.frames:
+            path = out / "videos" / f"{r.task}_seed{r.seed}.mp4"
+            write_video(path, r.frames, fps)
+            videos.append(str(path))
+    return {"summary": summary, "table": table, "videos": videos,
+            "plot": str(out / "success.png"), "dir": str(out)}
+
+
+def plot_success(summary: dict, path: Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summary["tasks"])
+    vals = [summary["tasks"][t]["success"] for t in names]
+    err = np.array([
+        [v - summary["tasks"][t]["success_ci95"][0], summary["tasks"][t]["success_ci95"][1] - v]
+        for t, v in zip(names, vals)
+    ]).T
+    fig, ax = plt.subplots(figsize=(max(4, 0.6 * len(names) + 2), 3.5))
+    ax.bar(range(len(names)), vals, yerr=err, capsize=3, color="#4C72B0")
+    ax.axhline(summary["mean"]["success"], color="k", ls="--", lw=1,
+               label=f"mean {summary['mean']['success']:.3f}")
+    ax.set_xticks(range(len(names)), [n.removesuffix("-v3") for n in names], rotation=45,
+                  ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95 % CI)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: int = 40) -> None:
+    import imageio.v2 as imageio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.mp4")
+    with imageio.get_writer(tmp, fps=fps, codec="libx264", macro_block_size=1,
+                            ffmpeg_log_level="error") as w:
+        for f in frames:
+            w.append_data(np.asarray(f, dtype=np.uint8))
+    tmp.replace(path)

@@ -1,0 +1,98 @@
+"""The interface every chunk policy implements.
+
+A policy maps a batch of observations `(B, obs_dim)` to a chunk `(B, h, action_dim)`.
+Internally it works in normalised action space; `predict` returns env actions. Families
+(MLP, ACT, diffusion) subclass `ChunkPolicy` and implement `mean_chunk`; the Gaussian head
+and value head make any of them an actor-critic for PPO.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+from chunkrl.core.errors import ConfigError, EnvError
+from chunkrl.data.normalizer import Normalizer
+from chunkrl.policies.heads import GaussianChunkHead, ValueHead
+
+
+@dataclass
+class PolicyConfig:
+    """Fields every family shares. `obs_dim`/`action_dim` are filled from the dataset."""
+
+    obs_dim: int = 0
+    action_dim: int = 0
+    chunk_size: int = 4
+    """h: actions per chunk."""
+    init_log_std: float = -1.0
+    """Initial log-std of the Gaussian head (normalised action units)."""
+    value_hidden: tuple[int, ...] = (256, 256)
+    env: str = ""
+    """Env the policy was trained for (informational; checked at eval)."""
+    tasks: tuple[str, ...] = field(default_factory=tuple)
+
+    def validate(self) -> None:
+        for name in ("obs_dim", "action_dim", "chunk_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ChunkPolicy(nn.Module):
+    family: ClassVar[str] = ""
+    config_cls: ClassVar[type[PolicyConfig]] = PolicyConfig
+
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        config.validate()
+        self.config = config
+        self.normalizer = Normalizer(config.obs_dim, config.action_dim)
+        self.gaussian = GaussianChunkHead(config.chunk_size, config.action_dim,
+                                          config.init_log_std)
+        self.value_head = ValueHead(config.obs_dim, config.value_hidden)
+
+    @property
+    def chunk_size(self) -> int:
+        return self.config.chunk_size
+
+    # --- families implement this -------------------------------------------------------
+    def mean_chunk(self, obs_norm: torch.Tensor) -> torch.Tensor:
+        """Normalised obs `(B, obs_dim)` -> deterministic normalised chunk `(B, h, A)`."""
+        raise NotImplementedError
+
+    # --- shared -------------------------------------------------------------------------
+    def check_obs(self, obs: torch.Tensor) -> None:
+        if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:
+            raise EnvError(
+                f"observation has shape {tuple(obs.shape)} but the policy expects "
+                f"(B, {self.config.obs_dim}) — was it trained on another env?"
+            )
+
+    def distribution(self, obs: torch.Tensor) -> Normal:
+        """Gaussian over normalised chunks, `(B, h, A)`."""
+        return self.gaussian.distribution(self.mean_chunk(self.normalizer.normalize_obs(obs)))
+
+    def log_prob(self, obs: torch.Tensor, chunk_norm: torch.Tensor, mask=None) -> torch.Tensor:
+        return self.gaussian.log_prob(self.distribution(obs), chunk_norm, mask)
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.value_head(self.normalizer.normalize_obs(obs))
+
+    @torch.no_grad()
+    def predict(self, obs: np.ndarray | torch.Tensor, deterministic: bool = True) -> np.ndarray:
+        """Env-space chunks `(B, h, A)` for a batch of observations `(B, obs_dim)`."""
+        obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
+        if obs_t.ndim == 1:
+            obs_t = obs_t[None]
+        self.check_obs(obs_t)
+        mean = self.mean_chunk(self.normalizer.normalize_obs(obs_t))
+        if not deterministic:
+            mean = self.gaussian.distribution(mean).sample()
+        return self.normalizer.unnormalize_actions(mean).numpy()

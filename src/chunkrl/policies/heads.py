@@ -1,0 +1,61 @@
+"""Heads shared by every policy family: a Gaussian exploration head over the whole chunk,
+and a value head. Chunked PPO and ACT-RL reuse both."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, act=nn.Mish) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    d = in_dim
+    for w in hidden:
+        layers += [nn.Linear(d, w), act()]
+        d = w
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+class GaussianChunkHead(nn.Module):
+    """Diagonal Gaussian over the flattened `h * action_dim` chunk, state-independent log-std.
+
+    The mean comes from the policy's deterministic output; the chunk's log-probability is
+    the sum over all `h * action_dim` dimensions (one sample per chunk, as PPO needs).
+    """
+
+    def __init__(self, chunk_size: int, action_dim: int, init_log_std: float = -1.0,
+                 min_log_std: float = -5.0, max_log_std: float = 1.0):
+        super().__init__()
+        self.shape = (chunk_size, action_dim)
+        self.log_std = nn.Parameter(torch.full((chunk_size, action_dim), float(init_log_std)))
+        self.min_log_std, self.max_log_std = min_log_std, max_log_std
+
+    def distribution(self, mean: torch.Tensor) -> Normal:
+        """`mean` `(B, h, A)` -> Normal with the same shape."""
+        log_std = self.log_std.clamp(self.min_log_std, self.max_log_std)
+        return Normal(mean, log_std.exp().expand_as(mean))
+
+    @staticmethod
+    def log_prob(dist: Normal, chunk: torch.Tensor, mask: torch.Tensor | None = None):
+        """Sum of per-dimension log-probs `(B,)`; `mask` `(B, h)` drops padded steps."""
+        lp = dist.log_prob(chunk)
+        if mask is not None:
+            lp = lp * mask.unsqueeze(-1)
+        return lp.flatten(1).sum(-1)
+
+    @staticmethod
+    def entropy(dist: Normal) -> torch.Tensor:
+        return dist.entropy().flatten(1).sum(-1)
+
+
+class ValueHead(nn.Module):
+    """`V(o)`: an MLP on the normalised observation, `(B, obs_dim) -> (B,)`."""
+
+    def __init__(self, obs_dim: int, hidden: tuple[int, ...] = (256, 256)):
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, 1, act=nn.Tanh)
+
+    def forward(self, obs_norm: torch.Tensor) -> torch.Tensor:
+        return self.net(obs_norm).squeeze(-1)

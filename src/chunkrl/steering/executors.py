@@ -1,0 +1,128 @@
+"""Executors decide how much of each predicted chunk to run, for a batch of envs.
+
+The rollout loop asks `needs_query()` which envs want a new chunk, calls the policy once for
+all of them, hands the chunks to `update`, then runs `plan()` — up to `lengths[i]` actions
+per env, as one vector-env call — and reports how many steps each env actually ran with
+`advance`. Open loop plans a whole chunk per call (the simulator runs it without returning);
+closed loop and temporal ensembling plan one step at a time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from chunkrl.core.errors import ConfigError
+
+
+class Executor:
+    def __init__(self, num_envs: int, chunk_size: int, action_dim: int):
+        self.num_envs, self.chunk_size, self.action_dim = num_envs, chunk_size, action_dim
+
+    def reset(self, env_ids) -> None:
+        raise NotImplementedError
+
+    def needs_query(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def update(self, env_ids: np.ndarray, chunks: np.ndarray) -> None:
+        """New predictions `(len(env_ids), h, A)` made at the current step."""
+        raise NotImplementedError
+
+    def plan(self) -> tuple[np.ndarray, np.ndarray]:
+        """Actions to run now `(N, h, A)` and how many of them, per env `(N,)`."""
+        raise NotImplementedError
+
+    def advance(self, steps: np.ndarray) -> None:
+        raise NotImplementedError
+
+
+class OpenLoop(Executor):
+    """Run the first `n_exec` actions of each chunk, then query again (`n_exec = h`: pure
+    chunking; `n_exec = 1`: closed loop)."""
+
+    def __init__(self, num_envs: int, chunk_size: int, action_dim: int, n_exec: int | None = None):
+        super().__init__(num_envs, chunk_size, action_dim)
+        self.n_exec = chunk_size if n_exec is None else n_exec
+        if not 1 <= self.n_exec <= chunk_size:
+            raise ConfigError(f"n_exec must be in [1, {chunk_size}], got {self.n_exec}")
+        self.queue = np.zeros((num_envs, chunk_size, action_dim), np.float32)
+        self.remaining = np.zeros(num_envs, np.int64)
+
+    def reset(self, env_ids) -> None:
+        self.remaining[env_ids] = 0
+
+    def needs_query(self) -> np.ndarray:
+        return self.remaining == 0
+
+    def update(self, env_ids, chunks) -> None:
+        self.queue[env_ids] = 0.0
+        self.queue[env_ids, : self.n_exec] = chunks[:, : self.n_exec]
+        self.remaining[env_ids] = self.n_exec
+
+    def plan(self):
+        return self.queue, self.remaining.copy()
+
+    def advance(self, steps) -> None:
+        steps = np.minimum(steps, self.remaining)
+        for i in np.nonzero(steps)[0]:
+            self.queue[i] = np.roll(self.queue[i], -int(steps[i]), axis=0)
+        self.remaining -= steps
+
+
+class ClosedLoop(OpenLoop):
+    def __init__(self, num_envs: int, chunk_size: int, action_dim: int):
+        super().__init__(num_envs, chunk_size, action_dim, n_exec=1)
+
+
+class TemporalEnsemble(Executor):
+    """ACT's temporal ensembling: query every step; the action for step t is the average of
+    every stored chunk's prediction for t, weighted `exp(-m * i)` with `i = 0` the oldest."""
+
+    def __init__(self, num_envs: int, chunk_size: int, action_dim: int, m: float = 0.01):
+        super().__init__(num_envs, chunk_size, action_dim)
+        self.m = m
+        h = chunk_size
+        # preds[i, j] is the chunk predicted j steps ago (j = 0 newest), aligned so that
+        # preds[i, j, j] is its prediction for the current step.
+        self.preds = np.zeros((num_envs, h, h, action_dim), np.float32)
+        self.valid = np.zeros((num_envs, h), bool)
+
+    def reset(self, env_ids) -> None:
+        self.valid[env_ids] = False
+
+    def needs_query(self) -> np.ndarray:
+        return np.ones(self.num_envs, bool)
+
+    def update(self, env_ids, chunks) -> None:
+        self.preds[env_ids] = np.roll(self.preds[env_ids], 1, axis=1)
+        self.valid[env_ids] = np.roll(self.valid[env_ids], 1, axis=1)
+        self.preds[env_ids, 0] = chunks
+        self.valid[env_ids, 0] = True
+
+    def plan(self):
+        h = self.chunk_size
+        current = self.preds[:, np.arange(h), np.arange(h)]  # (N, h, A), j = age
+        # age j = h-1 is the oldest; weight exp(-m * i) with i counted from the oldest.
+        w = np.exp(-self.m * (h - 1 - np.arange(h)))[None] * self.valid
+        w = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
+        action = (current * w[..., None]).sum(1)
+        out = np.zeros((self.num_envs, h, self.action_dim), np.float32)
+        out[:, 0] = action
+        return out, np.ones(self.num_envs, np.int64)
+
+    def advance(self, steps) -> None:
+        # A prediction older than h - 1 steps no longer covers the current step: roll drops it.
+        pass
+
+
+EXECUTORS = {
+    "open_loop": OpenLoop,
+    "closed_loop": ClosedLoop,
+    "temporal_ensemble": TemporalEnsemble,
+}
+
+
+def make_executor(name: str, num_envs: int, chunk_size: int, action_dim: int, **kwargs) -> Executor:
+    if name not in EXECUTORS:
+        raise ConfigError(f"unknown executor {name!r}; valid: {', '.join(EXECUTORS)}")
+    return EXECUTORS[name](num_envs, chunk_size, action_dim, **kwargs)
