@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import warnings
+import zlib
 from typing import Any
 
 import gymnasium as gym
@@ -111,6 +112,8 @@ class MetaWorldEnv(gym.Env):
         if num_tasks:
             self._onehot[task_index] = 1.0
         self._steps = 0
+        # Goals depend on (seed, task name), not on the suite: push-v3 seed 7 is one goal.
+        self._task_key = zlib.crc32(task.encode())
         self.goal_seed: int | None = None
         self.last_state: np.ndarray | None = None
 
@@ -129,7 +132,7 @@ class MetaWorldEnv(gym.Env):
             goal_seed = int(self.np_random.integers(2**31))
         self.goal_seed = goal_seed
         # The env samples (with rejection) its reset vector from this generator.
-        self._env.np_random = np.random.Generator(np.random.PCG64([goal_seed, self.task_index]))
+        self._env.np_random = np.random.Generator(np.random.PCG64([goal_seed, self._task_key]))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             state, _ = self._env.reset()
@@ -150,7 +153,9 @@ class MetaWorldEnv(gym.Env):
         return self._obs(state), float(reward), terminated, truncated, out
 
     def render(self):
-        return self._env.render()
+        # MuJoCo's offscreen buffer is bottom-up; MetaWorld returns it unflipped.
+        frame = self._env.render()
+        return None if frame is None else np.ascontiguousarray(frame[::-1])
 
     def close(self):
         self._env.close()

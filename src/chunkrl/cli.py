@@ -1,0 +1,169 @@
+"""`chunkrl collect | train | eval | envs` — typed configs turned into a CLI by tyro.
+
+Every user-facing error is a `ChunkRLError`: printed as one line, exit status 2.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from chunkrl.core.errors import ChunkRLError, ConfigError
+
+log = logging.getLogger("chunkrl")
+
+
+@dataclass
+class EvalConfig:
+    """`chunkrl eval`: roll out a checkpoint over fixed evaluation seeds."""
+
+    checkpoint: Path
+    """A policy .safetensors file (e.g. runs/bc/policy.safetensors)."""
+    env: str | None = None
+    """Env to evaluate on (default: the env the policy was trained on)."""
+    episodes: int = 50
+    """Episodes per task."""
+    tasks: tuple[str, ...] = ()
+    """Subset of the suite's tasks (default: all)."""
+    executor: Literal["open_loop", "closed_loop", "temporal_ensemble"] = "open_loop"
+    n_exec: int | None = None
+    """Open loop: actions run per chunk (default h)."""
+    ensemble_m: float = 0.01
+    """Temporal ensembling weight decay m."""
+    envs_per_task: int = 2
+    num_workers: int = 2
+    max_episode_steps: int | None = None
+    video: int = 0
+    """Write MP4s of the first K episodes of each task."""
+    out: Path | None = None
+    """Output folder (default: eval/ beside the checkpoint's run folder)."""
+    progress: bool = True
+
+    def validate(self) -> None:
+        if self.episodes < 1:
+            raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
+        if self.video < 0:
+            raise ConfigError(f"video must be >= 0, got {self.video}")
+
+
+def run_eval(cfg: EvalConfig) -> dict:
+    from chunkrl.eval import evaluate, write_report
+    from chunkrl.policies import load_policy
+
+    cfg.validate()
+    policy = load_policy(cfg.checkpoint)
+    env = cfg.env or policy.config.env
+    kwargs = {}
+    if cfg.executor == "open_loop":
+        kwargs["n_exec"] = cfg.n_exec
+    elif cfg.executor == "temporal_ensemble":
+        kwargs["m"] = cfg.ensemble_m
+    results = evaluate(
+        policy, env, cfg.episodes, tasks=list(cfg.tasks) or None, executor=cfg.executor,
+        executor_kwargs=kwargs, envs_per_task=cfg.envs_per_task, num_workers=cfg.num_workers,
+        max_episode_steps=cfg.max_episode_steps, video_episodes=cfg.video,
+        progress=cfg.progress,
+    )
+    out = cfg.out or _default_eval_dir(cfg.checkpoint, cfg.executor)
+    return write_report(results, out, {
+        "title": f"{cfg.checkpoint} on {env} ({cfg.executor})", "checkpoint": str(cfg.checkpoint),
+        "env": env, "executor": cfg.executor, "executor_kwargs": kwargs,
+        "episodes_per_task": cfg.episodes,
+    })
+
+
+def _default_eval_dir(ckpt: Path, executor: str) -> Path:
+    run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
+    return run / f"eval_{executor}"
+
+
+@dataclass
+class EnvsConfig:
+    """`chunkrl envs`: list env names."""
+
+
+def _cmd_collect(cfg):
+    from chunkrl.data import collect_demos
+
+    s = collect_demos(cfg)
+    for task, v in s["per_task"].items():
+        print(f"{task:28s} kept {v['kept']:3d}/{v['attempts']:3d} attempts  "
+              f"expert success {v['expert_success']:.2f}  mean length {v['mean_length']}")
+    print(f"expert success {s['expert_success']:.3f}; wrote {s['episodes']} episodes to {s['out']}")
+
+
+def _cmd_train(cfg):
+    from chunkrl.algos import train_bc
+
+    r = train_bc(cfg)
+    if "halted_at" in r:
+        print(f"halted at step {r['halted_at']}; resume with --resume --run-dir {r['run_dir']}")
+        return
+    _print_report(r.get("report"))
+    print(f"policy: {r['policy']}\nrun folder: {r['run_dir']}")
+
+
+def _cmd_eval(cfg):
+    _print_report(run_eval(cfg))
+
+
+def _cmd_envs(cfg):
+    from chunkrl.envs import valid_env_names
+
+    print("\n".join(valid_env_names()))
+
+
+def _print_report(report):
+    if not report:
+        return
+    print(report["table"])
+    print(f"results: {report['dir']}/results.json  plot: {report['plot']}")
+    for v in report["videos"][:3]:
+        print(f"video: {v}")
+
+
+def _commands():
+    from chunkrl.algos import BCConfig
+    from chunkrl.data import CollectConfig
+
+    return {
+        "collect": (CollectConfig, _cmd_collect),
+        "train": (BCConfig, _cmd_train),
+        "eval": (EvalConfig, _cmd_eval),
+        "envs": (EnvsConfig, _cmd_envs),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    for noisy in ("OpenGL", "matplotlib", "absl"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    commands = _commands()
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] not in commands:
+        names = " | ".join(commands)
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"error: unknown command {argv[0]!r}; valid: {names}", file=sys.stderr)
+            return 2
+        print(f"usage: chunkrl {{{names}}} [--help]\n\n" + "\n".join(
+            f"  {n:10s} {(c.__doc__ or '').strip().splitlines()[0]}" for n, (c, _) in commands.items()
+        ))
+        return 0
+    cls, fn = commands[argv[0]]
+    cfg = tyro.cli(cls, args=argv[1:], prog=f"chunkrl {argv[0]}")
+    try:
+        fn(cfg)
+    except ChunkRLError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+import torch
+
+from chunkrl.algos import BCConfig, train_bc
+from chunkrl.core import ConfigError, EnvError
+from chunkrl.eval import evaluate
+from chunkrl.policies import load_policy, load_tensors
+
+
+def _cfg(demos, run_dir, **kw):
+    base = dict(dataset=demos, run_dir=run_dir, steps=300, batch_size=64, hidden=(64, 64),
+                eval_episodes=0, log_every=50, checkpoint_every=100, progress=False)
+    base.update(kw)
+    return BCConfig(**base)
+
+
+def test_bc_loss_falls_on_real_demos(mt10_demos, tmp_path):
+    r = train_bc(_cfg(mt10_demos, tmp_path / "run", steps=400, log_every=100))
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "run" / "tb"))
+    acc.Reload()
+    losses = [e.value for e in acc.Scalars("bc/loss")]
+    assert len(losses) == 4 and losses[-1] < 0.5 * losses[0]
+    policy = load_policy(r["policy"])
+    assert policy.config.env == "metaworld/mt10" and policy.config.obs_dim == 49
+
+
+def test_resume_continues_identically(mt10_demos, tmp_path):
+    straight = train_bc(_cfg(mt10_demos, tmp_path / "a"))
+    halted = train_bc(_cfg(mt10_demos, tmp_path / "b", halt_at=150))
+    assert halted["halted_at"] == 150
+    resumed = train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))
+    ta, _ = load_tensors(straight["policy"])
+    tb, _ = load_tensors(resumed["policy"])
+    for k in ta:
+        torch.testing.assert_close(ta[k], tb[k], rtol=0, atol=0)
+
+
+def test_deterministic_for_seed(mt10_demos, tmp_path):
+    a = train_bc(_cfg(mt10_demos, tmp_path / "a", steps=100))
+    b = train_bc(_cfg(mt10_demos, tmp_path / "b", steps=100))
+    ta, _ = load_tensors(a["policy"])
+    tb, _ = load_tensors(b["policy"])
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
+def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):
+    train_bc(_cfg(mt10_demos, tmp_path / "a", steps=50))
+    before = (tmp_path / "a" / "policy.safetensors").read_bytes()
+    with pytest.raises(ConfigError, match="exists"):
+        train_bc(_cfg(mt10_demos, tmp_path / "a", steps=50))
+    assert (tmp_path / "a" / "policy.safetensors").read_bytes() == before
+    with pytest.raises(ConfigError, match="lr must be > 0"):
+        train_bc(_cfg(mt10_demos, tmp_path / "c", lr=0.0))
+    assert not (tmp_path / "c").exists()
+
+
+def test_eval_rejects_mismatched_env(mt10_demos, tmp_path):
+    r = train_bc(_cfg(mt10_demos, tmp_path / "a", steps=20))
+    policy = load_policy(r["policy"])
+    with pytest.raises(EnvError, match="observation size 49 does not match env metaworld/push-v3"):
+        evaluate(policy, "metaworld/push-v3", 1)
+
+
+def test_bc_policy_solves_easy_tasks(mt10_demos, tmp_path):
+    """3 demos per task, 1500 updates: a real (small) policy must already solve the
+    simplest MT10 tasks — a broken data pipeline or executor would score ~0."""
+    r = train_bc(_cfg(mt10_demos, tmp_path / "a", steps=1500, hidden=(128, 128)))
+    policy = load_policy(r["policy"])
+    res = evaluate(policy, "metaworld/mt10", 4, tasks=["drawer-close-v3", "button-press-topdown-v3"],
+                   num_workers=0, progress=False)
+    assert np.mean([x.success for x in res]) >= 0.5
+    res_cl = evaluate(policy, "metaworld/mt10", 2, tasks=["drawer-close-v3"], executor="closed_loop",
+                      num_workers=0, progress=False)
+    assert all(x.queries == x.length for x in res_cl)  # closed loop: one query per step
+    res_ol = evaluate(policy, "metaworld/mt10", 2, tasks=["drawer-close-v3"], num_workers=0,
+                      progress=False)
+    assert all(x.queries == -(-x.length // 4) for x in res_ol)  # open loop h=4

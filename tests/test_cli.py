@@ -1,0 +1,96 @@
+"""The CLI end to end on a tiny budget, and its one-line errors for bad input."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from chunkrl.cli import main
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "chunkrl.cli", *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=300)
+
+
+def test_cli_end_to_end(tmp_path):
+    demos = tmp_path / "d.h5"
+    r = run_cli("collect", "--env", "metaworld/mt10", "--episodes-per-task", "2",
+                "--out", str(demos))
+    assert r.returncode == 0, r.stderr
+    assert "expert success" in r.stdout and demos.exists()
+    run = tmp_path / "run"
+    r = run_cli("train", "--dataset", str(demos), "--run-dir", str(run), "--steps", "200",
+                "--hidden", "64", "64", "--eval-episodes", "1", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "| **mean** | 10 |" in r.stdout
+    for f in ["config.json", "policy.safetensors", "policy.json", "eval/results.json",
+              "eval/results.md", "eval/success.png", "checkpoints/last_state.safetensors"]:
+        assert (run / f).exists(), f
+    assert list((run / "tb").glob("events.*"))
+    r = run_cli("eval", "--checkpoint", str(run / "policy.safetensors"), "--episodes", "1",
+                "--tasks", "reach-v3", "--executor", "temporal_ensemble", "--video", "1",
+                "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert list((run / "eval_temporal_ensemble" / "videos").glob("reach-v3_seed*.mp4"))
+
+
+def _one_line_error(capsys, rc):
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert err.startswith("error: ") and "\n" not in err, err
+    return err
+
+
+def test_cli_unknown_env(tmp_path, capsys):
+    rc = main(["collect", "--env", "metaworld/bogus", "--out", str(tmp_path / "x.h5")])
+    assert "unknown env 'metaworld/bogus'" in _one_line_error(capsys, rc)
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_cli_missing_and_corrupt_dataset(tmp_path, capsys):
+    rc = main(["train", "--dataset", str(tmp_path / "none.h5"), "--run-dir", str(tmp_path / "r")])
+    assert "none.h5 does not exist" in _one_line_error(capsys, rc)
+    bad = tmp_path / "bad.h5"
+    bad.write_text("garbage")
+    rc = main(["train", "--dataset", str(bad), "--run-dir", str(tmp_path / "r")])
+    assert "bad.h5 is not a readable HDF5" in _one_line_error(capsys, rc)
+    assert not (tmp_path / "r").exists()
+
+
+def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
+    rc = main(["train", "--dataset", str(mt10_demos), "--run-dir", str(tmp_path / "r"),
+               "--batch-size", "0"])
+    assert "batch_size must be >= 1" in _one_line_error(capsys, rc)
+    rc = main(["collect", "--episodes-per-task", "0", "--out", str(tmp_path / "y.h5")])
+    assert "episodes_per_task" in _one_line_error(capsys, rc)
+
+
+def test_cli_checkpoint_obs_mismatch_and_corrupt(mt10_demos, tmp_path, capsys):
+    rc = main(["train", "--dataset", str(mt10_demos), "--run-dir", str(tmp_path / "r"),
+               "--steps", "10", "--eval-episodes", "0", "--no-progress"])
+    assert rc == 0
+    capsys.readouterr()
+    ckpt = tmp_path / "r" / "policy.safetensors"
+    rc = main(["eval", "--checkpoint", str(ckpt), "--env", "metaworld/reach-v3", "--episodes", "1"])
+    assert "does not match env metaworld/reach-v3" in _one_line_error(capsys, rc)
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"xx")
+    rc = main(["eval", "--checkpoint", str(bad)])
+    assert "bad.safetensors is corrupt" in _one_line_error(capsys, rc)
+    assert not (tmp_path / "eval_open_loop").exists()
+
+
+def test_cli_refuses_overwrite_of_existing_demos(tmp_path, capsys):
+    out = tmp_path / "d.h5"
+    out.write_bytes(b"keep me")
+    rc = main(["collect", "--out", str(out)])
+    assert "exists" in _one_line_error(capsys, rc)
+    assert out.read_bytes() == b"keep me"
+
+
+@pytest.mark.parametrize("cmd", [["--help"], []])
+def test_cli_usage(cmd, capsys):
+    assert main(cmd) == 0
+    assert "collect" in capsys.readouterr().out

@@ -1,0 +1,80 @@
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from chunkrl.core import DatasetError
+from chunkrl.data import Episode, Normalizer, make_chunk_windows, read_episodes, write_episodes
+from chunkrl.data.windows import chunk_indices
+
+
+def _ep(T, task="a", idx=0, seed=0):
+    return Episode(obs=np.arange(T * 3, dtype=np.float32).reshape(T, 3),
+                   actions=np.arange(T * 2, dtype=np.float32).reshape(T, 2),
+                   rewards=np.ones(T, np.float32), dones=np.eye(T)[-1].astype(bool),
+                   task=task, task_index=idx, seed=seed, success=True)
+
+
+def test_hdf5_round_trip_robomimic_layout(tmp_path):
+    eps = [_ep(5), _ep(3, "b", 1, 9)]
+    path = tmp_path / "d.h5"
+    write_episodes(path, eps, {"env": "x", "tasks": ["a", "b"]})
+    with h5py.File(path) as f:
+        assert set(f["data/demo_1"]) == {"obs", "actions", "rewards", "dones"}
+        assert f["data/demo_1"].attrs["task"] == "b" and f["data/demo_1"].attrs["length"] == 3
+    back, meta = read_episodes(path)
+    assert meta["env"] == "x" and meta["num_episodes"] == 2
+    for a, b in zip(eps, back):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.dones, b.dones)
+        assert (a.task, a.seed, a.task_index) == (b.task, b.seed, b.task_index)
+
+
+def test_chunk_windows_pad_and_mask():
+    idx, mask = chunk_indices(3, 4)
+    np.testing.assert_array_equal(idx, [[0, 1, 2, 2], [1, 2, 2, 2], [2, 2, 2, 2]])
+    np.testing.assert_array_equal(mask, [[1, 1, 1, 0], [1, 1, 0, 0], [1, 0, 0, 0]])
+    w = make_chunk_windows([_ep(3), _ep(2)], 4)
+    assert len(w) == 5  # every step starts a window; none dropped
+    assert w.actions.shape == (5, 4, 2)
+    torch.testing.assert_close(w.actions[2, 0], torch.tensor([4.0, 5.0]))
+    torch.testing.assert_close(w.actions[2, 3], torch.tensor([4.0, 5.0]))  # padded with last
+    assert w.mask[3].tolist() == [True, True, False, False]
+
+
+def test_missing_dataset(tmp_path):
+    with pytest.raises(DatasetError, match="does not exist"):
+        read_episodes(tmp_path / "nope.h5")
+
+
+def test_corrupt_dataset(tmp_path):
+    p = tmp_path / "bad.h5"
+    p.write_bytes(b"not an hdf5 file at all")
+    with pytest.raises(DatasetError, match="not a readable HDF5"):
+        read_episodes(p)
+    q = tmp_path / "empty.h5"
+    with h5py.File(q, "w") as f:
+        f.create_group("other")
+    with pytest.raises(DatasetError, match="no group data/"):
+        read_episodes(q)
+
+
+def test_normalizer_fit_and_invert():
+    obs = torch.randn(100, 3) * 4 + 2
+    obs[:, 2] = 1.0  # constant column keeps std 1
+    act = torch.randn(100, 2)
+    n = Normalizer(3, 2).fit(obs, act)
+    z = n.normalize_obs(obs)
+    torch.testing.assert_close(z[:, :2].mean(0), torch.zeros(2), atol=1e-5, rtol=0)
+    assert n.obs_std[2] == 1.0
+    torch.testing.assert_close(n.unnormalize_actions(n.normalize_actions(act)), act)
+
+
+def test_collected_demos_are_successful_and_capped(mt10_demos):
+    eps, meta = read_episodes(mt10_demos)
+    assert len(eps) == 30 and meta["max_steps"] == 200
+    assert all(e.success and e.length <= 200 for e in eps)
+    assert all(np.abs(e.actions).max() <= 1.0 for e in eps)
+    assert all(e.seed < 1_000_000 for e in eps)  # disjoint from evaluation seeds
+    assert 0.5 < meta["expert"]["reach-v3"]["expert_success"] <= 1.0

@@ -1,0 +1,138 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from chunkrl.core import EnvError
+from chunkrl.envs import ChunkedEnv, ChunkVecEnv, discounted_sum, make_env, task_env_fns
+
+
+class CountingEnv(gym.Env):
+    """Reward i+1 at step i; terminates after `term_at` steps, truncates after `trunc_at`."""
+
+    def __init__(self, term_at=None, trunc_at=100):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+        self.action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+        self.term_at, self.trunc_at = term_at, trunc_at
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        term = self.term_at is not None and self.t >= self.term_at
+        trunc = not term and self.t >= self.trunc_at
+        return np.array([self.t], np.float32), float(self.t), term, trunc, {"success": term}
+
+
+def test_chunked_env_discounted_sum_full_chunk():
+    env = ChunkedEnv(CountingEnv(), chunk_size=4, gamma=0.5)
+    env.reset()
+    obs, r, term, trunc, info = env.step(np.zeros((4, 2)))
+    assert info["steps"] == 4 and not term and not trunc
+    np.testing.assert_allclose(info["rewards"], [1, 2, 3, 4])
+    assert r == pytest.approx(1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 4)
+    assert obs[0] == 4
+
+
+def test_chunked_env_stops_at_termination_mid_chunk():
+    env = ChunkedEnv(CountingEnv(term_at=6), chunk_size=4, gamma=0.9)
+    env.reset()
+    env.step(np.zeros((4, 2)))
+    step = env.step_chunk(np.zeros((4, 2)))
+    assert step.steps == 2 and step.terminated and not step.truncated and step.success
+    np.testing.assert_allclose(step.rewards, [5, 6])
+    assert step.reward_sum == pytest.approx(5 + 0.9 * 6)
+
+
+def test_chunked_env_truncation_mid_chunk():
+    env = ChunkedEnv(CountingEnv(trunc_at=3), chunk_size=4)
+    env.reset()
+    step = env.step_chunk(np.zeros((4, 2)))
+    assert step.steps == 3 and step.truncated and not step.terminated
+
+
+def test_chunked_env_rejects_bad_shape():
+    env = ChunkedEnv(CountingEnv(), chunk_size=4)
+    env.reset()
+    with pytest.raises(EnvError, match=r"shape \(n, 2\)"):
+        env.step(np.zeros((4, 3)))
+
+
+def test_discounted_sum():
+    assert discounted_sum(np.array([1.0, 1.0, 1.0]), 0.5) == pytest.approx(1.75)
+
+
+def test_unknown_env_lists_valid_names():
+    with pytest.raises(EnvError, match="valid names: metaworld/mt10"):
+        make_env("metaworld/nope-v3")
+    with pytest.raises(EnvError, match="unknown env"):
+        make_env("atari/pong")
+
+
+def test_metaworld_seeded_goals_and_onehot():
+    env = make_env("metaworld/mt10", task="push-v3")
+    o1, _ = env.reset(seed=7)
+    o2, _ = env.reset(seed=7)
+    o3, _ = env.reset(seed=8)
+    assert o1.shape == (49,)
+    np.testing.assert_array_equal(o1, o2)
+    assert not np.allclose(o1[36:39], o3[36:39]) or not np.allclose(o1[4:7], o3[4:7])
+    assert np.abs(o1[36:39]).sum() > 0  # goal is observable
+    np.testing.assert_array_equal(o1[39:], np.eye(10)[1])
+    single = make_env("metaworld/push-v3")
+    assert single.reset(seed=7)[0].shape == (39,)
+    np.testing.assert_array_equal(single.reset(seed=7)[0], o1[:39])
+
+
+def test_metaworld_multitask_env_picks_task():
+    env = make_env("metaworld/mt10")
+    obs, info = env.reset(seed=1, options={"task": "door-open-v3"})
+    assert info["task"] == "door-open-v3" and obs[39 + 3] == 1
+
+
+def test_metaworld_truncates_at_limit():
+    env = ChunkedEnv(make_env("metaworld/reach-v3", max_episode_steps=6), chunk_size=4)
+    env.reset(seed=0)
+    env.step(np.zeros((4, 4)))
+    step = env.step_chunk(np.zeros((4, 4)))
+    assert step.steps == 2 and step.truncated and not step.terminated
+
+
+def _rollout(venv, seeds, chunks):
+    obs = [venv.reset(seeds)]
+    outs = []
+    for c in chunks:
+        s = venv.step(c)
+        obs.append(s.obs)
+        outs.append(s)
+    return np.stack(obs), outs
+
+
+def test_vector_env_workers_match_in_process():
+    fns = task_env_fns("metaworld/mt10", ["reach-v3", "push-v3", "drawer-open-v3"],
+                       max_episode_steps=10)
+    rng = np.random.default_rng(0)
+    chunks = rng.uniform(-1, 1, (5, 3, 4, 4)).astype(np.float32)
+    with ChunkVecEnv(fns, num_workers=0) as a, ChunkVecEnv(fns, num_workers=2) as b:
+        oa, sa = _rollout(a, [1, 2, 3], chunks)
+        ob, sb = _rollout(b, [1, 2, 3], chunks)
+        assert a.tasks == b.tasks == ["reach-v3", "push-v3", "drawer-open-v3"]
+    np.testing.assert_allclose(oa, ob)
+    for x, y in zip(sa, sb):
+        np.testing.assert_allclose(x.reward_sum, y.reward_sum)
+        np.testing.assert_array_equal(x.steps, y.steps)
+    # 10-step limit with 4-step chunks: the 3rd chunk is cut to 2 steps and auto-resets
+    third = sa[2]
+    np.testing.assert_array_equal(third.steps, [2, 2, 2])
+    assert third.truncated.all() and (third.episode_length == 10).all()
+    assert not np.allclose(third.final_obs, third.obs)  # obs is the new episode's first
+
+
+def test_vector_env_partial_lengths_and_inactive():
+    fns = task_env_fns("metaworld/mt10", ["reach-v3", "push-v3"])
+    with ChunkVecEnv(fns, num_workers=0, autoreset=False) as venv:
+        o0 = venv.reset([0, 0])
+        s = venv.step(np.zeros((2, 4, 4)), lengths=np.array([1, 3]), active=np.array([True, False]))
+        np.testing.assert_array_equal(s.steps, [1, 0])
+        np.testing.assert_array_equal(s.obs[1], o0[1])

@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+import torch
+
+from chunkrl.core import CheckpointError, ConfigError, EnvError
+from chunkrl.policies import GaussianChunkHead, MLPChunkPolicy, MLPPolicyConfig, load_policy, save_policy
+
+
+def _policy(**kw):
+    torch.manual_seed(0)
+    return MLPChunkPolicy(MLPPolicyConfig(obs_dim=5, action_dim=2, chunk_size=3,
+                                          hidden=(16, 16), **kw))
+
+
+def test_predict_shape_and_obs_check():
+    p = _policy()
+    assert p.predict(np.zeros((7, 5))).shape == (7, 3, 2)
+    with pytest.raises(EnvError, match=r"expects \(B, 5\)"):
+        p.predict(np.zeros((7, 6)))
+
+
+def test_invalid_config():
+    with pytest.raises(ConfigError, match="policy.chunk_size"):
+        MLPChunkPolicy(MLPPolicyConfig(obs_dim=5, action_dim=2, chunk_size=0))
+
+
+def test_chunk_log_prob_is_sum_over_all_dims():
+    head = GaussianChunkHead(3, 2, init_log_std=0.0)
+    mean = torch.zeros(1, 3, 2)
+    dist = head.distribution(mean)
+    x = torch.ones(1, 3, 2)
+    expected = 6 * (-0.5 * 1.0 - 0.5 * np.log(2 * np.pi))
+    assert head.log_prob(dist, x).item() == pytest.approx(expected, rel=1e-6)
+    mask = torch.tensor([[True, True, False]])
+    assert head.log_prob(dist, x, mask).item() == pytest.approx(expected * 4 / 6, rel=1e-6)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    p = _policy()
+    p.normalizer.obs_mean.fill_(0.3)
+    with torch.no_grad():
+        p.gaussian.log_std.fill_(-0.7)
+    path = tmp_path / "ckpt" / "policy.safetensors"
+    save_policy(p, path)
+    assert path.with_suffix(".json").exists()
+    q = load_policy(path)
+    obs = np.random.default_rng(0).normal(size=(4, 5))
+    np.testing.assert_array_equal(p.predict(obs), q.predict(obs))
+    torch.testing.assert_close(q.gaussian.log_std, p.gaussian.log_std)
+    assert q.config == p.config
+    assert not any(f.name.endswith(".tmp") for f in path.parent.iterdir())
+
+
+def test_corrupt_and_missing_checkpoint(tmp_path):
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_policy(tmp_path / "nope.safetensors")
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x00" * 64)
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_policy(bad)
+    good = tmp_path / "good.safetensors"
+    save_policy(_policy(), good)
+    data = good.read_bytes()
+    trunc = tmp_path / "trunc.safetensors"
+    trunc.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_policy(trunc)
