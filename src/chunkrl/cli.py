@@ -1,4 +1,4 @@
-"""`chunkrl collect | train | eval | envs` — typed configs turned into a CLI by tyro.
+"""`chunkrl collect | train | finetune | eval | envs` — typed configs turned into a CLI by tyro.
 
 Every user-facing error is a `ChunkRLError`: printed as one line, exit status 2.
 """
@@ -109,6 +109,17 @@ def _cmd_train(cfg):
     print(f"policy: {r['policy']}\nrun folder: {r['run_dir']}")
 
 
+def _cmd_finetune(cfg):
+    from chunkrl.algos import finetune
+
+    r = finetune(cfg)
+    if "halted_at" in r:
+        print(f"halted at iteration {r['halted_at']}; resume with --resume --run-dir {r['run_dir']}")
+        return
+    _print_report(r.get("report"))
+    print(f"policy: {r['policy']}\nrun folder: {r['run_dir']} (learning_curve.png, tb/)")
+
+
 def _cmd_eval(cfg):
     _print_report(run_eval(cfg))
 
@@ -129,12 +140,13 @@ def _print_report(report):
 
 
 def _commands():
-    from chunkrl.algos import BCConfig
+    from chunkrl.algos import BCConfig, PPOConfig
     from chunkrl.data import CollectConfig
 
     return {
         "collect": (CollectConfig, _cmd_collect),
         "train": (BCConfig, _cmd_train),
+        "finetune": (PPOConfig, _cmd_finetune),
         "eval": (EvalConfig, _cmd_eval),
         "envs": (EnvsConfig, _cmd_envs),
     }

@@ -1,5 +1,20 @@
-"""Training algorithms: behaviour cloning (later: chunk/action-level PPO with self-BC)."""
+"""Training algorithms: behaviour cloning and chunk/action-level PPO with self-BC."""
 
+from chunkrl.algos.advantages import chunk_gae, td_targets
 from chunkrl.algos.bc import BCConfig, bc_loss, train_bc
+from chunkrl.algos.demo_buffer import DemoBuffer
+from chunkrl.algos.ppo import PPOConfig, finetune
+from chunkrl.algos.schedules import decayed, ppo_weight
 
-__all__ = ["BCConfig", "bc_loss", "train_bc"]
+__all__ = [
+    "BCConfig",
+    "DemoBuffer",
+    "PPOConfig",
+    "bc_loss",
+    "chunk_gae",
+    "decayed",
+    "finetune",
+    "ppo_weight",
+    "td_targets",
+    "train_bc",
+]

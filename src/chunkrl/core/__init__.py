@@ -8,9 +8,10 @@ from chunkrl.core.errors import (
     EnvError,
 )
 from chunkrl.core.io import atomic_write_bytes, atomic_write_json, read_json
-from chunkrl.core.seeding import rng_state, seed_everything, set_rng_state
+from chunkrl.core.seeding import EVAL_SEED_BASE, rng_state, seed_everything, set_rng_state
 
 __all__ = [
+    "EVAL_SEED_BASE",
     "CheckpointError",
     "ChunkRLError",
     "ConfigError",

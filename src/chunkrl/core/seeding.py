@@ -10,6 +10,11 @@ import numpy as np
 import torch
 
 
+# Goal seeds at or above this are reserved for evaluation; demos, training resets and
+# auto-resets never draw them.
+EVAL_SEED_BASE = 1_000_000
+
+
 def seed_everything(seed: int) -> np.random.Generator:
     """Seed the global RNGs and return a fresh numpy Generator for explicit use."""
     random.seed(seed)

@@ -6,8 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Goal seeds at or above this are reserved for evaluation; demos and training never use them.
-EVAL_SEED_BASE = 1_000_000
+from chunkrl.core.seeding import EVAL_SEED_BASE
+
+__all__ = ["EVAL_SEED_BASE", "Episode"]
 
 
 @dataclass

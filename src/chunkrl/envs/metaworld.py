@@ -21,6 +21,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
 from chunkrl.core.errors import EnvError  # noqa: E402
+from chunkrl.core.seeding import EVAL_SEED_BASE  # noqa: E402
 
 STATE_DIM = 39
 ACTION_DIM = 4
@@ -55,7 +56,8 @@ class MetaWorldEnv(gym.Env):
 
     Observation: the 39-d MetaWorld state, followed by a one-hot of `task_index` over
     `num_tasks` when `num_tasks > 0` (multi-task suites). Action: 4-d in [-1, 1], clipped.
-    `info["success"]` is MetaWorld's success flag; with `terminate_on_success` the episode
+    `info["success"]` is MetaWorld's success flag; `reward_mode="sparse"` gives reward 1 on
+    the success step and 0 otherwise (MetaWorld's shaped reward stays in `info`); with `terminate_on_success` the episode
     terminates at the first success (episode length = steps to success, as in the papers).
     The goal of an episode is fixed by `reset(seed=s)` (or `options={"goal_seed": s}`);
     a reset without either draws the next goal seed from the env's own generator.
@@ -70,6 +72,7 @@ class MetaWorldEnv(gym.Env):
         num_tasks: int = 0,
         max_episode_steps: int = MAX_EPISODE_STEPS,
         terminate_on_success: bool = True,
+        reward_mode: str = "dense",
         render_mode: str | None = None,
         width: int = 224,
         height: int = 224,
@@ -88,6 +91,9 @@ class MetaWorldEnv(gym.Env):
         self.num_tasks = num_tasks
         self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = terminate_on_success
+        if reward_mode not in ("dense", "sparse"):
+            raise EnvError(f"reward_mode must be 'dense' or 'sparse', got {reward_mode!r}")
+        self.reward_mode = reward_mode
         self.render_mode = render_mode
         kwargs: dict[str, Any] = {}
         if render_mode is not None:
@@ -129,7 +135,7 @@ class MetaWorldEnv(gym.Env):
         elif seed is not None:
             goal_seed = int(seed)
         else:
-            goal_seed = int(self.np_random.integers(2**31))
+            goal_seed = int(self.np_random.integers(EVAL_SEED_BASE))
         self.goal_seed = goal_seed
         # The env samples (with rejection) its reset vector from this generator.
         self._env.np_random = np.random.Generator(np.random.PCG64([goal_seed, self._task_key]))
@@ -149,7 +155,10 @@ class MetaWorldEnv(gym.Env):
         success = bool(info.get("success", 0.0))
         terminated = success and self.terminate_on_success
         truncated = (not terminated) and self._steps >= self.max_episode_steps
-        out = {"success": success, "task": self.task, "task_index": self.task_index}
+        out = {"success": success, "task": self.task, "task_index": self.task_index,
+               "dense_reward": float(reward)}
+        if self.reward_mode == "sparse":
+            reward = float(success)
         return self._obs(state), float(reward), terminated, truncated, out
 
     def render(self):
@@ -196,7 +205,7 @@ class MultiTaskEnv(gym.Env):
         else:
             i = int(task)
         if seed is None and "goal_seed" not in options:
-            options["goal_seed"] = int(self.np_random.integers(2**31))
+            options["goal_seed"] = int(self.np_random.integers(EVAL_SEED_BASE))
         self.current = self._get(i)
         return self.current.reset(seed=seed, options=options)
 

@@ -75,12 +75,15 @@ class ChunkPolicy(nn.Module):
                 f"(B, {self.config.obs_dim}) — was it trained on another env?"
             )
 
-    def distribution(self, obs: torch.Tensor) -> Normal:
-        """Gaussian over normalised chunks, `(B, h, A)`."""
-        return self.gaussian.distribution(self.mean_chunk(self.normalizer.normalize_obs(obs)))
+    def distribution(self, obs: torch.Tensor, horizon: int | None = None) -> Normal:
+        """Gaussian over normalised chunks, `(B, k, A)` for the first `k = horizon` actions
+        (default all `h`): RL that executes only `k` actions scores only those."""
+        mean = self.mean_chunk(self.normalizer.normalize_obs(obs))
+        return self.gaussian.distribution(mean[:, : horizon or self.chunk_size])
 
     def log_prob(self, obs: torch.Tensor, chunk_norm: torch.Tensor, mask=None) -> torch.Tensor:
-        return self.gaussian.log_prob(self.distribution(obs), chunk_norm, mask)
+        """`chunk_norm` `(B, k, A)` -> `(B,)`, summed over all `k * A` dimensions."""
+        return self.gaussian.log_prob(self.distribution(obs, chunk_norm.shape[1]), chunk_norm, mask)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.value_head(self.normalizer.normalize_obs(obs))

@@ -33,8 +33,8 @@ class GaussianChunkHead(nn.Module):
         self.min_log_std, self.max_log_std = min_log_std, max_log_std
 
     def distribution(self, mean: torch.Tensor) -> Normal:
-        """`mean` `(B, h, A)` -> Normal with the same shape."""
-        log_std = self.log_std.clamp(self.min_log_std, self.max_log_std)
+        """`mean` `(B, k, A)`, `k <= h` -> Normal with the same shape."""
+        log_std = self.log_std[: mean.shape[1]].clamp(self.min_log_std, self.max_log_std)
         return Normal(mean, log_std.exp().expand_as(mean))
 
     @staticmethod
@@ -48,6 +48,13 @@ class GaussianChunkHead(nn.Module):
     @staticmethod
     def entropy(dist: Normal) -> torch.Tensor:
         return dist.entropy().flatten(1).sum(-1)
+
+    @staticmethod
+    def kl(p: Normal, q: Normal) -> torch.Tensor:
+        """KL(p || q) for diagonal Gaussians, summed over the chunk, `(B,)`."""
+        var_ratio = (p.scale / q.scale) ** 2
+        t = ((p.loc - q.loc) / q.scale) ** 2
+        return (0.5 * (var_ratio + t - 1 - var_ratio.log())).flatten(1).sum(-1)
 
 
 class ValueHead(nn.Module):

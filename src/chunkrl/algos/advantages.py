@@ -1,0 +1,50 @@
+"""Chunk-level GAE (SPEC §2.1). Action level is the same with k = 1.
+
+For transition t of one env, where the chunk ran `k_t` steps (k_t < h only when the episode
+ended inside the chunk):
+
+    delta_t = R_t + gamma^{k_t} * V(s_{t+k_t}) * (1 - terminated_t) - V(s_t)
+    A_t     = delta_t + (gamma^{k_t} * lambda) * (1 - done_t) * A_{t+1}
+
+`R_t = sum_{i<k_t} gamma^i r_{t+i}`. On truncation (time limit) V(s_{t+k_t}) is the value of
+the observation where the chunk ended — we bootstrap; on termination we do not.
+`done_t = terminated_t or truncated_t` cuts the recursion at episode ends.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def chunk_gae(
+    reward_sum: torch.Tensor,
+    values: torch.Tensor,
+    next_values: torch.Tensor,
+    steps: torch.Tensor,
+    terminated: torch.Tensor,
+    truncated: torch.Tensor,
+    gamma: float,
+    lam: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """All inputs `(T, N)` (time, env). `next_values[t]` is V at the obs where chunk t ended.
+
+    The last row bootstraps from `next_values` (the rollout's end is not an episode end).
+    Returns `(advantages, returns)` with `returns = advantages + values`.
+    """
+    T = reward_sum.shape[0]
+    discount = gamma ** steps.to(values.dtype)
+    not_term = 1.0 - terminated.to(values.dtype)
+    not_done = 1.0 - (terminated | truncated).to(values.dtype)
+    delta = reward_sum + discount * next_values * not_term - values
+    adv = torch.zeros_like(values)
+    last = torch.zeros_like(values[0])
+    for t in reversed(range(T)):
+        last = delta[t] + discount[t] * lam * not_done[t] * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def td_targets(reward_sum, next_values, steps, terminated, gamma: float) -> torch.Tensor:
+    """One-chunk TD target `R_t + gamma^{k_t} V_old(s_{t+k_t})` (the paper's value target)."""
+    discount = gamma ** steps.to(next_values.dtype)
+    return reward_sum + discount * next_values * (1.0 - terminated.to(next_values.dtype))

@@ -1,0 +1,450 @@
+"""Chunked PPO with self behaviour cloning (seed 000, SPEC §1-2), top to bottom.
+
+One decision = one chunk: the policy samples `k` actions (k = h: chunk level, k = 1: action
+level — the same code), the vector env runs them, and the transition is
+`(o_t, chunk, R_t = sum gamma^i r, steps run, o_{t+k}, terminated, truncated)`.
+
+    loss = beta_t * (L_clip - c_ent * H) + c_v * L_value + c_bc * L_BC + beta_KL * KL(pi || pi_0)
+
+with `beta_t = tanh(env_steps / T_warmup)`. The critic is trained at full weight from the
+start (warm-up only holds back the policy-gradient term), `L_BC = -log pi(chunk | o)` on
+minibatches from the self-updating demo buffer, and the KL anchor to a frozen copy of the
+initial policy decays by `kl_decay` each iteration.
+
+Resume is exact: checkpoints are written at *episode boundaries* — every
+`checkpoint_every` iterations all envs start fresh episodes with goal seeds drawn from the
+run's generator, in a straight run and a resumed run alike.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from chunkrl.algos.advantages import chunk_gae, td_targets
+from chunkrl.algos.bc import prepare_run_dir, subsample_demos
+from chunkrl.algos.demo_buffer import DemoBuffer
+from chunkrl.algos.schedules import decayed, ppo_weight
+from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
+from chunkrl.core import (
+    EVAL_SEED_BASE,
+    ConfigError,
+    atomic_write_json,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+)
+from chunkrl.data import read_episodes
+from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
+from chunkrl.eval import evaluate, write_report
+from chunkrl.eval.report import summarize_results
+from chunkrl.policies import GaussianChunkHead, load_policy, load_tensors, save_policy
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PPOConfig:
+    """`chunkrl finetune`: chunk- or action-level PPO with an optional self-BC term."""
+
+    init: Path = Path("runs/bc/policy.safetensors")
+    """BC checkpoint to start from (also the frozen KL prior)."""
+    demos: Path | None = None
+    """Expert demos for the BC buffer (default: the dataset recorded in the checkpoint)."""
+    max_demos_per_task: int | None = None
+    env: str | None = None
+    """Env to fine-tune on (default: the checkpoint's)."""
+    run_dir: Path = Path("runs/ppo")
+    chunk: int | None = None
+    """k: actions executed and scored per decision (default the policy's h; 1 = action level)."""
+    steps: int = 500_000
+    """Total env steps."""
+    envs_per_task: int = 2
+    num_workers: int = 2
+    rollout_chunks: int = 32
+    """Decisions per env per iteration."""
+    epochs: int = 4
+    minibatch_size: int = 256
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    value_clip: float | None = 0.2
+    """Clip range of the value loss (None: unclipped)."""
+    value_target: Literal["gae", "td"] = "gae"
+    """Critic target: GAE lambda-return, or the paper's one-chunk TD target."""
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    target_kl: float | None = None
+    """Stop an iteration's epochs early once approx-KL exceeds this."""
+    self_bc: bool = True
+    """Add the BC term on the demo buffer."""
+    grow_buffer: bool = True
+    """Admit the agent's own successful, short-enough episodes (False: fixed expert demos)."""
+    bc_coef: float = 1.0
+    bc_batch_size: int = 256
+    buffer_capacity: int = 200_000
+    length_limit: int | None = None
+    """Admission limit on episode length (default: each task's longest expert demo)."""
+    warmup_steps: float = 40_000
+    """T_warmup of beta_t = tanh(t / T_warmup), t in env steps (0: beta = 1)."""
+    kl_coef: float = 0.0
+    """beta_KL of the anchor to the initial policy (0: off)."""
+    kl_decay: float = 1.0
+    """beta_KL is multiplied by this after every iteration."""
+    init_log_std: float | None = None
+    """Reset the Gaussian head's log-std before training (None: keep the checkpoint's)."""
+    reward_mode: Literal["sparse", "dense"] = "sparse"
+    """sparse: 1 at success (episodes end there); dense: MetaWorld's shaped reward."""
+    max_episode_steps: int = 500
+    eval_every: int = 50_000
+    """Evaluate every N env steps (0: only at the end)."""
+    eval_episodes: int = 10
+    final_eval_episodes: int = 50
+    checkpoint_every: int = 10
+    """Iterations between checkpoints (= episode boundaries, see module doc)."""
+    seed: int = 0
+    num_threads: int = 1
+    resume: bool = False
+    overwrite: bool = False
+    halt_at: int | None = None
+    """Stop after this iteration's checkpoint, as if killed (preemptible jobs, tests)."""
+    progress: bool = True
+
+    def validate(self) -> None:
+        for name in ("steps", "envs_per_task", "rollout_chunks", "epochs", "minibatch_size",
+                     "bc_batch_size", "checkpoint_every", "num_threads", "max_episode_steps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("actor_lr", "critic_lr", "clip"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise ConfigError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
+        if self.chunk is not None and self.chunk < 1:
+            raise ConfigError(f"chunk must be >= 1, got {self.chunk}")
+
+
+def finetune(cfg: PPOConfig) -> dict:
+    cfg.validate()
+    # ---- inputs first, so a bad input writes nothing --------------------------------------
+    policy = load_policy(cfg.init)
+    env_name = cfg.env or policy.config.env
+    suite = get_suite(env_name)
+    h = policy.chunk_size
+    k = cfg.chunk or h
+    if k > h:
+        raise ConfigError(f"chunk {k} exceeds the policy's chunk size {h}")
+    demos_path = cfg.demos or _dataset_of(cfg.init)
+    if cfg.self_bc and demos_path is None:
+        raise ConfigError("self_bc needs --demos (the checkpoint records no dataset)")
+    expert = []
+    if cfg.self_bc:
+        expert, _ = read_episodes(demos_path)
+        expert = subsample_demos(expert, cfg.max_demos_per_task)
+    prepare_run_dir(cfg.run_dir, cfg.resume, cfg.overwrite)
+    torch.set_num_threads(cfg.num_threads)
+    seed_everything(cfg.seed)
+    np_rng = np.random.default_rng(cfg.seed)
+    atomic_write_json(cfg.run_dir / "config.json", json.loads(json.dumps(asdict(cfg), default=str)))
+
+    # ---- model, prior, optimiser, buffer ----------------------------------------------------
+    policy.train()
+    if cfg.init_log_std is not None:
+        with torch.no_grad():
+            policy.gaussian.log_std.fill_(cfg.init_log_std)
+    prior = copy.deepcopy(policy).eval().requires_grad_(False)
+    actor_params = [p for n, p in policy.named_parameters() if not n.startswith("value_head")]
+    opt = torch.optim.AdamW([
+        {"params": actor_params, "lr": cfg.actor_lr},
+        {"params": policy.value_head.parameters(), "lr": cfg.critic_lr},
+    ], weight_decay=0.0)
+    mb_gen = torch.Generator().manual_seed(cfg.seed + 1)
+    bc_gen = torch.Generator().manual_seed(cfg.seed + 2)
+    buffer = DemoBuffer(policy.config.obs_dim, k, policy.config.action_dim, cfg.buffer_capacity)
+    if cfg.self_bc:
+        limits = None
+        if cfg.length_limit is not None:
+            limits = {i: cfg.length_limit for i in range(len(suite.tasks))}
+        buffer.add_expert(expert, limits)
+
+    iteration, env_steps, history = 0, 0, []
+    if cfg.resume:
+        meta, extra = load_training_state(
+            latest_state(cfg.run_dir), {"policy": policy}, {"opt": opt},
+            {"minibatch": mb_gen, "bc": bc_gen})
+        iteration, env_steps, history = meta["iteration"], meta["env_steps"], meta["history"]
+        set_rng_state(meta["rng"], np_rng)
+        buffer.load_state_tensors({k_[7:]: v for k_, v in extra.items() if k_.startswith("buffer.")})
+        log.info("resumed at iteration %d (%d env steps)", iteration, env_steps)
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    tb = SummaryWriter(str(cfg.run_dir / "tb"), purge_step=env_steps or None)
+    fns = task_env_fns(env_name, None, cfg.envs_per_task, max_episode_steps=cfg.max_episode_steps,
+                       reward_mode=cfg.reward_mode)
+    venv = ChunkVecEnv(fns, num_workers=cfg.num_workers, gamma=cfg.gamma, autoreset=True)
+    n_envs, T, A = venv.num_envs, cfg.rollout_chunks, policy.config.action_dim
+    task_idx = venv.task_indices
+    raw_sps = _raw_simulator_sps(venv, k)
+    log.info("raw simulator: %.0f env steps/s (%d envs, %d workers, %d-step chunks)",
+             raw_sps, n_envs, cfg.num_workers, k)
+
+    def checkpoint():
+        extra = {f"buffer.{k_}": v for k_, v in buffer.state_tensors().items()}
+        save_training_state(
+            cfg.run_dir / "checkpoints" / "last_state.safetensors", {"policy": policy},
+            {"opt": opt}, {"minibatch": mb_gen, "bc": bc_gen},
+            {"iteration": iteration, "env_steps": env_steps, "history": history,
+             "rng": rng_state(np_rng)}, extra)
+        save_policy(policy, cfg.run_dir / "checkpoints" / "last.safetensors",
+                    extra={"env_steps": env_steps, "dataset": str(demos_path)})
+
+    def run_eval(episodes: int, video: int = 0):
+        res = evaluate(policy, env_name, episodes, executor="open_loop",
+                       executor_kwargs={"n_exec": k}, num_workers=cfg.num_workers,
+                       max_episode_steps=cfg.max_episode_steps, video_episodes=video,
+                       progress=False)
+        policy.train()
+        return res
+
+    if not history and cfg.eval_every:
+        history.append(_eval_point(run_eval(cfg.eval_episodes), 0))
+
+    # rollout storage, one row per decision
+    obs_buf = torch.zeros(T, n_envs, policy.config.obs_dim)
+    act_buf = torch.zeros(T, n_envs, k, A)
+    logp_buf, val_buf, rew_buf = (torch.zeros(T, n_envs) for _ in range(3))
+    steps_buf = torch.zeros(T, n_envs, dtype=torch.long)
+    term_buf = torch.zeros(T, n_envs, dtype=torch.bool)
+    trunc_buf = torch.zeros(T, n_envs, dtype=torch.bool)
+    final_obs_buf = torch.zeros(T, n_envs, policy.config.obs_dim)
+
+    steps_per_iter = n_envs * T * k  # upper bound; actual counted from steps run
+    bar = tqdm(total=cfg.steps, initial=env_steps, desc=f"ppo k={k}", unit="step",
+               disable=not cfg.progress)
+    next_eval = (env_steps // cfg.eval_every + 1) * cfg.eval_every if cfg.eval_every else None
+    ep_stats: list[tuple[int, bool, int]] = []
+    obs = None
+    while env_steps < cfg.steps:
+        if iteration % cfg.checkpoint_every == 0 or obs is None:
+            # episode boundary: fresh goals for every env (see module docstring)
+            obs = venv.reset(np_rng.integers(EVAL_SEED_BASE, size=n_envs).tolist())
+            traj = [([], [], []) for _ in range(n_envs)]  # per env: obs, chunk, mask
+        # ---- rollout: one batched policy call per decision ---------------------------------
+        t_roll = time.perf_counter()
+        iter_steps = 0
+        for t in range(T):
+            obs_t = torch.as_tensor(obs)
+            with torch.no_grad():
+                dist = policy.distribution(obs_t, k)
+                chunk = dist.sample()
+                logp = GaussianChunkHead.log_prob(dist, chunk)
+                value = policy.value(obs_t)
+            env_chunk = policy.normalizer.unnormalize_actions(chunk).numpy()
+            out = venv.step(env_chunk)
+            obs_buf[t], act_buf[t], logp_buf[t], val_buf[t] = obs_t, chunk, logp, value
+            rew_buf[t] = torch.as_tensor(out.reward_sum, dtype=torch.float32)
+            steps_buf[t] = torch.as_tensor(out.steps)
+            term_buf[t] = torch.as_tensor(out.terminated)
+            trunc_buf[t] = torch.as_tensor(out.truncated)
+            final_obs_buf[t] = torch.as_tensor(out.final_obs)
+            iter_steps += int(out.steps.sum())
+            executed = np.clip(env_chunk, -1.0, 1.0)
+            for i in range(n_envs):
+                traj[i][0].append(obs[i])
+                traj[i][1].append(executed[i])
+                traj[i][2].append(np.arange(k) < out.steps[i])
+                if out.done[i]:
+                    length, success = int(out.episode_length[i]), bool(out.episode_success[i])
+                    ep_stats.append((int(task_idx[i]), success, length))
+                    if cfg.self_bc and cfg.grow_buffer:
+                        o, c, m = (np.stack(x) for x in traj[i])
+                        buffer.add_episode(int(task_idx[i]), success, length, o, c, m)
+                    traj[i] = ([], [], [])
+            obs = out.obs
+        rollout_sps = iter_steps / (time.perf_counter() - t_roll)
+        env_steps += iter_steps
+        iteration += 1
+
+        # ---- advantages ----------------------------------------------------------------------
+        with torch.no_grad():
+            next_val = policy.value(final_obs_buf.flatten(0, 1)).view(T, n_envs)
+        adv, ret = chunk_gae(rew_buf, val_buf, next_val, steps_buf, term_buf, trunc_buf,
+                             cfg.gamma, cfg.gae_lambda)
+        if cfg.value_target == "td":
+            ret = td_targets(rew_buf, next_val, steps_buf, term_buf, cfg.gamma)
+
+        # ---- update -------------------------------------------------------------------------
+        beta = ppo_weight(env_steps, cfg.warmup_steps)
+        beta_kl = decayed(cfg.kl_coef, cfg.kl_decay, iteration - 1)
+        b_obs, b_act = obs_buf.flatten(0, 1), act_buf.flatten(0, 1)
+        b_logp, b_val = logp_buf.flatten(), val_buf.flatten()
+        b_adv, b_ret = adv.flatten(), ret.flatten()
+        n = len(b_obs)
+        mb = min(cfg.minibatch_size, n)
+        stats: dict[str, list[float]] = {}
+        stop = False
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(n, generator=mb_gen)
+            for start in range(0, n - mb + 1, mb):
+                idx = perm[start:start + mb]
+                dist = policy.distribution(b_obs[idx], k)
+                new_logp = GaussianChunkHead.log_prob(dist, b_act[idx])
+                log_ratio = new_logp - b_logp[idx]
+                ratio = log_ratio.exp()
+                with torch.no_grad():
+                    approx_kl = ((ratio - 1) - log_ratio).mean().item()
+                    clipfrac = ((ratio - 1).abs() > cfg.clip).float().mean().item()
+                a = b_adv[idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
+                entropy = GaussianChunkHead.entropy(dist).mean()
+                v = policy.value(b_obs[idx])
+                v_loss = (v - b_ret[idx]) ** 2
+                if cfg.value_clip is not None:
+                    v_clipped = b_val[idx] + (v - b_val[idx]).clamp(-cfg.value_clip, cfg.value_clip)
+                    v_loss = torch.max(v_loss, (v_clipped - b_ret[idx]) ** 2)
+                v_loss = 0.5 * v_loss.mean()
+                loss = beta * (pg_loss - cfg.ent_coef * entropy) + cfg.vf_coef * v_loss
+                if cfg.self_bc:
+                    d_obs, d_chunk, d_mask = buffer.sample(cfg.bc_batch_size, bc_gen)
+                    d_dist = policy.distribution(d_obs, k)
+                    target = policy.normalizer.normalize_actions(d_chunk)
+                    # -log pi per action dimension (the sum's scale grows with k * A)
+                    bc_loss = -(GaussianChunkHead.log_prob(d_dist, target, d_mask)
+                                / (d_mask.sum(1) * A)).mean()
+                    loss = loss + cfg.bc_coef * bc_loss
+                    _acc(stats, "loss/bc", bc_loss.item())
+                if beta_kl > 0:
+                    kl = GaussianChunkHead.kl(dist, prior.distribution(b_obs[idx], k)).mean()
+                    loss = loss + beta_kl * kl
+                    _acc(stats, "loss/kl_prior", kl.item())
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+                opt.step()
+                for name, val in (("loss/policy", pg_loss.item()), ("loss/value", v_loss.item()),
+                                  ("loss/entropy", entropy.item()), ("ppo/approx_kl", approx_kl),
+                                  ("ppo/clipfrac", clipfrac)):
+                    _acc(stats, name, val)
+                if cfg.target_kl is not None and approx_kl > cfg.target_kl:
+                    stop = True
+                    break
+            if stop:
+                break
+
+        # ---- logging, eval, checkpoint ---------------------------------------------------
+        for name, vals in stats.items():
+            tb.add_scalar(name, float(np.mean(vals)), env_steps)
+        tb.add_scalar("schedule/beta_ppo", beta, env_steps)
+        tb.add_scalar("schedule/beta_kl", beta_kl, env_steps)
+        tb.add_scalar("policy/log_std", policy.gaussian.log_std.mean().item(), env_steps)
+        tb.add_scalar("buffer/size", len(buffer), env_steps)
+        tb.add_scalar("buffer/agent_fraction", buffer.agent_fraction, env_steps)
+        tb.add_scalar("buffer/admitted", buffer.admitted, env_steps)
+        tb.add_scalar("perf/rollout_steps_per_s", rollout_sps, env_steps)
+        tb.add_scalar("perf/rollout_over_raw_sim", rollout_sps / raw_sps, env_steps)
+        if ep_stats:
+            tb.add_scalar("train/success", np.mean([s for _, s, _ in ep_stats]), env_steps)
+            tb.add_scalar("train/episode_length", np.mean([n_ for _, _, n_ in ep_stats]), env_steps)
+            bar.set_postfix(succ=f"{np.mean([s for _, s, _ in ep_stats]):.2f}",
+                            sps=f"{rollout_sps:.0f}", beta=f"{beta:.2f}")
+            ep_stats = []
+        bar.update(iter_steps)
+        if next_eval is not None and env_steps >= next_eval and env_steps < cfg.steps:
+            point = _eval_point(run_eval(cfg.eval_episodes), env_steps)
+            history.append(point)
+            tb.add_scalar("eval/success", point["success"], env_steps)
+            tb.add_scalar("eval/length_success", point["length_success"], env_steps)
+            next_eval += cfg.eval_every
+        if iteration % cfg.checkpoint_every == 0:
+            checkpoint()
+            if cfg.halt_at is not None and iteration >= cfg.halt_at:
+                bar.close()
+                venv.close()
+                tb.close()
+                return {"halted_at": iteration, "run_dir": str(cfg.run_dir)}
+    bar.close()
+    venv.close()
+
+    # ---- final policy, evaluation, learning curve ----------------------------------------
+    final = cfg.run_dir / "policy.safetensors"
+    save_policy(policy, final, extra={"env_steps": env_steps, "dataset": str(demos_path)})
+    report = None
+    if cfg.final_eval_episodes > 0:
+        results = run_eval(cfg.final_eval_episodes)
+        history.append(_eval_point(results, env_steps))
+        report = write_report(results, cfg.run_dir / "eval", {
+            "title": f"PPO k={k}{' + self-BC' if cfg.self_bc else ''} on {env_name}, seed {cfg.seed}",
+            "checkpoint": str(final), "env_steps": env_steps,
+            "episodes_per_task": cfg.final_eval_episodes,
+        })
+        tb.add_scalar("eval/success", report["summary"]["mean"]["success"], env_steps)
+    atomic_write_json(cfg.run_dir / "eval_history.json", history)
+    plot_learning_curve(history, cfg.run_dir / "learning_curve.png", f"{env_name} PPO k={k}")
+    tb.close()
+    return {"policy": str(final), "run_dir": str(cfg.run_dir), "report": report,
+            "history": history, "env_steps": env_steps, "raw_sps": raw_sps}
+
+
+def _acc(stats: dict, name: str, value: float) -> None:
+    stats.setdefault(name, []).append(value)
+
+
+def _dataset_of(ckpt: Path) -> Path | None:
+    """The demo dataset a checkpoint was trained on (recorded in its metadata)."""
+    _, meta = load_tensors(ckpt)
+    ds = meta.get("extra", {}).get("dataset")
+    return Path(ds) if ds else None
+
+
+def _eval_point(results, env_steps: int) -> dict:
+    s = summarize_results(results)
+    return {"env_steps": env_steps, "success": s["mean"]["success"],
+            "length_success": s["mean"]["length_success"],
+            "tasks": {t: m["success"] for t, m in s["tasks"].items()}}
+
+
+def _raw_simulator_sps(venv: ChunkVecEnv, k: int, chunks: int = 25) -> float:
+    """Env steps/s of the same vector env with random chunks and no policy (measured before
+    the first reset of training, which re-seeds every env)."""
+    venv.reset([0] * venv.num_envs)
+    rng = np.random.default_rng(0)
+    t0, steps = time.perf_counter(), 0
+    for _ in range(chunks):
+        out = venv.step(rng.uniform(-1, 1, (venv.num_envs, k, 4)).astype(np.float32))
+        steps += int(out.steps.sum())
+    return steps / (time.perf_counter() - t0)
+
+
+def plot_learning_curve(history: list[dict], path: Path, title: str) -> None:
+    if not history:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [p["env_steps"] for p in history]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(x, [p["success"] for p in history], marker="o")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("eval success (deterministic)")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,18 @@
+"""Loss-weight schedules."""
+
+from __future__ import annotations
+
+import math
+
+
+def ppo_weight(env_steps: int, warmup_steps: float) -> float:
+    """beta_t = tanh(t / T_warmup): imitation dominates early, RL takes over as the critic
+    matures. `warmup_steps <= 0` means beta = 1 from the start."""
+    if warmup_steps <= 0:
+        return 1.0
+    return math.tanh(env_steps / warmup_steps)
+
+
+def decayed(value: float, decay: float, iteration: int) -> float:
+    """`value * decay ** iteration` (the KL anchor's per-iteration decay)."""
+    return value * decay**iteration
