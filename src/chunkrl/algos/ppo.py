@@ -63,6 +63,8 @@ class PPOConfig:
     max_demos_per_task: int | None = None
     env: str | None = None
     """Env to fine-tune on (default: the checkpoint's)."""
+    tasks: tuple[str, ...] = ()
+    """Train and evaluate on these tasks of the suite only (default: all)."""
     run_dir: Path = Path("runs/ppo")
     chunk: int | None = None
     """k: actions executed and scored per decision (default the policy's h; 1 = action level)."""
@@ -142,6 +144,10 @@ def finetune(cfg: PPOConfig) -> dict:
     policy = load_policy(cfg.init)
     env_name = cfg.env or policy.config.env
     suite = get_suite(env_name)
+    tasks = list(cfg.tasks) or list(suite.tasks)
+    unknown = [t for t in tasks if t not in suite.tasks]
+    if unknown:
+        raise ConfigError(f"tasks {unknown} not in {env_name}; valid: {', '.join(suite.tasks)}")
     h = policy.chunk_size
     k = cfg.chunk or h
     if k > h:
@@ -152,7 +158,7 @@ def finetune(cfg: PPOConfig) -> dict:
     expert = []
     if cfg.self_bc:
         expert, _ = read_episodes(demos_path)
-        expert = subsample_demos(expert, cfg.max_demos_per_task)
+        expert = subsample_demos([e for e in expert if e.task in tasks], cfg.max_demos_per_task)
     prepare_run_dir(cfg.run_dir, cfg.resume, cfg.overwrite)
     torch.set_num_threads(cfg.num_threads)
     seed_everything(cfg.seed)
@@ -192,7 +198,7 @@ def finetune(cfg: PPOConfig) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     tb = SummaryWriter(str(cfg.run_dir / "tb"), purge_step=env_steps or None)
-    fns = task_env_fns(env_name, None, cfg.envs_per_task, max_episode_steps=cfg.max_episode_steps,
+    fns = task_env_fns(env_name, tasks, cfg.envs_per_task, max_episode_steps=cfg.max_episode_steps,
                        reward_mode=cfg.reward_mode)
     venv = ChunkVecEnv(fns, num_workers=cfg.num_workers, gamma=cfg.gamma, autoreset=True)
     n_envs, T, A = venv.num_envs, cfg.rollout_chunks, policy.config.action_dim
@@ -212,7 +218,7 @@ def finetune(cfg: PPOConfig) -> dict:
                     extra={"env_steps": env_steps, "dataset": str(demos_path)})
 
     def run_eval(episodes: int, video: int = 0):
-        res = evaluate(policy, env_name, episodes, executor="open_loop",
+        res = evaluate(policy, env_name, episodes, tasks=tasks, executor="open_loop",
                        executor_kwargs={"n_exec": k}, num_workers=cfg.num_workers,
                        max_episode_steps=cfg.max_episode_steps, video_episodes=video,
                        progress=False)
@@ -300,23 +306,10 @@ def finetune(cfg: PPOConfig) -> dict:
             perm = torch.randperm(n, generator=mb_gen)
             for start in range(0, n - mb + 1, mb):
                 idx = perm[start:start + mb]
-                dist = policy.distribution(b_obs[idx], k)
-                new_logp = GaussianChunkHead.log_prob(dist, b_act[idx])
-                log_ratio = new_logp - b_logp[idx]
-                ratio = log_ratio.exp()
-                with torch.no_grad():
-                    approx_kl = ((ratio - 1) - log_ratio).mean().item()
-                    clipfrac = ((ratio - 1).abs() > cfg.clip).float().mean().item()
-                a = b_adv[idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
-                pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
-                entropy = GaussianChunkHead.entropy(dist).mean()
-                v = policy.value(b_obs[idx])
-                v_loss = (v - b_ret[idx]) ** 2
-                if cfg.value_clip is not None:
-                    v_clipped = b_val[idx] + (v - b_val[idx]).clamp(-cfg.value_clip, cfg.value_clip)
-                    v_loss = torch.max(v_loss, (v_clipped - b_ret[idx]) ** 2)
-                v_loss = 0.5 * v_loss.mean()
+                out = ppo_losses(policy, b_obs[idx], b_act[idx], b_logp[idx], b_val[idx],
+                                 b_adv[idx], b_ret[idx], cfg.clip, cfg.value_clip)
+                dist, pg_loss, v_loss, entropy = out["dist"], out["policy"], out["value"], out["entropy"]
+                approx_kl, clipfrac = out["approx_kl"], out["clipfrac"]
                 loss = beta * (pg_loss - cfg.ent_coef * entropy) + cfg.vf_coef * v_loss
                 if cfg.self_bc:
                     d_obs, d_chunk, d_mask = buffer.sample(cfg.bc_batch_size, bc_gen)
@@ -397,6 +390,32 @@ def finetune(cfg: PPOConfig) -> dict:
     tb.close()
     return {"policy": str(final), "run_dir": str(cfg.run_dir), "report": report,
             "history": history, "env_steps": env_steps, "raw_sps": raw_sps}
+
+
+def ppo_losses(policy, obs, chunks, old_logp, old_values, adv, returns, clip: float,
+               value_clip: float | None) -> dict:
+    """Clipped surrogate on whole-chunk likelihood ratios, clipped value loss, entropy.
+
+    `chunks` `(B, k, A)` normalised; the ratio is `exp(sum of k*A log-prob differences)`.
+    Advantages are normalised per minibatch.
+    """
+    k = chunks.shape[1]
+    dist = policy.distribution(obs, k)
+    log_ratio = GaussianChunkHead.log_prob(dist, chunks) - old_logp
+    ratio = log_ratio.exp()
+    a = (adv - adv.mean()) / (adv.std() + 1e-8) if len(adv) > 1 else adv
+    pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - clip, 1 + clip)).mean()
+    v = policy.value(obs)
+    v_loss = (v - returns) ** 2
+    if value_clip is not None:
+        v_clipped = old_values + (v - old_values).clamp(-value_clip, value_clip)
+        v_loss = torch.max(v_loss, (v_clipped - returns) ** 2)
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - log_ratio).mean().item()
+        clipfrac = ((ratio - 1).abs() > clip).float().mean().item()
+    return {"dist": dist, "ratio": ratio, "policy": pg_loss, "value": 0.5 * v_loss.mean(),
+            "entropy": GaussianChunkHead.entropy(dist).mean(), "approx_kl": approx_kl,
+            "clipfrac": clipfrac}
 
 
 def _acc(stats: dict, name: str, value: float) -> None:

@@ -1,0 +1,192 @@
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from chunkrl.algos import (
+    BCConfig,
+    DemoBuffer,
+    PPOConfig,
+    chunk_gae,
+    decayed,
+    finetune,
+    ppo_weight,
+    td_targets,
+    train_bc,
+)
+from chunkrl.algos.ppo import ppo_losses
+from chunkrl.data import Episode
+from chunkrl.eval import evaluate
+from chunkrl.policies import GaussianChunkHead, MLPChunkPolicy, MLPPolicyConfig, load_policy, load_tensors
+
+
+def _t(x, dtype=torch.float32):
+    return torch.tensor(x, dtype=dtype).view(-1, 1)
+
+
+def test_chunk_gae_hand_computed_with_termination_mid_chunk():
+    # 3 chunks; the last one was cut to 1 step by termination
+    adv, ret = chunk_gae(_t([1.0, 2.0, 3.0]), _t([0.1, 0.2, 0.3]), _t([0.2, 0.3, 0.9]),
+                         _t([2, 2, 1], torch.long), _t([0, 0, 1], torch.bool),
+                         _t([0, 0, 0], torch.bool), gamma=0.5, lam=0.5)
+    d2 = 3 - 0.3  # no bootstrap at termination
+    d1 = 2 + 0.25 * 0.3 - 0.2  # gamma^k with k = 2 steps
+    d0 = 1 + 0.25 * 0.2 - 0.1
+    a1 = d1 + 0.25 * 0.5 * d2  # decay (gamma^k * lambda)
+    a0 = d0 + 0.25 * 0.5 * a1
+    torch.testing.assert_close(adv.flatten(), torch.tensor([a0, a1, d2]))
+    torch.testing.assert_close(ret.flatten(), torch.tensor([a0 + 0.1, a1 + 0.2, d2 + 0.3]))
+
+
+def test_chunk_gae_truncation_bootstraps_and_cuts_recursion():
+    g4 = 0.9**4
+    adv, _ = chunk_gae(_t([1.0, 1.0, 1.0]), _t([0.0, 0.0, 0.0]), _t([0.5, 0.7, 0.2]),
+                       _t([4, 4, 4], torch.long), _t([0, 0, 0], torch.bool),
+                       _t([0, 1, 0], torch.bool), gamma=0.9, lam=1.0)
+    d = [1 + g4 * 0.5, 1 + g4 * 0.7, 1 + g4 * 0.2]  # truncation still bootstraps V
+    torch.testing.assert_close(adv.flatten(), torch.tensor([d[0] + g4 * d[1], d[1], d[2]]))
+
+
+def test_action_level_is_standard_gae():
+    rng = np.random.default_rng(0)
+    T = 6
+    r, v, nv = (torch.tensor(rng.normal(size=(T, 2)), dtype=torch.float32) for _ in range(3))
+    term = torch.zeros(T, 2, dtype=torch.bool)
+    term[2, 0] = True
+    trunc = torch.zeros(T, 2, dtype=torch.bool)
+    adv, _ = chunk_gae(r, v, nv, torch.ones(T, 2, dtype=torch.long), term, trunc, 0.99, 0.95)
+    ref = torch.zeros(T, 2)
+    last = torch.zeros(2)
+    for t in reversed(range(T)):
+        nonterm = 1.0 - term[t].float()
+        delta = r[t] + 0.99 * nv[t] * nonterm - v[t]
+        last = delta + 0.99 * 0.95 * nonterm * last
+        ref[t] = last
+    torch.testing.assert_close(adv, ref)
+
+
+def test_td_target():
+    out = td_targets(_t([1.0, 2.0]), _t([10.0, 10.0]), _t([2, 1], torch.long),
+                     _t([0, 1], torch.bool), gamma=0.5)
+    torch.testing.assert_close(out.flatten(), torch.tensor([1 + 0.25 * 10, 2.0]))
+
+
+def test_beta_schedule_and_kl_decay():
+    assert ppo_weight(0, 40_000) == 0.0
+    assert ppo_weight(40_000, 40_000) == pytest.approx(math.tanh(1.0))
+    assert ppo_weight(400_000, 40_000) == pytest.approx(1.0, abs=1e-8)
+    assert ppo_weight(10, 0) == 1.0
+    assert decayed(0.05, 0.9, 0) == 0.05 and decayed(0.05, 0.9, 2) == pytest.approx(0.05 * 0.81)
+
+
+def _policy(h=4):
+    torch.manual_seed(0)
+    return MLPChunkPolicy(MLPPolicyConfig(obs_dim=6, action_dim=2, chunk_size=h, hidden=(32,)))
+
+
+def test_first_minibatch_ratio_is_one_and_kl_anchor_zero_at_init():
+    p = _policy()
+    prior = copy.deepcopy(p).requires_grad_(False)
+    obs = torch.randn(64, 6)
+    with torch.no_grad():
+        dist = p.distribution(obs, 3)
+        chunks = dist.sample()
+        logp = GaussianChunkHead.log_prob(dist, chunks)
+        values = p.value(obs)
+    out = ppo_losses(p, obs, chunks, logp, values, torch.randn(64), torch.randn(64), 0.2, 0.2)
+    torch.testing.assert_close(out["ratio"], torch.ones(64))
+    assert out["clipfrac"] == 0.0 and out["approx_kl"] == pytest.approx(0.0, abs=1e-7)
+    kl = GaussianChunkHead.kl(p.distribution(obs, 3), prior.distribution(obs, 3))
+    torch.testing.assert_close(kl, torch.zeros(64))
+    with torch.no_grad():
+        p.gaussian.log_std.add_(0.5)
+    assert (GaussianChunkHead.kl(p.distribution(obs, 3), prior.distribution(obs, 3)) > 0).all()
+
+
+def test_chunk_log_prob_uses_only_executed_horizon():
+    p = _policy(h=4)
+    obs = torch.randn(5, 6)
+    full = p.distribution(obs)
+    first = p.distribution(obs, 1)
+    x = full.sample()
+    torch.testing.assert_close(GaussianChunkHead.log_prob(first, x[:, :1]),
+                               full.log_prob(x)[:, 0].sum(-1))
+
+
+def _ep(task_index, T):
+    return Episode(obs=np.zeros((T, 6), np.float32), actions=np.zeros((T, 2), np.float32),
+                   rewards=np.zeros(T, np.float32), dones=np.zeros(T, bool), task="t",
+                   task_index=task_index, seed=0, success=True)
+
+
+def test_demo_buffer_admission_and_eviction():
+    buf = DemoBuffer(6, 4, 2, capacity=60)
+    buf.add_expert([_ep(0, 20), _ep(0, 30), _ep(1, 10)])
+    assert buf.limits == {0: 30, 1: 10} and len(buf) == 60 - 0
+    c = lambda n: (np.zeros((n, 6)), np.zeros((n, 4, 2)), np.ones((n, 4), bool))  # noqa: E731
+    assert not buf.add_episode(0, False, 12, *c(3))  # failure
+    assert not buf.add_episode(1, True, 11, *c(3))  # success but longer than limit 10
+    assert buf.add_episode(0, True, 30, *c(8))  # at the limit: admitted
+    # over capacity: oldest agent episode evicted, expert demos kept
+    assert len(buf) == 60 and buf.agent_fraction == 0
+    buf.capacity = 70
+    assert buf.add_episode(1, True, 10, *c(3)) and buf.add_episode(0, True, 5, *c(2))
+    assert len(buf) == 65
+    assert buf.add_episode(0, True, 5, *c(6))  # 71 > 70: drops the first agent episode (3)
+    assert len(buf) == 68 and (buf.admitted, buf.rejected) == (4, 2)
+    obs, chunks, mask = buf.sample(16, torch.Generator().manual_seed(0))
+    assert obs.shape == (16, 6) and chunks.shape == (16, 4, 2) and mask.shape == (16, 4)
+    state = buf.state_tensors()
+    other = DemoBuffer(6, 4, 2, capacity=70)
+    other.add_expert([_ep(0, 20), _ep(0, 30), _ep(1, 10)])
+    other.load_state_tensors(state)
+    assert len(other) == len(buf) and other.admitted == 4
+
+
+@pytest.fixture(scope="module")
+def weak_bc(mt10_demos, tmp_path_factory):
+    """A deliberately under-trained BC policy (weak start for RL)."""
+    run = tmp_path_factory.mktemp("bc")
+    r = train_bc(BCConfig(dataset=mt10_demos, run_dir=run / "bc", steps=150, hidden=(64, 64),
+                          batch_size=64, eval_episodes=0, progress=False))
+    return r["policy"]
+
+
+def _ppo(init, run_dir, **kw):
+    base = dict(init=init, run_dir=run_dir, tasks=("reach-v3",), envs_per_task=2,
+                num_workers=0, rollout_chunks=8, minibatch_size=32, bc_batch_size=64,
+                steps=1_000, eval_every=0, final_eval_episodes=0, checkpoint_every=2,
+                warmup_steps=500, progress=False, max_episode_steps=100)
+    base.update(kw)
+    return PPOConfig(**base)
+
+
+def test_ppo_resume_continues_identically(weak_bc, tmp_path):
+    a = finetune(_ppo(weak_bc, tmp_path / "a"))
+    h = finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2))
+    assert h["halted_at"] == 2
+    b = finetune(_ppo(weak_bc, tmp_path / "b", resume=True))
+    assert a["env_steps"] == b["env_steps"]
+    ta, _ = load_tensors(a["policy"])
+    tb, _ = load_tensors(b["policy"])
+    for key in ta:
+        torch.testing.assert_close(ta[key], tb[key], rtol=0, atol=0)
+
+
+def test_ppo_with_self_bc_improves_weak_policy(weak_bc, tmp_path):
+    """reach-v3 (the task BC finds hardest) from a 150-update BC policy: deterministic
+    success on 20 held-out goals must rise within 40 k env steps (measured: 0.15 -> 0.40)."""
+    tasks = ["reach-v3"]
+
+    def success(path):
+        res = evaluate(load_policy(path), "metaworld/mt10", 20, tasks=tasks, num_workers=0,
+                       max_episode_steps=150, progress=False)
+        return np.mean([x.success for x in res])
+
+    r = finetune(_ppo(weak_bc, tmp_path / "p", steps=40_000, envs_per_task=8, rollout_chunks=32,
+                      minibatch_size=64, num_workers=2, max_episode_steps=150, actor_lr=3e-4,
+                      bc_coef=0.1, checkpoint_every=100))
+    s0, s1 = success(weak_bc), success(r["policy"])
+    assert s1 >= s0 + 0.15, (s0, s1)
