@@ -28,8 +28,10 @@ def run() -> int:
         if rc:
             return rc
         print(f"[{time.time() - t:.0f} s]", flush=True)
-    print(f"\ndemo finished in {time.time() - t0:.0f} s. Run folder: runs/demo/bc "
-          "(eval/results.md, eval/success.png, eval/videos/*.mp4, tb/ for TensorBoard)")
+    print(
+        f"\ndemo finished in {time.time() - t0:.0f} s. Run folder: runs/demo/bc "
+        "(eval/results.md, eval/success.png, eval/videos/*.mp4, tb/ for TensorBoard)"
+    )
     return 0
 
 

@@ -37,31 +37,58 @@ ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 def sft(n_demos: int, seed: int, demos: Path = DEMOS, name: str | None = None) -> Path:
     run = SFT / (name or f"sft{n_demos}_seed{seed}")
     if not (run / "policy.safetensors").exists():
-        train_bc(BCConfig(dataset=demos, run_dir=run, max_demos_per_task=n_demos, seed=seed,
-                          eval_episodes=50, overwrite=True, progress=False))
+        train_bc(
+            BCConfig(
+                dataset=demos,
+                run_dir=run,
+                max_demos_per_task=n_demos,
+                seed=seed,
+                eval_episodes=50,
+                overwrite=True,
+                progress=False,
+            )
+        )
     return run / "policy.safetensors"
 
 
 def ppo(name: str, init: Path, seed: int, steps: int, episodes: int, **kw) -> dict:
-    cfg = PPOConfig(init=init, demos=kw.pop("demos", DEMOS), run_dir=ROOT / name, seed=seed,
-                    steps=steps, final_eval_episodes=episodes, overwrite=True, progress=False,
-                    **{**TUNED, **kw})
+    cfg = PPOConfig(
+        init=init,
+        demos=kw.pop("demos", DEMOS),
+        run_dir=ROOT / name,
+        seed=seed,
+        steps=steps,
+        final_eval_episodes=episodes,
+        overwrite=True,
+        progress=False,
+        **{**TUNED, **kw},
+    )
     t0 = time.time()
     r = finetune(cfg)
     m = r["report"]["summary"]
-    print(f"{name}: success {m['mean']['success']:.3f}, length {m['mean']['length_success']:.1f}, "
-          f"shortest-10 % {m['mean']['length_shortest10_mean']:.1f} ({time.time() - t0:.0f} s)",
-          flush=True)
-    return {"name": name, "seed": seed, "seconds": time.time() - t0, "env_steps": r["env_steps"],
-            "raw_sim_steps_per_s": r["raw_sps"], "mean": m["mean"],
-            "tasks": {t: v["success"] for t, v in m["tasks"].items()},
-            "history": r["history"], "config": {k: str(v) for k, v in vars(cfg).items()}}
+    print(
+        f"{name}: success {m['mean']['success']:.3f}, length {m['mean']['length_success']:.1f}, "
+        f"shortest-10 % {m['mean']['length_shortest10_mean']:.1f} ({time.time() - t0:.0f} s)",
+        flush=True,
+    )
+    return {
+        "name": name,
+        "seed": seed,
+        "seconds": time.time() - t0,
+        "env_steps": r["env_steps"],
+        "raw_sim_steps_per_s": r["raw_sps"],
+        "mean": m["mean"],
+        "tasks": {t: v["success"] for t, v in m["tasks"].items()},
+        "history": r["history"],
+        "config": {k: str(v) for k, v in vars(cfg).items()},
+    }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--row", choices=["ppo_selfbc", "ppo_only", "lowdata2", "chunk_ablation",
-                                      "mt50"])
+    ap.add_argument(
+        "--row", choices=["ppo_selfbc", "ppo_only", "lowdata2", "chunk_ablation", "mt50"]
+    )
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--steps", type=int, default=500_000)
     ap.add_argument("--episodes", type=int, default=50)
@@ -72,29 +99,72 @@ def main() -> None:
         out = []
         for s in args.seeds:
             if args.row == "ppo_selfbc":
-                out.append(ppo(f"ppo_selfbc_seed{s}", sft(10, s), s, args.steps, args.episodes,
-                               max_demos_per_task=10))
+                out.append(
+                    ppo(
+                        f"ppo_selfbc_seed{s}",
+                        sft(10, s),
+                        s,
+                        args.steps,
+                        args.episodes,
+                        max_demos_per_task=10,
+                    )
+                )
             elif args.row == "ppo_only":
-                out.append(ppo(f"ppo_only_seed{s}", sft(10, s), s, args.steps, args.episodes,
-                               self_bc=False))
+                out.append(
+                    ppo(
+                        f"ppo_only_seed{s}", sft(10, s), s, args.steps, args.episodes, self_bc=False
+                    )
+                )
             elif args.row == "lowdata2":
-                out.append(ppo(f"lowdata2_seed{s}", sft(2, s), s, args.steps, args.episodes,
-                               max_demos_per_task=2))
+                out.append(
+                    ppo(
+                        f"lowdata2_seed{s}",
+                        sft(2, s),
+                        s,
+                        args.steps,
+                        args.episodes,
+                        max_demos_per_task=2,
+                    )
+                )
             elif args.row == "chunk_ablation":
                 for k in (4, 1):
-                    out.append(ppo(f"ablation_k{k}_seed{s}", sft(10, s), s, args.steps,
-                                   args.episodes, chunk=k, tasks=ABLATION_TASKS,
-                                   max_demos_per_task=10))
+                    out.append(
+                        ppo(
+                            f"ablation_k{k}_seed{s}",
+                            sft(10, s),
+                            s,
+                            args.steps,
+                            args.episodes,
+                            chunk=k,
+                            tasks=ABLATION_TASKS,
+                            max_demos_per_task=10,
+                        )
+                    )
             elif args.row == "mt50":
                 demos50 = SFT / "demos_mt50_10.h5"
                 if not demos50.exists():
-                    collect_demos(CollectConfig(env="metaworld/mt50", out=demos50,
-                                                episodes_per_task=10))
+                    collect_demos(
+                        CollectConfig(env="metaworld/mt50", out=demos50, episodes_per_task=10)
+                    )
                 init = sft(10, s, demos50, name=f"mt50_sft10_seed{s}")
-                out.append(ppo(f"mt50_ppo_selfbc_seed{s}", init, s, args.steps, args.episodes,
-                               demos=demos50, envs_per_task=1, rollout_chunks=32))
-        store["rows"][args.row] = {"date": str(date.today()), "machine": platform.node(),
-                                   "args": vars(args), "runs": out}
+                out.append(
+                    ppo(
+                        f"mt50_ppo_selfbc_seed{s}",
+                        init,
+                        s,
+                        args.steps,
+                        args.episodes,
+                        demos=demos50,
+                        envs_per_task=1,
+                        rollout_chunks=32,
+                    )
+                )
+        store["rows"][args.row] = {
+            "date": str(date.today()),
+            "machine": platform.node(),
+            "args": vars(args),
+            "runs": out,
+        }
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
         RESULTS.write_text(json.dumps(store, indent=2))
     if args.table:
@@ -107,9 +177,11 @@ def _ms(vals) -> str:
 
 
 def table(store) -> str:
-    lines = ["| row | runs | success | mean len (succ.) | len p10 | shortest-10 % | wall-clock / run |",
-             "|---|---|---|---|---|---|---|"]
-    for row, data in store["rows"].items():
+    lines = [
+        "| row | runs | success | mean len (succ.) | len p10 | shortest-10 % | wall-clock / run |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for data in store["rows"].values():
         groups: dict[str, list] = {}
         for r in data["runs"]:
             groups.setdefault(r["name"].rsplit("_seed", 1)[0], []).append(r)
@@ -119,7 +191,8 @@ def table(store) -> str:
                 f"{_ms([r['mean']['length_success'] for r in runs])} | "
                 f"{_ms([r['mean']['length_p10'] for r in runs])} | "
                 f"{_ms([r['mean']['length_shortest10_mean'] for r in runs])} | "
-                f"{np.mean([r['seconds'] for r in runs]) / 60:.1f} min |")
+                f"{np.mean([r['seconds'] for r in runs]) / 60:.1f} min |"
+            )
     return "\n".join(lines)
 
 

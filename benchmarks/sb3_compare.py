@@ -49,16 +49,34 @@ def sb3_run(task: str, steps: int, episodes: int, seed: int) -> dict:
 def chunkrl_run(init: str, task: str, steps: int, episodes: int, seed: int, run_dir: Path) -> dict:
     before = evaluate(load_policy(init), "metaworld/mt10", episodes, tasks=[task], progress=False)
     t0 = time.perf_counter()
-    r = finetune(PPOConfig(init=Path(init), tasks=(task,), run_dir=run_dir, overwrite=True,
-                           steps=steps, envs_per_task=8, rollout_chunks=32, minibatch_size=64,
-                           actor_lr=3e-4, bc_coef=0.1, eval_every=0, final_eval_episodes=0,
-                           seed=seed, progress=False))
+    r = finetune(
+        PPOConfig(
+            init=Path(init),
+            tasks=(task,),
+            run_dir=run_dir,
+            overwrite=True,
+            steps=steps,
+            envs_per_task=8,
+            rollout_chunks=32,
+            minibatch_size=64,
+            actor_lr=3e-4,
+            bc_coef=0.1,
+            eval_every=0,
+            final_eval_episodes=0,
+            seed=seed,
+            progress=False,
+        )
+    )
     wall = time.perf_counter() - t0
-    after = evaluate(load_policy(r["policy"]), "metaworld/mt10", episodes, tasks=[task],
-                     progress=False)
-    return {"success_start": float(np.mean([x.success for x in before])),
-            "success": float(np.mean([x.success for x in after])),
-            "env_steps_per_s": r["env_steps"] / wall, "raw_sim_steps_per_s": r["raw_sps"]}
+    after = evaluate(
+        load_policy(r["policy"]), "metaworld/mt10", episodes, tasks=[task], progress=False
+    )
+    return {
+        "success_start": float(np.mean([x.success for x in before])),
+        "success": float(np.mean([x.success for x in after])),
+        "env_steps_per_s": r["env_steps"] / wall,
+        "raw_sim_steps_per_s": r["raw_sps"],
+    }
 
 
 def main() -> None:
@@ -69,9 +87,17 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    out = {"chunkrl": chunkrl_run(args.init, args.task, args.steps, args.episodes, args.seed,
-                                  Path("runs/bench/sb3_compare/chunkrl")),
-           "sb3": sb3_run(args.task, args.steps, args.episodes, args.seed)}
+    out = {
+        "chunkrl": chunkrl_run(
+            args.init,
+            args.task,
+            args.steps,
+            args.episodes,
+            args.seed,
+            Path("runs/bench/sb3_compare/chunkrl"),
+        ),
+        "sb3": sb3_run(args.task, args.steps, args.episodes, args.seed),
+    }
     print(json.dumps({"args": vars(args), **out}, indent=2))
 
 

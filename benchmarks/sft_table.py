@@ -40,17 +40,39 @@ def main() -> None:
         runs = []
         for seed in args.seeds:
             t0 = time.time()
-            r = train_bc(BCConfig(dataset=demos, run_dir=ROOT / f"sft{n}_seed{seed}",
-                                  max_demos_per_task=n, steps=args.steps, seed=seed,
-                                  eval_episodes=args.episodes, overwrite=True, progress=False))
+            r = train_bc(
+                BCConfig(
+                    dataset=demos,
+                    run_dir=ROOT / f"sft{n}_seed{seed}",
+                    max_demos_per_task=n,
+                    steps=args.steps,
+                    seed=seed,
+                    eval_episodes=args.episodes,
+                    overwrite=True,
+                    progress=False,
+                )
+            )
             m = r["report"]["summary"]
-            runs.append({"seed": seed, "seconds": time.time() - t0, "mean": m["mean"],
-                         "tasks": {t: v["success"] for t, v in m["tasks"].items()}})
-            print(f"SFT{n} seed {seed}: success {m['mean']['success']:.3f} "
-                  f"({time.time() - t0:.0f} s)", flush=True)
+            runs.append(
+                {
+                    "seed": seed,
+                    "seconds": time.time() - t0,
+                    "mean": m["mean"],
+                    "tasks": {t: v["success"] for t, v in m["tasks"].items()},
+                }
+            )
+            print(
+                f"SFT{n} seed {seed}: success {m['mean']['success']:.3f} "
+                f"({time.time() - t0:.0f} s)",
+                flush=True,
+            )
         rows[n] = runs
-    out = {"date": str(date.today()), "machine": f"{platform.node()} {platform.processor()}, 2 cores",
-           "args": vars(args), "rows": {str(k): v for k, v in rows.items()}}
+    out = {
+        "date": str(date.today()),
+        "machine": f"{platform.node()} {platform.processor()}, 2 cores",
+        "args": vars(args),
+        "rows": {str(k): v for k, v in rows.items()},
+    }
     Path("benchmarks/results").mkdir(parents=True, exist_ok=True)
     Path("benchmarks/results/sft_mt10.json").write_text(json.dumps(out, indent=2))
     md = table(rows, args)
@@ -80,12 +102,19 @@ def table(rows, args) -> str:
             f"{_ms([r['mean']['length_success'] for r in runs])} | {p[0]} | {p[1]} | {p[2]} |"
         )
     tasks = list(next(iter(rows.values()))[0]["tasks"])
-    lines += ["", "Per task success (mean over seeds):", "",
-              "| task | " + " | ".join(f"SFT{n}" for n in rows) + " |",
-              "|---|" + "---|" * len(rows)]
+    lines += [
+        "",
+        "Per task success (mean over seeds):",
+        "",
+        "| task | " + " | ".join(f"SFT{n}" for n in rows) + " |",
+        "|---|" + "---|" * len(rows),
+    ]
     for t in tasks:
-        lines.append(f"| {t} | " + " | ".join(
-            f"{np.mean([r['tasks'][t] for r in runs]):.3f}" for runs in rows.values()) + " |")
+        lines.append(
+            f"| {t} | "
+            + " | ".join(f"{np.mean([r['tasks'][t] for r in runs]):.3f}" for runs in rows.values())
+            + " |"
+        )
     return "\n".join(lines)
 
 

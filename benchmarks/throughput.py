@@ -77,8 +77,10 @@ def main() -> None:
         if policy is None:  # same architecture as the default BC policy; cost is what matters
             policy = MLPChunkPolicy(MLPPolicyConfig(obs_dim=49, action_dim=4, chunk_size=h))
         policy.eval()
-        venv = ChunkVecEnv(task_env_fns("metaworld/mt10", tasks, terminate_on_success=False),
-                           num_workers=args.workers)
+        venv = ChunkVecEnv(
+            task_env_fns("metaworld/mt10", tasks, terminate_on_success=False),
+            num_workers=args.workers,
+        )
         rows = {"raw-loop": [], "raw-vec": [], "chunkrl": []}
         for _ in range(args.repeats):
             rows["raw-loop"].append(raw_loop(envs, args.steps, rng))
@@ -86,12 +88,18 @@ def main() -> None:
             rows["chunkrl"].append(vec_loop(venv, h, args.steps, rng, policy))
         venv.close()
         med = {k: float(np.median(v)) for k, v in rows.items()}
-        results[f"h={h}"] = {**med, "ratio_vs_raw_loop": med["chunkrl"] / med["raw-loop"],
-                             "ratio_vs_raw_vec": med["chunkrl"] / med["raw-vec"]}
-        print(f"h={h}: raw-loop {med['raw-loop']:.0f} | raw-vec {med['raw-vec']:.0f} | "
-              f"chunkrl {med['chunkrl']:.0f} env steps/s  -> chunkrl/raw-loop "
-              f"{results[f'h={h}']['ratio_vs_raw_loop']:.2f}, chunkrl/raw-vec "
-              f"{results[f'h={h}']['ratio_vs_raw_vec']:.2f}", flush=True)
+        results[f"h={h}"] = {
+            **med,
+            "ratio_vs_raw_loop": med["chunkrl"] / med["raw-loop"],
+            "ratio_vs_raw_vec": med["chunkrl"] / med["raw-vec"],
+        }
+        print(
+            f"h={h}: raw-loop {med['raw-loop']:.0f} | raw-vec {med['raw-vec']:.0f} | "
+            f"chunkrl {med['chunkrl']:.0f} env steps/s  -> chunkrl/raw-loop "
+            f"{results[f'h={h}']['ratio_vs_raw_loop']:.2f}, chunkrl/raw-vec "
+            f"{results[f'h={h}']['ratio_vs_raw_vec']:.2f}",
+            flush=True,
+        )
     print(json.dumps(results, indent=2))
 
 

@@ -13,6 +13,5 @@ def mt10_demos(tmp_path_factory) -> Path:
     from chunkrl.data import CollectConfig, collect_demos
 
     out = tmp_path_factory.mktemp("demos") / "mt10_3.h5"
-    collect_demos(CollectConfig(env="metaworld/mt10", out=out, episodes_per_task=3,
-                                num_workers=2))
+    collect_demos(CollectConfig(env="metaworld/mt10", out=out, episodes_per_task=3, num_workers=2))
     return out

@@ -9,8 +9,17 @@ from chunkrl.policies import load_policy, load_tensors
 
 
 def _cfg(demos, run_dir, **kw):
-    base = dict(dataset=demos, run_dir=run_dir, steps=300, batch_size=64, hidden=(64, 64),
-                eval_episodes=0, log_every=50, checkpoint_every=100, progress=False)
+    base = dict(
+        dataset=demos,
+        run_dir=run_dir,
+        steps=300,
+        batch_size=64,
+        hidden=(64, 64),
+        eval_episodes=0,
+        log_every=50,
+        checkpoint_every=100,
+        progress=False,
+    )
     base.update(kw)
     return BCConfig(**base)
 
@@ -69,12 +78,41 @@ def test_bc_policy_solves_easy_tasks(mt10_demos, tmp_path):
     simplest MT10 tasks — a broken data pipeline or executor would score ~0."""
     r = train_bc(_cfg(mt10_demos, tmp_path / "a", steps=1500, hidden=(128, 128)))
     policy = load_policy(r["policy"])
-    res = evaluate(policy, "metaworld/mt10", 4, tasks=["drawer-close-v3", "button-press-topdown-v3"],
-                   num_workers=0, progress=False)
+    res = evaluate(
+        policy,
+        "metaworld/mt10",
+        4,
+        tasks=["drawer-close-v3", "button-press-topdown-v3"],
+        num_workers=0,
+        progress=False,
+    )
     assert np.mean([x.success for x in res]) >= 0.5
-    res_cl = evaluate(policy, "metaworld/mt10", 2, tasks=["drawer-close-v3"], executor="closed_loop",
-                      num_workers=0, progress=False)
+    res_cl = evaluate(
+        policy,
+        "metaworld/mt10",
+        2,
+        tasks=["drawer-close-v3"],
+        executor="closed_loop",
+        num_workers=0,
+        progress=False,
+    )
     assert all(x.queries == x.length for x in res_cl)  # closed loop: one query per step
-    res_ol = evaluate(policy, "metaworld/mt10", 2, tasks=["drawer-close-v3"], num_workers=0,
-                      progress=False)
+    res_ol = evaluate(
+        policy, "metaworld/mt10", 2, tasks=["drawer-close-v3"], num_workers=0, progress=False
+    )
     assert all(x.queries == -(-x.length // 4) for x in res_ol)  # open loop h=4
+
+
+def test_scripted_expert_through_evaluate():
+    from chunkrl.eval import ScriptedPolicy
+
+    res = evaluate(
+        ScriptedPolicy("metaworld/mt10"),
+        "metaworld/mt10",
+        3,
+        tasks=["drawer-close-v3", "window-open-v3"],
+        num_workers=0,
+        progress=False,
+    )
+    assert all(r.success for r in res)
+    assert all(r.queries == r.length for r in res)  # closed loop, one action per query

@@ -2,7 +2,6 @@
 
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -10,28 +9,65 @@ from chunkrl.cli import main
 
 
 def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "chunkrl.cli", *args], capture_output=True,
-                          text=True, cwd=cwd, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "chunkrl.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
 
 
 def test_cli_end_to_end(tmp_path):
     demos = tmp_path / "d.h5"
-    r = run_cli("collect", "--env", "metaworld/mt10", "--episodes-per-task", "2",
-                "--out", str(demos))
+    r = run_cli(
+        "collect", "--env", "metaworld/mt10", "--episodes-per-task", "2", "--out", str(demos)
+    )
     assert r.returncode == 0, r.stderr
     assert "expert success" in r.stdout and demos.exists()
     run = tmp_path / "run"
-    r = run_cli("train", "--dataset", str(demos), "--run-dir", str(run), "--steps", "200",
-                "--hidden", "64", "64", "--eval-episodes", "1", "--no-progress")
+    r = run_cli(
+        "train",
+        "--dataset",
+        str(demos),
+        "--run-dir",
+        str(run),
+        "--steps",
+        "200",
+        "--hidden",
+        "64",
+        "64",
+        "--eval-episodes",
+        "1",
+        "--no-progress",
+    )
     assert r.returncode == 0, r.stderr
     assert "| **mean** | 10 |" in r.stdout
-    for f in ["config.json", "policy.safetensors", "policy.json", "eval/results.json",
-              "eval/results.md", "eval/success.png", "checkpoints/last_state.safetensors"]:
+    for f in [
+        "config.json",
+        "policy.safetensors",
+        "policy.json",
+        "eval/results.json",
+        "eval/results.md",
+        "eval/success.png",
+        "checkpoints/last_state.safetensors",
+    ]:
         assert (run / f).exists(), f
     assert list((run / "tb").glob("events.*"))
-    r = run_cli("eval", "--checkpoint", str(run / "policy.safetensors"), "--episodes", "1",
-                "--tasks", "reach-v3", "--executor", "temporal_ensemble", "--video", "1",
-                "--no-progress")
+    r = run_cli(
+        "eval",
+        "--checkpoint",
+        str(run / "policy.safetensors"),
+        "--episodes",
+        "1",
+        "--tasks",
+        "reach-v3",
+        "--executor",
+        "temporal_ensemble",
+        "--video",
+        "1",
+        "--no-progress",
+    )
     assert r.returncode == 0, r.stderr
     assert list((run / "eval_temporal_ensemble" / "videos").glob("reach-v3_seed*.mp4"))
 
@@ -60,16 +96,37 @@ def test_cli_missing_and_corrupt_dataset(tmp_path, capsys):
 
 
 def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
-    rc = main(["train", "--dataset", str(mt10_demos), "--run-dir", str(tmp_path / "r"),
-               "--batch-size", "0"])
+    rc = main(
+        [
+            "train",
+            "--dataset",
+            str(mt10_demos),
+            "--run-dir",
+            str(tmp_path / "r"),
+            "--batch-size",
+            "0",
+        ]
+    )
     assert "batch_size must be >= 1" in _one_line_error(capsys, rc)
     rc = main(["collect", "--episodes-per-task", "0", "--out", str(tmp_path / "y.h5")])
     assert "episodes_per_task" in _one_line_error(capsys, rc)
 
 
 def test_cli_checkpoint_obs_mismatch_and_corrupt(mt10_demos, tmp_path, capsys):
-    rc = main(["train", "--dataset", str(mt10_demos), "--run-dir", str(tmp_path / "r"),
-               "--steps", "10", "--eval-episodes", "0", "--no-progress"])
+    rc = main(
+        [
+            "train",
+            "--dataset",
+            str(mt10_demos),
+            "--run-dir",
+            str(tmp_path / "r"),
+            "--steps",
+            "10",
+            "--eval-episodes",
+            "0",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     capsys.readouterr()
     ckpt = tmp_path / "r" / "policy.safetensors"

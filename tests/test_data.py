@@ -9,10 +9,16 @@ from chunkrl.data.windows import chunk_indices
 
 
 def _ep(T, task="a", idx=0, seed=0):
-    return Episode(obs=np.arange(T * 3, dtype=np.float32).reshape(T, 3),
-                   actions=np.arange(T * 2, dtype=np.float32).reshape(T, 2),
-                   rewards=np.ones(T, np.float32), dones=np.eye(T)[-1].astype(bool),
-                   task=task, task_index=idx, seed=seed, success=True)
+    return Episode(
+        obs=np.arange(T * 3, dtype=np.float32).reshape(T, 3),
+        actions=np.arange(T * 2, dtype=np.float32).reshape(T, 2),
+        rewards=np.ones(T, np.float32),
+        dones=np.eye(T)[-1].astype(bool),
+        task=task,
+        task_index=idx,
+        seed=seed,
+        success=True,
+    )
 
 
 def test_hdf5_round_trip_robomimic_layout(tmp_path):

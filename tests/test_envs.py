@@ -110,8 +110,9 @@ def _rollout(venv, seeds, chunks):
 
 
 def test_vector_env_workers_match_in_process():
-    fns = task_env_fns("metaworld/mt10", ["reach-v3", "push-v3", "drawer-open-v3"],
-                       max_episode_steps=10)
+    fns = task_env_fns(
+        "metaworld/mt10", ["reach-v3", "push-v3", "drawer-open-v3"], max_episode_steps=10
+    )
     rng = np.random.default_rng(0)
     chunks = rng.uniform(-1, 1, (5, 3, 4, 4)).astype(np.float32)
     with ChunkVecEnv(fns, num_workers=0) as a, ChunkVecEnv(fns, num_workers=2) as b:

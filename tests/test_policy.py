@@ -3,13 +3,20 @@ import pytest
 import torch
 
 from chunkrl.core import CheckpointError, ConfigError, EnvError
-from chunkrl.policies import GaussianChunkHead, MLPChunkPolicy, MLPPolicyConfig, load_policy, save_policy
+from chunkrl.policies import (
+    GaussianChunkHead,
+    MLPChunkPolicy,
+    MLPPolicyConfig,
+    load_policy,
+    save_policy,
+)
 
 
 def _policy(**kw):
     torch.manual_seed(0)
-    return MLPChunkPolicy(MLPPolicyConfig(obs_dim=5, action_dim=2, chunk_size=3,
-                                          hidden=(16, 16), **kw))
+    return MLPChunkPolicy(
+        MLPPolicyConfig(obs_dim=5, action_dim=2, chunk_size=3, hidden=(16, 16), **kw)
+    )
 
 
 def test_predict_shape_and_obs_check():

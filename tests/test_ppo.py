@@ -19,7 +19,13 @@ from chunkrl.algos import (
 from chunkrl.algos.ppo import ppo_losses
 from chunkrl.data import Episode
 from chunkrl.eval import evaluate
-from chunkrl.policies import GaussianChunkHead, MLPChunkPolicy, MLPPolicyConfig, load_policy, load_tensors
+from chunkrl.policies import (
+    GaussianChunkHead,
+    MLPChunkPolicy,
+    MLPPolicyConfig,
+    load_policy,
+    load_tensors,
+)
 
 
 def _t(x, dtype=torch.float32):
@@ -28,9 +34,16 @@ def _t(x, dtype=torch.float32):
 
 def test_chunk_gae_hand_computed_with_termination_mid_chunk():
     # 3 chunks; the last one was cut to 1 step by termination
-    adv, ret = chunk_gae(_t([1.0, 2.0, 3.0]), _t([0.1, 0.2, 0.3]), _t([0.2, 0.3, 0.9]),
-                         _t([2, 2, 1], torch.long), _t([0, 0, 1], torch.bool),
-                         _t([0, 0, 0], torch.bool), gamma=0.5, lam=0.5)
+    adv, ret = chunk_gae(
+        _t([1.0, 2.0, 3.0]),
+        _t([0.1, 0.2, 0.3]),
+        _t([0.2, 0.3, 0.9]),
+        _t([2, 2, 1], torch.long),
+        _t([0, 0, 1], torch.bool),
+        _t([0, 0, 0], torch.bool),
+        gamma=0.5,
+        lam=0.5,
+    )
     d2 = 3 - 0.3  # no bootstrap at termination
     d1 = 2 + 0.25 * 0.3 - 0.2  # gamma^k with k = 2 steps
     d0 = 1 + 0.25 * 0.2 - 0.1
@@ -42,9 +55,16 @@ def test_chunk_gae_hand_computed_with_termination_mid_chunk():
 
 def test_chunk_gae_truncation_bootstraps_and_cuts_recursion():
     g4 = 0.9**4
-    adv, _ = chunk_gae(_t([1.0, 1.0, 1.0]), _t([0.0, 0.0, 0.0]), _t([0.5, 0.7, 0.2]),
-                       _t([4, 4, 4], torch.long), _t([0, 0, 0], torch.bool),
-                       _t([0, 1, 0], torch.bool), gamma=0.9, lam=1.0)
+    adv, _ = chunk_gae(
+        _t([1.0, 1.0, 1.0]),
+        _t([0.0, 0.0, 0.0]),
+        _t([0.5, 0.7, 0.2]),
+        _t([4, 4, 4], torch.long),
+        _t([0, 0, 0], torch.bool),
+        _t([0, 1, 0], torch.bool),
+        gamma=0.9,
+        lam=1.0,
+    )
     d = [1 + g4 * 0.5, 1 + g4 * 0.7, 1 + g4 * 0.2]  # truncation still bootstraps V
     torch.testing.assert_close(adv.flatten(), torch.tensor([d[0] + g4 * d[1], d[1], d[2]]))
 
@@ -68,8 +88,9 @@ def test_action_level_is_standard_gae():
 
 
 def test_td_target():
-    out = td_targets(_t([1.0, 2.0]), _t([10.0, 10.0]), _t([2, 1], torch.long),
-                     _t([0, 1], torch.bool), gamma=0.5)
+    out = td_targets(
+        _t([1.0, 2.0]), _t([10.0, 10.0]), _t([2, 1], torch.long), _t([0, 1], torch.bool), gamma=0.5
+    )
     torch.testing.assert_close(out.flatten(), torch.tensor([1 + 0.25 * 10, 2.0]))
 
 
@@ -111,14 +132,22 @@ def test_chunk_log_prob_uses_only_executed_horizon():
     full = p.distribution(obs)
     first = p.distribution(obs, 1)
     x = full.sample()
-    torch.testing.assert_close(GaussianChunkHead.log_prob(first, x[:, :1]),
-                               full.log_prob(x)[:, 0].sum(-1))
+    torch.testing.assert_close(
+        GaussianChunkHead.log_prob(first, x[:, :1]), full.log_prob(x)[:, 0].sum(-1)
+    )
 
 
 def _ep(task_index, T):
-    return Episode(obs=np.zeros((T, 6), np.float32), actions=np.zeros((T, 2), np.float32),
-                   rewards=np.zeros(T, np.float32), dones=np.zeros(T, bool), task="t",
-                   task_index=task_index, seed=0, success=True)
+    return Episode(
+        obs=np.zeros((T, 6), np.float32),
+        actions=np.zeros((T, 2), np.float32),
+        rewards=np.zeros(T, np.float32),
+        dones=np.zeros(T, bool),
+        task="t",
+        task_index=task_index,
+        seed=0,
+        success=True,
+    )
 
 
 def test_demo_buffer_admission_and_eviction():
@@ -149,16 +178,38 @@ def test_demo_buffer_admission_and_eviction():
 def weak_bc(mt10_demos, tmp_path_factory):
     """A deliberately under-trained BC policy (weak start for RL)."""
     run = tmp_path_factory.mktemp("bc")
-    r = train_bc(BCConfig(dataset=mt10_demos, run_dir=run / "bc", steps=150, hidden=(64, 64),
-                          batch_size=64, eval_episodes=0, progress=False))
+    r = train_bc(
+        BCConfig(
+            dataset=mt10_demos,
+            run_dir=run / "bc",
+            steps=150,
+            hidden=(64, 64),
+            batch_size=64,
+            eval_episodes=0,
+            progress=False,
+        )
+    )
     return r["policy"]
 
 
 def _ppo(init, run_dir, **kw):
-    base = dict(init=init, run_dir=run_dir, tasks=("reach-v3",), envs_per_task=2,
-                num_workers=0, rollout_chunks=8, minibatch_size=32, bc_batch_size=64,
-                steps=1_000, eval_every=0, final_eval_episodes=0, checkpoint_every=2,
-                warmup_steps=500, progress=False, max_episode_steps=100)
+    base = dict(
+        init=init,
+        run_dir=run_dir,
+        tasks=("reach-v3",),
+        envs_per_task=2,
+        num_workers=0,
+        rollout_chunks=8,
+        minibatch_size=32,
+        bc_batch_size=64,
+        steps=1_000,
+        eval_every=0,
+        final_eval_episodes=0,
+        checkpoint_every=2,
+        warmup_steps=500,
+        progress=False,
+        max_episode_steps=100,
+    )
     base.update(kw)
     return PPOConfig(**base)
 
@@ -181,12 +232,31 @@ def test_ppo_with_self_bc_improves_weak_policy(weak_bc, tmp_path):
     tasks = ["reach-v3"]
 
     def success(path):
-        res = evaluate(load_policy(path), "metaworld/mt10", 20, tasks=tasks, num_workers=0,
-                       max_episode_steps=150, progress=False)
+        res = evaluate(
+            load_policy(path),
+            "metaworld/mt10",
+            20,
+            tasks=tasks,
+            num_workers=0,
+            max_episode_steps=150,
+            progress=False,
+        )
         return np.mean([x.success for x in res])
 
-    r = finetune(_ppo(weak_bc, tmp_path / "p", steps=40_000, envs_per_task=8, rollout_chunks=32,
-                      minibatch_size=64, num_workers=2, max_episode_steps=150, actor_lr=3e-4,
-                      bc_coef=0.1, checkpoint_every=100))
+    r = finetune(
+        _ppo(
+            weak_bc,
+            tmp_path / "p",
+            steps=40_000,
+            envs_per_task=8,
+            rollout_chunks=32,
+            minibatch_size=64,
+            num_workers=2,
+            max_episode_steps=150,
+            actor_lr=3e-4,
+            bc_coef=0.1,
+            checkpoint_every=100,
+        )
+    )
     s0, s1 = success(weak_bc), success(r["policy"])
     assert s1 >= s0 + 0.15, (s0, s1)

@@ -5,12 +5,11 @@ Every user-facing error is a `ChunkRLError`: printed as one line, exit status 2.
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import tyro
 
@@ -23,8 +22,10 @@ log = logging.getLogger("chunkrl")
 class EvalConfig:
     """`chunkrl eval`: roll out a checkpoint over fixed evaluation seeds."""
 
-    checkpoint: Path
+    checkpoint: Path | None = None
     """A policy .safetensors file (e.g. runs/bc/policy.safetensors)."""
+    expert: bool = False
+    """Evaluate the scripted expert instead of a checkpoint (needs --env and --out)."""
     env: str | None = None
     """Env to evaluate on (default: the env the policy was trained on)."""
     episodes: int = 50
@@ -50,14 +51,18 @@ class EvalConfig:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.video < 0:
             raise ConfigError(f"video must be >= 0, got {self.video}")
+        if self.expert == (self.checkpoint is not None):
+            raise ConfigError("give either --checkpoint or --expert")
+        if self.expert and (self.env is None or self.out is None):
+            raise ConfigError("--expert needs --env and --out")
 
 
 def run_eval(cfg: EvalConfig) -> dict:
-    from chunkrl.eval import evaluate, write_report
+    from chunkrl.eval import ScriptedPolicy, evaluate, write_report
     from chunkrl.policies import load_policy
 
     cfg.validate()
-    policy = load_policy(cfg.checkpoint)
+    policy = ScriptedPolicy(cfg.env) if cfg.expert else load_policy(cfg.checkpoint)
     env = cfg.env or policy.config.env
     kwargs = {}
     if cfg.executor == "open_loop":
@@ -65,17 +70,31 @@ def run_eval(cfg: EvalConfig) -> dict:
     elif cfg.executor == "temporal_ensemble":
         kwargs["m"] = cfg.ensemble_m
     results = evaluate(
-        policy, env, cfg.episodes, tasks=list(cfg.tasks) or None, executor=cfg.executor,
-        executor_kwargs=kwargs, envs_per_task=cfg.envs_per_task, num_workers=cfg.num_workers,
-        max_episode_steps=cfg.max_episode_steps, video_episodes=cfg.video,
+        policy,
+        env,
+        cfg.episodes,
+        tasks=list(cfg.tasks) or None,
+        executor=cfg.executor,
+        executor_kwargs=kwargs,
+        envs_per_task=cfg.envs_per_task,
+        num_workers=cfg.num_workers,
+        max_episode_steps=cfg.max_episode_steps,
+        video_episodes=cfg.video,
         progress=cfg.progress,
     )
     out = cfg.out or _default_eval_dir(cfg.checkpoint, cfg.executor)
-    return write_report(results, out, {
-        "title": f"{cfg.checkpoint} on {env} ({cfg.executor})", "checkpoint": str(cfg.checkpoint),
-        "env": env, "executor": cfg.executor, "executor_kwargs": kwargs,
-        "episodes_per_task": cfg.episodes,
-    })
+    return write_report(
+        results,
+        out,
+        {
+            "title": f"{'scripted expert' if cfg.expert else cfg.checkpoint} on {env} ({cfg.executor})",
+            "checkpoint": str(cfg.checkpoint),
+            "env": env,
+            "executor": cfg.executor,
+            "executor_kwargs": kwargs,
+            "episodes_per_task": cfg.episodes,
+        },
+    )
 
 
 def _default_eval_dir(ckpt: Path, executor: str) -> Path:
@@ -93,8 +112,10 @@ def _cmd_collect(cfg):
 
     s = collect_demos(cfg)
     for task, v in s["per_task"].items():
-        print(f"{task:28s} kept {v['kept']:3d}/{v['attempts']:3d} attempts  "
-              f"expert success {v['expert_success']:.2f}  mean length {v['mean_length']}")
+        print(
+            f"{task:28s} kept {v['kept']:3d}/{v['attempts']:3d} attempts  "
+            f"expert success {v['expert_success']:.2f}  mean length {v['mean_length']}"
+        )
     print(f"expert success {s['expert_success']:.3f}; wrote {s['episodes']} episodes to {s['out']}")
 
 
@@ -114,7 +135,9 @@ def _cmd_finetune(cfg):
 
     r = finetune(cfg)
     if "halted_at" in r:
-        print(f"halted at iteration {r['halted_at']}; resume with --resume --run-dir {r['run_dir']}")
+        print(
+            f"halted at iteration {r['halted_at']}; resume with --resume --run-dir {r['run_dir']}"
+        )
         return
     _print_report(r.get("report"))
     print(f"policy: {r['policy']}\nrun folder: {r['run_dir']} (learning_curve.png, tb/)")
@@ -163,9 +186,13 @@ def main(argv: list[str] | None = None) -> int:
         if argv and argv[0] not in ("-h", "--help"):
             print(f"error: unknown command {argv[0]!r}; valid: {names}", file=sys.stderr)
             return 2
-        print(f"usage: chunkrl {{{names}}} [--help]\n\n" + "\n".join(
-            f"  {n:10s} {(c.__doc__ or '').strip().splitlines()[0]}" for n, (c, _) in commands.items()
-        ))
+        print(
+            f"usage: chunkrl {{{names}}} [--help]\n\n"
+            + "\n".join(
+                f"  {n:10s} {(c.__doc__ or '').strip().splitlines()[0]}"
+                for n, (c, _) in commands.items()
+            )
+        )
         return 0
     cls, fn = commands[argv[0]]
     cfg = tyro.cli(cls, args=argv[1:], prog=f"chunkrl {argv[0]}")

@@ -11,7 +11,7 @@ import logging
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -75,8 +75,14 @@ class BCConfig:
     progress: bool = True
 
     def validate(self) -> None:
-        positive = ["chunk_size", "steps", "batch_size", "checkpoint_every", "log_every",
-                    "num_threads"]
+        positive = [
+            "chunk_size",
+            "steps",
+            "batch_size",
+            "checkpoint_every",
+            "log_every",
+            "num_threads",
+        ]
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -145,9 +151,13 @@ def train_bc(cfg: BCConfig) -> dict:
 
     windows = make_chunk_windows(episodes, cfg.chunk_size)
     pcfg = MLPPolicyConfig(
-        obs_dim=windows.obs.shape[1], action_dim=windows.actions.shape[2],
-        chunk_size=cfg.chunk_size, hidden=tuple(cfg.hidden), init_log_std=cfg.init_log_std,
-        env=meta["env"], tasks=tuple(meta["tasks"]),
+        obs_dim=windows.obs.shape[1],
+        action_dim=windows.actions.shape[2],
+        chunk_size=cfg.chunk_size,
+        hidden=tuple(cfg.hidden),
+        init_log_std=cfg.init_log_std,
+        env=meta["env"],
+        tasks=tuple(meta["tasks"]),
     )
     policy = MLPChunkPolicy(pcfg)
     policy.normalizer.fit(windows.obs, windows.actions[windows.mask])
@@ -156,8 +166,9 @@ def train_bc(cfg: BCConfig) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed)
     start = 0
     if cfg.resume:
-        state_meta, _ = load_training_state(latest_state(cfg.run_dir), {"policy": policy},
-                                            {"opt": opt}, {"batches": gen})
+        state_meta, _ = load_training_state(
+            latest_state(cfg.run_dir), {"policy": policy}, {"opt": opt}, {"batches": gen}
+        )
         start = int(state_meta["step"])
         log.info("resumed %s at step %d", cfg.run_dir, start)
 
@@ -167,14 +178,20 @@ def train_bc(cfg: BCConfig) -> dict:
     ckpt_dir = cfg.run_dir / "checkpoints"
 
     def checkpoint(step: int) -> None:
-        save_training_state(ckpt_dir / "last_state.safetensors", {"policy": policy},
-                            {"opt": opt}, {"batches": gen}, {"step": step})
+        save_training_state(
+            ckpt_dir / "last_state.safetensors",
+            {"policy": policy},
+            {"opt": opt},
+            {"batches": gen},
+            {"step": step},
+        )
         save_policy(policy, ckpt_dir / "last.safetensors", extra={"step": step})
 
     n_samples = len(windows)
     log.info("BC on %d windows from %d episodes (%s)", n_samples, len(episodes), cfg.dataset)
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="bc",
-               disable=not cfg.progress)
+    bar = tqdm(
+        range(start, cfg.steps), initial=start, total=cfg.steps, desc="bc", disable=not cfg.progress
+    )
     t0, loss_acc = time.perf_counter(), 0.0
     policy.train()
     for step in bar:
@@ -196,8 +213,14 @@ def train_bc(cfg: BCConfig) -> dict:
             bar.set_postfix(loss=f"{loss_acc / cfg.log_every:.4f}")
             t0, loss_acc = time.perf_counter(), 0.0
         if cfg.eval_every and done % cfg.eval_every == 0 and done < cfg.steps:
-            res = evaluate(policy, meta["env"], cfg.eval_episodes_during, executor=cfg.executor,
-                           num_workers=cfg.num_workers, progress=False)
+            res = evaluate(
+                policy,
+                meta["env"],
+                cfg.eval_episodes_during,
+                executor=cfg.executor,
+                num_workers=cfg.num_workers,
+                progress=False,
+            )
             policy.train()
             tb.add_scalar("eval/success", float(np.mean([r.success for r in res])), done)
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
@@ -208,17 +231,36 @@ def train_bc(cfg: BCConfig) -> dict:
             return {"halted_at": done, "run_dir": str(cfg.run_dir)}
     bar.close()
     final = cfg.run_dir / "policy.safetensors"
-    save_policy(policy, final, extra={"step": cfg.steps, "dataset": str(cfg.dataset)})
+    save_policy(
+        policy,
+        final,
+        extra={
+            "step": cfg.steps,
+            "dataset": str(cfg.dataset),
+            "max_demos_per_task": cfg.max_demos_per_task,
+        },
+    )
     report = None
     if cfg.eval_episodes > 0:
-        results = evaluate(policy, meta["env"], cfg.eval_episodes, executor=cfg.executor,
-                           num_workers=cfg.num_workers, video_episodes=cfg.video,
-                           progress=cfg.progress)
-        report = write_report(results, cfg.run_dir / "eval", {
-            "title": f"BC h={cfg.chunk_size} on {cfg.dataset.name}, seed {cfg.seed}",
-            "checkpoint": str(final), "executor": cfg.executor,
-            "episodes_per_task": cfg.eval_episodes,
-        })
+        results = evaluate(
+            policy,
+            meta["env"],
+            cfg.eval_episodes,
+            executor=cfg.executor,
+            num_workers=cfg.num_workers,
+            video_episodes=cfg.video,
+            progress=cfg.progress,
+        )
+        report = write_report(
+            results,
+            cfg.run_dir / "eval",
+            {
+                "title": f"BC h={cfg.chunk_size} on {cfg.dataset.name}, seed {cfg.seed}",
+                "checkpoint": str(final),
+                "executor": cfg.executor,
+                "episodes_per_task": cfg.eval_episodes,
+            },
+        )
         tb.add_scalar("eval/success", report["summary"]["mean"]["success"], cfg.steps)
     tb.close()
     return {"policy": str(final), "run_dir": str(cfg.run_dir), "report": report}

@@ -40,30 +40,51 @@ class DemoBuffer:
         """Preload expert episodes; the admission limit per task defaults to its longest demo."""
         for ep in episodes:
             idx, mask = chunk_indices(ep.length, self.horizon)
-            self._expert.append((ep.obs.astype(np.float32), ep.actions[idx].astype(np.float32),
-                                 mask, np.full(ep.length, ep.task_index)))
+            self._expert.append(
+                (
+                    ep.obs.astype(np.float32),
+                    ep.actions[idx].astype(np.float32),
+                    mask,
+                    np.full(ep.length, ep.task_index),
+                )
+            )
             self._expert_size += ep.length
             self.limits[ep.task_index] = max(self.limits.get(ep.task_index, 0), ep.length)
         if limits:
             self.limits.update(limits)
         if self._expert_size > self.capacity:
-            raise ConfigError(f"demo buffer capacity {self.capacity} is below the "
-                              f"{self._expert_size} expert samples")
+            raise ConfigError(
+                f"demo buffer capacity {self.capacity} is below the "
+                f"{self._expert_size} expert samples"
+            )
         self._cache = None
 
     def admits(self, task_index: int, success: bool, length: int) -> bool:
         """The admission rule: a success no longer than the task's limit."""
         return bool(success) and length <= self.limits.get(task_index, 0)
 
-    def add_episode(self, task_index: int, success: bool, length: int, obs: np.ndarray,
-                    chunks: np.ndarray, mask: np.ndarray) -> bool:
+    def add_episode(
+        self,
+        task_index: int,
+        success: bool,
+        length: int,
+        obs: np.ndarray,
+        chunks: np.ndarray,
+        mask: np.ndarray,
+    ) -> bool:
         """Offer one finished agent episode in chunk form: `obs` `(C, obs_dim)` at each chunk
         start, `chunks` `(C, k, A)` executed actions, `mask` `(C, k)` the steps that ran."""
         if not self.admits(task_index, success, length):
             self.rejected += 1
             return False
-        self._agent.append((obs.astype(np.float32), chunks.astype(np.float32), mask.astype(bool),
-                            np.full(len(obs), task_index)))
+        self._agent.append(
+            (
+                obs.astype(np.float32),
+                chunks.astype(np.float32),
+                mask.astype(bool),
+                np.full(len(obs), task_index),
+            )
+        )
         self._agent_size += len(obs)
         while self._agent and self._expert_size + self._agent_size > self.capacity:
             self._agent_size -= len(self._agent.popleft()[0])

@@ -61,6 +61,7 @@ class PPOConfig:
     demos: Path | None = None
     """Expert demos for the BC buffer (default: the dataset recorded in the checkpoint)."""
     max_demos_per_task: int | None = None
+    """First N demos per task (default: what the BC checkpoint recorded, when --demos is unset)."""
     env: str | None = None
     """Env to fine-tune on (default: the checkpoint's)."""
     tasks: tuple[str, ...] = ()
@@ -125,8 +126,17 @@ class PPOConfig:
     progress: bool = True
 
     def validate(self) -> None:
-        for name in ("steps", "envs_per_task", "rollout_chunks", "epochs", "minibatch_size",
-                     "bc_batch_size", "checkpoint_every", "num_threads", "max_episode_steps"):
+        for name in (
+            "steps",
+            "envs_per_task",
+            "rollout_chunks",
+            "epochs",
+            "minibatch_size",
+            "bc_batch_size",
+            "checkpoint_every",
+            "num_threads",
+            "max_episode_steps",
+        ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("actor_lr", "critic_lr", "clip"):
@@ -152,13 +162,19 @@ def finetune(cfg: PPOConfig) -> dict:
     k = cfg.chunk or h
     if k > h:
         raise ConfigError(f"chunk {k} exceeds the policy's chunk size {h}")
-    demos_path = cfg.demos or _dataset_of(cfg.init)
+    recorded = _training_data_of(cfg.init)
+    demos_path = cfg.demos or recorded.get("dataset")
+    demos_path = Path(demos_path) if demos_path else None
+    # default: the same demos the BC policy saw (e.g. the first 10 per task of a bigger file)
+    max_demos = cfg.max_demos_per_task
+    if max_demos is None and cfg.demos is None:
+        max_demos = recorded.get("max_demos_per_task")
     if cfg.self_bc and demos_path is None:
         raise ConfigError("self_bc needs --demos (the checkpoint records no dataset)")
     expert = []
     if cfg.self_bc:
         expert, _ = read_episodes(demos_path)
-        expert = subsample_demos([e for e in expert if e.task in tasks], cfg.max_demos_per_task)
+        expert = subsample_demos([e for e in expert if e.task in tasks], max_demos)
     prepare_run_dir(cfg.run_dir, cfg.resume, cfg.overwrite)
     torch.set_num_threads(cfg.num_threads)
     seed_everything(cfg.seed)
@@ -172,10 +188,13 @@ def finetune(cfg: PPOConfig) -> dict:
             policy.gaussian.log_std.fill_(cfg.init_log_std)
     prior = copy.deepcopy(policy).eval().requires_grad_(False)
     actor_params = [p for n, p in policy.named_parameters() if not n.startswith("value_head")]
-    opt = torch.optim.AdamW([
-        {"params": actor_params, "lr": cfg.actor_lr},
-        {"params": policy.value_head.parameters(), "lr": cfg.critic_lr},
-    ], weight_decay=0.0)
+    opt = torch.optim.AdamW(
+        [
+            {"params": actor_params, "lr": cfg.actor_lr},
+            {"params": policy.value_head.parameters(), "lr": cfg.critic_lr},
+        ],
+        weight_decay=0.0,
+    )
     mb_gen = torch.Generator().manual_seed(cfg.seed + 1)
     bc_gen = torch.Generator().manual_seed(cfg.seed + 2)
     buffer = DemoBuffer(policy.config.obs_dim, k, policy.config.action_dim, cfg.buffer_capacity)
@@ -188,40 +207,74 @@ def finetune(cfg: PPOConfig) -> dict:
     iteration, env_steps, history = 0, 0, []
     if cfg.resume:
         meta, extra = load_training_state(
-            latest_state(cfg.run_dir), {"policy": policy}, {"opt": opt},
-            {"minibatch": mb_gen, "bc": bc_gen})
+            latest_state(cfg.run_dir),
+            {"policy": policy},
+            {"opt": opt},
+            {"minibatch": mb_gen, "bc": bc_gen},
+        )
         iteration, env_steps, history = meta["iteration"], meta["env_steps"], meta["history"]
         set_rng_state(meta["rng"], np_rng)
-        buffer.load_state_tensors({k_[7:]: v for k_, v in extra.items() if k_.startswith("buffer.")})
+        buffer.load_state_tensors(
+            {k_[7:]: v for k_, v in extra.items() if k_.startswith("buffer.")}
+        )
         log.info("resumed at iteration %d (%d env steps)", iteration, env_steps)
 
     from torch.utils.tensorboard import SummaryWriter
 
     tb = SummaryWriter(str(cfg.run_dir / "tb"), purge_step=env_steps or None)
-    fns = task_env_fns(env_name, tasks, cfg.envs_per_task, max_episode_steps=cfg.max_episode_steps,
-                       reward_mode=cfg.reward_mode)
+    fns = task_env_fns(
+        env_name,
+        tasks,
+        cfg.envs_per_task,
+        max_episode_steps=cfg.max_episode_steps,
+        reward_mode=cfg.reward_mode,
+    )
     venv = ChunkVecEnv(fns, num_workers=cfg.num_workers, gamma=cfg.gamma, autoreset=True)
     n_envs, T, A = venv.num_envs, cfg.rollout_chunks, policy.config.action_dim
     task_idx = venv.task_indices
     raw_sps = _raw_simulator_sps(venv, k)
-    log.info("raw simulator: %.0f env steps/s (%d envs, %d workers, %d-step chunks)",
-             raw_sps, n_envs, cfg.num_workers, k)
+    log.info(
+        "raw simulator: %.0f env steps/s (%d envs, %d workers, %d-step chunks)",
+        raw_sps,
+        n_envs,
+        cfg.num_workers,
+        k,
+    )
 
     def checkpoint():
         extra = {f"buffer.{k_}": v for k_, v in buffer.state_tensors().items()}
         save_training_state(
-            cfg.run_dir / "checkpoints" / "last_state.safetensors", {"policy": policy},
-            {"opt": opt}, {"minibatch": mb_gen, "bc": bc_gen},
-            {"iteration": iteration, "env_steps": env_steps, "history": history,
-             "rng": rng_state(np_rng)}, extra)
-        save_policy(policy, cfg.run_dir / "checkpoints" / "last.safetensors",
-                    extra={"env_steps": env_steps, "dataset": str(demos_path)})
+            cfg.run_dir / "checkpoints" / "last_state.safetensors",
+            {"policy": policy},
+            {"opt": opt},
+            {"minibatch": mb_gen, "bc": bc_gen},
+            {
+                "iteration": iteration,
+                "env_steps": env_steps,
+                "history": history,
+                "rng": rng_state(np_rng),
+            },
+            extra,
+        )
+        save_policy(
+            policy,
+            cfg.run_dir / "checkpoints" / "last.safetensors",
+            extra={"env_steps": env_steps, "dataset": str(demos_path)},
+        )
 
     def run_eval(episodes: int, video: int = 0):
-        res = evaluate(policy, env_name, episodes, tasks=tasks, executor="open_loop",
-                       executor_kwargs={"n_exec": k}, num_workers=cfg.num_workers,
-                       max_episode_steps=cfg.max_episode_steps, video_episodes=video,
-                       progress=False)
+        res = evaluate(
+            policy,
+            env_name,
+            episodes,
+            tasks=tasks,
+            executor="open_loop",
+            executor_kwargs={"n_exec": k},
+            num_workers=cfg.num_workers,
+            max_episode_steps=cfg.max_episode_steps,
+            video_episodes=video,
+            progress=False,
+        )
         policy.train()
         return res
 
@@ -237,9 +290,9 @@ def finetune(cfg: PPOConfig) -> dict:
     trunc_buf = torch.zeros(T, n_envs, dtype=torch.bool)
     final_obs_buf = torch.zeros(T, n_envs, policy.config.obs_dim)
 
-    steps_per_iter = n_envs * T * k  # upper bound; actual counted from steps run
-    bar = tqdm(total=cfg.steps, initial=env_steps, desc=f"ppo k={k}", unit="step",
-               disable=not cfg.progress)
+    bar = tqdm(
+        total=cfg.steps, initial=env_steps, desc=f"ppo k={k}", unit="step", disable=not cfg.progress
+    )
     next_eval = (env_steps // cfg.eval_every + 1) * cfg.eval_every if cfg.eval_every else None
     ep_stats: list[tuple[int, bool, int]] = []
     obs = None
@@ -287,8 +340,9 @@ def finetune(cfg: PPOConfig) -> dict:
         # ---- advantages ----------------------------------------------------------------------
         with torch.no_grad():
             next_val = policy.value(final_obs_buf.flatten(0, 1)).view(T, n_envs)
-        adv, ret = chunk_gae(rew_buf, val_buf, next_val, steps_buf, term_buf, trunc_buf,
-                             cfg.gamma, cfg.gae_lambda)
+        adv, ret = chunk_gae(
+            rew_buf, val_buf, next_val, steps_buf, term_buf, trunc_buf, cfg.gamma, cfg.gae_lambda
+        )
         if cfg.value_target == "td":
             ret = td_targets(rew_buf, next_val, steps_buf, term_buf, cfg.gamma)
 
@@ -305,10 +359,24 @@ def finetune(cfg: PPOConfig) -> dict:
         for _ in range(cfg.epochs):
             perm = torch.randperm(n, generator=mb_gen)
             for start in range(0, n - mb + 1, mb):
-                idx = perm[start:start + mb]
-                out = ppo_losses(policy, b_obs[idx], b_act[idx], b_logp[idx], b_val[idx],
-                                 b_adv[idx], b_ret[idx], cfg.clip, cfg.value_clip)
-                dist, pg_loss, v_loss, entropy = out["dist"], out["policy"], out["value"], out["entropy"]
+                idx = perm[start : start + mb]
+                out = ppo_losses(
+                    policy,
+                    b_obs[idx],
+                    b_act[idx],
+                    b_logp[idx],
+                    b_val[idx],
+                    b_adv[idx],
+                    b_ret[idx],
+                    cfg.clip,
+                    cfg.value_clip,
+                )
+                dist, pg_loss, v_loss, entropy = (
+                    out["dist"],
+                    out["policy"],
+                    out["value"],
+                    out["entropy"],
+                )
                 approx_kl, clipfrac = out["approx_kl"], out["clipfrac"]
                 loss = beta * (pg_loss - cfg.ent_coef * entropy) + cfg.vf_coef * v_loss
                 if cfg.self_bc:
@@ -316,8 +384,9 @@ def finetune(cfg: PPOConfig) -> dict:
                     d_dist = policy.distribution(d_obs, k)
                     target = policy.normalizer.normalize_actions(d_chunk)
                     # -log pi per action dimension (the sum's scale grows with k * A)
-                    bc_loss = -(GaussianChunkHead.log_prob(d_dist, target, d_mask)
-                                / (d_mask.sum(1) * A)).mean()
+                    bc_loss = -(
+                        GaussianChunkHead.log_prob(d_dist, target, d_mask) / (d_mask.sum(1) * A)
+                    ).mean()
                     loss = loss + cfg.bc_coef * bc_loss
                     _acc(stats, "loss/bc", bc_loss.item())
                 if beta_kl > 0:
@@ -328,9 +397,13 @@ def finetune(cfg: PPOConfig) -> dict:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
                 opt.step()
-                for name, val in (("loss/policy", pg_loss.item()), ("loss/value", v_loss.item()),
-                                  ("loss/entropy", entropy.item()), ("ppo/approx_kl", approx_kl),
-                                  ("ppo/clipfrac", clipfrac)):
+                for name, val in (
+                    ("loss/policy", pg_loss.item()),
+                    ("loss/value", v_loss.item()),
+                    ("loss/entropy", entropy.item()),
+                    ("ppo/approx_kl", approx_kl),
+                    ("ppo/clipfrac", clipfrac),
+                ):
                     _acc(stats, name, val)
                 if cfg.target_kl is not None and approx_kl > cfg.target_kl:
                     stop = True
@@ -352,8 +425,11 @@ def finetune(cfg: PPOConfig) -> dict:
         if ep_stats:
             tb.add_scalar("train/success", np.mean([s for _, s, _ in ep_stats]), env_steps)
             tb.add_scalar("train/episode_length", np.mean([n_ for _, _, n_ in ep_stats]), env_steps)
-            bar.set_postfix(succ=f"{np.mean([s for _, s, _ in ep_stats]):.2f}",
-                            sps=f"{rollout_sps:.0f}", beta=f"{beta:.2f}")
+            bar.set_postfix(
+                succ=f"{np.mean([s for _, s, _ in ep_stats]):.2f}",
+                sps=f"{rollout_sps:.0f}",
+                beta=f"{beta:.2f}",
+            )
             ep_stats = []
         bar.update(iter_steps)
         if next_eval is not None and env_steps >= next_eval and env_steps < cfg.steps:
@@ -379,21 +455,33 @@ def finetune(cfg: PPOConfig) -> dict:
     if cfg.final_eval_episodes > 0:
         results = run_eval(cfg.final_eval_episodes)
         history.append(_eval_point(results, env_steps))
-        report = write_report(results, cfg.run_dir / "eval", {
-            "title": f"PPO k={k}{' + self-BC' if cfg.self_bc else ''} on {env_name}, seed {cfg.seed}",
-            "checkpoint": str(final), "env_steps": env_steps,
-            "episodes_per_task": cfg.final_eval_episodes,
-        })
+        report = write_report(
+            results,
+            cfg.run_dir / "eval",
+            {
+                "title": f"PPO k={k}{' + self-BC' if cfg.self_bc else ''} on {env_name}, seed {cfg.seed}",
+                "checkpoint": str(final),
+                "env_steps": env_steps,
+                "episodes_per_task": cfg.final_eval_episodes,
+            },
+        )
         tb.add_scalar("eval/success", report["summary"]["mean"]["success"], env_steps)
     atomic_write_json(cfg.run_dir / "eval_history.json", history)
     plot_learning_curve(history, cfg.run_dir / "learning_curve.png", f"{env_name} PPO k={k}")
     tb.close()
-    return {"policy": str(final), "run_dir": str(cfg.run_dir), "report": report,
-            "history": history, "env_steps": env_steps, "raw_sps": raw_sps}
+    return {
+        "policy": str(final),
+        "run_dir": str(cfg.run_dir),
+        "report": report,
+        "history": history,
+        "env_steps": env_steps,
+        "raw_sps": raw_sps,
+    }
 
 
-def ppo_losses(policy, obs, chunks, old_logp, old_values, adv, returns, clip: float,
-               value_clip: float | None) -> dict:
+def ppo_losses(
+    policy, obs, chunks, old_logp, old_values, adv, returns, clip: float, value_clip: float | None
+) -> dict:
     """Clipped surrogate on whole-chunk likelihood ratios, clipped value loss, entropy.
 
     `chunks` `(B, k, A)` normalised; the ratio is `exp(sum of k*A log-prob differences)`.
@@ -413,27 +501,35 @@ def ppo_losses(policy, obs, chunks, old_logp, old_values, adv, returns, clip: fl
     with torch.no_grad():
         approx_kl = ((ratio - 1) - log_ratio).mean().item()
         clipfrac = ((ratio - 1).abs() > clip).float().mean().item()
-    return {"dist": dist, "ratio": ratio, "policy": pg_loss, "value": 0.5 * v_loss.mean(),
-            "entropy": GaussianChunkHead.entropy(dist).mean(), "approx_kl": approx_kl,
-            "clipfrac": clipfrac}
+    return {
+        "dist": dist,
+        "ratio": ratio,
+        "policy": pg_loss,
+        "value": 0.5 * v_loss.mean(),
+        "entropy": GaussianChunkHead.entropy(dist).mean(),
+        "approx_kl": approx_kl,
+        "clipfrac": clipfrac,
+    }
 
 
 def _acc(stats: dict, name: str, value: float) -> None:
     stats.setdefault(name, []).append(value)
 
 
-def _dataset_of(ckpt: Path) -> Path | None:
-    """The demo dataset a checkpoint was trained on (recorded in its metadata)."""
+def _training_data_of(ckpt: Path) -> dict:
+    """What a checkpoint records of its training data (`dataset`, `max_demos_per_task`)."""
     _, meta = load_tensors(ckpt)
-    ds = meta.get("extra", {}).get("dataset")
-    return Path(ds) if ds else None
+    return meta.get("extra", {})
 
 
 def _eval_point(results, env_steps: int) -> dict:
     s = summarize_results(results)
-    return {"env_steps": env_steps, "success": s["mean"]["success"],
-            "length_success": s["mean"]["length_success"],
-            "tasks": {t: m["success"] for t, m in s["tasks"].items()}}
+    return {
+        "env_steps": env_steps,
+        "success": s["mean"]["success"],
+        "length_success": s["mean"]["length_success"],
+        "tasks": {t: m["success"] for t, m in s["tasks"].items()},
+    }
 
 
 def _raw_simulator_sps(venv: ChunkVecEnv, k: int, chunks: int = 25) -> float:

@@ -52,19 +52,21 @@ def load_training_state(
     try:
         for name, m in modules.items():
             p = f"module.{name}."
-            m.load_state_dict({k[len(p):]: v for k, v in tensors.items() if k.startswith(p)})
+            m.load_state_dict({k[len(p) :]: v for k, v in tensors.items() if k.startswith(p)})
         for name, opt in optimizers.items():
             p = f"optim.{name}."
             state: dict[int, dict[str, torch.Tensor]] = {}
             for k, v in tensors.items():
                 if k.startswith(p):
-                    pid, key = k[len(p):].split(".", 1)
+                    pid, key = k[len(p) :].split(".", 1)
                     state.setdefault(int(pid), {})[key] = v
             opt.load_state_dict({"state": state, "param_groups": meta["optim"][name]})
         for name, g in generators.items():
             g.set_state(tensors[f"generator.{name}"])
     except (KeyError, RuntimeError, ValueError) as e:
-        raise CheckpointError(f"training state {path} does not match this run: {str(e).splitlines()[0]}") from None
+        raise CheckpointError(
+            f"training state {path} does not match this run: {str(e).splitlines()[0]}"
+        ) from None
     extra = {k[6:]: v for k, v in tensors.items() if k.startswith("extra.")}
     return meta, extra
 

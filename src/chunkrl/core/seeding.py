@@ -9,7 +9,6 @@ from typing import Any
 import numpy as np
 import torch
 
-
 # Goal seeds at or above this are reserved for evaluation; demos, training resets and
 # auto-resets never draw them.
 EVAL_SEED_BASE = 1_000_000

@@ -79,11 +79,18 @@ def _collect_task(args) -> tuple[list[Episode], int]:
             if term or trunc:
                 break
         if success:
-            kept.append(Episode(
-                obs=np.stack(obs_l), actions=np.stack(act_l),
-                rewards=np.asarray(rew_l, np.float32), dones=np.asarray(done_l),
-                task=task, task_index=env.task_index, seed=goal_seed, success=True,
-            ))
+            kept.append(
+                Episode(
+                    obs=np.stack(obs_l),
+                    actions=np.stack(act_l),
+                    rewards=np.asarray(rew_l, np.float32),
+                    dones=np.asarray(done_l),
+                    task=task,
+                    task_index=env.task_index,
+                    seed=goal_seed,
+                    success=True,
+                )
+            )
     env.close()
     return kept, attempts
 
@@ -96,8 +103,14 @@ def collect_demos(cfg: CollectConfig) -> dict:
     cfg.validate()
     suite = get_suite(cfg.env)
     jobs = [
-        (cfg.env, t, cfg.episodes_per_task, cfg.max_steps, cfg.seed,
-         cfg.max_attempts_factor * cfg.episodes_per_task)
+        (
+            cfg.env,
+            t,
+            cfg.episodes_per_task,
+            cfg.max_steps,
+            cfg.seed,
+            cfg.max_attempts_factor * cfg.episodes_per_task,
+        )
         for t in suite.tasks
     ]
     results = []
@@ -116,17 +129,27 @@ def collect_demos(cfg: CollectConfig) -> dict:
     for task, (kept, attempts) in zip(suite.tasks, results):
         episodes.extend(kept)
         per_task[task] = {
-            "kept": len(kept), "attempts": attempts, "expert_success": len(kept) / attempts,
+            "kept": len(kept),
+            "attempts": attempts,
+            "expert_success": len(kept) / attempts,
             "mean_length": float(np.mean([e.length for e in kept])) if kept else None,
         }
         if len(kept) < cfg.episodes_per_task:
             log.warning("%s: only %d/%d successful demos", task, len(kept), cfg.episodes_per_task)
     env_args = {
-        "env": cfg.env, "tasks": list(suite.tasks), "max_steps": cfg.max_steps,
-        "seed": cfg.seed, "episodes_per_task": cfg.episodes_per_task, "expert": per_task,
+        "env": cfg.env,
+        "tasks": list(suite.tasks),
+        "max_steps": cfg.max_steps,
+        "seed": cfg.seed,
+        "episodes_per_task": cfg.episodes_per_task,
+        "expert": per_task,
     }
     write_episodes(cfg.out, episodes, env_args)
     total_kept = sum(v["kept"] for v in per_task.values())
     total_att = sum(v["attempts"] for v in per_task.values())
-    return {"out": str(cfg.out), "episodes": len(episodes), "per_task": per_task,
-            "expert_success": total_kept / max(total_att, 1)}
+    return {
+        "out": str(cfg.out),
+        "episodes": len(episodes),
+        "per_task": per_task,
+        "expert_success": total_kept / max(total_att, 1),
+    }

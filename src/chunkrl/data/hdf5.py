@@ -1,11 +1,11 @@
 """HDF5 datasets in the robomimic layout.
 
-    data/                      attrs: env_args (JSON), total, chunkrl_version
-      demo_0/                  attrs: num_samples, task, task_index, seed, success, length
-        obs      (T, obs_dim)  float32
-        actions  (T, act_dim)  float32
-        rewards  (T,)          float32
-        dones    (T,)          uint8
+data/                      attrs: env_args (JSON), total, chunkrl_version
+  demo_0/                  attrs: num_samples, task, task_index, seed, success, length
+    obs      (T, obs_dim)  float32
+    actions  (T, act_dim)  float32
+    rewards  (T,)          float32
+    dones    (T,)          uint8
 """
 
 from __future__ import annotations
@@ -43,8 +43,12 @@ def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: d
                 g.create_dataset("rewards", data=ep.rewards.astype(np.float32))
                 g.create_dataset("dones", data=ep.dones.astype(np.uint8))
                 g.attrs.update(
-                    num_samples=ep.length, task=ep.task, task_index=ep.task_index,
-                    seed=ep.seed, success=bool(ep.success), length=ep.length,
+                    num_samples=ep.length,
+                    task=ep.task,
+                    task_index=ep.task_index,
+                    seed=ep.seed,
+                    success=bool(ep.success),
+                    length=ep.length,
                 )
         os.replace(tmp, path)
     finally:
@@ -94,13 +98,19 @@ def read_episodes(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any
             g = data[k]
             try:
                 ep = Episode(
-                    obs=g["obs"][()], actions=g["actions"][()], rewards=g["rewards"][()],
-                    dones=g["dones"][()].astype(bool), task=str(g.attrs["task"]),
-                    task_index=int(g.attrs["task_index"]), seed=int(g.attrs["seed"]),
+                    obs=g["obs"][()],
+                    actions=g["actions"][()],
+                    rewards=g["rewards"][()],
+                    dones=g["dones"][()].astype(bool),
+                    task=str(g.attrs["task"]),
+                    task_index=int(g.attrs["task_index"]),
+                    seed=int(g.attrs["seed"]),
                     success=bool(g.attrs["success"]),
                 )
             except (KeyError, OSError) as e:
-                raise DatasetError(f"dataset {path}: data/{k} is incomplete or corrupt ({e})") from None
+                raise DatasetError(
+                    f"dataset {path}: data/{k} is incomplete or corrupt ({e})"
+                ) from None
             if not (len(ep.obs) == len(ep.actions) == len(ep.rewards) == len(ep.dones)):
                 raise DatasetError(f"dataset {path}: data/{k} arrays differ in length")
             episodes.append(ep)

@@ -22,7 +22,7 @@ class Normalizer(nn.Module):
         self.register_buffer("act_std", torch.ones(action_dim))
 
     @torch.no_grad()
-    def fit(self, obs: torch.Tensor, actions: torch.Tensor) -> "Normalizer":
+    def fit(self, obs: torch.Tensor, actions: torch.Tensor) -> Normalizer:
         """`obs` `(N, obs_dim)`, `actions` `(M, action_dim)`."""
         self.obs_mean.copy_(obs.mean(0))
         self.obs_std.copy_(_safe_std(obs, self.min_std))

@@ -97,8 +97,9 @@ class MetaWorldEnv(gym.Env):
         self.render_mode = render_mode
         kwargs: dict[str, Any] = {}
         if render_mode is not None:
-            kwargs = dict(render_mode=render_mode, width=width, height=height,
-                          camera_name=camera_name)
+            kwargs = dict(
+                render_mode=render_mode, width=width, height=height, camera_name=camera_name
+            )
         self._env = ALL_V3_ENVIRONMENTS[task](**kwargs)
         inner = dict(MT50_V3_ARGS_KWARGS[task]["kwargs"])
         inner.pop("task_id", None)
@@ -155,8 +156,12 @@ class MetaWorldEnv(gym.Env):
         success = bool(info.get("success", 0.0))
         terminated = success and self.terminate_on_success
         truncated = (not terminated) and self._steps >= self.max_episode_steps
-        out = {"success": success, "task": self.task, "task_index": self.task_index,
-               "dense_reward": float(reward)}
+        out = {
+            "success": success,
+            "task": self.task,
+            "task_index": self.task_index,
+            "dense_reward": float(reward),
+        }
         if self.reward_mode == "sparse":
             reward = float(success)
         return self._obs(state), float(reward), terminated, truncated, out

@@ -8,8 +8,9 @@ serve all tasks; single-task names do not. New suites (ALOHA, Push-T) register h
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 
@@ -82,8 +83,9 @@ def _task_index(suite: Suite, task: str) -> int:
     return suite.tasks.index(task)
 
 
-def task_env_fns(name: str, tasks: list[str] | None = None, envs_per_task: int = 1,
-                 **kwargs: Any) -> list[Callable[[], gym.Env]]:
+def task_env_fns(
+    name: str, tasks: list[str] | None = None, envs_per_task: int = 1, **kwargs: Any
+) -> list[Callable[[], gym.Env]]:
     """Picklable factories, `envs_per_task` per task, grouped task by task."""
     suite = get_suite(name)
     tasks = list(suite.tasks) if tasks is None else tasks

@@ -9,8 +9,9 @@ each of them; the policy is queried once per chunk for all envs in one batch.
 from __future__ import annotations
 
 import multiprocessing as mp
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -196,7 +197,8 @@ class ChunkVecEnv:
             for sl in self._slices:
                 parent, child = ctx.Pipe()
                 p = ctx.Process(
-                    target=_worker, args=(child, list(env_fns[sl]), gamma, autoreset),
+                    target=_worker,
+                    args=(child, list(env_fns[sl]), gamma, autoreset),
                     daemon=True,
                 )
                 p.start()
@@ -272,13 +274,16 @@ class ChunkVecEnv:
         active = np.ones(n, bool) if active is None else np.asarray(active, bool)
         render = set(render)
         args = [
-            (chunks[sl], lengths[sl], active[sl], {i - sl.start for i in render if sl.start <= i < sl.stop})
+            (
+                chunks[sl],
+                lengths[sl],
+                active[sl],
+                {i - sl.start for i in render if sl.start <= i < sl.stop},
+            )
             for sl in self._slices
         ]
         parts = self._call_all("step", args)
-        merged = {
-            k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "frames"
-        }
+        merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "frames"}
         frames = {}
         for sl, p in zip(self._slices, parts):
             for i, f in p["frames"].items():

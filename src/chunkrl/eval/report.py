@@ -28,8 +28,13 @@ def summarize_results(results: list[EpisodeResult]) -> dict:
 
 
 def _summ(rs: list[EpisodeResult]) -> dict:
-    return summarize([r.success for r in rs], [r.ret for r in rs], [r.length for r in rs],
-                     [r.queries for r in rs], [r.seconds for r in rs])
+    return summarize(
+        [r.success for r in rs],
+        [r.ret for r in rs],
+        [r.length for r in rs],
+        [r.queries for r in rs],
+        [r.seconds for r in rs],
+    )
 
 
 def markdown_table(summary: dict, title: str | None = None) -> str:
@@ -53,18 +58,27 @@ def _f(x: float, nd: int = 3) -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
 
-def write_report(results: list[EpisodeResult], out_dir: str | Path, meta: dict,
-                 fps: int = 40) -> dict:
+def write_report(
+    results: list[EpisodeResult], out_dir: str | Path, meta: dict, fps: int = 40
+) -> dict:
     """Write `results.json`, `results.md`, `success.png` and `videos/*.mp4` into `out_dir`."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize_results(results)
     episodes = [
-        {"task": r.task, "seed": r.seed, "success": r.success, "return": r.ret,
-         "length": r.length, "queries": r.queries}
+        {
+            "task": r.task,
+            "seed": r.seed,
+            "success": r.success,
+            "return": r.ret,
+            "length": r.length,
+            "queries": r.queries,
+        }
         for r in results
     ]
-    atomic_write_json(out / "results.json", {"meta": meta, "summary": summary, "episodes": episodes})
+    atomic_write_json(
+        out / "results.json", {"meta": meta, "summary": summary, "episodes": episodes}
+    )
     table = markdown_table(summary, meta.get("title"))
     (out / "results.md").write_text(table + "\n")
     plot_success(summary, out / "success.png", meta.get("title", ""))
@@ -74,8 +88,13 @@ def write_report(results: list[EpisodeResult], out_dir: str | Path, meta: dict,
             path = out / "videos" / f"{r.task}_seed{r.seed}.mp4"
             write_video(path, r.frames, fps)
             videos.append(str(path))
-    return {"summary": summary, "table": table, "videos": videos,
-            "plot": str(out / "success.png"), "dir": str(out)}
+    return {
+        "summary": summary,
+        "table": table,
+        "videos": videos,
+        "plot": str(out / "success.png"),
+        "dir": str(out),
+    }
 
 
 def plot_success(summary: dict, path: Path, title: str = "") -> None:
@@ -86,16 +105,28 @@ def plot_success(summary: dict, path: Path, title: str = "") -> None:
 
     names = list(summary["tasks"])
     vals = [summary["tasks"][t]["success"] for t in names]
-    err = np.array([
-        [v - summary["tasks"][t]["success_ci95"][0], summary["tasks"][t]["success_ci95"][1] - v]
-        for t, v in zip(names, vals)
-    ]).T
+    err = np.array(
+        [
+            [v - summary["tasks"][t]["success_ci95"][0], summary["tasks"][t]["success_ci95"][1] - v]
+            for t, v in zip(names, vals)
+        ]
+    ).T
     fig, ax = plt.subplots(figsize=(max(4, 0.6 * len(names) + 2), 3.5))
     ax.bar(range(len(names)), vals, yerr=err, capsize=3, color="#4C72B0")
-    ax.axhline(summary["mean"]["success"], color="k", ls="--", lw=1,
-               label=f"mean {summary['mean']['success']:.3f}")
-    ax.set_xticks(range(len(names)), [n.removesuffix("-v3") for n in names], rotation=45,
-                  ha="right", fontsize=8)
+    ax.axhline(
+        summary["mean"]["success"],
+        color="k",
+        ls="--",
+        lw=1,
+        label=f"mean {summary['mean']['success']:.3f}",
+    )
+    ax.set_xticks(
+        range(len(names)),
+        [n.removesuffix("-v3") for n in names],
+        rotation=45,
+        ha="right",
+        fontsize=8,
+    )
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95 % CI)")
     ax.set_title(title, fontsize=9)
@@ -110,8 +141,9 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 40) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp.mp4")
-    with imageio.get_writer(tmp, fps=fps, codec="libx264", macro_block_size=1,
-                            ffmpeg_log_level="error") as w:
+    with imageio.get_writer(
+        tmp, fps=fps, codec="libx264", macro_block_size=1, ffmpeg_log_level="error"
+    ) as w:
         for f in frames:
             w.append_data(np.asarray(f, dtype=np.uint8))
     tmp.replace(path)

@@ -11,12 +11,12 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from chunkrl.core.errors import EnvError
 from chunkrl.data.episodes import EVAL_SEED_BASE
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
+from chunkrl.eval.expert import ScriptedPolicy
 from chunkrl.policies import ChunkPolicy
 from chunkrl.steering import make_executor
 
@@ -34,7 +34,7 @@ class EpisodeResult:
 
 
 def evaluate(
-    policy: ChunkPolicy,
+    policy: ChunkPolicy | ScriptedPolicy,
     env_name: str,
     episodes_per_task: int = 50,
     tasks: list[str] | None = None,
@@ -104,8 +104,12 @@ def evaluate(
         ex.reset(ids)
 
     start(range(n))
-    bar = tqdm(total=len(tasks) * episodes_per_task, desc=f"eval {env_name}", unit="ep",
-               disable=not progress)
+    bar = tqdm(
+        total=len(tasks) * episodes_per_task,
+        desc=f"eval {env_name}",
+        unit="ep",
+        disable=not progress,
+    )
     policy.eval()
     try:
         while active.any():
@@ -115,21 +119,30 @@ def evaluate(
                 ex.update(ids, policy.predict(obs[ids], deterministic=deterministic))
                 queries[ids] += 1
             plan, lengths = ex.plan()
-            out = venv.step(plan, lengths=lengths, active=active,
-                            render=np.nonzero(active & recording)[0].tolist())
+            out = venv.step(
+                plan,
+                lengths=lengths,
+                active=active,
+                render=np.nonzero(active & recording)[0].tolist(),
+            )
             ex.advance(np.where(active, out.steps, 0))
             obs[active] = out.obs[active]
             for i, fr in out.frames.items():
                 frames[i].extend(fr)
             finished = np.nonzero(active & out.done)[0]
             for i in finished:
-                results.append(EpisodeResult(
-                    task=venv.tasks[i], seed=seed_base + int(current_k[i]),
-                    success=bool(out.episode_success[i]), ret=float(out.episode_return[i]),
-                    length=int(out.episode_length[i]), queries=int(queries[i]),
-                    seconds=time.perf_counter() - t_start[i],
-                    frames=frames[i] if recording[i] else [],
-                ))
+                results.append(
+                    EpisodeResult(
+                        task=venv.tasks[i],
+                        seed=seed_base + int(current_k[i]),
+                        success=bool(out.episode_success[i]),
+                        ret=float(out.episode_return[i]),
+                        length=int(out.episode_length[i]),
+                        queries=int(queries[i]),
+                        seconds=time.perf_counter() - t_start[i],
+                        frames=frames[i] if recording[i] else [],
+                    )
+                )
                 bar.update()
             start(finished)
     finally:

@@ -54,8 +54,7 @@ class ChunkPolicy(nn.Module):
         config.validate()
         self.config = config
         self.normalizer = Normalizer(config.obs_dim, config.action_dim)
-        self.gaussian = GaussianChunkHead(config.chunk_size, config.action_dim,
-                                          config.init_log_std)
+        self.gaussian = GaussianChunkHead(config.chunk_size, config.action_dim, config.init_log_std)
         self.value_head = ValueHead(config.obs_dim, config.value_hidden)
 
     @property

@@ -36,8 +36,9 @@ def build_policy(family: str, config: dict[str, Any]) -> ChunkPolicy:
     return cls(cls.config_cls(**cfg))
 
 
-def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor],
-                 meta: dict[str, Any]) -> None:
+def save_tensors(
+    path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta: dict[str, Any]
+) -> None:
     """Atomically write tensors plus JSON metadata as one safetensors file."""
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     atomic_write_bytes(path, st_save(tensors, metadata={"chunkrl": json.dumps(meta)}))
@@ -52,7 +53,9 @@ def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict
             meta = json.loads((f.metadata() or {}).get("chunkrl", "null"))
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # safetensors raises several types for truncated/garbled files
-        raise CheckpointError(f"checkpoint {path} is corrupt or not a safetensors file ({e})") from None
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or not a safetensors file ({e})"
+        ) from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint {path} has no chunkrl metadata")
     return tensors, meta
@@ -61,8 +64,12 @@ def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict
 def save_policy(policy: ChunkPolicy, path: str | os.PathLike, extra: dict | None = None) -> None:
     """Write `path` (.safetensors) and a readable `path.with_suffix('.json')`."""
     path = Path(path)
-    meta = {"format": FORMAT, "family": policy.family, "config": policy.config.to_dict(),
-            "extra": extra or {}}
+    meta = {
+        "format": FORMAT,
+        "family": policy.family,
+        "config": policy.config.to_dict(),
+        "extra": extra or {},
+    }
     save_tensors(path, policy.state_dict(), meta)
     atomic_write_json(path.with_suffix(".json"), meta)
 
@@ -71,11 +78,15 @@ def load_policy(path: str | os.PathLike) -> ChunkPolicy:
     """Load a policy from its safetensors file alone."""
     tensors, meta = load_tensors(path)
     if meta.get("format") != FORMAT:
-        raise CheckpointError(f"checkpoint {path} is not a chunkrl policy (format {meta.get('format')!r})")
+        raise CheckpointError(
+            f"checkpoint {path} is not a chunkrl policy (format {meta.get('format')!r})"
+        )
     policy = build_policy(meta["family"], meta["config"])
     try:
         policy.load_state_dict(tensors)
     except RuntimeError as e:
-        raise CheckpointError(f"checkpoint {path} does not match its config: {str(e).splitlines()[0]}") from None
+        raise CheckpointError(
+            f"checkpoint {path} does not match its config: {str(e).splitlines()[0]}"
+        ) from None
     policy.eval()
     return policy

@@ -25,8 +25,14 @@ class GaussianChunkHead(nn.Module):
     the sum over all `h * action_dim` dimensions (one sample per chunk, as PPO needs).
     """
 
-    def __init__(self, chunk_size: int, action_dim: int, init_log_std: float = -1.0,
-                 min_log_std: float = -5.0, max_log_std: float = 1.0):
+    def __init__(
+        self,
+        chunk_size: int,
+        action_dim: int,
+        init_log_std: float = -1.0,
+        min_log_std: float = -5.0,
+        max_log_std: float = 1.0,
+    ):
         super().__init__()
         self.shape = (chunk_size, action_dim)
         self.log_std = nn.Parameter(torch.full((chunk_size, action_dim), float(init_log_std)))

@@ -1,0 +1,43 @@
+"""The scripted expert as a (closed-loop, h = 1) policy, so it is evaluated by the same
+rollout code, on the same goals, with the same metrics as learned policies."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from chunkrl.envs import get_suite, make_env
+from chunkrl.envs.metaworld import STATE_DIM
+from chunkrl.experts import make_expert
+
+
+@dataclass
+class _Config:
+    obs_dim: int
+    action_dim: int
+    env: str
+    chunk_size: int = 1
+
+
+class ScriptedPolicy:
+    """Duck-types the part of `ChunkPolicy` that `evaluate` uses. In multi-task suites the
+    task is read from the observation's one-hot."""
+
+    chunk_size = 1
+
+    def __init__(self, env_name: str):
+        suite = get_suite(env_name)
+        env = make_env(env_name, task=suite.tasks[0])
+        self.config = _Config(env.observation_space.shape[0], env.action_space.shape[0], env_name)
+        env.close()
+        self.experts = [make_expert(env_name, t) for t in suite.tasks]
+        self.multitask = suite.multitask
+
+    def eval(self):
+        return self
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.atleast_2d(obs)
+        tasks = obs[:, STATE_DIM:].argmax(1) if self.multitask else np.zeros(len(obs), int)
+        return np.stack([self.experts[t].act(o) for t, o in zip(tasks, obs)])[:, None]
