@@ -1,4 +1,5 @@
-"""`make demo`: scripted demos -> chunked BC -> evaluation table, on MetaWorld MT10.
+"""`make demo`: scripted demos -> chunked BC -> eval table -> a short chunked PPO + self-BC
+fine-tune -> eval table, on MetaWorld MT10.
 
 Each step is a `chunkrl` CLI command, printed before it runs, so the demo doubles as a
 tutorial. Everything is written under runs/demo/.
@@ -16,6 +17,8 @@ STEPS = [
     "collect --env metaworld/mt10 --episodes-per-task 10 --out runs/demo/demos_mt10_10.h5 --overwrite",
     "train --dataset runs/demo/demos_mt10_10.h5 --run-dir runs/demo/bc --chunk-size 4 --steps 20000 "
     "--eval-episodes 20 --video 1 --overwrite",
+    "finetune --init runs/demo/bc/policy.safetensors --run-dir runs/demo/ppo --steps 60000 "
+    "--eval-every 0 --final-eval-episodes 20 --overwrite",
 ]
 
 
@@ -29,8 +32,9 @@ def run() -> int:
             return rc
         print(f"[{time.time() - t:.0f} s]", flush=True)
     print(
-        f"\ndemo finished in {time.time() - t0:.0f} s. Run folder: runs/demo/bc "
-        "(eval/results.md, eval/success.png, eval/videos/*.mp4, tb/ for TensorBoard)"
+        f"\ndemo finished in {time.time() - t0:.0f} s. Run folders: runs/demo/bc, runs/demo/ppo "
+        "(eval/results.md, eval/success.png, bc/eval/videos/*.mp4, ppo/learning_curve.png; "
+        "TensorBoard: .venv/bin/tensorboard --logdir runs/demo)"
     )
     return 0
 

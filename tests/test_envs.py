@@ -137,3 +137,31 @@ def test_vector_env_partial_lengths_and_inactive():
         s = venv.step(np.zeros((2, 4, 4)), lengths=np.array([1, 3]), active=np.array([True, False]))
         np.testing.assert_array_equal(s.steps, [1, 0])
         np.testing.assert_array_equal(s.obs[1], o0[1])
+
+
+def test_reward_modes_and_success_bonus():
+    from chunkrl.eval import ScriptedPolicy
+
+    expert = ScriptedPolicy("metaworld/mt10")
+    rewards = {}
+    for kw in ({}, {"reward_mode": "sparse"}, {"reward_scale": 0.01, "success_bonus": 10.0}):
+        env = make_env("metaworld/mt10", task="drawer-close-v3", **kw)
+        obs, _ = env.reset(seed=3)
+        rs, dense = [], []
+        for _ in range(200):
+            obs, r, term, trunc, info = env.step(expert.predict(obs)[0, 0])
+            rs.append(r)
+            dense.append(info["dense_reward"])
+            if term or trunc:
+                break
+        assert term and info["success"]
+        rewards[len(rewards)] = (np.array(rs), np.array(dense))
+    dense_r, _ = rewards[0]
+    sparse_r, _ = rewards[1]
+    scaled_r, raw = rewards[2]
+    np.testing.assert_allclose(dense_r, raw)
+    np.testing.assert_array_equal(sparse_r, np.eye(len(sparse_r))[-1])  # 1 on the success step
+    np.testing.assert_allclose(scaled_r[:-1], 0.01 * raw[:-1], rtol=1e-6)
+    assert scaled_r[-1] == pytest.approx(0.01 * raw[-1] + 10.0)
+    with pytest.raises(EnvError, match="reward_mode"):
+        make_env("metaworld/reach-v3", reward_mode="shaped")

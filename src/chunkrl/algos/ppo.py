@@ -110,6 +110,10 @@ class PPOConfig:
     """Reset the Gaussian head's log-std before training (None: keep the checkpoint's)."""
     reward_mode: Literal["sparse", "dense"] = "sparse"
     """sparse: 1 at success (episodes end there); dense: MetaWorld's shaped reward."""
+    reward_scale: float = 1.0
+    """Multiplies every reward (dense MetaWorld rewards are 0-10 per step)."""
+    success_bonus: float = 0.0
+    """Added on the success step, after scaling (see MetaWorldEnv)."""
     max_episode_steps: int = 500
     eval_every: int = 50_000
     """Evaluate every N env steps (0: only at the end)."""

@@ -57,7 +57,10 @@ class MetaWorldEnv(gym.Env):
     Observation: the 39-d MetaWorld state, followed by a one-hot of `task_index` over
     `num_tasks` when `num_tasks > 0` (multi-task suites). Action: 4-d in [-1, 1], clipped.
     `info["success"]` is MetaWorld's success flag; `reward_mode="sparse"` gives reward 1 on
-    the success step and 0 otherwise (MetaWorld's shaped reward stays in `info`); with `terminate_on_success` the episode
+    the success step and 0 otherwise (MetaWorld's shaped reward stays in `info`); rewards are
+    multiplied by `reward_scale`, and `success_bonus` is added on the step that terminates the
+    episode by success (dense reward + a bonus of `r_max / (1 - gamma)` makes ending the
+    episode as good as staying at the goal forever, so the agent is not paid to dawdle); with `terminate_on_success` the episode
     terminates at the first success (episode length = steps to success, as in the papers).
     The goal of an episode is fixed by `reset(seed=s)` (or `options={"goal_seed": s}`);
     a reset without either draws the next goal seed from the env's own generator.
@@ -73,6 +76,8 @@ class MetaWorldEnv(gym.Env):
         max_episode_steps: int = MAX_EPISODE_STEPS,
         terminate_on_success: bool = True,
         reward_mode: str = "dense",
+        reward_scale: float = 1.0,
+        success_bonus: float = 0.0,
         render_mode: str | None = None,
         width: int = 224,
         height: int = 224,
@@ -94,6 +99,8 @@ class MetaWorldEnv(gym.Env):
         if reward_mode not in ("dense", "sparse"):
             raise EnvError(f"reward_mode must be 'dense' or 'sparse', got {reward_mode!r}")
         self.reward_mode = reward_mode
+        self.reward_scale = float(reward_scale)
+        self.success_bonus = float(success_bonus)
         self.render_mode = render_mode
         kwargs: dict[str, Any] = {}
         if render_mode is not None:
@@ -164,6 +171,9 @@ class MetaWorldEnv(gym.Env):
         }
         if self.reward_mode == "sparse":
             reward = float(success)
+        reward = reward * self.reward_scale
+        if terminated:
+            reward += self.success_bonus
         return self._obs(state), float(reward), terminated, truncated, out
 
     def render(self):
