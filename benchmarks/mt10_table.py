@@ -30,7 +30,7 @@ DEMOS = SFT / "demos_mt10_100.h5"
 ROOT = Path("runs/bench/ppo")
 RESULTS = Path("benchmarks/results/ppo_mt10.json")
 # what small state-based policies need (recorded in BENCHMARKS.md)
-TUNED = dict(envs_per_task=4, rollout_chunks=16, minibatch_size=128)
+TUNED = dict(envs_per_task=4, rollout_chunks=16, minibatch_size=128, eval_every=100_000)
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
 
@@ -159,6 +159,8 @@ def main() -> None:
                         rollout_chunks=32,
                     )
                 )
+        # re-read: rows run in parallel processes share the file
+        store = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"rows": {}}
         store["rows"][args.row] = {
             "date": str(date.today()),
             "machine": platform.node(),

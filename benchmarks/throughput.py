@@ -6,6 +6,9 @@ Three loops over the same 10 MT10 envs (one per task), interleaved and repeated:
   raw-loop : one process, `env.step` with random actions (what the simulator alone gives)
   raw-vec  : chunkrl's ChunkVecEnv, 2 workers, random h-step chunks, no policy
   chunkrl  : ChunkVecEnv, 2 workers, the BC policy queried once per chunk for all envs
+  raw-replay: ChunkVecEnv replaying exactly the chunks chunkrl sent (same goals, same physics:
+             a policy that grasps objects makes contact-heavy, slower physics than random
+             flailing, so this is the fair baseline for what the policy in the loop costs)
 Prints env steps/s (median of repeats) and the ratios chunkrl / raw-*.
 Episodes run to the 500-step limit in all three loops (no early termination on success), so
 resets — a MetaWorld reset costs ~50 physics steps — are equally frequent and the ratio
@@ -36,19 +39,25 @@ def raw_loop(envs, steps: int, rng) -> float:
     return per_env * len(envs) / (time.perf_counter() - t0)
 
 
-def vec_loop(venv, h: int, steps: int, rng, policy=None) -> float:
-    obs = venv.reset()
-    done_steps = 0
+def vec_loop(venv, h: int, steps: int, rng, policy=None, replay=None):
+    """Returns (env steps/s, the chunks sent). `replay` re-sends recorded chunks instead."""
+    obs = venv.reset(list(range(venv.num_envs)))
+    done_steps, sent = 0, []
     t0 = time.perf_counter()
     while done_steps < steps:
-        if policy is None:
+        if replay is not None:
+            if len(sent) == len(replay):
+                break
+            chunks = replay[len(sent)]
+        elif policy is None:
             chunks = rng.uniform(-1, 1, (venv.num_envs, h, 4)).astype(np.float32)
         else:
             chunks = policy.predict(obs)
         out = venv.step(chunks)
+        sent.append(chunks)
         obs = out.obs
         done_steps += int(out.steps.sum())
-    return done_steps / (time.perf_counter() - t0)
+    return done_steps / (time.perf_counter() - t0), sent
 
 
 def main() -> None:
@@ -81,23 +90,22 @@ def main() -> None:
             task_env_fns("metaworld/mt10", tasks, terminate_on_success=False),
             num_workers=args.workers,
         )
-        rows = {"raw-loop": [], "raw-vec": [], "chunkrl": []}
+        rows = {"raw-loop": [], "raw-vec": [], "raw-replay": [], "chunkrl": []}
         for _ in range(args.repeats):
             rows["raw-loop"].append(raw_loop(envs, args.steps, rng))
-            rows["raw-vec"].append(vec_loop(venv, h, args.steps, rng))
-            rows["chunkrl"].append(vec_loop(venv, h, args.steps, rng, policy))
+            rows["raw-vec"].append(vec_loop(venv, h, args.steps, rng)[0])
+            sps, sent = vec_loop(venv, h, args.steps, rng, policy)
+            rows["chunkrl"].append(sps)
+            rows["raw-replay"].append(vec_loop(venv, h, args.steps, rng, replay=sent)[0])
         venv.close()
         med = {k: float(np.median(v)) for k, v in rows.items()}
-        results[f"h={h}"] = {
-            **med,
-            "ratio_vs_raw_loop": med["chunkrl"] / med["raw-loop"],
-            "ratio_vs_raw_vec": med["chunkrl"] / med["raw-vec"],
-        }
+        r = {**med, **{f"chunkrl/{k}": med["chunkrl"] / med[k] for k in rows if k != "chunkrl"}}
+        results[f"h={h}"] = r
         print(
-            f"h={h}: raw-loop {med['raw-loop']:.0f} | raw-vec {med['raw-vec']:.0f} | "
-            f"chunkrl {med['chunkrl']:.0f} env steps/s  -> chunkrl/raw-loop "
-            f"{results[f'h={h}']['ratio_vs_raw_loop']:.2f}, chunkrl/raw-vec "
-            f"{results[f'h={h}']['ratio_vs_raw_vec']:.2f}",
+            f"h={h}: "
+            + " | ".join(f"{k} {v:.0f}" for k, v in med.items())
+            + " env steps/s -> "
+            + ", ".join(f"{k} {v:.2f}" for k, v in r.items() if "/" in k),
             flush=True,
         )
     print(json.dumps(results, indent=2))

@@ -236,10 +236,13 @@ def finetune(cfg: PPOConfig) -> dict:
     venv = ChunkVecEnv(fns, num_workers=cfg.num_workers, gamma=cfg.gamma, autoreset=True)
     n_envs, T, A = venv.num_envs, cfg.rollout_chunks, policy.config.action_dim
     task_idx = venv.task_indices
-    raw_sps = _raw_simulator_sps(venv, k)
+    raw_sps, probe_sps = _throughput_probe(venv, policy, k)
     log.info(
-        "raw simulator: %.0f env steps/s (%d envs, %d workers, %d-step chunks)",
+        "raw simulator %.0f env steps/s, with the policy in the loop %.0f (ratio %.2f; "
+        "%d envs, %d workers, %d-step chunks)",
         raw_sps,
+        probe_sps,
+        probe_sps / raw_sps,
         n_envs,
         cfg.num_workers,
         k,
@@ -425,6 +428,7 @@ def finetune(cfg: PPOConfig) -> dict:
         tb.add_scalar("buffer/agent_fraction", buffer.agent_fraction, env_steps)
         tb.add_scalar("buffer/admitted", buffer.admitted, env_steps)
         tb.add_scalar("perf/rollout_steps_per_s", rollout_sps, env_steps)
+        # per iteration: includes auto-resets and the bookkeeping for the demo buffer
         tb.add_scalar("perf/rollout_over_raw_sim", rollout_sps / raw_sps, env_steps)
         if ep_stats:
             tb.add_scalar("train/success", np.mean([s for _, s, _ in ep_stats]), env_steps)
@@ -480,6 +484,7 @@ def finetune(cfg: PPOConfig) -> dict:
         "history": history,
         "env_steps": env_steps,
         "raw_sps": raw_sps,
+        "probe_sps": probe_sps,
     }
 
 
@@ -536,16 +541,32 @@ def _eval_point(results, env_steps: int) -> dict:
     }
 
 
-def _raw_simulator_sps(venv: ChunkVecEnv, k: int, chunks: int = 25) -> float:
-    """Env steps/s of the same vector env with random chunks and no policy (measured before
-    the first reset of training, which re-seeds every env)."""
-    venv.reset([0] * venv.num_envs)
-    rng = np.random.default_rng(0)
-    t0, steps = time.perf_counter(), 0
+def _throughput_probe(venv: ChunkVecEnv, policy, k: int, chunks: int = 40) -> tuple[float, float]:
+    """(raw simulator steps/s, steps/s with the policy in the loop), same run, same physics.
+
+    Runs `chunks` decisions with the policy sampling (its own generator, so the training RNG
+    stream is untouched and resume stays exact), then resets to the same goals and replays
+    the very same chunks without the policy. Runs before the first training reset.
+    """
+    gen = torch.Generator().manual_seed(0)
+    seeds = list(range(venv.num_envs))
+    obs = venv.reset(seeds)
+    sent, steps = [], 0
+    t0 = time.perf_counter()
     for _ in range(chunks):
-        out = venv.step(rng.uniform(-1, 1, (venv.num_envs, k, 4)).astype(np.float32))
-        steps += int(out.steps.sum())
-    return steps / (time.perf_counter() - t0)
+        with torch.no_grad():
+            dist = policy.distribution(torch.as_tensor(obs), k)
+            chunk = torch.normal(dist.loc, dist.scale, generator=gen)
+            env_chunk = policy.normalizer.unnormalize_actions(chunk).numpy()
+        out = venv.step(env_chunk)
+        sent.append(env_chunk)
+        obs, steps = out.obs, steps + int(out.steps.sum())
+    with_policy = steps / (time.perf_counter() - t0)
+    venv.reset(seeds)
+    t0 = time.perf_counter()
+    for c in sent:
+        venv.step(c)
+    return steps / (time.perf_counter() - t0), with_policy
 
 
 def plot_learning_curve(history: list[dict], path: Path, title: str) -> None:
