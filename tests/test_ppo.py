@@ -260,3 +260,15 @@ def test_ppo_with_self_bc_improves_weak_policy(weak_bc, tmp_path):
     )
     s0, s1 = success(weak_bc), success(r["policy"])
     assert s1 >= s0 + 0.15, (s0, s1)
+
+
+def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
+    from chunkrl.core import ConfigError
+
+    with pytest.raises(ConfigError, match="actor_lr must be > 0"):
+        finetune(_ppo(weak_bc, tmp_path / "x", actor_lr=0.0))
+    with pytest.raises(ConfigError, match="chunk 5 exceeds the policy's chunk size 4"):
+        finetune(_ppo(weak_bc, tmp_path / "x", chunk=5))
+    with pytest.raises(ConfigError, match="not in metaworld/mt10"):
+        finetune(_ppo(weak_bc, tmp_path / "x", tasks=("reach-v2",)))
+    assert not (tmp_path / "x").exists()

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import ConfigError, atomic_write_json, seed_everything
+from chunkrl.core.validation import require_at_least, require_positive
 from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.data.episodes import Episode
 from chunkrl.eval import evaluate, write_report
@@ -75,25 +76,16 @@ class BCConfig:
     progress: bool = True
 
     def validate(self) -> None:
-        positive = [
-            "chunk_size",
-            "steps",
-            "batch_size",
-            "checkpoint_every",
-            "log_every",
-            "num_threads",
-        ]
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ConfigError(f"lr must be > 0, got {self.lr}")
+        require_at_least(
+            self,
+            ("chunk_size", "steps", "batch_size", "checkpoint_every", "log_every", "num_threads"),
+        )
+        require_positive(self, ("lr",))
+        require_at_least(self, ("eval_episodes", "eval_every", "video"), minimum=0)
         if self.loss not in ("mse", "l1", "nll"):
             raise ConfigError(f"loss must be mse, l1 or nll, got {self.loss!r}")
-        if self.max_demos_per_task is not None and self.max_demos_per_task < 1:
-            raise ConfigError(f"max_demos_per_task must be >= 1, got {self.max_demos_per_task}")
-        if self.eval_episodes < 0 or self.eval_every < 0:
-            raise ConfigError("eval_episodes and eval_every must be >= 0")
+        if self.max_demos_per_task is not None:
+            require_at_least(self, ("max_demos_per_task",))
 
 
 def subsample_demos(episodes: list[Episode], per_task: int | None) -> list[Episode]:

@@ -43,6 +43,7 @@ from chunkrl.core import (
     seed_everything,
     set_rng_state,
 )
+from chunkrl.core.validation import require_at_least, require_positive
 from chunkrl.data import read_episodes
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
 from chunkrl.eval import evaluate, write_report
@@ -130,26 +131,26 @@ class PPOConfig:
     progress: bool = True
 
     def validate(self) -> None:
-        for name in (
-            "steps",
-            "envs_per_task",
-            "rollout_chunks",
-            "epochs",
-            "minibatch_size",
-            "bc_batch_size",
-            "checkpoint_every",
-            "num_threads",
-            "max_episode_steps",
-        ):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("actor_lr", "critic_lr", "clip"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        require_at_least(
+            self,
+            (
+                "steps",
+                "envs_per_task",
+                "rollout_chunks",
+                "epochs",
+                "minibatch_size",
+                "bc_batch_size",
+                "checkpoint_every",
+                "num_threads",
+                "max_episode_steps",
+            ),
+        )
+        require_positive(self, ("actor_lr", "critic_lr", "clip"))
+        require_at_least(self, ("eval_every", "eval_episodes", "final_eval_episodes"), minimum=0)
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ConfigError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
-        if self.chunk is not None and self.chunk < 1:
-            raise ConfigError(f"chunk must be >= 1, got {self.chunk}")
+        if self.chunk is not None:
+            require_at_least(self, ("chunk",))
 
 
 def finetune(cfg: PPOConfig) -> dict:
