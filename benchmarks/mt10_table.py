@@ -34,7 +34,9 @@ TUNED = dict(envs_per_task=4, rollout_chunks=16, minibatch_size=128, eval_every=
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
 
-def sft(n_demos: int, seed: int, demos: Path = DEMOS, name: str | None = None) -> Path:
+def sft(
+    n_demos: int, seed: int, demos: Path = DEMOS, name: str | None = None, episodes: int = 50
+) -> Path:
     run = SFT / (name or f"sft{n_demos}_seed{seed}")
     if not (run / "policy.safetensors").exists():
         train_bc(
@@ -43,7 +45,7 @@ def sft(n_demos: int, seed: int, demos: Path = DEMOS, name: str | None = None) -
                 run_dir=run,
                 max_demos_per_task=n_demos,
                 seed=seed,
-                eval_episodes=50,
+                eval_episodes=episodes,
                 overwrite=True,
                 progress=False,
             )
@@ -146,7 +148,7 @@ def main() -> None:
                     collect_demos(
                         CollectConfig(env="metaworld/mt50", out=demos50, episodes_per_task=10)
                     )
-                init = sft(10, s, demos50, name=f"mt50_sft10_seed{s}")
+                init = sft(10, s, demos50, name=f"mt50_sft10_seed{s}", episodes=args.episodes)
                 out.append(
                     ppo(
                         f"mt50_ppo_selfbc_seed{s}",

@@ -116,3 +116,11 @@ def test_scripted_expert_through_evaluate():
     )
     assert all(r.success for r in res)
     assert all(r.queries == r.length for r in res)  # closed loop, one action per query
+
+
+def test_resume_refuses_a_changed_config(mt10_demos, tmp_path):
+    train_bc(_cfg(mt10_demos, tmp_path / "a", halt_at=100))
+    with pytest.raises(ConfigError, match="differs from .* in: lr"):
+        train_bc(_cfg(mt10_demos, tmp_path / "a", resume=True, lr=5e-4))
+    with pytest.raises(ConfigError, match="last_state.safetensors not found"):
+        train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))

@@ -6,12 +6,10 @@ L1 / MSE / Gaussian-NLL loss -> periodic eval and checkpoints -> final policy + 
 
 from __future__ import annotations
 
-import json
 import logging
 import math
-import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -19,8 +17,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from chunkrl.algos.run_dir import start_run
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
-from chunkrl.core import ConfigError, atomic_write_json, seed_everything
+from chunkrl.core import ConfigError, seed_everything
 from chunkrl.core.validation import require_at_least, require_positive
 from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.data.episodes import Episode
@@ -119,27 +118,14 @@ def lr_at(step: int, cfg: BCConfig) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
 
 
-def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
-    if resume:
-        if latest_state(run_dir) is None:
-            raise ConfigError(f"--resume: {run_dir}/checkpoints/last_state.safetensors not found")
-        return
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not overwrite:
-            raise ConfigError(f"run_dir {run_dir} exists; pass --resume to continue or --overwrite")
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-
-
 def train_bc(cfg: BCConfig) -> dict:
     """Train, checkpoint, evaluate. Returns `{"policy": path, "eval": summary | None, ...}`."""
     cfg.validate()
     episodes, meta = read_episodes(cfg.dataset)  # fails before touching run_dir
     episodes = subsample_demos(episodes, cfg.max_demos_per_task)
-    prepare_run_dir(cfg.run_dir, cfg.resume, cfg.overwrite)
+    start_run(cfg)
     torch.set_num_threads(cfg.num_threads)
     seed_everything(cfg.seed)
-    atomic_write_json(cfg.run_dir / "config.json", _jsonable(asdict(cfg)))
 
     windows = make_chunk_windows(episodes, cfg.chunk_size)
     pcfg = MLPPolicyConfig(
@@ -256,7 +242,3 @@ def train_bc(cfg: BCConfig) -> dict:
         tb.add_scalar("eval/success", report["summary"]["mean"]["success"], cfg.steps)
     tb.close()
     return {"policy": str(final), "run_dir": str(cfg.run_dir), "report": report}
-
-
-def _jsonable(d):
-    return json.loads(json.dumps(d, default=str))

@@ -19,10 +19,9 @@ run's generator, in a straight run and a resumed run alike.
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -31,8 +30,9 @@ import torch
 from tqdm import tqdm
 
 from chunkrl.algos.advantages import chunk_gae, td_targets
-from chunkrl.algos.bc import prepare_run_dir, subsample_demos
+from chunkrl.algos.bc import subsample_demos
 from chunkrl.algos.demo_buffer import DemoBuffer
+from chunkrl.algos.run_dir import start_run
 from chunkrl.algos.schedules import decayed, ppo_weight
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
@@ -180,11 +180,10 @@ def finetune(cfg: PPOConfig) -> dict:
     if cfg.self_bc:
         expert, _ = read_episodes(demos_path)
         expert = subsample_demos([e for e in expert if e.task in tasks], max_demos)
-    prepare_run_dir(cfg.run_dir, cfg.resume, cfg.overwrite)
+    start_run(cfg)
     torch.set_num_threads(cfg.num_threads)
     seed_everything(cfg.seed)
     np_rng = np.random.default_rng(cfg.seed)
-    atomic_write_json(cfg.run_dir / "config.json", json.loads(json.dumps(asdict(cfg), default=str)))
 
     # ---- model, prior, optimiser, buffer ----------------------------------------------------
     policy.train()
