@@ -130,6 +130,7 @@ def main() -> None:
                 )
             elif args.row == "chunk_ablation":
                 for k in (4, 1):
+                    # same env steps per iteration (and between episode boundaries) for both k
                     out.append(
                         ppo(
                             f"ablation_k{k}_seed{s}",
@@ -140,6 +141,7 @@ def main() -> None:
                             chunk=k,
                             tasks=ABLATION_TASKS,
                             max_demos_per_task=10,
+                            rollout_chunks=TUNED["rollout_chunks"] * 4 // k,
                         )
                     )
             elif args.row == "mt50":

@@ -235,6 +235,13 @@ def finetune(cfg: PPOConfig) -> dict:
     )
     venv = ChunkVecEnv(fns, num_workers=cfg.num_workers, gamma=cfg.gamma, autoreset=True)
     n_envs, T, A = venv.num_envs, cfg.rollout_chunks, policy.config.action_dim
+    if T * k * cfg.checkpoint_every < cfg.max_episode_steps:
+        log.warning(
+            "episode boundaries every %d steps per env cut episodes shorter than the %d-step "
+            "limit: raise --checkpoint-every or --rollout-chunks",
+            T * k * cfg.checkpoint_every,
+            cfg.max_episode_steps,
+        )
     task_idx = venv.task_indices
     raw_sps, probe_sps = _throughput_probe(venv, policy, k)
     log.info(
