@@ -95,6 +95,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=500_000)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--table", action="store_true")
+    ap.add_argument("--plot", action="store_true", help="learning curves -> benchmarks/results/")
     args = ap.parse_args()
     store = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"rows": {}}
     if args.row:
@@ -175,6 +176,34 @@ def main() -> None:
         RESULTS.write_text(json.dumps(store, indent=2))
     if args.table:
         print(table(store))
+    if args.plot:
+        plot(store, RESULTS.with_name("ppo_mt10_learning_curves.png"))
+
+
+def plot(store, path: Path) -> None:
+    """Eval success (10 goals per task during training, 50 at the end) vs env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    colors = {}
+    for data in store["rows"].values():
+        for r in data["runs"]:
+            name = r["name"].rsplit("_seed", 1)[0]
+            color = colors.setdefault(name, f"C{len(colors)}")
+            xs = [h["env_steps"] for h in r["history"]]
+            ys = [h["success"] for h in r["history"]]
+            ax.plot(xs, ys, color=color, alpha=0.8, label=name if r["seed"] == 0 else None)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("eval success (deterministic)")
+    ax.set_ylim(0.5, 1.0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _ms(vals) -> str:
