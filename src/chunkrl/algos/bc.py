@@ -154,6 +154,8 @@ def train_bc(cfg: BCConfig) -> dict:
 
     tb = SummaryWriter(str(cfg.run_dir / "tb"), purge_step=start if start else None)
     ckpt_dir = cfg.run_dir / "checkpoints"
+    # recorded in every policy file so `finetune` can find the same demos for its BC buffer
+    data_info = {"dataset": str(cfg.dataset), "max_demos_per_task": cfg.max_demos_per_task}
 
     def checkpoint(step: int) -> None:
         save_training_state(
@@ -163,7 +165,7 @@ def train_bc(cfg: BCConfig) -> dict:
             {"batches": gen},
             {"step": step},
         )
-        save_policy(policy, ckpt_dir / "last.safetensors", extra={"step": step})
+        save_policy(policy, ckpt_dir / "last.safetensors", extra={**data_info, "step": step})
 
     n_samples = len(windows)
     log.info("BC on %d windows from %d episodes (%s)", n_samples, len(episodes), cfg.dataset)
@@ -209,15 +211,7 @@ def train_bc(cfg: BCConfig) -> dict:
             return {"halted_at": done, "run_dir": str(cfg.run_dir)}
     bar.close()
     final = cfg.run_dir / "policy.safetensors"
-    save_policy(
-        policy,
-        final,
-        extra={
-            "step": cfg.steps,
-            "dataset": str(cfg.dataset),
-            "max_demos_per_task": cfg.max_demos_per_task,
-        },
-    )
+    save_policy(policy, final, extra={**data_info, "step": cfg.steps})
     report = None
     if cfg.eval_episodes > 0:
         results = evaluate(
