@@ -29,7 +29,8 @@ SFT = Path("runs/bench/sft")
 DEMOS = SFT / "demos_mt10_100.h5"
 ROOT = Path("runs/bench/ppo")
 RESULTS = Path("benchmarks/results/ppo_mt10.json")
-# what small state-based policies need (recorded in BENCHMARKS.md)
+# what small state-based policies need (recorded in BENCHMARKS.md); equal to the PPOConfig
+# defaults today, pinned here so the table does not drift if the defaults change
 TUNED = dict(envs_per_task=4, rollout_chunks=16, minibatch_size=128, eval_every=100_000)
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 

@@ -72,12 +72,12 @@ class PPOConfig:
     """k: actions executed and scored per decision (default the policy's h; 1 = action level)."""
     steps: int = 500_000
     """Total env steps."""
-    envs_per_task: int = 2
+    envs_per_task: int = 4
     num_workers: int = 2
-    rollout_chunks: int = 32
+    rollout_chunks: int = 16
     """Decisions per env per iteration."""
     epochs: int = 4
-    minibatch_size: int = 256
+    minibatch_size: int = 128
     actor_lr: float = 1e-4
     critic_lr: float = 1e-3
     gamma: float = 0.99
@@ -116,7 +116,7 @@ class PPOConfig:
     success_bonus: float = 0.0
     """Added on the success step, after scaling (see MetaWorldEnv)."""
     max_episode_steps: int = 500
-    eval_every: int = 50_000
+    eval_every: int = 100_000
     """Evaluate every N env steps (0: only at the end)."""
     eval_episodes: int = 10
     final_eval_episodes: int = 50
