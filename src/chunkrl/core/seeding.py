@@ -58,8 +58,6 @@ def _decode(obj: Any) -> Any:
         return tuple(_decode(s) for s in obj["__tuple__"])
     if isinstance(obj, dict) and "__ndarray__" in obj:
         return np.array(obj["__ndarray__"], dtype=obj["dtype"])
-    if isinstance(obj, list):
-        return obj
     return obj
 
 

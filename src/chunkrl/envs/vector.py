@@ -132,9 +132,6 @@ class _EnvGroup:
             out["obs"][i] = obs
         return out
 
-    def render(self, i: int):
-        return self.envs[i].render()
-
     def close(self):
         for env in self.envs:
             env.close()

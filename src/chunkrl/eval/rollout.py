@@ -55,11 +55,6 @@ def evaluate(
     """
     suite = get_suite(env_name)
     tasks = list(suite.tasks) if tasks is None else list(tasks)
-    if policy.config.obs_dim != _obs_dim(env_name):
-        raise EnvError(
-            f"policy observation size {policy.config.obs_dim} does not match env {env_name} "
-            f"({_obs_dim(env_name)}) — evaluate it on the env it was trained on ({policy.config.env or 'unknown'})"
-        )
     envs_per_task = max(1, min(envs_per_task, episodes_per_task))
     kwargs = {}
     if max_episode_steps is not None:
@@ -68,6 +63,14 @@ def evaluate(
         kwargs.update(render_mode="rgb_array", width=video_size, height=video_size)
     fns = task_env_fns(env_name, tasks, envs_per_task, **kwargs)
     venv = ChunkVecEnv(fns, num_workers=num_workers, autoreset=False)
+    env_obs_dim = venv.single_observation_space.shape[0]
+    if policy.config.obs_dim != env_obs_dim:
+        venv.close()
+        raise EnvError(
+            f"policy observation size {policy.config.obs_dim} does not match env {env_name} "
+            f"({env_obs_dim}) — evaluate it on the env it was trained on "
+            f"({policy.config.env or 'unknown'})"
+        )
     n = venv.num_envs
     h, a = policy.chunk_size, policy.config.action_dim
     ex = make_executor(executor, n, h, a, **(executor_kwargs or {}))
@@ -151,13 +154,3 @@ def evaluate(
     order = {t: j for j, t in enumerate(tasks)}
     results.sort(key=lambda r: (order[r.task], r.seed))
     return results
-
-
-def _obs_dim(env_name: str) -> int:
-    from chunkrl.envs import make_env
-
-    suite = get_suite(env_name)
-    env = make_env(env_name, task=suite.tasks[0])
-    dim = env.observation_space.shape[0]
-    env.close()
-    return dim
