@@ -215,10 +215,12 @@ def _ppo(init, run_dir, **kw):
 
 
 def test_ppo_resume_continues_identically(weak_bc, tmp_path):
-    a = finetune(_ppo(weak_bc, tmp_path / "a"))
-    h = finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2))
+    # with every stateful option on: extra BC steps, quantile admission, short train episodes
+    kw = dict(bc_extra_steps=2, admit_quantile=0.9, train_episode_steps=60)
+    a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
+    h = finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))
     assert h["halted_at"] == 2
-    b = finetune(_ppo(weak_bc, tmp_path / "b", resume=True))
+    b = finetune(_ppo(weak_bc, tmp_path / "b", resume=True, **kw))
     assert a["env_steps"] == b["env_steps"]
     ta, _ = load_tensors(a["policy"])
     tb, _ = load_tensors(b["policy"])
@@ -271,4 +273,27 @@ def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
         finetune(_ppo(weak_bc, tmp_path / "x", chunk=5))
     with pytest.raises(ConfigError, match="not in metaworld/mt10"):
         finetune(_ppo(weak_bc, tmp_path / "x", tasks=("reach-v2",)))
+    with pytest.raises(ConfigError, match="admit_quantile must be in"):
+        finetune(_ppo(weak_bc, tmp_path / "x", admit_quantile=1.5))
+    with pytest.raises(ConfigError, match="train_episode_steps must be >= 1"):
+        finetune(_ppo(weak_bc, tmp_path / "x", train_episode_steps=0))
     assert not (tmp_path / "x").exists()
+
+
+def test_demo_buffer_quantile_admission_tightens_with_faster_successes():
+    buf = DemoBuffer(6, 4, 2, capacity=1000, admit_quantile=0.5)
+    buf.add_expert([_ep(0, 20), _ep(0, 30), _ep(0, 40)])
+    c = lambda n: (np.zeros((n, 6)), np.zeros((n, 4, 2)), np.ones((n, 4), bool))  # noqa: E731
+    assert buf.length_quantile(0, 0.5) == 30
+    assert not buf.add_episode(0, True, 35, *c(9))  # under the limit 40, over the median 30
+    assert buf.add_episode(0, True, 12, *c(3)) and buf.add_episode(0, True, 14, *c(4))
+    assert buf.length_quantile(0, 0.5) == 20  # lengths 12 14 20 30 40
+    assert not buf.add_episode(0, True, 25, *c(7))
+    # eviction keeps the length statistics in step, and they survive a checkpoint
+    buf.capacity = 98
+    assert buf.add_episode(0, True, 16, *c(4))  # 90 + 3 + 4 + 4 > 98: drops the 12
+    assert buf.length_quantile(0, 0.0) == 14
+    other = DemoBuffer(6, 4, 2, capacity=98, admit_quantile=0.5)
+    other.add_expert([_ep(0, 20), _ep(0, 30), _ep(0, 40)])
+    other.load_state_tensors(buf.state_tensors())
+    assert other.length_quantile(0, 0.0) == 14 and other.length_quantile(0, 0.5) == 20

@@ -3,7 +3,9 @@
 Holds `(obs, chunk, mask)` samples with the task they belong to. It starts with the expert
 demos (every step's window, as in BC) and, after each episode, admits the agent's own
 trajectory — the chunks it actually executed — if the episode succeeded and its length is at
-most `limit[task]` (by default the task's longest expert demo).
+most `limit[task]` (by default the task's longest expert demo). With `admit_quantile = q` it
+must also be no longer than the q-quantile of the lengths of that task's episodes already in
+the buffer, so the bar rises as faster successes come in.
 
 Eviction rule: expert demos are never evicted; when the buffer holds more than `capacity`
 samples, whole agent episodes are dropped, oldest first. So the buffer drifts from expert
@@ -12,7 +14,7 @@ data toward the agent's own fast successes while staying bounded.
 
 from __future__ import annotations
 
-from collections import deque
+from collections import Counter, deque
 
 import numpy as np
 import torch
@@ -23,12 +25,23 @@ from chunkrl.data.windows import chunk_indices
 
 
 class DemoBuffer:
-    def __init__(self, obs_dim: int, horizon: int, action_dim: int, capacity: int = 200_000):
+    def __init__(
+        self,
+        obs_dim: int,
+        horizon: int,
+        action_dim: int,
+        capacity: int = 200_000,
+        admit_quantile: float | None = None,
+    ):
         self.obs_dim, self.horizon, self.action_dim = obs_dim, horizon, action_dim
         self.capacity = capacity
+        self.admit_quantile = admit_quantile
+        # task -> Counter of episode lengths in the buffer (for the quantile rule)
+        self._lengths: dict[int, Counter] = {}
         self.limits: dict[int, int] = {}
         self._expert: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._agent: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque()
+        self._agent_lengths: deque[int] = deque()  # episode length of each agent entry
         self._agent_size = 0
         self._expert_size = 0
         self.admitted = 0
@@ -49,6 +62,7 @@ class DemoBuffer:
                 )
             )
             self._expert_size += ep.length
+            self._lengths.setdefault(ep.task_index, Counter())[ep.length] += 1
             self.limits[ep.task_index] = max(self.limits.get(ep.task_index, 0), ep.length)
         if limits:
             self.limits.update(limits)
@@ -60,8 +74,25 @@ class DemoBuffer:
         self._cache = None
 
     def admits(self, task_index: int, success: bool, length: int) -> bool:
-        """The admission rule: a success no longer than the task's limit."""
-        return bool(success) and length <= self.limits.get(task_index, 0)
+        """The admission rule: a success no longer than the task's limit (and quantile)."""
+        if not success or length > self.limits.get(task_index, 0):
+            return False
+        if self.admit_quantile is None:
+            return True
+        return length <= self.length_quantile(task_index, self.admit_quantile)
+
+    def length_quantile(self, task_index: int, q: float) -> float:
+        """q-quantile (lower) of the lengths of the task's episodes in the buffer."""
+        counts = self._lengths.get(task_index)
+        if not counts:
+            return float(self.limits.get(task_index, 0))
+        values = sorted(counts)
+        rank, seen = q * (sum(counts.values()) - 1), 0
+        for v in values:
+            seen += counts[v]
+            if seen > rank:
+                return float(v)
+        return float(values[-1])
 
     def add_episode(
         self,
@@ -86,11 +117,20 @@ class DemoBuffer:
             )
         )
         self._agent_size += len(obs)
+        self._agent_lengths.append(int(length))
+        self._lengths.setdefault(task_index, Counter())[int(length)] += 1
         while self._agent and self._expert_size + self._agent_size > self.capacity:
-            self._agent_size -= len(self._agent.popleft()[0])
+            self._drop_oldest()
         self.admitted += 1
         self._cache = None
         return True
+
+    def _drop_oldest(self) -> None:
+        _, _, mask, task = self._agent.popleft()
+        self._agent_size -= len(mask)
+        counts = self._lengths[int(task[0])]
+        counts[self._agent_lengths.popleft()] -= 1
+        counts += Counter()  # drops zero counts
 
     # --- using ------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -123,16 +163,20 @@ class DemoBuffer:
             out[f"agent.{i}.chunks"] = torch.as_tensor(c)
             out[f"agent.{i}.mask"] = torch.as_tensor(m)
             out[f"agent.{i}.task"] = torch.as_tensor(t)
+        out["agent_lengths"] = torch.tensor(list(self._agent_lengths), dtype=torch.long)
         out["limits"] = torch.tensor(sorted(self.limits.items())).reshape(-1, 2)
         return out
 
     def load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         self.admitted, self.rejected, n = (int(x) for x in tensors["counters"])
-        self._agent.clear()
-        self._agent_size = 0
+        while self._agent:
+            self._drop_oldest()
+        lengths = tensors["agent_lengths"].tolist()
         for i in range(n):
             ep = tuple(tensors[f"agent.{i}.{k}"].numpy() for k in ("obs", "chunks", "mask", "task"))
             self._agent.append(ep)
+            self._agent_lengths.append(int(lengths[i]))
             self._agent_size += len(ep[0])
+            self._lengths.setdefault(int(ep[3][0]), Counter())[int(lengths[i])] += 1
         self.limits = {int(k): int(v) for k, v in tensors["limits"].tolist()}
         self._cache = None

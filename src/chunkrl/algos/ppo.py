@@ -98,9 +98,16 @@ class PPOConfig:
     """Admit the agent's own successful, short-enough episodes (False: fixed expert demos)."""
     bc_coef: float = 1.0
     bc_batch_size: int = 256
+    bc_extra_steps: int = 0
+    """BC-only gradient steps per iteration after the PPO epochs (fresh buffer minibatches):
+    the env is the bottleneck and the growing buffer needs more updates than PPO's."""
     buffer_capacity: int = 200_000
     length_limit: int | None = None
     """Admission limit on episode length (default: each task's longest expert demo)."""
+    admit_quantile: float | None = None
+    """Also require an agent episode to be no longer than this quantile of the lengths of the
+    task's episodes already in the buffer (e.g. 0.5: faster than the median), so the buffer
+    drifts toward faster successes (None: the fixed limit only)."""
     warmup_steps: float = 40_000
     """T_warmup of beta_t = tanh(t / T_warmup), t in env steps (0: beta = 1)."""
     kl_coef: float = 0.0
@@ -116,6 +123,10 @@ class PPOConfig:
     success_bonus: float = 0.0
     """Added on the success step, after scaling (see MetaWorldEnv)."""
     max_episode_steps: int = 500
+    """Episode limit for evaluation (and training unless --train-episode-steps is set)."""
+    train_episode_steps: int | None = None
+    """Shorter limit for training episodes (truncation bootstraps from V): a stuck episode
+    stops costing env steps, so hard tasks get more attempts from fresh starts."""
     eval_every: int = 100_000
     """Evaluate every N env steps (0: only at the end)."""
     eval_episodes: int = 10
@@ -145,6 +156,11 @@ class PPOConfig:
                 "max_episode_steps",
             ),
         )
+        require_at_least(self, ("bc_extra_steps",), minimum=0)
+        if self.train_episode_steps is not None:
+            require_at_least(self, ("train_episode_steps",))
+        if self.admit_quantile is not None and not 0 < self.admit_quantile <= 1:
+            raise ConfigError(f"admit_quantile must be in (0, 1], got {self.admit_quantile}")
         require_positive(self, ("actor_lr", "critic_lr", "clip"))
         require_at_least(self, ("eval_every", "eval_episodes", "final_eval_episodes"), minimum=0)
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
@@ -201,7 +217,13 @@ def finetune(cfg: PPOConfig) -> dict:
     )
     mb_gen = torch.Generator().manual_seed(cfg.seed + 1)
     bc_gen = torch.Generator().manual_seed(cfg.seed + 2)
-    buffer = DemoBuffer(policy.config.obs_dim, k, policy.config.action_dim, cfg.buffer_capacity)
+    buffer = DemoBuffer(
+        policy.config.obs_dim,
+        k,
+        policy.config.action_dim,
+        cfg.buffer_capacity,
+        admit_quantile=cfg.admit_quantile,
+    )
     if cfg.self_bc:
         limits = None
         if cfg.length_limit is not None:
@@ -226,21 +248,22 @@ def finetune(cfg: PPOConfig) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     tb = SummaryWriter(str(cfg.run_dir / "tb"), purge_step=env_steps or None)
+    train_limit = cfg.train_episode_steps or cfg.max_episode_steps
     fns = task_env_fns(
         env_name,
         tasks,
         cfg.envs_per_task,
-        max_episode_steps=cfg.max_episode_steps,
+        max_episode_steps=train_limit,
         reward_mode=cfg.reward_mode,
     )
     venv = ChunkVecEnv(fns, num_workers=cfg.num_workers, gamma=cfg.gamma, autoreset=True)
     n_envs, T, A = venv.num_envs, cfg.rollout_chunks, policy.config.action_dim
-    if T * k * cfg.checkpoint_every < cfg.max_episode_steps:
+    if T * k * cfg.checkpoint_every < train_limit:
         log.warning(
             "episode boundaries every %d steps per env cut episodes shorter than the %d-step "
             "limit: raise --checkpoint-every or --rollout-chunks",
             T * k * cfg.checkpoint_every,
-            cfg.max_episode_steps,
+            train_limit,
         )
     task_idx = venv.task_indices
     raw_sps, probe_sps = _throughput_probe(venv, policy, k)
@@ -394,13 +417,7 @@ def finetune(cfg: PPOConfig) -> dict:
                 approx_kl, clipfrac = out["approx_kl"], out["clipfrac"]
                 loss = beta * (pg_loss - cfg.ent_coef * entropy) + cfg.vf_coef * v_loss
                 if cfg.self_bc:
-                    d_obs, d_chunk, d_mask = buffer.sample(cfg.bc_batch_size, bc_gen)
-                    d_dist = policy.distribution(d_obs, k)
-                    target = policy.normalizer.normalize_actions(d_chunk)
-                    # -log pi per action dimension (the sum's scale grows with k * A)
-                    bc_loss = -(
-                        GaussianChunkHead.log_prob(d_dist, target, d_mask) / (d_mask.sum(1) * A)
-                    ).mean()
+                    bc_loss = bc_nll(policy, *buffer.sample(cfg.bc_batch_size, bc_gen))
                     loss = loss + cfg.bc_coef * bc_loss
                     _acc(stats, "loss/bc", bc_loss.item())
                 if beta_kl > 0:
@@ -424,6 +441,14 @@ def finetune(cfg: PPOConfig) -> dict:
                     break
             if stop:
                 break
+        if cfg.self_bc:
+            for _ in range(cfg.bc_extra_steps):
+                bc_loss = bc_nll(policy, *buffer.sample(cfg.bc_batch_size, bc_gen))
+                opt.zero_grad(set_to_none=True)
+                (cfg.bc_coef * bc_loss).backward()
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+                opt.step()
+                _acc(stats, "loss/bc_extra", bc_loss.item())
 
         # ---- logging, eval, checkpoint ---------------------------------------------------
         for name, vals in stats.items():
@@ -526,6 +551,15 @@ def ppo_losses(
         "approx_kl": approx_kl,
         "clipfrac": clipfrac,
     }
+
+
+def bc_nll(policy, obs, chunks, mask) -> torch.Tensor:
+    """`L_BC = -log pi(chunk | o)` per action dimension (the sum's scale grows with k * A);
+    `chunks` in env units, `mask` marks the steps that ran."""
+    dist = policy.distribution(obs, chunks.shape[1])
+    target = policy.normalizer.normalize_actions(chunks)
+    n_dims = mask.sum(1) * chunks.shape[2]
+    return -(GaussianChunkHead.log_prob(dist, target, mask) / n_dims).mean()
 
 
 def _acc(stats: dict, name: str, value: float) -> None:
