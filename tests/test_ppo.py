@@ -16,7 +16,7 @@ from chunkrl.algos import (
     td_targets,
     train_bc,
 )
-from chunkrl.algos.ppo import ppo_losses
+from chunkrl.algos.ppo import ppo_losses, train_env_fns
 from chunkrl.data import Episode
 from chunkrl.eval import evaluate
 from chunkrl.policies import (
@@ -297,3 +297,24 @@ def test_demo_buffer_quantile_admission_tightens_with_faster_successes():
     other.add_expert([_ep(0, 20), _ep(0, 30), _ep(0, 40)])
     other.load_state_tensors(buf.state_tensors())
     assert other.length_quantile(0, 0.0) == 14 and other.length_quantile(0, 0.5) == 20
+
+
+def test_training_envs_get_the_configured_reward_and_episode_limit():
+    # regression: reward_scale / success_bonus were once dropped on the way to the env
+    cfg = PPOConfig(
+        reward_mode="dense",
+        reward_scale=0.01,
+        success_bonus=10.0,
+        max_episode_steps=500,
+        train_episode_steps=200,
+        envs_per_task=1,
+    )
+    env = train_env_fns(cfg, "metaworld/mt10", ["reach-v3"])[0]()
+    try:
+        assert env.unwrapped.max_episode_steps == 200
+        assert (env.unwrapped.reward_scale, env.unwrapped.success_bonus) == (0.01, 10.0)
+        env.reset(seed=0)
+        _, r, *_ = env.step(np.zeros(4, np.float32))
+        assert 0 < r < 0.1  # MetaWorld's dense reward (0-10) scaled by 0.01
+    finally:
+        env.close()

@@ -249,13 +249,7 @@ def finetune(cfg: PPOConfig) -> dict:
 
     tb = SummaryWriter(str(cfg.run_dir / "tb"), purge_step=env_steps or None)
     train_limit = cfg.train_episode_steps or cfg.max_episode_steps
-    fns = task_env_fns(
-        env_name,
-        tasks,
-        cfg.envs_per_task,
-        max_episode_steps=train_limit,
-        reward_mode=cfg.reward_mode,
-    )
+    fns = train_env_fns(cfg, env_name, tasks)
     venv = ChunkVecEnv(fns, num_workers=cfg.num_workers, gamma=cfg.gamma, autoreset=True)
     n_envs, T, A = venv.num_envs, cfg.rollout_chunks, policy.config.action_dim
     if T * k * cfg.checkpoint_every < train_limit:
@@ -518,6 +512,19 @@ def finetune(cfg: PPOConfig) -> dict:
         "raw_sps": raw_sps,
         "probe_sps": probe_sps,
     }
+
+
+def train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
+    """Factories of the training envs: the training episode limit and reward settings."""
+    return task_env_fns(
+        env_name,
+        tasks,
+        cfg.envs_per_task,
+        max_episode_steps=cfg.train_episode_steps or cfg.max_episode_steps,
+        reward_mode=cfg.reward_mode,
+        reward_scale=cfg.reward_scale,
+        success_bonus=cfg.success_bonus,
+    )
 
 
 def ppo_losses(
