@@ -6,6 +6,9 @@ of benchmarks/sft_table.py.
     .venv/bin/python benchmarks/mt10_table.py --row lowdata2   --seeds 0
     .venv/bin/python benchmarks/mt10_table.py --row chunk_ablation --seeds 0
     .venv/bin/python benchmarks/mt10_table.py --row mt50       --seeds 0
+    # a variant: any PPOConfig field overridden, stored as its own row "<row>:<tag>"
+    .venv/bin/python benchmarks/mt10_table.py --row ppo_selfbc --tag v2 \
+        --set train_episode_steps=200 bc_extra_steps=20
 
 Each row appends to benchmarks/results/ppo_mt10.json; `--table` prints the Markdown table.
 Runs live in runs/bench/ppo/. Hyper-parameters are the PPOConfig defaults plus TUNED below.
@@ -54,7 +57,45 @@ def sft(
     return run / "policy.safetensors"
 
 
+OVERRIDES: dict = {}  # --set key=value, applied to every run of this invocation
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """`key=value` pairs typed by PPOConfig's defaults ('none' = None)."""
+    defaults = PPOConfig()
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not hasattr(defaults, key):
+            raise SystemExit(f"error: --set {item!r}: expected <PPOConfig field>=<value>")
+        default = getattr(defaults, key)
+        if raw.lower() == "none":
+            out[key] = None
+        elif isinstance(default, bool):
+            out[key] = raw.lower() in ("1", "true", "yes")
+        elif isinstance(default, int):
+            out[key] = int(raw)
+        elif isinstance(default, float):
+            out[key] = float(raw)
+        elif default is None:  # optional number: int if it reads as one
+            out[key] = _number(raw)
+        else:
+            out[key] = raw
+    return out
+
+
+def _number(raw: str):
+    for cast in (int, float):
+        try:
+            return cast(raw)
+        except ValueError:
+            pass
+    return raw
+
+
 def ppo(name: str, init: Path, seed: int, steps: int, episodes: int, **kw) -> dict:
+    if OVERRIDES.get("tag"):
+        name = name.replace("_seed", f"_{OVERRIDES['tag']}_seed")
     cfg = PPOConfig(
         init=init,
         demos=kw.pop("demos", DEMOS),
@@ -64,7 +105,7 @@ def ppo(name: str, init: Path, seed: int, steps: int, episodes: int, **kw) -> di
         final_eval_episodes=episodes,
         overwrite=True,
         progress=False,
-        **{**TUNED, **kw},
+        **{**TUNED, **kw, **{k: v for k, v in OVERRIDES.items() if k != "tag"}},
     )
     t0 = time.time()
     r = finetune(cfg)
@@ -95,9 +136,14 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--steps", type=int, default=500_000)
     ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--tag", default="", help="name of a variant (stored as row:tag)")
+    ap.add_argument("--set", nargs="*", default=[], help="PPOConfig overrides key=value")
     ap.add_argument("--table", action="store_true")
     ap.add_argument("--plot", action="store_true", help="learning curves -> benchmarks/results/")
     args = ap.parse_args()
+    if args.set and not args.tag:
+        raise SystemExit("error: --set needs --tag (a variant is stored as its own row)")
+    OVERRIDES.update(parse_overrides(args.set), tag=args.tag)
     store = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"rows": {}}
     if args.row:
         out = []
@@ -167,7 +213,7 @@ def main() -> None:
                 )
         # re-read: rows run in parallel processes share the file
         store = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"rows": {}}
-        store["rows"][args.row] = {
+        store["rows"][f"{args.row}:{args.tag}" if args.tag else args.row] = {
             "date": str(date.today()),
             "machine": platform.node(),
             "args": vars(args),

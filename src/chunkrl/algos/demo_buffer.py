@@ -171,7 +171,10 @@ class DemoBuffer:
         self.admitted, self.rejected, n = (int(x) for x in tensors["counters"])
         while self._agent:
             self._drop_oldest()
-        lengths = tensors["agent_lengths"].tolist()
+        if "agent_lengths" in tensors:
+            lengths = tensors["agent_lengths"].tolist()
+        else:  # states written before lengths were stored: steps that ran
+            lengths = [int(tensors[f"agent.{i}.mask"].sum()) for i in range(n)]
         for i in range(n):
             ep = tuple(tensors[f"agent.{i}.{k}"].numpy() for k in ("obs", "chunks", "mask", "task"))
             self._agent.append(ep)
