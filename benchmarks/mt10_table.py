@@ -17,6 +17,7 @@ Runs live in runs/bench/ppo/. Hyper-parameters are the PPOConfig defaults plus T
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import platform
 import time
@@ -211,16 +212,23 @@ def main() -> None:
                         rollout_chunks=32,
                     )
                 )
-        # re-read: rows run in parallel processes share the file
+        # re-read under a lock: rows (and seeds) run in parallel processes share the file
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(RESULTS.with_suffix(".lock"), "w")  # noqa: SIM115
+        fcntl.flock(lock, fcntl.LOCK_EX)
         store = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"rows": {}}
-        store["rows"][f"{args.row}:{args.tag}" if args.tag else args.row] = {
+        # seeds of one row may run as separate processes: keep the other seeds' runs
+        key = f"{args.row}:{args.tag}" if args.tag else args.row
+        mine = {r["name"] for r in out}
+        kept = [r for r in store["rows"].get(key, {}).get("runs", []) if r["name"] not in mine]
+        store["rows"][key] = {
             "date": str(date.today()),
             "machine": platform.node(),
             "args": vars(args),
-            "runs": out,
+            "runs": sorted(kept + out, key=lambda r: r["name"]),
         }
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
         RESULTS.write_text(json.dumps(store, indent=2))
+        lock.close()
     if args.table:
         print(table(store))
     if args.plot:

@@ -128,6 +128,15 @@ def test_vector_env_workers_match_in_process():
     np.testing.assert_array_equal(third.steps, [2, 2, 2])
     assert third.truncated.all() and (third.episode_length == 10).all()
     assert not np.allclose(third.final_obs, third.obs)  # obs is the new episode's first
+    # step_obs: the obs each action was taken in, matching a single env stepped by hand
+    env = fns[0]()
+    o, _ = env.reset(seed=1)
+    for c in range(2):
+        for j in range(4):
+            np.testing.assert_allclose(sa[c].step_obs[0, j], o, rtol=1e-6)
+            o, *_ = env.step(chunks[c, 0, j])
+    np.testing.assert_array_equal(third.step_obs[:, 2:], 0)  # past the steps that ran
+    env.close()
 
 
 def test_vector_env_partial_lengths_and_inactive():

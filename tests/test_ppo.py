@@ -216,7 +216,7 @@ def _ppo(init, run_dir, **kw):
 
 def test_ppo_resume_continues_identically(weak_bc, tmp_path):
     # with every stateful option on: extra BC steps, quantile admission, short train episodes
-    kw = dict(bc_extra_steps=2, admit_quantile=0.9, train_episode_steps=60)
+    kw = dict(bc_extra_steps=2, admit_quantile=0.9, train_episode_steps=60, buffer_windows="steps")
     a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
     h = finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))
     assert h["halted_at"] == 2

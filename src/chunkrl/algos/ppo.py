@@ -45,6 +45,7 @@ from chunkrl.core import (
 )
 from chunkrl.core.validation import require_at_least, require_positive
 from chunkrl.data import read_episodes
+from chunkrl.data.windows import chunk_indices
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
 from chunkrl.eval import evaluate, write_report
 from chunkrl.eval.report import summarize_results
@@ -104,6 +105,9 @@ class PPOConfig:
     buffer_capacity: int = 200_000
     length_limit: int | None = None
     """Admission limit on episode length (default: each task's longest expert demo)."""
+    buffer_windows: Literal["chunks", "steps"] = "chunks"
+    """How an admitted agent episode enters the buffer: the chunks as executed (one sample per
+    decision), or a window at every step of it, like the expert demos (k times the samples)."""
     admit_quantile: float | None = None
     """Also require an agent episode to be no longer than this quantile of the lengths of the
     task's episodes already in the buffer (e.g. 0.5: faster than the median), so the buffer
@@ -353,14 +357,24 @@ def finetune(cfg: PPOConfig) -> dict:
             iter_steps += int(out.steps.sum())
             executed = np.clip(env_chunk, -1.0, 1.0)
             for i in range(n_envs):
-                traj[i][0].append(obs[i])
-                traj[i][1].append(executed[i])
-                traj[i][2].append(np.arange(k) < out.steps[i])
+                ran = int(out.steps[i])
+                if cfg.buffer_windows == "steps":  # every step: its obs and action
+                    traj[i][0].append(out.step_obs[i, :ran])
+                    traj[i][1].append(executed[i, :ran])
+                else:
+                    traj[i][0].append(obs[i][None])
+                    traj[i][1].append(executed[i][None])
+                    traj[i][2].append((np.arange(k) < ran)[None])
                 if out.done[i]:
                     length, success = int(out.episode_length[i]), bool(out.episode_success[i])
                     ep_stats.append((int(task_idx[i]), success, length))
                     if cfg.self_bc and cfg.grow_buffer:
-                        o, c, m = (np.stack(x) for x in traj[i])
+                        o, c = np.concatenate(traj[i][0]), np.concatenate(traj[i][1])
+                        if cfg.buffer_windows == "steps":
+                            idx, m = chunk_indices(len(c), k)
+                            c = c[idx]
+                        else:
+                            m = np.concatenate(traj[i][2])
                         buffer.add_episode(int(task_idx[i]), success, length, o, c, m)
                     traj[i] = ([], [], [])
             obs = out.obs

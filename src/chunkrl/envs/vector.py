@@ -25,13 +25,16 @@ class VecChunkStep:
 
     `obs` is the observation to act on next: after an auto-reset it is the new episode's
     first observation, while `final_obs` is where the finished episode ended (use it to
-    bootstrap a truncated episode). `rewards` is `(N, h)`, zero past `steps`.
+    bootstrap a truncated episode). `rewards` is `(N, h)`, zero past `steps`; `step_obs`
+    `(N, h, obs_dim)` is the observation each action of the chunk was taken in (zero past
+    `steps`), so a caller can keep every step of an episode, not only chunk starts.
     Episode statistics (`episode_*`) are valid where `terminated | truncated`.
     """
 
     obs: np.ndarray
     final_obs: np.ndarray
     rewards: np.ndarray
+    step_obs: np.ndarray
     reward_sum: np.ndarray
     steps: np.ndarray
     terminated: np.ndarray
@@ -86,6 +89,7 @@ class _EnvGroup:
             "obs": np.zeros((n, obs_dim), np.float32),
             "final_obs": np.zeros((n, obs_dim), np.float32),
             "rewards": np.zeros((n, h), np.float32),
+            "step_obs": np.zeros((n, h, obs_dim), np.float32),
             "reward_sum": np.zeros(n, np.float64),
             "steps": np.zeros(n, np.int64),
             "terminated": np.zeros(n, bool),
@@ -104,6 +108,7 @@ class _EnvGroup:
             frames = [] if i in render else None
             obs, term, trunc, k = self.last_obs[i], False, False, 0
             for k in range(int(lengths[i])):
+                out["step_obs"][i, k] = obs
                 obs, r, term, trunc, info = env.step(chunks[i, k])
                 out["rewards"][i, k] = r
                 if info.get("success", False):
