@@ -473,6 +473,9 @@ def finetune(cfg: PPOConfig) -> dict:
         if ep_stats:
             tb.add_scalar("train/success", np.mean([s for _, s, _ in ep_stats]), env_steps)
             tb.add_scalar("train/episode_length", np.mean([n_ for _, _, n_ in ep_stats]), env_steps)
+            for ti in sorted({t_ for t_, _, _ in ep_stats}):
+                succ_t = [s_ for t_, s_, _ in ep_stats if t_ == ti]
+                tb.add_scalar(f"train_task/{suite.tasks[ti]}", np.mean(succ_t), env_steps)
             bar.set_postfix(
                 succ=f"{np.mean([s for _, s, _ in ep_stats]):.2f}",
                 sps=f"{rollout_sps:.0f}",
