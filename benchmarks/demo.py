@@ -18,7 +18,8 @@ STEPS = [
     "train --dataset runs/demo/demos_mt10_10.h5 --run-dir runs/demo/bc --chunk-size 4 --steps 20000 "
     "--eval-episodes 20 --video 1 --overwrite",
     "finetune --init runs/demo/bc/policy.safetensors --run-dir runs/demo/ppo --steps 60000 "
-    "--envs-per-task 2 --rollout-chunks 32 --minibatch-size 256 --eval-every 0 "
+    "--envs-per-task 2 --rollout-chunks 32 --minibatch-size 256 --train-episode-steps 200 "
+    "--eval-every 0 "
     "--final-eval-episodes 20 --overwrite",
 ]
 

@@ -7,8 +7,8 @@ of benchmarks/sft_table.py.
     .venv/bin/python benchmarks/mt10_table.py --row chunk_ablation --seeds 0
     .venv/bin/python benchmarks/mt10_table.py --row mt50       --seeds 0
     # a variant: any PPOConfig field overridden, stored as its own row "<row>:<tag>"
-    .venv/bin/python benchmarks/mt10_table.py --row ppo_selfbc --tag v2 \
-        --set train_episode_steps=200 bc_extra_steps=20
+    .venv/bin/python benchmarks/mt10_table.py --row ppo_selfbc --seeds 0 1 2 --tag v3 --set \
+        train_episode_steps=200 bc_extra_steps=20 buffer_windows=steps buffer_capacity=600000
 
 Each row appends to benchmarks/results/ppo_mt10.json; `--table` prints the Markdown table.
 Runs live in runs/bench/ppo/. Hyper-parameters are the PPOConfig defaults plus TUNED below.
@@ -33,9 +33,23 @@ SFT = Path("runs/bench/sft")
 DEMOS = SFT / "demos_mt10_100.h5"
 ROOT = Path("runs/bench/ppo")
 RESULTS = Path("benchmarks/results/ppo_mt10.json")
-# what small state-based policies need (recorded in BENCHMARKS.md); equal to the PPOConfig
-# defaults today, pinned here so the table does not drift if the defaults change
-TUNED = dict(envs_per_task=4, rollout_chunks=16, minibatch_size=128, eval_every=100_000)
+# the base settings of every row (recorded in BENCHMARKS.md): the first tuned configuration,
+# pinned so stored rows stay reproducible when PPOConfig's defaults move. Later variants are
+# rows with a tag and --set overrides, e.g. the current best ("v3", = PPOConfig's defaults
+# plus train_episode_steps=200):
+#   --tag v3 --set train_episode_steps=200 bc_extra_steps=20 buffer_windows=steps \
+#                  buffer_capacity=600000
+TUNED = dict(
+    envs_per_task=4,
+    rollout_chunks=16,
+    minibatch_size=128,
+    eval_every=100_000,
+    bc_extra_steps=0,
+    buffer_windows="chunks",
+    buffer_capacity=200_000,
+)
+# MT10 rows drawn by --plot (the others have their own task sets or suites)
+PLOT_ROWS = ("ppo_selfbc", "ppo_selfbc:v3", "ppo_only", "ppo_only:v3")
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
 
@@ -244,7 +258,9 @@ def plot(store, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
     colors = {}
-    for data in store["rows"].values():
+    for key, data in store["rows"].items():
+        if key not in PLOT_ROWS:
+            continue
         for r in data["runs"]:
             name = r["name"].rsplit("_seed", 1)[0]
             color = colors.setdefault(name, f"C{len(colors)}")

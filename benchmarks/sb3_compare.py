@@ -61,6 +61,10 @@ def chunkrl_run(init: str, task: str, steps: int, episodes: int, seed: int, run_
             minibatch_size=64,
             actor_lr=3e-4,
             bc_coef=0.1,
+            # the settings the stored result was measured with (PPOConfig's defaults then)
+            bc_extra_steps=0,
+            buffer_windows="chunks",
+            buffer_capacity=200_000,
             eval_every=0,
             final_eval_episodes=0,
             seed=seed,

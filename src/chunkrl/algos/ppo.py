@@ -99,13 +99,13 @@ class PPOConfig:
     """Admit the agent's own successful, short-enough episodes (False: fixed expert demos)."""
     bc_coef: float = 1.0
     bc_batch_size: int = 256
-    bc_extra_steps: int = 0
+    bc_extra_steps: int = 20
     """BC-only gradient steps per iteration after the PPO epochs (fresh buffer minibatches):
     the env is the bottleneck and the growing buffer needs more updates than PPO's."""
-    buffer_capacity: int = 200_000
+    buffer_capacity: int = 600_000
     length_limit: int | None = None
     """Admission limit on episode length (default: each task's longest expert demo)."""
-    buffer_windows: Literal["chunks", "steps"] = "chunks"
+    buffer_windows: Literal["chunks", "steps"] = "steps"
     """How an admitted agent episode enters the buffer: the chunks as executed (one sample per
     decision), or a window at every step of it, like the expert demos (k times the samples)."""
     admit_quantile: float | None = None
