@@ -9,7 +9,10 @@ level — the same code), the vector env runs them, and the transition is
 with `beta_t = tanh(env_steps / T_warmup)`. The critic is trained at full weight from the
 start (warm-up only holds back the policy-gradient term), `L_BC = -log pi(chunk | o)` on
 minibatches from the self-updating demo buffer, and the KL anchor to a frozen copy of the
-initial policy decays by `kl_decay` each iteration.
+initial policy decays by `kl_decay` each iteration. After the PPO epochs, `bc_extra_steps`
+BC-only updates fit the growing buffer (the env, not the update, is the bottleneck). An admitted
+agent episode enters the buffer as a window at every step (`buffer_windows="steps"`, like the
+expert demos) or as the chunks it executed (`"chunks"`, one sample per decision).
 
 Resume is exact: checkpoints are written at *episode boundaries* — every
 `checkpoint_every` iterations all envs start fresh episodes with goal seeds drawn from the
