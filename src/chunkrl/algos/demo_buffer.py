@@ -3,9 +3,10 @@
 Holds `(obs, chunk, mask)` samples with the task they belong to. It starts with the expert
 demos (every step's window, as in BC) and, after each episode, admits the agent's own
 trajectory — the actions it actually executed, as a window at every step or one sample per
-executed chunk (the caller builds them) — if the episode succeeded and its length is at `limit[task]` (by default the task's longest expert demo). With `admit_quantile = q` it
-must also be no longer than the q-quantile of the lengths of that task's episodes already in
-the buffer, so the bar rises as faster successes come in.
+executed chunk (the caller builds them) — if the episode succeeded and its length is at most
+`limit[task]` (by default the task's longest expert demo). With `admit_quantile = q` it must
+also be no longer than the q-quantile of the lengths of that task's episodes already in the
+buffer, so the bar rises as faster successes come in.
 
 Eviction rule: expert demos are never evicted; when the buffer holds more than `capacity`
 samples, whole agent episodes are dropped, oldest first. So the buffer drifts from expert
