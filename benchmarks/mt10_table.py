@@ -262,7 +262,7 @@ def plot(store, path: Path) -> None:
         if key not in PLOT_ROWS:
             continue
         for r in data["runs"]:
-            name = r["name"].rsplit("_seed", 1)[0]
+            name = r["name"].rsplit("_seed", 1)[0] + ("" if ":" in key else "_v1")
             color = colors.setdefault(name, f"C{len(colors)}")
             xs = [h["env_steps"] for h in r["history"]]
             ys = [h["success"] for h in r["history"]]
