@@ -222,6 +222,11 @@ def test_ppo_resume_continues_identically(weak_bc, tmp_path):
     assert h["halted_at"] == 2
     b = finetune(_ppo(weak_bc, tmp_path / "b", resume=True, **kw))
     assert a["env_steps"] == b["env_steps"]
+    # the buffer options were exercised: episodes were judged and at least one admitted
+    admitted, rejected, _ = load_tensors(tmp_path / "a/checkpoints/last_state.safetensors")[0][
+        "extra.buffer.counters"
+    ].tolist()
+    assert admitted >= 1 and admitted + rejected >= 5
     ta, _ = load_tensors(a["policy"])
     tb, _ = load_tensors(b["policy"])
     for key in ta:

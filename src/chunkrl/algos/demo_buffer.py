@@ -129,9 +129,10 @@ class DemoBuffer:
     def _drop_oldest(self) -> None:
         _, _, mask, task = self._agent.popleft()
         self._agent_size -= len(mask)
-        counts = self._lengths[int(task[0])]
-        counts[self._agent_lengths.popleft()] -= 1
-        counts += Counter()  # drops zero counts
+        counts, length = self._lengths[int(task[0])], self._agent_lengths.popleft()
+        counts[length] -= 1
+        if not counts[length]:
+            del counts[length]
 
     # --- using ------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -172,10 +173,7 @@ class DemoBuffer:
         self.admitted, self.rejected, n = (int(x) for x in tensors["counters"])
         while self._agent:
             self._drop_oldest()
-        if "agent_lengths" in tensors:
-            lengths = tensors["agent_lengths"].tolist()
-        else:  # states written before lengths were stored: steps that ran
-            lengths = [int(tensors[f"agent.{i}.mask"].sum()) for i in range(n)]
+        lengths = tensors["agent_lengths"].tolist()
         for i in range(n):
             ep = tuple(tensors[f"agent.{i}.{k}"].numpy() for k in ("obs", "chunks", "mask", "task"))
             self._agent.append(ep)

@@ -148,6 +148,11 @@ class PPOConfig:
     """Stop after this iteration's checkpoint, as if killed (preemptible jobs, tests)."""
     progress: bool = True
 
+    @property
+    def train_limit(self) -> int:
+        """Episode limit of the training envs."""
+        return self.train_episode_steps or self.max_episode_steps
+
     def validate(self) -> None:
         require_at_least(
             self,
@@ -255,16 +260,15 @@ def finetune(cfg: PPOConfig) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     tb = SummaryWriter(str(cfg.run_dir / "tb"), purge_step=env_steps or None)
-    train_limit = cfg.train_episode_steps or cfg.max_episode_steps
     fns = train_env_fns(cfg, env_name, tasks)
     venv = ChunkVecEnv(fns, num_workers=cfg.num_workers, gamma=cfg.gamma, autoreset=True)
     n_envs, T, A = venv.num_envs, cfg.rollout_chunks, policy.config.action_dim
-    if T * k * cfg.checkpoint_every < train_limit:
+    if T * k * cfg.checkpoint_every < cfg.train_limit:
         log.warning(
             "episode boundaries every %d steps per env cut episodes shorter than the %d-step "
             "limit: raise --checkpoint-every or --rollout-chunks",
             T * k * cfg.checkpoint_every,
-            train_limit,
+            cfg.train_limit,
         )
     task_idx = venv.task_indices
     raw_sps, probe_sps = _throughput_probe(venv, policy, k)
@@ -540,7 +544,7 @@ def train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
         env_name,
         tasks,
         cfg.envs_per_task,
-        max_episode_steps=cfg.train_episode_steps or cfg.max_episode_steps,
+        max_episode_steps=cfg.train_limit,
         reward_mode=cfg.reward_mode,
         reward_scale=cfg.reward_scale,
         success_bonus=cfg.success_bonus,
