@@ -53,15 +53,24 @@ PLOT_ROWS = ("ppo_selfbc", "ppo_selfbc:v3", "ppo_only", "ppo_only:v3")
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
 
+# --sft-features: run-name infix -> the SFT policies' obs_features
+SFT_FEATURES = {"": "", "rel": "metaworld_relative"}
+SFT_INFIX = [""]  # set by --sft-features for this invocation
+
+
 def sft(
     n_demos: int, seed: int, demos: Path = DEMOS, name: str | None = None, episodes: int = 50
 ) -> Path:
-    run = SFT / (name or f"sft{n_demos}_seed{seed}")
+    """The SFT start of a row (trained here if missing, with sft_table.py's settings)."""
+    infix = SFT_INFIX[0]
+    name = name or f"sft{n_demos}_seed{seed}"
+    run = SFT / name.replace("_seed", f"{infix}_seed")
     if not (run / "policy.safetensors").exists():
         train_bc(
             BCConfig(
                 dataset=demos,
                 run_dir=run,
+                obs_features=SFT_FEATURES[infix],
                 max_demos_per_task=n_demos,
                 seed=seed,
                 eval_episodes=episodes,
@@ -153,11 +162,20 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--tag", default="", help="name of a variant (stored as row:tag)")
     ap.add_argument("--set", nargs="*", default=[], help="PPOConfig overrides key=value")
+    ap.add_argument(
+        "--sft-features",
+        choices=sorted(SFT_FEATURES),
+        default="",
+        help="start from SFT policies with these input features (rel = metaworld_relative)",
+    )
     ap.add_argument("--table", action="store_true")
     ap.add_argument("--plot", action="store_true", help="learning curves -> benchmarks/results/")
     args = ap.parse_args()
     if args.set and not args.tag:
         raise SystemExit("error: --set needs --tag (a variant is stored as its own row)")
+    if args.sft_features and not args.tag:
+        raise SystemExit("error: --sft-features needs --tag (a variant is stored as its own row)")
+    SFT_INFIX[0] = args.sft_features
     OVERRIDES.update(parse_overrides(args.set), tag=args.tag)
     store = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"rows": {}}
     if args.row:

@@ -31,7 +31,15 @@ def main() -> None:
     ap.add_argument("--demos", type=int, nargs="+", default=[10, 100])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--steps", type=int, default=20_000)
+    ap.add_argument(
+        "--features",
+        choices=["", "rel"],
+        default="",
+        help="rel: policies also see hand/object/goal differences (obs_features=metaworld_relative); "
+        "runs are sft<N>rel_seed<S>, results sft_mt10_rel.{json,md}",
+    )
     args = ap.parse_args()
+    features = {"": "", "rel": "metaworld_relative"}[args.features]
     demos = ROOT / "demos_mt10_100.h5"
     if not demos.exists():
         collect_demos(CollectConfig(out=demos, episodes_per_task=max(args.demos)))
@@ -43,7 +51,8 @@ def main() -> None:
             r = train_bc(
                 BCConfig(
                     dataset=demos,
-                    run_dir=ROOT / f"sft{n}_seed{seed}",
+                    run_dir=ROOT / f"sft{n}{args.features}_seed{seed}",
+                    obs_features=features,
                     max_demos_per_task=n,
                     steps=args.steps,
                     seed=seed,
@@ -74,9 +83,10 @@ def main() -> None:
         "rows": {str(k): v for k, v in rows.items()},
     }
     Path("benchmarks/results").mkdir(parents=True, exist_ok=True)
-    Path("benchmarks/results/sft_mt10.json").write_text(json.dumps(out, indent=2))
+    stem = "sft_mt10" + (f"_{args.features}" if args.features else "")
+    Path(f"benchmarks/results/{stem}.json").write_text(json.dumps(out, indent=2))
     md = table(rows, args)
-    Path("benchmarks/results/sft_mt10.md").write_text(md + "\n")
+    Path(f"benchmarks/results/{stem}.md").write_text(md + "\n")
     print(md)
 
 
@@ -87,7 +97,7 @@ def _ms(vals):
 
 def table(rows, args) -> str:
     lines = [
-        f"MT10, chunked MLP BC h=4, {len(args.seeds)} training seeds × {args.episodes} eval "
+        f"MT10, chunked MLP BC h=4{', relative features' if args.features else ''}, {len(args.seeds)} training seeds × {args.episodes} eval "
         "episodes per task (mean ± std over seeds)",
         "",
         "| method | success | len p10 | shortest-10 % | mean len (succ.) | paper success | paper p10 | paper shortest-10 % |",

@@ -29,7 +29,8 @@ def main() -> None:
                 print(f"{run} {tag}: not logged")
                 continue
             v = np.array([e.value for e in acc.Scalars(tag)])
-            fifths = " ".join(f"{part.mean():.3f}" for part in np.array_split(v, 5))
+            parts = np.array_split(v, min(5, len(v)))  # fewer points than 5: one per point
+            fifths = " ".join(f"{part.mean():.3f}" for part in parts)
             print(
                 f"{run} {tag}: first {v[:5].mean():.3f} last {v[-5:].mean():.3f} "
                 f"median {np.median(v):.3f} | by fifth {fifths}"

@@ -72,3 +72,36 @@ def test_corrupt_and_missing_checkpoint(tmp_path):
     trunc.write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match="corrupt"):
         load_policy(trunc)
+
+
+def test_metaworld_relative_features(tmp_path):
+    """The features are the hand/object/goal differences in 10 cm units, appended after the
+    normalised observation, and survive a checkpoint round trip."""
+    torch.manual_seed(0)
+    cfg = MLPPolicyConfig(obs_dim=49, action_dim=4, hidden=(16,), obs_features="metaworld_relative")
+    p = MLPChunkPolicy(cfg)
+    assert p.input_dim == 49 + 12
+    obs = torch.zeros(2, 49)
+    obs[:, 0:3] = torch.tensor([0.1, 0.6, 0.2])  # hand
+    obs[:, 4:7] = torch.tensor([0.0, 0.7, 0.02])  # object
+    obs[:, 36:39] = torch.tensor([-0.1, 0.8, 0.3])  # goal
+    enc = p.encode_obs(obs)
+    assert enc.shape == (2, 61)
+    torch.testing.assert_close(enc[:, :49], p.normalizer.normalize_obs(obs))
+    feats = enc[0, 49:].view(4, 3)
+    torch.testing.assert_close(feats[0], torch.tensor([-1.0, 1.0, -1.8]))  # object - hand
+    torch.testing.assert_close(feats[1], torch.tensor([-1.0, -6.0, -2.0]))  # object2 (0) - hand
+    torch.testing.assert_close(feats[2], torch.tensor([-1.0, 1.0, 2.8]))  # goal - object
+    torch.testing.assert_close(feats[3], torch.tensor([-2.0, 2.0, 1.0]))  # goal - hand
+    path = tmp_path / "policy.safetensors"
+    save_policy(p, path)
+    q = load_policy(path)
+    assert q.config.obs_features == "metaworld_relative"
+    np.testing.assert_array_equal(p.predict(obs), q.predict(obs))
+
+
+def test_obs_features_errors():
+    with pytest.raises(ConfigError, match="policy.obs_features: unknown feature set 'xyz'"):
+        _policy(obs_features="xyz")
+    with pytest.raises(ConfigError, match="reads observation dims up to 39"):
+        _policy(obs_features="metaworld_relative")  # obs_dim 5

@@ -12,6 +12,7 @@ from chunkrl.algos import (
     chunk_gae,
     decayed,
     finetune,
+    linear,
     ppo_weight,
     td_targets,
     train_bc,
@@ -100,6 +101,8 @@ def test_beta_schedule_and_kl_decay():
     assert ppo_weight(400_000, 40_000) == pytest.approx(1.0, abs=1e-8)
     assert ppo_weight(10, 0) == 1.0
     assert decayed(0.05, 0.9, 0) == 0.05 and decayed(0.05, 0.9, 2) == pytest.approx(0.05 * 0.81)
+    assert linear(-1.0, -2.0, 0, 100) == -1.0 and linear(-1.0, -2.0, 25, 100) == -1.25
+    assert linear(-1.0, -2.0, 500, 100) == -2.0
 
 
 def _policy(h=4):
@@ -216,7 +219,13 @@ def _ppo(init, run_dir, **kw):
 
 def test_ppo_resume_continues_identically(weak_bc, tmp_path):
     # with every stateful option on: extra BC steps, quantile admission, short train episodes
-    kw = dict(bc_extra_steps=2, admit_quantile=0.9, train_episode_steps=60, buffer_windows="steps")
+    kw = dict(
+        bc_extra_steps=2,
+        admit_quantile=0.9,
+        train_episode_steps=60,
+        buffer_windows="steps",
+        final_log_std=-1.5,
+    )
     a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
     h = finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))
     assert h["halted_at"] == 2
@@ -267,6 +276,15 @@ def test_ppo_with_self_bc_improves_weak_policy(weak_bc, tmp_path):
     )
     s0, s1 = success(weak_bc), success(r["policy"])
     assert s1 >= s0 + 0.15, (s0, s1)
+
+
+def test_log_std_follows_its_schedule_instead_of_the_losses(weak_bc, tmp_path):
+    r = finetune(_ppo(weak_bc, tmp_path / "s", init_log_std=-1.0, final_log_std=-2.0))
+    log_std = load_tensors(r["policy"])[0]["gaussian.log_std"]
+    # set from the schedule before the last rollout (> 0 steps done, < all of them), and not
+    # moved by the PPO or BC gradients (which would make the dimensions differ)
+    assert torch.all(log_std == log_std.flatten()[0])
+    assert -2.0 < log_std.flatten()[0].item() < -1.0
 
 
 def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):

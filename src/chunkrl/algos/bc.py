@@ -40,6 +40,9 @@ class BCConfig:
     chunk_size: int = 4
     """h: actions per predicted chunk."""
     hidden: tuple[int, ...] = (256, 256, 256)
+    obs_features: str = ""
+    """Extra policy inputs from the raw observation: "" or "metaworld_relative" (hand,
+    object and goal position differences)."""
     loss: Literal["mse", "l1", "nll"] = "mse"
     """MSE / L1 on the mean, or Gaussian NLL (also trains the log-std PPO starts from)."""
     steps: int = 20_000
@@ -107,7 +110,7 @@ def bc_loss(policy: ChunkPolicy, obs, actions, mask, kind: str) -> torch.Tensor:
     if kind == "nll":
         dist = policy.distribution(obs)
         return -(dist.log_prob(target) * m).sum() / denom
-    pred = policy.mean_chunk(policy.normalizer.normalize_obs(obs))
+    pred = policy.mean_chunk(policy.encode_obs(obs))
     err = (pred - target).abs() if kind == "l1" else (pred - target) ** 2
     return (err * m).sum() / denom
 
@@ -133,6 +136,7 @@ def train_bc(cfg: BCConfig) -> dict:
         action_dim=windows.actions.shape[2],
         chunk_size=cfg.chunk_size,
         hidden=tuple(cfg.hidden),
+        obs_features=cfg.obs_features,
         init_log_std=cfg.init_log_std,
         env=meta["env"],
         tasks=tuple(meta["tasks"]),

@@ -36,7 +36,7 @@ from chunkrl.algos.advantages import chunk_gae, td_targets
 from chunkrl.algos.bc import subsample_demos
 from chunkrl.algos.demo_buffer import DemoBuffer
 from chunkrl.algos.run_dir import start_run
-from chunkrl.algos.schedules import decayed, ppo_weight
+from chunkrl.algos.schedules import decayed, linear, ppo_weight
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
     EVAL_SEED_BASE,
@@ -123,6 +123,10 @@ class PPOConfig:
     """beta_KL is multiplied by this after every iteration."""
     init_log_std: float | None = None
     """Reset the Gaussian head's log-std before training (None: keep the checkpoint's)."""
+    final_log_std: float | None = None
+    """Anneal the log-std linearly from its start to this value over `steps` (set before each
+    rollout, not trained) so the sampled policy PPO improves approaches the deterministic
+    one that is evaluated (None: learned by the PPO and BC losses)."""
     reward_mode: Literal["sparse", "dense"] = "sparse"
     """sparse: 1 at success (episodes end there); dense: MetaWorld's shaped reward."""
     reward_scale: float = 1.0
@@ -219,6 +223,8 @@ def finetune(cfg: PPOConfig) -> dict:
         with torch.no_grad():
             policy.gaussian.log_std.fill_(cfg.init_log_std)
     prior = copy.deepcopy(policy).eval().requires_grad_(False)
+    if cfg.final_log_std is not None:
+        policy.gaussian.log_std.requires_grad_(False)  # follows the schedule instead
     actor_params = [p for n, p in policy.named_parameters() if not n.startswith("value_head")]
     opt = torch.optim.AdamW(
         [
@@ -343,6 +349,11 @@ def finetune(cfg: PPOConfig) -> dict:
             # episode boundary: fresh goals for every env (see module docstring)
             obs = venv.reset(np_rng.integers(EVAL_SEED_BASE, size=n_envs).tolist())
             traj = [([], [], []) for _ in range(n_envs)]  # per env: obs, chunk, mask
+        if cfg.final_log_std is not None:
+            with torch.no_grad():
+                start = prior.gaussian.log_std
+                end = torch.full_like(start, cfg.final_log_std)
+                policy.gaussian.log_std.copy_(linear(start, end, env_steps, cfg.steps))
         # ---- rollout: one batched policy call per decision ---------------------------------
         t_roll = time.perf_counter()
         iter_steps = 0

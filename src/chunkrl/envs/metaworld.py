@@ -24,6 +24,8 @@ from chunkrl.core.errors import EnvError  # noqa: E402
 from chunkrl.core.seeding import EVAL_SEED_BASE  # noqa: E402
 
 STATE_DIM = 39
+# where the positions sit in the 39-d state (the previous frame's copy follows at 18:36)
+POSITION_SLICES = {"hand": (0, 3), "object": (4, 7), "object2": (11, 14), "goal": (36, 39)}
 ACTION_DIM = 4
 MAX_EPISODE_STEPS = 500
 

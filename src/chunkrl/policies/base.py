@@ -18,6 +18,7 @@ from torch.distributions import Normal
 
 from chunkrl.core.errors import ConfigError, EnvError
 from chunkrl.data.normalizer import Normalizer
+from chunkrl.policies.features import ObsFeatures
 from chunkrl.policies.heads import GaussianChunkHead, ValueHead
 
 
@@ -32,6 +33,8 @@ class PolicyConfig:
     init_log_std: float = -1.0
     """Initial log-std of the Gaussian head (normalised action units)."""
     value_hidden: tuple[int, ...] = (256, 256)
+    obs_features: str = ""
+    """Extra inputs computed from the raw observation (policies/features.py); "" = none."""
     env: str = ""
     """Env the policy was trained for (informational; checked at eval)."""
     tasks: tuple[str, ...] = field(default_factory=tuple)
@@ -54,17 +57,25 @@ class ChunkPolicy(nn.Module):
         config.validate()
         self.config = config
         self.normalizer = Normalizer(config.obs_dim, config.action_dim)
+        self.features = ObsFeatures(config.obs_features, config.obs_dim)
+        self.input_dim = config.obs_dim + self.features.dim
+        """Width of what the networks see: the normalised observation plus its features."""
         self.gaussian = GaussianChunkHead(config.chunk_size, config.action_dim, config.init_log_std)
-        self.value_head = ValueHead(config.obs_dim, config.value_hidden)
+        self.value_head = ValueHead(self.input_dim, config.value_hidden)
 
     @property
     def chunk_size(self) -> int:
         return self.config.chunk_size
 
     # --- families implement this -------------------------------------------------------
-    def mean_chunk(self, obs_norm: torch.Tensor) -> torch.Tensor:
-        """Normalised obs `(B, obs_dim)` -> deterministic normalised chunk `(B, h, A)`."""
+    def mean_chunk(self, obs_in: torch.Tensor) -> torch.Tensor:
+        """Encoded obs `(B, input_dim)` (see `encode_obs`) -> deterministic normalised chunk
+        `(B, h, A)`."""
         raise NotImplementedError
+
+    def encode_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """Raw obs `(B, obs_dim)` -> the networks' input: normalised obs plus features."""
+        return self.features(obs, self.normalizer.normalize_obs(obs))
 
     # --- shared -------------------------------------------------------------------------
     def check_obs(self, obs: torch.Tensor) -> None:
@@ -77,7 +88,7 @@ class ChunkPolicy(nn.Module):
     def distribution(self, obs: torch.Tensor, horizon: int | None = None) -> Normal:
         """Gaussian over normalised chunks, `(B, k, A)` for the first `k = horizon` actions
         (default all `h`): RL that executes only `k` actions scores only those."""
-        mean = self.mean_chunk(self.normalizer.normalize_obs(obs))
+        mean = self.mean_chunk(self.encode_obs(obs))
         return self.gaussian.distribution(mean[:, : horizon or self.chunk_size])
 
     def log_prob(self, obs: torch.Tensor, chunk_norm: torch.Tensor, mask=None) -> torch.Tensor:
@@ -85,7 +96,7 @@ class ChunkPolicy(nn.Module):
         return self.gaussian.log_prob(self.distribution(obs, chunk_norm.shape[1]), chunk_norm, mask)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.value_head(self.normalizer.normalize_obs(obs))
+        return self.value_head(self.encode_obs(obs))
 
     @torch.no_grad()
     def predict(self, obs: np.ndarray | torch.Tensor, deterministic: bool = True) -> np.ndarray:
@@ -94,7 +105,7 @@ class ChunkPolicy(nn.Module):
         if obs_t.ndim == 1:
             obs_t = obs_t[None]
         self.check_obs(obs_t)
-        mean = self.mean_chunk(self.normalizer.normalize_obs(obs_t))
+        mean = self.mean_chunk(self.encode_obs(obs_t))
         if not deterministic:
             mean = self.gaussian.distribution(mean).sample()
         return self.normalizer.unnormalize_actions(mean).numpy()

@@ -28,7 +28,7 @@ class MLPChunkPolicy(ChunkPolicy):
 
     def __init__(self, config: MLPPolicyConfig):
         super().__init__(config)
-        self.net = mlp(config.obs_dim, config.hidden, config.chunk_size * config.action_dim)
+        self.net = mlp(self.input_dim, config.hidden, config.chunk_size * config.action_dim)
 
-    def mean_chunk(self, obs_norm: torch.Tensor) -> torch.Tensor:
-        return self.net(obs_norm).view(-1, self.config.chunk_size, self.config.action_dim)
+    def mean_chunk(self, obs_in: torch.Tensor) -> torch.Tensor:
+        return self.net(obs_in).view(-1, self.config.chunk_size, self.config.action_dim)
