@@ -341,3 +341,54 @@ def test_training_envs_get_the_configured_reward_and_episode_limit():
         assert 0 < r < 0.1  # MetaWorld's dense reward (0-10) scaled by 0.01
     finally:
         env.close()
+
+
+def test_task_allocator_gives_failing_tasks_more_envs_and_balances_workers():
+    from chunkrl.algos.task_sampling import TaskAllocator
+
+    # pool: 4 copies of tasks 3 and 7 (suite indices), copy-major; worker 0 holds copies 0-1
+    tasks = np.array([3, 7] * 4)
+    workers = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    alloc = TaskAllocator(tasks, workers, num_active=4, floor=0.05)
+    assert alloc.counts().tolist() == [2, 2]  # no data yet: uniform
+    for _ in range(10):
+        alloc.record(3, True)  # task 3 solved, task 7 failing
+        alloc.record(7, False)
+    alloc.update()
+    assert alloc.counts().tolist() == [1, 3]
+    ids = alloc.active_ids()
+    assert tasks[ids].tolist() == [3, 7, 7, 7]
+    assert sorted(workers[ids[1:]].tolist()) == [0, 0, 1]  # task 7's envs alternate workers
+    # the moving average: one more all-success window for task 7 moves it half way
+    alloc.record(7, True)
+    alloc.update()
+    assert alloc.success.tolist() == [1.0, 0.5]
+    restored = TaskAllocator(tasks, workers, num_active=4)
+    restored.load_state(alloc.state())
+    assert restored.counts().tolist() == alloc.counts().tolist()
+    # capped by the pool: at most 4 envs for a task even if it takes all the weight
+    big = TaskAllocator(tasks, workers, num_active=8)
+    assert big.counts().tolist() == [4, 4]
+
+
+def test_adaptive_task_sampling_runs_and_resumes_identically(weak_bc, tmp_path):
+    kw = dict(
+        tasks=("reach-v3", "drawer-close-v3"),
+        task_sampling="adaptive",
+        envs_per_task=2,
+        max_envs_per_task=3,
+        num_workers=2,
+        rollout_chunks=4,
+        train_episode_steps=16,  # episodes end (and are counted) between boundaries
+        steps=1_500,
+    )
+    a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
+    finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))
+    b = finetune(_ppo(weak_bc, tmp_path / "b", resume=True, **kw))
+    assert a["env_steps"] == b["env_steps"]
+    meta = load_tensors(tmp_path / "a/checkpoints/last_state.safetensors")[1]
+    assert all(x is not None for x in meta["task_sampler"]["success"])  # both tasks measured
+    ta, _ = load_tensors(a["policy"])
+    tb, _ = load_tensors(b["policy"])
+    for key in ta:
+        torch.testing.assert_close(ta[key], tb[key], rtol=0, atol=0)

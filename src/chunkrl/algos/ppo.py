@@ -37,6 +37,7 @@ from chunkrl.algos.bc import subsample_demos
 from chunkrl.algos.demo_buffer import DemoBuffer
 from chunkrl.algos.run_dir import start_run
 from chunkrl.algos.schedules import decayed, linear, ppo_weight
+from chunkrl.algos.task_sampling import TaskAllocator
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
     EVAL_SEED_BASE,
@@ -77,6 +78,14 @@ class PPOConfig:
     steps: int = 500_000
     """Total env steps."""
     envs_per_task: int = 4
+    """Active envs per task (uniform sampling) or on average (adaptive)."""
+    task_sampling: Literal["uniform", "adaptive"] = "uniform"
+    """adaptive: at each episode boundary give the active envs to the tasks in proportion to
+    their training failure rate (algos/task_sampling.py); uniform: `envs_per_task` each."""
+    max_envs_per_task: int = 8
+    """adaptive: envs built per task (the pool the active envs are drawn from)."""
+    task_floor: float = 0.05
+    """adaptive: a task's weight is max(1 - its training success, this)."""
     num_workers: int = 2
     rollout_chunks: int = 16
     """Decisions per env per iteration."""
@@ -183,6 +192,17 @@ class PPOConfig:
             raise ConfigError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
         if self.chunk is not None:
             require_at_least(self, ("chunk",))
+        if self.task_sampling not in ("uniform", "adaptive"):
+            raise ConfigError(
+                f"task_sampling must be 'uniform' or 'adaptive', got {self.task_sampling!r}"
+            )
+        if self.task_sampling == "adaptive":
+            if self.max_envs_per_task < self.envs_per_task:
+                raise ConfigError(
+                    f"max_envs_per_task ({self.max_envs_per_task}) must be >= envs_per_task "
+                    f"({self.envs_per_task})"
+                )
+            require_positive(self, ("task_floor",))
 
 
 def finetune(cfg: PPOConfig) -> dict:
@@ -268,7 +288,19 @@ def finetune(cfg: PPOConfig) -> dict:
     tb = SummaryWriter(str(cfg.run_dir / "tb"), purge_step=env_steps or None)
     fns = train_env_fns(cfg, env_name, tasks)
     venv = ChunkVecEnv(fns, num_workers=cfg.num_workers, gamma=cfg.gamma, autoreset=True)
-    n_envs, T, A = venv.num_envs, cfg.rollout_chunks, policy.config.action_dim
+    n_envs, T, A = cfg.envs_per_task * len(tasks), cfg.rollout_chunks, policy.config.action_dim
+    # the envs that run until the next episode boundary (all of them unless adaptive)
+    active = np.arange(venv.num_envs)
+    allocator = None
+    if cfg.task_sampling == "adaptive":
+        allocator = TaskAllocator(
+            venv.task_indices,
+            np.array([venv.worker_of(i) for i in range(venv.num_envs)]),
+            n_envs,
+            floor=cfg.task_floor,
+        )
+        if cfg.resume:
+            allocator.load_state(meta.get("task_sampler") or allocator.state())
     if T * k * cfg.checkpoint_every < cfg.train_limit:
         log.warning(
             "episode boundaries every %d steps per env cut episodes shorter than the %d-step "
@@ -276,7 +308,6 @@ def finetune(cfg: PPOConfig) -> dict:
             T * k * cfg.checkpoint_every,
             cfg.train_limit,
         )
-    task_idx = venv.task_indices
     raw_sps, probe_sps = _throughput_probe(venv, policy, k)
     log.info(
         "raw simulator %.0f env steps/s, with the policy in the loop %.0f (ratio %.2f; "
@@ -301,6 +332,7 @@ def finetune(cfg: PPOConfig) -> dict:
                 "env_steps": env_steps,
                 "history": history,
                 "rng": rng_state(np_rng),
+                **({"task_sampler": allocator.state()} if allocator else {}),
             },
             extra,
         )
@@ -347,7 +379,16 @@ def finetune(cfg: PPOConfig) -> dict:
     while env_steps < cfg.steps:
         if iteration % cfg.checkpoint_every == 0 or obs is None:
             # episode boundary: fresh goals for every env (see module docstring)
-            obs = venv.reset(np_rng.integers(EVAL_SEED_BASE, size=n_envs).tolist())
+            if allocator is not None:
+                allocator.update()
+                active = allocator.active_ids()
+                for ti, c in zip(allocator.labels, allocator.counts()):
+                    tb.add_scalar(f"task_envs/{suite.tasks[ti]}", c, env_steps)
+            task_idx = venv.task_indices[active]
+            seeds = np_rng.integers(EVAL_SEED_BASE, size=n_envs).tolist()
+            obs = venv.reset_envs(active.tolist(), seeds)
+            run_mask = np.zeros(venv.num_envs, bool)
+            run_mask[active] = True
             traj = [([], [], []) for _ in range(n_envs)]  # per env: obs, chunk, mask
         if cfg.final_log_std is not None:
             with torch.no_grad():
@@ -365,7 +406,9 @@ def finetune(cfg: PPOConfig) -> dict:
                 logp = GaussianChunkHead.log_prob(dist, chunk)
                 value = policy.value(obs_t)
             env_chunk = policy.normalizer.unnormalize_actions(chunk).numpy()
-            out = venv.step(env_chunk)
+            pool_chunk = np.zeros((venv.num_envs, k, A), np.float32)
+            pool_chunk[active] = env_chunk
+            out = venv.step(pool_chunk, active=run_mask).select(active)
             obs_buf[t], act_buf[t], logp_buf[t], val_buf[t] = obs_t, chunk, logp, value
             rew_buf[t] = torch.as_tensor(out.reward_sum, dtype=torch.float32)
             steps_buf[t] = torch.as_tensor(out.steps)
@@ -386,6 +429,8 @@ def finetune(cfg: PPOConfig) -> dict:
                 if out.done[i]:
                     length, success = int(out.episode_length[i]), bool(out.episode_success[i])
                     ep_stats.append((int(task_idx[i]), success, length))
+                    if allocator is not None:
+                        allocator.record(int(task_idx[i]), success)
                     if cfg.self_bc and cfg.grow_buffer:
                         o, c = np.concatenate(traj[i][0]), np.concatenate(traj[i][1])
                         if cfg.buffer_windows == "steps":
@@ -550,16 +595,25 @@ def finetune(cfg: PPOConfig) -> dict:
 
 
 def train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
-    """Factories of the training envs: the training episode limit and reward settings."""
-    return task_env_fns(
+    """Factories of the training envs: the training episode limit and reward settings.
+
+    Uniform sampling: `envs_per_task` per task, task by task. Adaptive: a pool of
+    `max_envs_per_task` per task, copy by copy (task 0 … T-1, then again), so that each
+    worker's contiguous share of the envs holds copies of every task."""
+    adaptive = cfg.task_sampling == "adaptive"
+    per_task = cfg.max_envs_per_task if adaptive else cfg.envs_per_task
+    fns = task_env_fns(
         env_name,
         tasks,
-        cfg.envs_per_task,
+        per_task,
         max_episode_steps=cfg.train_limit,
         reward_mode=cfg.reward_mode,
         reward_scale=cfg.reward_scale,
         success_bonus=cfg.success_bonus,
     )
+    if adaptive:
+        fns = [fns[t * per_task + j] for j in range(per_task) for t in range(len(tasks))]
+    return fns
 
 
 def ppo_losses(

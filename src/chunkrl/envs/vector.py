@@ -49,6 +49,14 @@ class VecChunkStep:
     def done(self) -> np.ndarray:
         return self.terminated | self.truncated
 
+    def select(self, ids: np.ndarray) -> VecChunkStep:
+        """The rows `ids` only (renumbered 0..len(ids)-1), e.g. the envs that were active."""
+        ids = np.asarray(ids)
+        where = {int(i): j for j, i in enumerate(ids)}
+        arrays = {k: v[ids] for k, v in vars(self).items() if k != "frames"}
+        frames = {where[i]: f for i, f in self.frames.items() if i in where}
+        return VecChunkStep(**arrays, frames=frames)
+
 
 class _EnvGroup:
     """A list of envs stepped chunk by chunk; the unit a worker process owns."""
@@ -252,6 +260,10 @@ class ChunkVecEnv:
                 self._conns[g].send(("reset", by_group[g]))
             results = {g: self._recv(self._conns[g]) for g in groups}
         return np.stack([results[g][j] for g, j in where]) if where else np.zeros((0,))
+
+    def worker_of(self, i: int) -> int:
+        """Which worker process (slice of envs) steps env `i` (0 when in-process)."""
+        return self._group_of(i)
 
     def _group_of(self, i: int) -> int:
         for g, sl in enumerate(self._slices):
