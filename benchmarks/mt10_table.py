@@ -10,6 +10,12 @@ of benchmarks/sft_table.py.
     .venv/bin/python benchmarks/mt10_table.py --row ppo_selfbc --seeds 0 1 2 --tag v3 --set \
         train_episode_steps=200 bc_extra_steps=20 buffer_windows=steps buffer_capacity=600000
 
+    # from SFT policies that also see relative positions (sft_table.py --features rel), and
+    # with adaptive task sampling: the best configuration so far ("v3rel_ad")
+    .venv/bin/python benchmarks/mt10_table.py --row ppo_selfbc --seeds 0 1 2 --tag v3rel_ad \
+        --sft-features rel --set train_episode_steps=200 bc_extra_steps=20 \
+        buffer_windows=steps buffer_capacity=600000 task_sampling=adaptive
+
 Each row appends to benchmarks/results/ppo_mt10.json; `--table` prints the Markdown table.
 Runs live in runs/bench/ppo/. Hyper-parameters are the PPOConfig defaults plus TUNED below.
 """
@@ -49,7 +55,14 @@ TUNED = dict(
     buffer_capacity=200_000,
 )
 # MT10 rows drawn by --plot (the others have their own task sets or suites)
-PLOT_ROWS = ("ppo_selfbc", "ppo_selfbc:v3", "ppo_only", "ppo_only:v3")
+PLOT_ROWS = (
+    "ppo_selfbc",
+    "ppo_selfbc:v3",
+    "ppo_only:v3",
+    "ppo_selfbc:v3rel",
+    "ppo_selfbc:v3rel_ad",
+    "ppo_only:v3rel",
+)
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
 
@@ -274,7 +287,7 @@ def plot(store, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.6))
+    fig, ax = plt.subplots(figsize=(7, 4.2))
     colors = {}
     for key, data in store["rows"].items():
         if key not in PLOT_ROWS:
