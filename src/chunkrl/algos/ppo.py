@@ -13,6 +13,8 @@ initial policy decays by `kl_decay` each iteration. After the PPO epochs, `bc_ex
 BC-only updates fit the growing buffer (the env, not the update, is the bottleneck). An admitted
 agent episode enters the buffer as a window at every step (`buffer_windows="steps"`, like the
 expert demos) or as the chunks it executed (`"chunks"`, one sample per decision).
+With `task_sampling="adaptive"` the envs that run are re-chosen at every episode boundary from a
+larger pool, so that tasks that fail more get more of them (algos/task_sampling.py).
 
 Resume is exact: checkpoints are written at *episode boundaries* — every
 `checkpoint_every` iterations all envs start fresh episodes with goal seeds drawn from the

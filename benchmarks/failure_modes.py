@@ -1,0 +1,58 @@
+"""Where does a policy fail? Roll it out on one MetaWorld task and print, for every failed
+episode, where the hand, the object and the goal ended up (MT10/MT50 one-hot observations).
+
+    .venv/bin/python benchmarks/failure_modes.py --checkpoint runs/bench/ppo/<run>/policy.safetensors \
+        --task peg-insert-side-v3 [--episodes 50]
+
+Same goals as the benchmark tables (seeds 1 000 000 + k), deterministic chunk mean, open loop.
+"object lift" is the object's highest rise above its start; a failed episode that ran to the
+500-step limit with the hand parked near something is a stall.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from chunkrl.core.seeding import EVAL_SEED_BASE
+from chunkrl.envs import make_env
+from chunkrl.envs.metaworld import POSITION_SLICES
+from chunkrl.policies import load_policy
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--episodes", type=int, default=50)
+    args = ap.parse_args()
+    policy = load_policy(args.checkpoint).eval()
+    env = make_env(policy.config.env or "metaworld/mt10", task=args.task, reward_mode="sparse")
+    hand, obj, goal = (slice(*POSITION_SLICES[n]) for n in ("hand", "object", "goal"))
+    np.set_printoptions(precision=3, suppress=True)
+    failures = 0
+    for k in range(args.episodes):
+        obs, _ = env.reset(seed=EVAL_SEED_BASE + k)
+        start, lift, steps, done, info = obs.copy(), 0.0, 0, False, {}
+        while not done:
+            for action in policy.predict(obs[None])[0]:
+                obs, _, term, trunc, info = env.step(action)
+                steps += 1
+                lift = max(lift, float(obs[obj][2] - start[obj][2]))
+                if term or trunc:
+                    done = True
+                    break
+        if not info.get("success"):
+            failures += 1
+            print(
+                f"goal seed {EVAL_SEED_BASE + k}: failed after {steps} steps | hand {obs[hand]} "
+                f"object {obs[obj]} (start {start[obj]}, lift {lift:.3f}) goal {obs[goal]} | "
+                f"hand→goal {np.linalg.norm(obs[goal] - obs[hand]):.3f} "
+                f"object→goal {np.linalg.norm(obs[goal] - obs[obj]):.3f}"
+            )
+    print(f"{args.task}: {failures} of {args.episodes} episodes failed")
+
+
+if __name__ == "__main__":
+    main()
