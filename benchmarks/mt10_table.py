@@ -31,6 +31,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from sft_table import FEATURES  # benchmarks/ is on sys.path when run as a script
 
 from chunkrl.algos import BCConfig, PPOConfig, finetune, train_bc
 from chunkrl.data import CollectConfig, collect_demos
@@ -66,8 +67,8 @@ PLOT_ROWS = (
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
 
-# --sft-features: run-name infix -> the SFT policies' obs_features
-SFT_FEATURES = {"": "", "rel": "metaworld_relative"}
+# --sft-features: run-name infix -> the SFT policies' obs_features (the runs sft_table.py makes)
+SFT_FEATURES = FEATURES
 SFT_INFIX = [""]  # set by --sft-features for this invocation
 
 

@@ -23,6 +23,8 @@ from chunkrl.data import CollectConfig, collect_demos
 
 ROOT = Path("runs/bench/sft")
 PAPER = {10: (0.70, 69.5, 66.62), 100: (0.89, 67.8, 65.65)}
+# --features: run-name infix -> the policies' obs_features (mt10_table.py uses the same runs)
+FEATURES = {"": "", "rel": "metaworld_relative"}
 
 
 def main() -> None:
@@ -33,13 +35,13 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument(
         "--features",
-        choices=["", "rel"],
+        choices=sorted(FEATURES),
         default="",
         help="rel: policies also see hand/object/goal differences (obs_features=metaworld_relative); "
         "runs are sft<N>rel_seed<S>, results sft_mt10_rel.{json,md}",
     )
     args = ap.parse_args()
-    features = {"": "", "rel": "metaworld_relative"}[args.features]
+    features = FEATURES[args.features]
     demos = ROOT / "demos_mt10_100.h5"
     if not demos.exists():
         collect_demos(CollectConfig(out=demos, episodes_per_task=max(args.demos)))

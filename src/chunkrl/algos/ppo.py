@@ -302,7 +302,7 @@ def finetune(cfg: PPOConfig) -> dict:
             floor=cfg.task_floor,
         )
         if cfg.resume:
-            allocator.load_state(meta.get("task_sampler") or allocator.state())
+            allocator.load_state(meta["task_sampler"])  # same config: start_run checked it
     if T * k * cfg.checkpoint_every < cfg.train_limit:
         log.warning(
             "episode boundaries every %d steps per env cut episodes shorter than the %d-step "
@@ -383,8 +383,9 @@ def finetune(cfg: PPOConfig) -> dict:
             # episode boundary: fresh goals for every env (see module docstring)
             if allocator is not None:
                 allocator.update()
-                active = allocator.active_ids()
-                for ti, c in zip(allocator.labels, allocator.counts()):
+                counts = allocator.counts()
+                active = allocator.active_ids(counts)
+                for ti, c in zip(allocator.labels, counts):
                     tb.add_scalar(f"task_envs/{suite.tasks[ti]}", c, env_steps)
             task_idx = venv.task_indices[active]
             seeds = np_rng.integers(EVAL_SEED_BASE, size=n_envs).tolist()
@@ -408,9 +409,12 @@ def finetune(cfg: PPOConfig) -> dict:
                 logp = GaussianChunkHead.log_prob(dist, chunk)
                 value = policy.value(obs_t)
             env_chunk = policy.normalizer.unnormalize_actions(chunk).numpy()
-            pool_chunk = np.zeros((venv.num_envs, k, A), np.float32)
-            pool_chunk[active] = env_chunk
-            out = venv.step(pool_chunk, active=run_mask).select(active)
+            if allocator is None:  # every env runs
+                out = venv.step(env_chunk)
+            else:  # only the active part of the pool steps
+                pool_chunk = np.zeros((venv.num_envs, k, A), np.float32)
+                pool_chunk[active] = env_chunk
+                out = venv.step(pool_chunk, active=run_mask).select(active)
             obs_buf[t], act_buf[t], logp_buf[t], val_buf[t] = obs_t, chunk, logp, value
             rew_buf[t] = torch.as_tensor(out.reward_sum, dtype=torch.float32)
             steps_buf[t] = torch.as_tensor(out.steps)

@@ -71,9 +71,11 @@ class TaskAllocator:
             c[int(np.argmax(score))] += 1
         return c
 
-    def active_ids(self) -> np.ndarray:
-        """Pool env ids to run until the next boundary, grouped task by task."""
-        return np.array([i for t, n in enumerate(self.counts()) for i in self.order[t][:n]])
+    def active_ids(self, counts: np.ndarray | None = None) -> np.ndarray:
+        """Pool env ids to run until the next boundary, grouped task by task (`counts`: the
+        result of `counts()`, if the caller already has it)."""
+        counts = self.counts() if counts is None else counts
+        return np.array([i for t, n in enumerate(counts) for i in self.order[t][:n]])
 
     def state(self) -> dict:
         return {
