@@ -67,7 +67,7 @@ PLOT_ROWS = (
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
 
-# --sft-features: run-name infix -> the SFT policies' obs_features (the runs sft_table.py makes)
+# --sft-features: run-name infix -> the SFT policies' BCConfig settings (sft_table.py's runs)
 SFT_FEATURES = FEATURES
 SFT_INFIX = [""]  # set by --sft-features for this invocation
 
@@ -84,7 +84,7 @@ def sft(
             BCConfig(
                 dataset=demos,
                 run_dir=run,
-                obs_features=SFT_FEATURES[infix],
+                **SFT_FEATURES[infix],
                 max_demos_per_task=n_demos,
                 seed=seed,
                 eval_episodes=episodes,
@@ -159,6 +159,7 @@ def ppo(name: str, init: Path, seed: int, steps: int, episodes: int, **kw) -> di
         "seconds": time.time() - t0,
         "env_steps": r["env_steps"],
         "raw_sim_steps_per_s": r["raw_sps"],
+        "rollout_over_sim_time_median": r["rollout_over_sim_time"],
         "mean": m["mean"],
         "tasks": {t: v["success"] for t, v in m["tasks"].items()},
         "history": r["history"],
@@ -180,7 +181,8 @@ def main() -> None:
         "--sft-features",
         choices=sorted(SFT_FEATURES),
         default="",
-        help="start from SFT policies with these input features (rel = metaworld_relative)",
+        help="start from SFT policies with these settings (rel: obs_features=metaworld_relative; "
+        "relmh: + task_heads)",
     )
     ap.add_argument("--table", action="store_true")
     ap.add_argument("--plot", action="store_true", help="learning curves -> benchmarks/results/")

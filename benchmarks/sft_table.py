@@ -23,8 +23,13 @@ from chunkrl.data import CollectConfig, collect_demos
 
 ROOT = Path("runs/bench/sft")
 PAPER = {10: (0.70, 69.5, 66.62), 100: (0.89, 67.8, 65.65)}
-# --features: run-name infix -> the policies' obs_features (mt10_table.py uses the same runs)
-FEATURES = {"": "", "rel": "metaworld_relative"}
+# --features: run-name infix -> the policies' BCConfig settings (mt10_table.py uses the same runs)
+FEATURES: dict[str, dict] = {
+    "": {},
+    "rel": {"obs_features": "metaworld_relative"},
+    "relmh": {"obs_features": "metaworld_relative", "task_heads": True},
+}
+DESCRIBE = {"": "", "rel": ", relative features", "relmh": ", relative features, task heads"}
 
 
 def main() -> None:
@@ -38,6 +43,7 @@ def main() -> None:
         choices=sorted(FEATURES),
         default="",
         help="rel: policies also see hand/object/goal differences (obs_features=metaworld_relative); "
+        "relmh: and have one output layer per task (task_heads); "
         "runs are sft<N>rel_seed<S>, results sft_mt10_rel.{json,md}",
     )
     args = ap.parse_args()
@@ -54,7 +60,7 @@ def main() -> None:
                 BCConfig(
                     dataset=demos,
                     run_dir=ROOT / f"sft{n}{args.features}_seed{seed}",
-                    obs_features=features,
+                    **features,
                     max_demos_per_task=n,
                     steps=args.steps,
                     seed=seed,
@@ -99,7 +105,7 @@ def _ms(vals):
 
 def table(rows, args) -> str:
     lines = [
-        f"MT10, chunked MLP BC h=4{', relative features' if args.features else ''}, {len(args.seeds)} training seeds × {args.episodes} eval "
+        f"MT10, chunked MLP BC h=4{DESCRIBE[args.features]}, {len(args.seeds)} training seeds × {args.episodes} eval "
         "episodes per task (mean ± std over seeds)",
         "",
         "| method | success | len p10 | shortest-10 % | mean len (succ.) | paper success | paper p10 | paper shortest-10 % |",

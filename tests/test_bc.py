@@ -124,3 +124,22 @@ def test_resume_refuses_a_changed_config(mt10_demos, tmp_path):
         train_bc(_cfg(mt10_demos, tmp_path / "a", resume=True, lr=5e-4))
     with pytest.raises(ConfigError, match="last_state.safetensors not found"):
         train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))
+
+
+def test_task_heads_train_on_mt10_and_refuse_single_task_data(mt10_demos, tmp_path):
+    r = train_bc(_cfg(mt10_demos, tmp_path / "mh", steps=400, log_every=100, task_heads=True))
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "mh" / "tb"))
+    acc.Reload()
+    losses = [e.value for e in acc.Scalars("bc/loss")]
+    assert losses[-1] < 0.5 * losses[0]
+    policy = load_policy(r["policy"])
+    assert policy.num_tasks == 10 and policy.heads.weight.shape == (10, 64, 16)
+
+    from chunkrl.data import CollectConfig, collect_demos
+
+    single = tmp_path / "reach.h5"
+    collect_demos(CollectConfig(env="metaworld/reach-v3", out=single, episodes_per_task=1))
+    with pytest.raises(ConfigError, match=r"task_heads: the observations in .*reach.h5 do not end"):
+        train_bc(_cfg(single, tmp_path / "bad", task_heads=True))

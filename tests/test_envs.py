@@ -146,6 +146,33 @@ def test_vector_env_partial_lengths_and_inactive():
         s = venv.step(np.zeros((2, 4, 4)), lengths=np.array([1, 3]), active=np.array([True, False]))
         np.testing.assert_array_equal(s.steps, [1, 0])
         np.testing.assert_array_equal(s.obs[1], o0[1])
+        assert s.sim_seconds[0] > 0 and s.sim_seconds[1] == 0  # the idle env simulated nothing
+
+
+class SlowEnv(CountingEnv):
+    """Each step sleeps `dt`: a simulator whose time is known."""
+
+    def __init__(self, dt):
+        super().__init__()
+        self.dt = dt
+
+    def step(self, action):
+        import time
+
+        time.sleep(self.dt)
+        return super().step(action)
+
+
+def test_vector_env_reports_the_busiest_workers_simulator_time():
+    """`sim_wall` is the busiest worker's simulation time in the call: the envs of one
+    worker add up, the workers run side by side."""
+    fns = [lambda: SlowEnv(0.004)] * 2 + [lambda: SlowEnv(0.001)] * 2
+    with ChunkVecEnv(fns, num_workers=2) as venv:
+        venv.reset()
+        s = venv.step(np.zeros((4, 5, 2)))
+    assert s.sim_seconds[:2].min() >= 0.02 and s.sim_seconds[2:].max() < 0.02
+    assert s.sim_wall == pytest.approx(s.sim_seconds[:2].sum())
+    assert s.select(np.array([2, 3])).sim_wall == s.sim_wall
 
 
 def test_reward_modes_and_success_bonus():

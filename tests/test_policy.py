@@ -105,3 +105,46 @@ def test_obs_features_errors():
         _policy(obs_features="xyz")
     with pytest.raises(ConfigError, match="reads observation dims up to 39"):
         _policy(obs_features="metaworld_relative")  # obs_dim 5
+
+
+def test_task_heads_pick_the_output_layer_by_the_one_hot(tmp_path):
+    """With task heads, a task's actions and value depend only on its own output layer: moving
+    another task's head changes nothing for it; the checkpoint keeps the heads."""
+    torch.manual_seed(0)
+    cfg = MLPPolicyConfig(
+        obs_dim=8,
+        action_dim=2,
+        chunk_size=3,
+        hidden=(16, 16),
+        tasks=("a", "b", "c"),
+        task_heads=True,
+    )
+    p = MLPChunkPolicy(cfg)
+    obs = torch.randn(6, 8)
+    obs[:, 5:] = torch.eye(3)[[0, 1, 2, 0, 1, 2]]
+    before_mean, before_v = p.mean(obs), p.value(obs)
+    # the same input under two tasks gives two different chunks
+    other = obs.clone()
+    other[:, 5:] = torch.eye(3)[[1, 2, 0, 1, 2, 0]]
+    assert not torch.allclose(p.mean(other), before_mean)
+    with torch.no_grad():
+        p.heads.weight[1].add_(1.0)  # task "b"'s actor head
+        p.value_head.heads.bias[1].add_(1.0)
+    after_mean, after_v = p.mean(obs), p.value(obs)
+    is_b = obs[:, 6] == 1
+    torch.testing.assert_close(after_mean[~is_b], before_mean[~is_b])
+    torch.testing.assert_close(after_v[~is_b], before_v[~is_b])
+    assert not torch.allclose(after_mean[is_b], before_mean[is_b])
+    torch.testing.assert_close(after_v[is_b], before_v[is_b] + 1.0)
+    path = tmp_path / "policy.safetensors"
+    save_policy(p, path)
+    q = load_policy(path)
+    assert q.config.task_heads and q.num_tasks == 3
+    np.testing.assert_array_equal(p.predict(obs), q.predict(obs))
+
+
+def test_task_heads_need_a_task_one_hot():
+    with pytest.raises(ConfigError, match="policy.task_heads needs .* got 0 tasks"):
+        _policy(task_heads=True)
+    with pytest.raises(ConfigError, match="got 5 tasks for obs_dim 5"):
+        _policy(task_heads=True, tasks=tuple("abcde"))

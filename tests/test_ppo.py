@@ -392,3 +392,28 @@ def test_adaptive_task_sampling_runs_and_resumes_identically(weak_bc, tmp_path):
     tb, _ = load_tensors(b["policy"])
     for key in ta:
         torch.testing.assert_close(ta[key], tb[key], rtol=0, atol=0)
+
+
+def test_ppo_with_task_heads_trains_only_the_heads_of_its_tasks(mt10_demos, tmp_path):
+    """A task-heads policy fine-tuned on reach alone: reach's actor and value heads move,
+    push's stay exactly as they were (Adam steps of a zero gradient are zero)."""
+    bc = train_bc(
+        BCConfig(
+            dataset=mt10_demos,
+            run_dir=tmp_path / "bc",
+            steps=50,
+            hidden=(32, 32),
+            batch_size=64,
+            eval_episodes=0,
+            progress=False,
+            task_heads=True,
+        )
+    )
+    r = finetune(_ppo(bc["policy"], tmp_path / "p"))
+    before, _ = load_tensors(bc["policy"])
+    after, _ = load_tensors(r["policy"])
+    reach, push = 0, 1  # MT10 order
+    for key in ("heads.weight", "value_head.heads.weight"):
+        assert not torch.equal(after[key][reach], before[key][reach]), key
+        torch.testing.assert_close(after[key][push], before[key][push], rtol=0, atol=0)
+    assert not torch.equal(after["net.0.weight"], before["net.0.weight"])  # shared trunk

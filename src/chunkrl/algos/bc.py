@@ -43,6 +43,9 @@ class BCConfig:
     obs_features: str = ""
     """Extra policy inputs from the raw observation: "" or "metaworld_relative" (hand,
     object and goal position differences)."""
+    task_heads: bool = False
+    """One output layer per task (actor and value head) on shared hidden layers; needs an
+    env whose observation ends with a task one-hot (MetaWorld MT10/MT50)."""
     loss: Literal["mse", "l1", "nll"] = "mse"
     """MSE / L1 on the mean, or Gaussian NLL (also trains the log-std PPO starts from)."""
     steps: int = 20_000
@@ -110,7 +113,7 @@ def bc_loss(policy: ChunkPolicy, obs, actions, mask, kind: str) -> torch.Tensor:
     if kind == "nll":
         dist = policy.distribution(obs)
         return -(dist.log_prob(target) * m).sum() / denom
-    pred = policy.mean_chunk(policy.encode_obs(obs))
+    pred = policy.mean(obs)
     err = (pred - target).abs() if kind == "l1" else (pred - target) ** 2
     return (err * m).sum() / denom
 
@@ -137,10 +140,18 @@ def train_bc(cfg: BCConfig) -> dict:
         chunk_size=cfg.chunk_size,
         hidden=tuple(cfg.hidden),
         obs_features=cfg.obs_features,
+        task_heads=cfg.task_heads,
         init_log_std=cfg.init_log_std,
         env=meta["env"],
         tasks=tuple(meta["tasks"]),
     )
+    if cfg.task_heads:
+        onehot = windows.obs[:, -len(pcfg.tasks) :]
+        if not ((onehot == 0) | (onehot == 1)).all() or not (onehot.sum(1) == 1).all():
+            raise ConfigError(
+                f"task_heads: the observations in {cfg.dataset} do not end with a one-hot over "
+                f"its {len(pcfg.tasks)} tasks (a multi-task env such as metaworld/mt10 has one)"
+            )
     policy = MLPChunkPolicy(pcfg)
     policy.normalizer.fit(windows.obs, windows.actions[windows.mask])
     params = [p for n, p in policy.named_parameters() if not n.startswith("value_head")]

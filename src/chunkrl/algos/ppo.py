@@ -311,6 +311,7 @@ def finetune(cfg: PPOConfig) -> dict:
             cfg.train_limit,
         )
     raw_sps, probe_sps = _throughput_probe(venv, policy, k)
+    sim_time_ratios: list[float] = []  # per iteration, this process (median in the result)
     log.info(
         "raw simulator %.0f env steps/s, with the policy in the loop %.0f (ratio %.2f; "
         "%d envs, %d workers, %d-step chunks)",
@@ -400,7 +401,7 @@ def finetune(cfg: PPOConfig) -> dict:
                 policy.gaussian.log_std.copy_(linear(start, end, env_steps, cfg.steps))
         # ---- rollout: one batched policy call per decision ---------------------------------
         t_roll = time.perf_counter()
-        iter_steps = 0
+        iter_steps, sim_wall = 0, 0.0
         for t in range(T):
             obs_t = torch.as_tensor(obs)
             with torch.no_grad():
@@ -422,6 +423,7 @@ def finetune(cfg: PPOConfig) -> dict:
             trunc_buf[t] = torch.as_tensor(out.truncated)
             final_obs_buf[t] = torch.as_tensor(out.final_obs)
             iter_steps += int(out.steps.sum())
+            sim_wall += out.sim_wall
             executed = np.clip(env_chunk, -1.0, 1.0)
             for i in range(n_envs):
                 ran = int(out.steps[i])
@@ -447,7 +449,8 @@ def finetune(cfg: PPOConfig) -> dict:
                         buffer.add_episode(int(task_idx[i]), success, length, o, c, m)
                     traj[i] = ([], [], [])
             obs = out.obs
-        rollout_sps = iter_steps / (time.perf_counter() - t_roll)
+        roll_wall = time.perf_counter() - t_roll
+        rollout_sps = iter_steps / roll_wall
         env_steps += iter_steps
         iteration += 1
 
@@ -539,6 +542,10 @@ def finetune(cfg: PPOConfig) -> dict:
         tb.add_scalar("perf/rollout_steps_per_s", rollout_sps, env_steps)
         # per iteration: includes auto-resets and the bookkeeping for the demo buffer
         tb.add_scalar("perf/rollout_over_raw_sim", rollout_sps / raw_sps, env_steps)
+        # the same ratio against this iteration's own simulator time (the busiest worker's
+        # env steps and resets), so load from other jobs hits both sides alike
+        tb.add_scalar("perf/rollout_over_sim_time", sim_wall / roll_wall, env_steps)
+        sim_time_ratios.append(sim_wall / roll_wall)
         if ep_stats:
             tb.add_scalar("train/success", np.mean([s for _, s, _ in ep_stats]), env_steps)
             tb.add_scalar("train/episode_length", np.mean([n_ for _, _, n_ in ep_stats]), env_steps)
@@ -597,6 +604,7 @@ def finetune(cfg: PPOConfig) -> dict:
         "env_steps": env_steps,
         "raw_sps": raw_sps,
         "probe_sps": probe_sps,
+        "rollout_over_sim_time": float(np.median(sim_time_ratios)) if sim_time_ratios else None,
     }
 
 

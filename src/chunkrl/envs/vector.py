@@ -9,6 +9,7 @@ each of them; the policy is queried once per chunk for all envs in one batch.
 from __future__ import annotations
 
 import multiprocessing as mp
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -29,6 +30,9 @@ class VecChunkStep:
     `(N, h, obs_dim)` is the observation each action of the chunk was taken in (zero past
     `steps`), so a caller can keep every step of an episode, not only chunk starts.
     Episode statistics (`episode_*`) are valid where `terminated | truncated`.
+    `sim_seconds` is the time each env spent simulating its part of the call (its steps and
+    an auto-reset; not rendering) and `sim_wall` the busiest worker's total: what the call
+    would have taken with nothing but the simulator running.
     """
 
     obs: np.ndarray
@@ -43,7 +47,9 @@ class VecChunkStep:
     episode_return: np.ndarray
     episode_length: np.ndarray
     episode_success: np.ndarray
+    sim_seconds: np.ndarray
     frames: dict[int, list[np.ndarray]]
+    sim_wall: float = 0.0
 
     @property
     def done(self) -> np.ndarray:
@@ -53,9 +59,9 @@ class VecChunkStep:
         """The rows `ids` only (renumbered 0..len(ids)-1), e.g. the envs that were active."""
         ids = np.asarray(ids)
         where = {int(i): j for j, i in enumerate(ids)}
-        arrays = {k: v[ids] for k, v in vars(self).items() if k != "frames"}
+        arrays = {k: v[ids] for k, v in vars(self).items() if k not in ("frames", "sim_wall")}
         frames = {where[i]: f for i, f in self.frames.items() if i in where}
-        return VecChunkStep(**arrays, frames=frames)
+        return VecChunkStep(**arrays, frames=frames, sim_wall=self.sim_wall)
 
 
 class _EnvGroup:
@@ -106,6 +112,7 @@ class _EnvGroup:
             "episode_return": np.zeros(n),
             "episode_length": np.zeros(n, np.int64),
             "episode_success": np.zeros(n, bool),
+            "sim_seconds": np.zeros(n),
             "frames": {},
         }
         discount = self.gamma ** np.arange(h)
@@ -114,6 +121,7 @@ class _EnvGroup:
                 out["obs"][i] = out["final_obs"][i] = self.last_obs[i]
                 continue
             frames = [] if i in render else None
+            t0, render_s = time.perf_counter(), 0.0
             obs, term, trunc, k = self.last_obs[i], False, False, 0
             for k in range(int(lengths[i])):
                 out["step_obs"][i, k] = obs
@@ -122,7 +130,9 @@ class _EnvGroup:
                 if info.get("success", False):
                     out["success"][i] = True
                 if frames is not None:
+                    t_render = time.perf_counter()
                     frames.append(env.render())
+                    render_s += time.perf_counter() - t_render
                 if term or trunc:
                     break
             steps = k + 1
@@ -141,6 +151,7 @@ class _EnvGroup:
                 out["episode_success"][i] = self.ep_success[i]
                 if self.autoreset:
                     obs = self.reset([i], [None])[0]
+            out["sim_seconds"][i] = time.perf_counter() - t0 - render_s
             self.last_obs[i] = obs
             out["obs"][i] = obs
         return out
@@ -302,7 +313,9 @@ class ChunkVecEnv:
         for sl, p in zip(self._slices, parts):
             for i, f in p["frames"].items():
                 frames[sl.start + i] = f
-        return VecChunkStep(**merged, frames=frames)
+        # a worker steps its envs one after another, the workers side by side
+        sim_wall = max(float(p["sim_seconds"].sum()) for p in parts)
+        return VecChunkStep(**merged, frames=frames, sim_wall=sim_wall)
 
     def close(self):
         if self._closed:

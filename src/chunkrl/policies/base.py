@@ -35,6 +35,9 @@ class PolicyConfig:
     value_hidden: tuple[int, ...] = (256, 256)
     obs_features: str = ""
     """Extra inputs computed from the raw observation (policies/features.py); "" = none."""
+    task_heads: bool = False
+    """One output layer per task for the actor and the value head, picked by the task one-hot
+    the observation ends with (one entry per `tasks`); the hidden layers stay shared."""
     env: str = ""
     """Env the policy was trained for (informational; checked at eval)."""
     tasks: tuple[str, ...] = field(default_factory=tuple)
@@ -43,6 +46,11 @@ class PolicyConfig:
         for name in ("obs_dim", "action_dim", "chunk_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
+        if self.task_heads and not 0 < len(self.tasks) < self.obs_dim:
+            raise ConfigError(
+                f"policy.task_heads needs an observation ending with a one-hot over the tasks; "
+                f"got {len(self.tasks)} tasks for obs_dim {self.obs_dim}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,22 +68,32 @@ class ChunkPolicy(nn.Module):
         self.features = ObsFeatures(config.obs_features, config.obs_dim)
         self.input_dim = config.obs_dim + self.features.dim
         """Width of what the networks see: the normalised observation plus its features."""
+        self.num_tasks = len(config.tasks) if config.task_heads else 0
+        """Task heads: how many (0: one output layer for all tasks)."""
         self.gaussian = GaussianChunkHead(config.chunk_size, config.action_dim, config.init_log_std)
-        self.value_head = ValueHead(self.input_dim, config.value_hidden)
+        self.value_head = ValueHead(self.input_dim, config.value_hidden, self.num_tasks)
 
     @property
     def chunk_size(self) -> int:
         return self.config.chunk_size
 
     # --- families implement this -------------------------------------------------------
-    def mean_chunk(self, obs_in: torch.Tensor) -> torch.Tensor:
-        """Encoded obs `(B, input_dim)` (see `encode_obs`) -> deterministic normalised chunk
-        `(B, h, A)`."""
+    def mean_chunk(self, obs_in: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
+        """Encoded obs `(B, input_dim)` (see `encode_obs`) and, with task heads, the task
+        one-hot `(B, num_tasks)` -> deterministic normalised chunk `(B, h, A)`."""
         raise NotImplementedError
 
     def encode_obs(self, obs: torch.Tensor) -> torch.Tensor:
         """Raw obs `(B, obs_dim)` -> the networks' input: normalised obs plus features."""
         return self.features(obs, self.normalizer.normalize_obs(obs))
+
+    def task_onehot(self, obs: torch.Tensor) -> torch.Tensor | None:
+        """The raw task one-hot the observation ends with (None without task heads)."""
+        return obs[:, -self.num_tasks :] if self.num_tasks else None
+
+    def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        """Raw obs `(B, obs_dim)` -> deterministic normalised chunk `(B, h, A)`."""
+        return self.mean_chunk(self.encode_obs(obs), self.task_onehot(obs))
 
     # --- shared -------------------------------------------------------------------------
     def check_obs(self, obs: torch.Tensor) -> None:
@@ -88,7 +106,7 @@ class ChunkPolicy(nn.Module):
     def distribution(self, obs: torch.Tensor, horizon: int | None = None) -> Normal:
         """Gaussian over normalised chunks, `(B, k, A)` for the first `k = horizon` actions
         (default all `h`): RL that executes only `k` actions scores only those."""
-        mean = self.mean_chunk(self.encode_obs(obs))
+        mean = self.mean(obs)
         return self.gaussian.distribution(mean[:, : horizon or self.chunk_size])
 
     def log_prob(self, obs: torch.Tensor, chunk_norm: torch.Tensor, mask=None) -> torch.Tensor:
@@ -96,7 +114,7 @@ class ChunkPolicy(nn.Module):
         return self.gaussian.log_prob(self.distribution(obs, chunk_norm.shape[1]), chunk_norm, mask)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.value_head(self.encode_obs(obs))
+        return self.value_head(self.encode_obs(obs), self.task_onehot(obs))
 
     @torch.no_grad()
     def predict(self, obs: np.ndarray | torch.Tensor, deterministic: bool = True) -> np.ndarray:
@@ -105,7 +123,7 @@ class ChunkPolicy(nn.Module):
         if obs_t.ndim == 1:
             obs_t = obs_t[None]
         self.check_obs(obs_t)
-        mean = self.mean_chunk(self.encode_obs(obs_t))
+        mean = self.mean(obs_t)
         if not deterministic:
             mean = self.gaussian.distribution(mean).sample()
         return self.normalizer.unnormalize_actions(mean).numpy()

@@ -3,19 +3,41 @@ and a value head. Chunked PPO and ACT-RL reuse both."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.distributions import Normal
 
 
-def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, act=nn.Mish) -> nn.Sequential:
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int | None, act=nn.Mish) -> nn.Sequential:
+    """Linear + activation per hidden width, then a linear output (`out_dim=None`: none, the
+    trunk ends with the last activation)."""
     layers: list[nn.Module] = []
     d = in_dim
     for w in hidden:
         layers += [nn.Linear(d, w), act()]
         d = w
-    layers.append(nn.Linear(d, out_dim))
+    if out_dim is not None:
+        layers.append(nn.Linear(d, out_dim))
     return nn.Sequential(*layers)
+
+
+class TaskHeads(nn.Module):
+    """One linear output layer per task, picked by the task one-hot:
+    `(B, in_dim), (B, num_tasks) -> (B, out_dim)`. Initialised like `nn.Linear`, each head
+    on its own (the multi-head output of multi-task RL: shared features, no task fighting
+    another over the last layer's weights)."""
+
+    def __init__(self, in_dim: int, out_dim: int, num_tasks: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_dim)
+        self.weight = nn.Parameter(torch.empty(num_tasks, in_dim, out_dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num_tasks, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor, task_onehot: torch.Tensor) -> torch.Tensor:
+        w = torch.einsum("bn,nio->bio", task_onehot, self.weight)
+        return torch.einsum("bi,bio->bo", x, w) + task_onehot @ self.bias
 
 
 class GaussianChunkHead(nn.Module):
@@ -64,11 +86,16 @@ class GaussianChunkHead(nn.Module):
 
 
 class ValueHead(nn.Module):
-    """`V(o)`: an MLP on the normalised observation, `(B, obs_dim) -> (B,)`."""
+    """`V(o)`: an MLP on the normalised observation, `(B, obs_dim) -> (B,)`; with
+    `num_tasks > 0` its output layer is one per task (`TaskHeads`)."""
 
-    def __init__(self, obs_dim: int, hidden: tuple[int, ...] = (256, 256)):
+    def __init__(self, obs_dim: int, hidden: tuple[int, ...] = (256, 256), num_tasks: int = 0):
         super().__init__()
-        self.net = mlp(obs_dim, hidden, 1, act=nn.Tanh)
+        self.net = mlp(obs_dim, hidden, None if num_tasks else 1, act=nn.Tanh)
+        self.heads = TaskHeads(hidden[-1], 1, num_tasks) if num_tasks else None
 
-    def forward(self, obs_norm: torch.Tensor) -> torch.Tensor:
-        return self.net(obs_norm).squeeze(-1)
+    def forward(self, obs_norm: torch.Tensor, task_onehot: torch.Tensor | None = None):
+        out = self.net(obs_norm)
+        if self.heads is not None:
+            out = self.heads(out, task_onehot)
+        return out.squeeze(-1)

@@ -8,7 +8,7 @@ import torch
 
 from chunkrl.core.errors import ConfigError
 from chunkrl.policies.base import ChunkPolicy, PolicyConfig
-from chunkrl.policies.heads import mlp
+from chunkrl.policies.heads import TaskHeads, mlp
 
 
 @dataclass
@@ -28,7 +28,13 @@ class MLPChunkPolicy(ChunkPolicy):
 
     def __init__(self, config: MLPPolicyConfig):
         super().__init__(config)
-        self.net = mlp(self.input_dim, config.hidden, config.chunk_size * config.action_dim)
+        out = config.chunk_size * config.action_dim
+        # with task heads the hidden layers are shared and the output layer is one per task
+        self.net = mlp(self.input_dim, config.hidden, None if self.num_tasks else out)
+        self.heads = TaskHeads(config.hidden[-1], out, self.num_tasks) if self.num_tasks else None
 
-    def mean_chunk(self, obs_in: torch.Tensor) -> torch.Tensor:
-        return self.net(obs_in).view(-1, self.config.chunk_size, self.config.action_dim)
+    def mean_chunk(self, obs_in: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
+        out = self.net(obs_in)
+        if self.heads is not None:
+            out = self.heads(out, task)
+        return out.view(-1, self.config.chunk_size, self.config.action_dim)
