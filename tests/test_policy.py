@@ -118,6 +118,7 @@ def test_task_heads_pick_the_output_layer_by_the_one_hot(tmp_path):
         hidden=(16, 16),
         tasks=("a", "b", "c"),
         task_heads=True,
+        value_task_heads=True,
     )
     p = MLPChunkPolicy(cfg)
     obs = torch.randn(6, 8)
@@ -146,5 +147,7 @@ def test_task_heads_pick_the_output_layer_by_the_one_hot(tmp_path):
 def test_task_heads_need_a_task_one_hot():
     with pytest.raises(ConfigError, match="policy.task_heads needs .* got 0 tasks"):
         _policy(task_heads=True)
-    with pytest.raises(ConfigError, match="got 5 tasks for obs_dim 5"):
-        _policy(task_heads=True, tasks=tuple("abcde"))
+    with pytest.raises(
+        ConfigError, match="policy.value_task_heads needs .* got 5 tasks for obs_dim 5"
+    ):
+        _policy(value_task_heads=True, tasks=tuple("abcde"))

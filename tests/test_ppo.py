@@ -225,6 +225,7 @@ def test_ppo_resume_continues_identically(weak_bc, tmp_path):
         train_episode_steps=60,
         buffer_windows="steps",
         final_log_std=-1.5,
+        value_task_heads=True,
     )
     a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
     h = finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))
@@ -238,6 +239,7 @@ def test_ppo_resume_continues_identically(weak_bc, tmp_path):
     assert admitted >= 1 and admitted + rejected >= 5
     ta, _ = load_tensors(a["policy"])
     tb, _ = load_tensors(b["policy"])
+    assert ta["value_head.heads.weight"].shape[0] == 10  # rebuilt with one head per task
     for key in ta:
         torch.testing.assert_close(ta[key], tb[key], rtol=0, atol=0)
 

@@ -140,6 +140,11 @@ def _cmd_finetune(cfg):
         )
         return
     _print_report(r.get("report"))
+    if r.get("rollout_over_sim_time") is not None:
+        print(
+            f"rollout throughput: {r['rollout_over_sim_time']:.2f} x the simulator's own pace "
+            "(median over iterations; 1.00 = nothing but the simulator costs time)"
+        )
     print(f"policy: {r['policy']}\nrun folder: {r['run_dir']} (learning_curve.png, tb/)")
 
 

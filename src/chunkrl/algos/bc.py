@@ -141,6 +141,7 @@ def train_bc(cfg: BCConfig) -> dict:
         hidden=tuple(cfg.hidden),
         obs_features=cfg.obs_features,
         task_heads=cfg.task_heads,
+        value_task_heads=cfg.task_heads,
         init_log_std=cfg.init_log_std,
         env=meta["env"],
         tasks=tuple(meta["tasks"]),

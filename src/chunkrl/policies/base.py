@@ -8,7 +8,7 @@ and value head make any of them an actor-critic for PPO.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
@@ -36,8 +36,10 @@ class PolicyConfig:
     obs_features: str = ""
     """Extra inputs computed from the raw observation (policies/features.py); "" = none."""
     task_heads: bool = False
-    """One output layer per task for the actor and the value head, picked by the task one-hot
-    the observation ends with (one entry per `tasks`); the hidden layers stay shared."""
+    """One actor output layer per task, picked by the task one-hot the observation ends with
+    (one entry per `tasks`); the hidden layers stay shared."""
+    value_task_heads: bool = False
+    """The same for the value head (each task's returns get their own output layer)."""
     env: str = ""
     """Env the policy was trained for (informational; checked at eval)."""
     tasks: tuple[str, ...] = field(default_factory=tuple)
@@ -46,11 +48,12 @@ class PolicyConfig:
         for name in ("obs_dim", "action_dim", "chunk_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
-        if self.task_heads and not 0 < len(self.tasks) < self.obs_dim:
-            raise ConfigError(
-                f"policy.task_heads needs an observation ending with a one-hot over the tasks; "
-                f"got {len(self.tasks)} tasks for obs_dim {self.obs_dim}"
-            )
+        for name in ("task_heads", "value_task_heads"):
+            if getattr(self, name) and not 0 < len(self.tasks) < self.obs_dim:
+                raise ConfigError(
+                    f"policy.{name} needs an observation ending with a one-hot over the tasks; "
+                    f"got {len(self.tasks)} tasks for obs_dim {self.obs_dim}"
+                )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -69,9 +72,10 @@ class ChunkPolicy(nn.Module):
         self.input_dim = config.obs_dim + self.features.dim
         """Width of what the networks see: the normalised observation plus its features."""
         self.num_tasks = len(config.tasks) if config.task_heads else 0
-        """Task heads: how many (0: one output layer for all tasks)."""
+        """Actor task heads: how many (0: one output layer for all tasks)."""
+        value_tasks = len(config.tasks) if config.value_task_heads else 0
         self.gaussian = GaussianChunkHead(config.chunk_size, config.action_dim, config.init_log_std)
-        self.value_head = ValueHead(self.input_dim, config.value_hidden, self.num_tasks)
+        self.value_head = ValueHead(self.input_dim, config.value_hidden, value_tasks)
 
     @property
     def chunk_size(self) -> int:
@@ -89,13 +93,27 @@ class ChunkPolicy(nn.Module):
 
     def task_onehot(self, obs: torch.Tensor) -> torch.Tensor | None:
         """The raw task one-hot the observation ends with (None without task heads)."""
-        return obs[:, -self.num_tasks :] if self.num_tasks else None
+        n = len(self.config.tasks)
+        heads = self.config.task_heads or self.config.value_task_heads
+        return obs[:, -n:] if heads else None
 
     def mean(self, obs: torch.Tensor) -> torch.Tensor:
         """Raw obs `(B, obs_dim)` -> deterministic normalised chunk `(B, h, A)`."""
         return self.mean_chunk(self.encode_obs(obs), self.task_onehot(obs))
 
     # --- shared -------------------------------------------------------------------------
+    def with_value_task_heads(self) -> ChunkPolicy:
+        """This policy with a value head that has one output layer per task, freshly
+        initialised (from torch's global RNG); every other weight is copied. RL uses it on a
+        BC checkpoint, whose value head was never trained."""
+        if self.config.value_task_heads:
+            return self
+        new = type(self)(replace(self.config, value_task_heads=True))
+        state = {k: v for k, v in self.state_dict().items() if not k.startswith("value_head.")}
+        missing, unexpected = new.load_state_dict(state, strict=False)
+        assert not unexpected and all(k.startswith("value_head.") for k in missing)
+        return new.train(self.training)
+
     def check_obs(self, obs: torch.Tensor) -> None:
         if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:
             raise EnvError(
