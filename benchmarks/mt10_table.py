@@ -167,6 +167,27 @@ def ppo(name: str, init: Path, seed: int, steps: int, episodes: int, **kw) -> di
     }
 
 
+def store_runs(args, out: list[dict]) -> dict:
+    """Add this invocation's runs to its row of RESULTS; returns the whole store."""
+    # re-read under a lock: rows (and seeds) run in parallel processes share the file
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    with open(RESULTS.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        store = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"rows": {}}
+        # seeds of one row may run as separate processes: keep the other seeds' runs
+        key = f"{args.row}:{args.tag}" if args.tag else args.row
+        mine = {r["name"] for r in out}
+        kept = [r for r in store["rows"].get(key, {}).get("runs", []) if r["name"] not in mine]
+        store["rows"][key] = {
+            "date": str(date.today()),
+            "machine": platform.node(),
+            "args": vars(args),
+            "runs": sorted(kept + out, key=lambda r: r["name"]),
+        }
+        RESULTS.write_text(json.dumps(store, indent=2))
+    return store
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument(
@@ -260,23 +281,7 @@ def main() -> None:
                         rollout_chunks=32,
                     )
                 )
-        # re-read under a lock: rows (and seeds) run in parallel processes share the file
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        lock = open(RESULTS.with_suffix(".lock"), "w")  # noqa: SIM115
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        store = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"rows": {}}
-        # seeds of one row may run as separate processes: keep the other seeds' runs
-        key = f"{args.row}:{args.tag}" if args.tag else args.row
-        mine = {r["name"] for r in out}
-        kept = [r for r in store["rows"].get(key, {}).get("runs", []) if r["name"] not in mine]
-        store["rows"][key] = {
-            "date": str(date.today()),
-            "machine": platform.node(),
-            "args": vars(args),
-            "runs": sorted(kept + out, key=lambda r: r["name"]),
-        }
-        RESULTS.write_text(json.dumps(store, indent=2))
-        lock.close()
+            store = store_runs(args, out)  # after every seed: a killed job keeps its runs
     if args.table:
         print(table(store))
     if args.plot:

@@ -151,3 +151,29 @@ def test_task_heads_need_a_task_one_hot():
         ConfigError, match="policy.value_task_heads needs .* got 5 tasks for obs_dim 5"
     ):
         _policy(value_task_heads=True, tasks=tuple("abcde"))
+
+
+def test_adding_task_heads_to_a_trained_policy_keeps_its_actions():
+    """Actor heads start as copies of the shared output layer (same actions, every task);
+    the value head is rebuilt; one head moved changes only its own task."""
+    torch.manual_seed(0)
+    cfg = MLPPolicyConfig(
+        obs_dim=8, action_dim=2, chunk_size=3, hidden=(16, 16), tasks=tuple("abc")
+    )
+    p = MLPChunkPolicy(cfg)
+    with torch.no_grad():
+        p.normalizer.obs_std.fill_(2.0)
+    q = p.with_task_heads(actor=True, value=True)
+    assert q.config.task_heads and q.config.value_task_heads and not p.config.task_heads
+    obs = torch.randn(6, 8)
+    obs[:, 5:] = torch.eye(3)[[0, 1, 2, 0, 1, 2]]
+    torch.testing.assert_close(q.mean(obs), p.mean(obs))
+    torch.testing.assert_close(q.normalizer.obs_std, p.normalizer.obs_std)
+    assert q.value(obs).shape == (6,)
+    with torch.no_grad():
+        q.heads.bias[2].add_(1.0)
+    is_c = obs[:, 7] == 1
+    torch.testing.assert_close(q.mean(obs)[~is_c], p.mean(obs)[~is_c])
+    assert q.with_task_heads(actor=True, value=True) is q
+    with pytest.raises(ConfigError, match="policy.task_heads needs"):
+        _policy().with_task_heads(actor=True)

@@ -419,3 +419,16 @@ def test_ppo_with_task_heads_trains_only_the_heads_of_its_tasks(mt10_demos, tmp_
         assert not torch.equal(after[key][reach], before[key][reach]), key
         torch.testing.assert_close(after[key][push], before[key][push], rtol=0, atol=0)
     assert not torch.equal(after["net.0.weight"], before["net.0.weight"])  # shared trunk
+
+
+def test_ppo_adds_task_heads_to_a_shared_output_bc_policy(weak_bc, tmp_path):
+    """--task-heads on a plain BC checkpoint: every task's head starts as the shared output
+    layer; fine-tuning on reach moves reach's head only."""
+    r = finetune(_ppo(weak_bc, tmp_path / "p", task_heads=True, value_task_heads=True))
+    before, _ = load_tensors(weak_bc)
+    after, _ = load_tensors(r["policy"])
+    shared = before["net.4.weight"].T  # hidden=(64, 64): net.0, net.2, output net.4
+    reach, push = 0, 1
+    torch.testing.assert_close(after["heads.weight"][push], shared, rtol=0, atol=0)
+    assert not torch.equal(after["heads.weight"][reach], shared)
+    assert load_policy(r["policy"]).config.task_heads

@@ -132,6 +132,9 @@ class PPOConfig:
     """beta_KL of the anchor to the initial policy (0: off)."""
     kl_decay: float = 1.0
     """beta_KL is multiplied by this after every iteration."""
+    task_heads: bool = False
+    """Give the actor one output layer per task, each starting as a copy of the checkpoint's
+    shared one (the policy acts as before; RL then adapts each task's layer on its own)."""
     value_task_heads: bool = False
     """Give the value head one output layer per task (rebuilt fresh when the checkpoint has
     none: BC never trains it), so each task's returns get their own."""
@@ -214,10 +217,11 @@ def finetune(cfg: PPOConfig) -> dict:
     cfg.validate()
     # ---- inputs first, so a bad input writes nothing --------------------------------------
     policy = load_policy(cfg.init)
-    if cfg.value_task_heads:
-        with torch.random.fork_rng():  # the new head's init, seeded, before seed_everything
+    if cfg.task_heads or cfg.value_task_heads:
+        with torch.random.fork_rng():  # the new heads' init, seeded, before seed_everything
             torch.manual_seed(cfg.seed)
-            policy = policy.with_value_task_heads()  # ConfigError without a task one-hot
+            # ConfigError without a task one-hot
+            policy = policy.with_task_heads(actor=cfg.task_heads, value=cfg.value_task_heads)
     env_name = cfg.env or policy.config.env
     suite = get_suite(env_name)
     tasks = list(cfg.tasks) or list(suite.tasks)

@@ -102,17 +102,39 @@ class ChunkPolicy(nn.Module):
         return self.mean_chunk(self.encode_obs(obs), self.task_onehot(obs))
 
     # --- shared -------------------------------------------------------------------------
-    def with_value_task_heads(self) -> ChunkPolicy:
-        """This policy with a value head that has one output layer per task, freshly
-        initialised (from torch's global RNG); every other weight is copied. RL uses it on a
-        BC checkpoint, whose value head was never trained."""
-        if self.config.value_task_heads:
+    def with_task_heads(self, actor: bool = False, value: bool = False) -> ChunkPolicy:
+        """This policy with one output layer per task added to the actor and/or the value
+        head. New actor heads start as copies of the shared output layer, so the policy acts
+        exactly as before; a new value head is freshly initialised (from torch's global RNG;
+        BC never trains it). Every other weight is copied."""
+        add_actor = actor and not self.config.task_heads
+        add_value = value and not self.config.value_task_heads
+        if not (add_actor or add_value):
             return self
-        new = type(self)(replace(self.config, value_task_heads=True))
-        state = {k: v for k, v in self.state_dict().items() if not k.startswith("value_head.")}
-        missing, unexpected = new.load_state_dict(state, strict=False)
-        assert not unexpected and all(k.startswith("value_head.") for k in missing)
+        cfg = replace(
+            self.config,
+            task_heads=self.config.task_heads or actor,
+            value_task_heads=self.config.value_task_heads or value,
+        )
+        new = type(self)(cfg)
+        state = new.state_dict()
+        for key, tensor in self.state_dict().items():
+            if add_value and key.startswith("value_head."):
+                continue
+            if key in state and state[key].shape == tensor.shape:
+                state[key] = tensor
+        if add_actor:
+            out = self.output_layer_prefix()
+            weight, bias = self.state_dict()[f"{out}.weight"], self.state_dict()[f"{out}.bias"]
+            state["heads.weight"] = weight.T.expand_as(state["heads.weight"]).clone()
+            state["heads.bias"] = bias.expand_as(state["heads.bias"]).clone()
+        new.load_state_dict(state)
         return new.train(self.training)
+
+    def output_layer_prefix(self) -> str:
+        """State-dict prefix of the actor's shared output `nn.Linear` (families that support
+        adding task heads to a trained policy name it)."""
+        raise NotImplementedError(f"{self.family} policies cannot add task heads")
 
     def check_obs(self, obs: torch.Tensor) -> None:
         if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:

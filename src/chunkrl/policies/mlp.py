@@ -38,3 +38,6 @@ class MLPChunkPolicy(ChunkPolicy):
         if self.heads is not None:
             out = self.heads(out, task)
         return out.view(-1, self.config.chunk_size, self.config.action_dim)
+
+    def output_layer_prefix(self) -> str:
+        return f"net.{len(self.net) - 1}"
