@@ -31,13 +31,12 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from sft_table import FEATURES  # benchmarks/ is on sys.path when run as a script
+from sft_table import FEATURES, bc_settings, demos_file  # benchmarks/ is on sys.path
 
 from chunkrl.algos import BCConfig, PPOConfig, finetune, train_bc
 from chunkrl.data import CollectConfig, collect_demos
 
 SFT = Path("runs/bench/sft")
-DEMOS = SFT / "demos_mt10_100.h5"
 ROOT = Path("runs/bench/ppo")
 RESULTS = Path("benchmarks/results/ppo_mt10.json")
 # the base settings of every row (recorded in BENCHMARKS.md): the first tuned configuration,
@@ -73,10 +72,11 @@ SFT_INFIX = [""]  # set by --sft-features for this invocation
 
 
 def sft(
-    n_demos: int, seed: int, demos: Path = DEMOS, name: str | None = None, episodes: int = 50
+    n_demos: int, seed: int, demos: Path | None = None, name: str | None = None, episodes: int = 50
 ) -> Path:
     """The SFT start of a row (trained here if missing, with sft_table.py's settings)."""
     infix = SFT_INFIX[0]
+    demos = demos or demos_file(SFT_FEATURES[infix])
     name = name or f"sft{n_demos}_seed{seed}"
     run = SFT / name.replace("_seed", f"{infix}_seed")
     if not (run / "policy.safetensors").exists():
@@ -84,7 +84,7 @@ def sft(
             BCConfig(
                 dataset=demos,
                 run_dir=run,
-                **SFT_FEATURES[infix],
+                **bc_settings(SFT_FEATURES[infix]),
                 max_demos_per_task=n_demos,
                 seed=seed,
                 eval_episodes=episodes,
@@ -136,7 +136,7 @@ def ppo(name: str, init: Path, seed: int, steps: int, episodes: int, **kw) -> di
         name = name.replace("_seed", f"_{OVERRIDES['tag']}_seed")
     cfg = PPOConfig(
         init=init,
-        demos=kw.pop("demos", DEMOS),
+        demos=kw.pop("demos", None) or demos_file(SFT_FEATURES[SFT_INFIX[0]]),
         run_dir=ROOT / name,
         seed=seed,
         steps=steps,
@@ -203,7 +203,7 @@ def main() -> None:
         choices=sorted(SFT_FEATURES),
         default="",
         help="start from SFT policies with these settings (rel: obs_features=metaworld_relative; "
-        "relmh: + task_heads)",
+        "relmh: + task_heads; relfx: rel, demos of the corrected reach script)",
     )
     ap.add_argument("--table", action="store_true")
     ap.add_argument("--plot", action="store_true", help="learning curves -> benchmarks/results/")
@@ -266,7 +266,13 @@ def main() -> None:
                 demos50 = SFT / "demos_mt50_10.h5"
                 if not demos50.exists():
                     collect_demos(
-                        CollectConfig(env="metaworld/mt50", out=demos50, episodes_per_task=10)
+                        # the scripts as shipped, as for the stored MT50 rows
+                        CollectConfig(
+                            env="metaworld/mt50",
+                            out=demos50,
+                            episodes_per_task=10,
+                            expert_fixes=False,
+                        )
                     )
                 init = sft(10, s, demos50, name=f"mt50_sft10_seed{s}", episodes=args.episodes)
                 out.append(

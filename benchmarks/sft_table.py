@@ -23,13 +23,39 @@ from chunkrl.data import CollectConfig, collect_demos
 
 ROOT = Path("runs/bench/sft")
 PAPER = {10: (0.70, 69.5, 66.62), 100: (0.89, 67.8, 65.65)}
-# --features: run-name infix -> the policies' BCConfig settings (mt10_table.py uses the same runs)
+# --features: run-name infix -> the policies' BCConfig settings and which demos they learn
+# from (mt10_table.py uses the same runs). expert_fixes: demos of the corrected reach script
+# (experts/metaworld.py); the rows before it was corrected used the scripts as shipped.
 FEATURES: dict[str, dict] = {
     "": {},
     "rel": {"obs_features": "metaworld_relative"},
     "relmh": {"obs_features": "metaworld_relative", "task_heads": True},
+    "relfx": {"obs_features": "metaworld_relative", "expert_fixes": True},
 }
-DESCRIBE = {"": "", "rel": ", relative features", "relmh": ", relative features, task heads"}
+DEMOS = {False: ROOT / "demos_mt10_100.h5", True: ROOT / "demos_mt10_100_fixed.h5"}
+
+
+def demos_file(variant: dict, episodes_per_task: int = 100) -> Path:
+    """The 100-demos-per-task MT10 file a variant learns from (collected if missing)."""
+    fixes = variant.get("expert_fixes", False)
+    path = DEMOS[fixes]
+    if not path.exists():
+        collect_demos(
+            CollectConfig(out=path, episodes_per_task=episodes_per_task, expert_fixes=fixes)
+        )
+    return path
+
+
+def bc_settings(variant: dict) -> dict:
+    return {k: v for k, v in variant.items() if k != "expert_fixes"}
+
+
+DESCRIBE = {
+    "": "",
+    "rel": ", relative features",
+    "relmh": ", relative features, task heads",
+    "relfx": ", relative features, demos of the corrected reach script",
+}
 
 
 def main() -> None:
@@ -43,14 +69,13 @@ def main() -> None:
         choices=sorted(FEATURES),
         default="",
         help="rel: policies also see hand/object/goal differences (obs_features=metaworld_relative); "
-        "relmh: and have one output layer per task (task_heads); "
+        "relmh: and have one output layer per task (task_heads); relfx: rel, learning from demos "
+        "of the corrected reach script (demos_mt10_100_fixed.h5); "
         "runs are sft<N>rel_seed<S>, results sft_mt10_rel.{json,md}",
     )
     args = ap.parse_args()
-    features = FEATURES[args.features]
-    demos = ROOT / "demos_mt10_100.h5"
-    if not demos.exists():
-        collect_demos(CollectConfig(out=demos, episodes_per_task=max(args.demos)))
+    features = bc_settings(FEATURES[args.features])
+    demos = demos_file(FEATURES[args.features], max(args.demos))
     rows = {}
     for n in args.demos:
         runs = []

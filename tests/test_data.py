@@ -84,3 +84,30 @@ def test_collected_demos_are_successful_and_capped(mt10_demos):
     assert all(np.abs(e.actions).max() <= 1.0 for e in eps)
     assert all(e.seed < 1_000_000 for e in eps)  # disjoint from evaluation seeds
     assert 0.5 < meta["expert"]["reach-v3"]["expert_success"] <= 1.0
+
+
+def test_reach_expert_aims_the_tcp_unless_run_as_shipped():
+    """MetaWorld's reach script parks the TCP 4.5 cm from the goal (success radius 5 cm);
+    the fixed expert puts it on the goal, and gets there sooner."""
+    from chunkrl.envs import make_env
+    from chunkrl.experts import make_expert
+
+    env = make_env("metaworld/mt10", task="reach-v3", terminate_on_success=False)
+    parked, first = {}, {}
+    for fixes in (True, False):
+        expert = make_expert("metaworld/mt10", "reach-v3", fixes=fixes)
+        dists, firsts = [], []
+        for seed in range(4):
+            obs, _ = env.reset(seed=seed)
+            hit = None
+            for t in range(120):
+                obs, _, _, _, info = env.step(expert.act(obs))
+                if info["success"] and hit is None:
+                    hit = t + 1
+            assert hit is not None
+            firsts.append(hit)
+            dists.append(np.linalg.norm(env._env.tcp_center - env._env._target_pos))
+        parked[fixes], first[fixes] = max(dists), np.mean(firsts)
+    assert parked[True] < 0.02 and 0.04 < parked[False] < 0.05
+    assert first[True] < first[False]
+    env.close()

@@ -26,6 +26,8 @@ class EvalConfig:
     """A policy .safetensors file (e.g. runs/bc/policy.safetensors)."""
     expert: bool = False
     """Evaluate the scripted expert instead of a checkpoint (needs --env and --out)."""
+    expert_fixes: bool = True
+    """With --expert: correct the shipped scripts' known flaws (as `collect` does)."""
     env: str | None = None
     """Env to evaluate on (default: the env the policy was trained on)."""
     episodes: int = 50
@@ -62,7 +64,9 @@ def run_eval(cfg: EvalConfig) -> dict:
     from chunkrl.policies import load_policy
 
     cfg.validate()
-    policy = ScriptedPolicy(cfg.env) if cfg.expert else load_policy(cfg.checkpoint)
+    policy = (
+        ScriptedPolicy(cfg.env, cfg.expert_fixes) if cfg.expert else load_policy(cfg.checkpoint)
+    )
     env = cfg.env or policy.config.env
     kwargs = {}
     if cfg.executor == "open_loop":

@@ -37,6 +37,9 @@ class CollectConfig:
     """Give up on a task after `factor * episodes_per_task` attempts."""
     num_workers: int = 2
     """Processes collecting tasks in parallel (0 = in-process)."""
+    expert_fixes: bool = True
+    """Correct known flaws of the shipped scripts (MetaWorld reach: aim the TCP, not the
+    hand, at the goal; experts/metaworld.py). --no-expert-fixes: the scripts as shipped."""
     overwrite: bool = False
     """Replace `out` if it exists."""
 
@@ -57,9 +60,9 @@ class CollectConfig:
 
 
 def _collect_task(args) -> tuple[list[Episode], int]:
-    env_name, task, n, max_steps, seed, max_attempts = args
+    env_name, task, n, max_steps, seed, max_attempts, fixes = args
     env = make_env(env_name, task=task, max_episode_steps=max_steps)
-    expert = make_expert(env_name, task)
+    expert = make_expert(env_name, task, fixes)
     kept, attempts = [], 0
     while len(kept) < n and attempts < max_attempts:
         goal_seed = seed + attempts
@@ -110,6 +113,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
             cfg.max_steps,
             cfg.seed,
             cfg.max_attempts_factor * cfg.episodes_per_task,
+            cfg.expert_fixes,
         )
         for t in suite.tasks
     ]
@@ -142,6 +146,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
         "max_steps": cfg.max_steps,
         "seed": cfg.seed,
         "episodes_per_task": cfg.episodes_per_task,
+        "expert_fixes": cfg.expert_fixes,
         "expert": per_task,
     }
     write_episodes(cfg.out, episodes, env_args)

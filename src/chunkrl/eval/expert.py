@@ -26,12 +26,12 @@ class ScriptedPolicy:
 
     chunk_size = 1
 
-    def __init__(self, env_name: str):
+    def __init__(self, env_name: str, fixes: bool = True):
         suite = get_suite(env_name)
         env = make_env(env_name, task=suite.tasks[0])
         self.config = _Config(env.observation_space.shape[0], env.action_space.shape[0], env_name)
         env.close()
-        self.experts = [make_expert(env_name, t) for t in suite.tasks]
+        self.experts = [make_expert(env_name, t, fixes) for t in suite.tasks]
         self.multitask = suite.multitask
 
     def eval(self):
