@@ -35,14 +35,13 @@ FEATURES: dict[str, dict] = {
 DEMOS = {False: ROOT / "demos_mt10_100.h5", True: ROOT / "demos_mt10_100_fixed.h5"}
 
 
-def demos_file(variant: dict, episodes_per_task: int = 100) -> Path:
-    """The 100-demos-per-task MT10 file a variant learns from (collected if missing)."""
+def demos_file(variant: dict) -> Path:
+    """The 100-demos-per-task MT10 file a variant learns from (collected if missing; rows
+    with fewer demos take the first N per task)."""
     fixes = variant.get("expert_fixes", False)
     path = DEMOS[fixes]
     if not path.exists():
-        collect_demos(
-            CollectConfig(out=path, episodes_per_task=episodes_per_task, expert_fixes=fixes)
-        )
+        collect_demos(CollectConfig(out=path, episodes_per_task=100, expert_fixes=fixes))
     return path
 
 
@@ -75,7 +74,7 @@ def main() -> None:
     )
     args = ap.parse_args()
     features = bc_settings(FEATURES[args.features])
-    demos = demos_file(FEATURES[args.features], max(args.demos))
+    demos = demos_file(FEATURES[args.features])
     rows = {}
     for n in args.demos:
         runs = []
