@@ -201,3 +201,25 @@ def test_reward_modes_and_success_bonus():
     assert scaled_r[-1] == pytest.approx(0.01 * raw[-1] + 10.0)
     with pytest.raises(EnvError, match="reward_mode"):
         make_env("metaworld/reach-v3", reward_mode="shaped")
+
+
+class SucceedsFromEnv(CountingEnv):
+    """Succeeds at every step from `from_step` on without terminating."""
+
+    def __init__(self, from_step, trunc_at):
+        super().__init__(trunc_at=trunc_at)
+        self.from_step = from_step
+
+    def step(self, action):
+        obs, r, term, trunc, _ = super().step(action)
+        return obs, r, term, trunc, {"success": self.t >= self.from_step}
+
+
+def test_vector_env_reports_the_first_success_of_an_episode_that_goes_on():
+    with ChunkVecEnv([lambda: SucceedsFromEnv(6, 10), lambda: SucceedsFromEnv(99, 10)]) as venv:
+        venv.reset()
+        for _ in range(3):
+            s = venv.step(np.zeros((2, 4, 2)))
+    assert s.truncated.all() and (s.episode_length == 10).all()
+    np.testing.assert_array_equal(s.episode_success, [True, False])
+    np.testing.assert_array_equal(s.episode_first_success, [6, 0])

@@ -343,6 +343,26 @@ def test_training_envs_get_the_configured_reward_and_episode_limit():
         assert 0 < r < 0.1  # MetaWorld's dense reward (0-10) scaled by 0.01
     finally:
         env.close()
+    going_on = PPOConfig(train_terminate_on_success=False, envs_per_task=1)
+    env = train_env_fns(going_on, "metaworld/mt10", ["reach-v3"])[0]()
+    assert not env.unwrapped.terminate_on_success
+    env.close()
+    from chunkrl.core import ConfigError
+
+    with pytest.raises(ConfigError, match="needs buffer_windows='steps'"):
+        PPOConfig(train_terminate_on_success=False, buffer_windows="chunks").validate()
+
+
+def test_ppo_episodes_that_go_on_after_success(weak_bc, tmp_path):
+    r = finetune(
+        _ppo(weak_bc, tmp_path / "p", train_terminate_on_success=False, buffer_windows="steps")
+    )
+    assert r["env_steps"] >= 1_000
+    # 2 envs x 500 steps with 100-step episodes: every ended episode was judged for the buffer
+    admitted, rejected, _ = load_tensors(tmp_path / "p/checkpoints/last_state.safetensors")[0][
+        "extra.buffer.counters"
+    ].tolist()
+    assert admitted + rejected >= 8
 
 
 def test_task_allocator_gives_failing_tasks_more_envs_and_balances_workers():

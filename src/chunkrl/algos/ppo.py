@@ -150,6 +150,12 @@ class PPOConfig:
     """Multiplies every reward (dense MetaWorld rewards are 0-10 per step)."""
     success_bonus: float = 0.0
     """Added on the success step, after scaling (see MetaWorldEnv)."""
+    train_terminate_on_success: bool = True
+    """False: training episodes go on after the first success to the training limit, and the
+    sparse reward pays every step spent succeeding, so the agent learns to get well inside the
+    success region instead of grazing its edge (evaluation still ends at the first success);
+    episode lengths and buffer admission use the first success, and admitted episodes enter
+    the buffer up to it. Needs `buffer_windows=steps`."""
     max_episode_steps: int = 500
     """Episode limit for evaluation (and training unless --train-episode-steps is set)."""
     train_episode_steps: int | None = None
@@ -200,6 +206,8 @@ class PPOConfig:
             raise ConfigError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
         if self.chunk is not None:
             require_at_least(self, ("chunk",))
+        if not self.train_terminate_on_success and self.buffer_windows != "steps":
+            raise ConfigError("train_terminate_on_success=False needs buffer_windows='steps'")
         if self.task_sampling not in ("uniform", "adaptive"):
             raise ConfigError(
                 f"task_sampling must be 'uniform' or 'adaptive', got {self.task_sampling!r}"
@@ -446,13 +454,16 @@ def finetune(cfg: PPOConfig) -> dict:
                     traj[i][1].append(executed[i][None])
                     traj[i][2].append((np.arange(k) < ran)[None])
                 if out.done[i]:
-                    length, success = int(out.episode_length[i]), bool(out.episode_success[i])
+                    success = bool(out.episode_success[i])
+                    # steps to the first success (= the episode when it ends there)
+                    length = int(out.episode_first_success[i] if success else out.episode_length[i])
                     ep_stats.append((int(task_idx[i]), success, length))
                     if allocator is not None:
                         allocator.record(int(task_idx[i]), success)
                     if cfg.self_bc and cfg.grow_buffer:
                         o, c = np.concatenate(traj[i][0]), np.concatenate(traj[i][1])
                         if cfg.buffer_windows == "steps":
+                            o, c = o[:length], c[:length]  # up to the first success
                             idx, m = chunk_indices(len(c), k)
                             c = c[idx]
                         else:
@@ -632,6 +643,7 @@ def train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
         tasks,
         per_task,
         max_episode_steps=cfg.train_limit,
+        terminate_on_success=cfg.train_terminate_on_success,
         reward_mode=cfg.reward_mode,
         reward_scale=cfg.reward_scale,
         success_bonus=cfg.success_bonus,

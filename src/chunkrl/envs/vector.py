@@ -29,7 +29,9 @@ class VecChunkStep:
     bootstrap a truncated episode). `rewards` is `(N, h)`, zero past `steps`; `step_obs`
     `(N, h, obs_dim)` is the observation each action of the chunk was taken in (zero past
     `steps`), so a caller can keep every step of an episode, not only chunk starts.
-    Episode statistics (`episode_*`) are valid where `terminated | truncated`.
+    Episode statistics (`episode_*`) are valid where `terminated | truncated`;
+    `episode_first_success` is the step of the first success (0: none), which is the episode's
+    length when it terminates on success.
     `sim_seconds` is the time each env spent simulating its part of the call (its steps and
     an auto-reset; not rendering) and `sim_wall` the busiest worker's total: what the call
     would have taken with nothing but the simulator running.
@@ -47,6 +49,7 @@ class VecChunkStep:
     episode_return: np.ndarray
     episode_length: np.ndarray
     episode_success: np.ndarray
+    episode_first_success: np.ndarray
     sim_seconds: np.ndarray
     frames: dict[int, list[np.ndarray]]
     sim_wall: float = 0.0
@@ -75,6 +78,7 @@ class _EnvGroup:
         self.ep_return = np.zeros(n)
         self.ep_length = np.zeros(n, np.int64)
         self.ep_success = np.zeros(n, bool)
+        self.ep_first_success = np.zeros(n, np.int64)
         self.last_obs = [None] * n
 
     def spaces(self):
@@ -92,6 +96,7 @@ class _EnvGroup:
             self.ep_return[i] = 0.0
             self.ep_length[i] = 0
             self.ep_success[i] = False
+            self.ep_first_success[i] = 0
             self.last_obs[i] = o
             obs.append(o)
         return np.stack(obs)
@@ -112,6 +117,7 @@ class _EnvGroup:
             "episode_return": np.zeros(n),
             "episode_length": np.zeros(n, np.int64),
             "episode_success": np.zeros(n, bool),
+            "episode_first_success": np.zeros(n, np.int64),
             "sim_seconds": np.zeros(n),
             "frames": {},
         }
@@ -129,6 +135,8 @@ class _EnvGroup:
                 out["rewards"][i, k] = r
                 if info.get("success", False):
                     out["success"][i] = True
+                    if not self.ep_first_success[i]:
+                        self.ep_first_success[i] = self.ep_length[i] + k + 1
                 if frames is not None:
                     t_render = time.perf_counter()
                     frames.append(env.render())
@@ -149,6 +157,7 @@ class _EnvGroup:
                 out["episode_return"][i] = self.ep_return[i]
                 out["episode_length"][i] = self.ep_length[i]
                 out["episode_success"][i] = self.ep_success[i]
+                out["episode_first_success"][i] = self.ep_first_success[i]
                 if self.autoreset:
                     obs = self.reset([i], [None])[0]
             out["sim_seconds"][i] = time.perf_counter() - t0 - render_s
