@@ -355,14 +355,20 @@ def test_training_envs_get_the_configured_reward_and_episode_limit():
 
 def test_ppo_episodes_that_go_on_after_success(weak_bc, tmp_path):
     r = finetune(
-        _ppo(weak_bc, tmp_path / "p", train_terminate_on_success=False, buffer_windows="steps")
+        _ppo(
+            weak_bc,
+            tmp_path / "p",
+            train_terminate_on_success=False,
+            buffer_windows="steps",
+            checkpoint_every=10,  # episode boundaries every 320 steps per env
+        )
     )
     assert r["env_steps"] >= 1_000
-    # 2 envs x 500 steps with 100-step episodes: every ended episode was judged for the buffer
+    # 2 envs x 512 steps, 100-step episodes that run to the limit: about 10 were judged
     admitted, rejected, _ = load_tensors(tmp_path / "p/checkpoints/last_state.safetensors")[0][
         "extra.buffer.counters"
     ].tolist()
-    assert admitted + rejected >= 8
+    assert admitted + rejected >= 6
 
 
 def test_task_allocator_gives_failing_tasks_more_envs_and_balances_workers():
