@@ -62,6 +62,7 @@ PLOT_ROWS = (
     "ppo_selfbc:v3rel",
     "ppo_selfbc:v3rel_ad",
     "ppo_only:v3rel",
+    "ppo_selfbc:v4vh",
 )
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
