@@ -177,22 +177,16 @@ def test_demo_buffer_admission_and_eviction():
     assert len(other) == len(buf) and other.admitted == 4
 
 
+def _bc(demos, run_dir, **kw):
+    """A small, briefly trained BC policy (a weak start for RL); returns its path."""
+    base = dict(steps=150, hidden=(64, 64), batch_size=64, eval_episodes=0, progress=False)
+    return train_bc(BCConfig(dataset=demos, run_dir=run_dir, **{**base, **kw}))["policy"]
+
+
 @pytest.fixture(scope="module")
 def weak_bc(mt10_demos, tmp_path_factory):
     """A deliberately under-trained BC policy (weak start for RL)."""
-    run = tmp_path_factory.mktemp("bc")
-    r = train_bc(
-        BCConfig(
-            dataset=mt10_demos,
-            run_dir=run / "bc",
-            steps=150,
-            hidden=(64, 64),
-            batch_size=64,
-            eval_episodes=0,
-            progress=False,
-        )
-    )
-    return r["policy"]
+    return _bc(mt10_demos, tmp_path_factory.mktemp("bc") / "bc")
 
 
 def _ppo(init, run_dir, **kw):
@@ -425,20 +419,9 @@ def test_adaptive_task_sampling_runs_and_resumes_identically(weak_bc, tmp_path):
 def test_ppo_with_task_heads_trains_only_the_heads_of_its_tasks(mt10_demos, tmp_path):
     """A task-heads policy fine-tuned on reach alone: reach's actor and value heads move,
     push's stay exactly as they were (Adam steps of a zero gradient are zero)."""
-    bc = train_bc(
-        BCConfig(
-            dataset=mt10_demos,
-            run_dir=tmp_path / "bc",
-            steps=50,
-            hidden=(32, 32),
-            batch_size=64,
-            eval_episodes=0,
-            progress=False,
-            task_heads=True,
-        )
-    )
-    r = finetune(_ppo(bc["policy"], tmp_path / "p"))
-    before, _ = load_tensors(bc["policy"])
+    bc = _bc(mt10_demos, tmp_path / "bc", steps=50, hidden=(32, 32), task_heads=True)
+    r = finetune(_ppo(bc, tmp_path / "p"))
+    before, _ = load_tensors(bc)
     after, _ = load_tensors(r["policy"])
     reach, push = 0, 1  # MT10 order
     for key in ("heads.weight", "value_head.heads.weight"):

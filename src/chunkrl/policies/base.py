@@ -117,23 +117,24 @@ class ChunkPolicy(nn.Module):
             value_task_heads=self.config.value_task_heads or value,
         )
         new = type(self)(cfg)
-        state = new.state_dict()
-        for key, tensor in self.state_dict().items():
-            if add_value and key.startswith("value_head."):
-                continue
-            if key in state and state[key].shape == tensor.shape:
-                state[key] = tensor
+        old, state = self.state_dict(), new.state_dict()
+        # what both have is copied (a shape mismatch fails loudly in load_state_dict); what
+        # only the old one has is the output layer the new heads replace
+        for key in old.keys() & state.keys():
+            if not (add_value and key.startswith("value_head.")):
+                state[key] = old[key]
         if add_actor:
-            out = self.output_layer_prefix()
-            weight, bias = self.state_dict()[f"{out}.weight"], self.state_dict()[f"{out}.bias"]
-            state["heads.weight"] = weight.T.expand_as(state["heads.weight"]).clone()
-            state["heads.bias"] = bias.expand_as(state["heads.bias"]).clone()
+            shared, heads = self.task_head_layers()
+            state[f"{heads}.weight"] = (
+                old[f"{shared}.weight"].T.expand_as(state[f"{heads}.weight"]).clone()
+            )
+            state[f"{heads}.bias"] = old[f"{shared}.bias"].expand_as(state[f"{heads}.bias"]).clone()
         new.load_state_dict(state)
         return new.train(self.training)
 
-    def output_layer_prefix(self) -> str:
-        """State-dict prefix of the actor's shared output `nn.Linear` (families that support
-        adding task heads to a trained policy name it)."""
+    def task_head_layers(self) -> tuple[str, str]:
+        """State-dict prefixes of the actor's shared output `nn.Linear` and of the
+        `TaskHeads` that replace it (families that support adding task heads name them)."""
         raise NotImplementedError(f"{self.family} policies cannot add task heads")
 
     def check_obs(self, obs: torch.Tensor) -> None:

@@ -39,5 +39,5 @@ class MLPChunkPolicy(ChunkPolicy):
             out = self.heads(out, task)
         return out.view(-1, self.config.chunk_size, self.config.action_dim)
 
-    def output_layer_prefix(self) -> str:
-        return f"net.{len(self.net) - 1}"
+    def task_head_layers(self) -> tuple[str, str]:
+        return f"net.{len(self.net) - 1}", "heads"
