@@ -5,8 +5,11 @@ episode, where the hand, the object and the goal ended up (MT10/MT50 one-hot obs
         --task peg-insert-side-v3 [--episodes 50]
 
 Same goals as the benchmark tables (seeds 1 000 000 + k), deterministic chunk mean, open loop.
-"object lift" is the object's highest rise above its start; a failed episode that ran to the
-500-step limit with the hand parked near something is a stall.
+"object lift" is the object's highest rise above its start; "closest TCP→goal" is the nearest
+the tool centre point (between the finger pads, 4.5 cm below the reported hand position; reach
+success is judged on it, within 5 cm) came to the goal; "gripper" is the finger opening at the
+end (1 open, about 0.3 closed on nothing). A failed episode that ran to the 500-step limit with
+the hand parked near something is a stall.
 """
 
 from __future__ import annotations
@@ -35,11 +38,14 @@ def main() -> None:
     for k in range(args.episodes):
         obs, _ = env.reset(seed=EVAL_SEED_BASE + k)
         start, lift, steps, done, info = obs.copy(), 0.0, 0, False, {}
+        closest = np.inf
         while not done:
             for action in policy.predict(obs[None])[0]:
                 obs, _, term, trunc, info = env.step(action)
                 steps += 1
                 lift = max(lift, float(obs[obj][2] - start[obj][2]))
+                tcp = env.unwrapped._env.tcp_center
+                closest = min(closest, float(np.linalg.norm(tcp - obs[goal])))
                 if term or trunc:
                     done = True
                     break
@@ -49,7 +55,8 @@ def main() -> None:
                 f"goal seed {EVAL_SEED_BASE + k}: failed after {steps} steps | hand {obs[hand]} "
                 f"object {obs[obj]} (start {start[obj]}, lift {lift:.3f}) goal {obs[goal]} | "
                 f"hand→goal {np.linalg.norm(obs[goal] - obs[hand]):.3f} "
-                f"object→goal {np.linalg.norm(obs[goal] - obs[obj]):.3f}"
+                f"object→goal {np.linalg.norm(obs[goal] - obs[obj]):.3f} | closest TCP→goal "
+                f"{closest:.3f} | gripper {obs[3]:.2f}"
             )
     print(f"{args.task}: {failures} of {args.episodes} episodes failed")
 
