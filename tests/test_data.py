@@ -111,3 +111,35 @@ def test_reach_expert_aims_the_tcp_unless_run_as_shipped():
     assert parked[True] < 0.02 and 0.04 < parked[False] < 0.05
     assert first[True] < first[False]
     env.close()
+
+
+def test_noisy_collection_stores_clean_labels_and_what_ran(tmp_path):
+    """DART-style demos: the env runs label + noise, the dataset's `actions` stay the expert's
+    clean labels for the states visited; the same seed gives the same file."""
+    from chunkrl.data import CollectConfig, collect_demos
+    from chunkrl.experts import make_expert
+
+    def collect(name, noise):
+        out = tmp_path / name
+        cfg = CollectConfig(
+            env="metaworld/reach-v3", out=out, episodes_per_task=2, action_noise=noise
+        )
+        collect_demos(cfg)
+        return read_episodes(out)
+
+    noisy, meta = collect("noisy.h5", 0.2)
+    again, _ = collect("again.h5", 0.2)
+    clean, _ = collect("clean.h5", 0.0)
+    assert meta["action_noise"] == 0.2 and clean[0].executed_actions is None
+    expert = make_expert("metaworld/reach-v3", "reach-v3")
+    for ep, twin in zip(noisy, again):
+        np.testing.assert_array_equal(ep.executed_actions, twin.executed_actions)
+        labels = np.stack([expert.act(o) for o in ep.obs])
+        np.testing.assert_allclose(ep.actions, labels, atol=1e-6)
+        assert np.abs(ep.executed_actions).max() <= 1.0
+        gap = np.abs(ep.executed_actions - ep.actions)
+        assert 0.05 < gap.mean() < 0.3  # noise std 0.2, some of it clipped away
+    # the noise moved the states: the noisy run did not retrace the clean one
+    assert not np.allclose(noisy[0].obs[5:10], clean[0].obs[5:10])
+    with pytest.raises(Exception, match="action_noise must be in"):
+        CollectConfig(out=tmp_path / "x.h5", action_noise=-0.1).validate()

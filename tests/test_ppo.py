@@ -220,6 +220,7 @@ def test_ppo_resume_continues_identically(weak_bc, tmp_path):
         buffer_windows="steps",
         final_log_std=-1.5,
         value_task_heads=True,
+        anneal_lr=True,
     )
     a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
     h = finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))
@@ -281,6 +282,28 @@ def test_log_std_follows_its_schedule_instead_of_the_losses(weak_bc, tmp_path):
     # moved by the PPO or BC gradients (which would make the dimensions differ)
     assert torch.all(log_std == log_std.flatten()[0])
     assert -2.0 < log_std.flatten()[0].item() < -1.0
+
+
+def test_annealed_learning_rates_fall_linearly_to_zero(weak_bc, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    r = finetune(_ppo(weak_bc, tmp_path / "lr", anneal_lr=True, actor_lr=2e-4))
+    acc = EventAccumulator(str(tmp_path / "lr/tb"), size_guidance={"scalars": 0})
+    acc.Reload()
+    points = [(e.step, e.value) for e in acc.Scalars("schedule/actor_lr")]
+    assert len(points) >= 3
+    # set before each iteration's rollout from the env steps done so far
+    for step, lr in points:
+        expected = 2e-4 * max(0.0, 1 - step_before(points, step) / 1_000)  # _ppo: 1 000 steps
+        assert lr == pytest.approx(expected, rel=1e-5)
+    assert points[-1][1] < points[0][1] <= 2e-4 and r["env_steps"] >= 1_000
+
+
+def step_before(points, step):
+    """Env steps at the start of the iteration logged at `step` (the previous point's)."""
+    steps = [s for s, _ in points]
+    i = steps.index(step)
+    return steps[i - 1] if i else 0
 
 
 def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):

@@ -95,6 +95,10 @@ class PPOConfig:
     minibatch_size: int = 128
     actor_lr: float = 1e-4
     critic_lr: float = 1e-3
+    anneal_lr: bool = False
+    """Decay both learning rates linearly to 0 over `steps` (CleanRL's `anneal_lr`), so the
+    policy stops drifting at the end of the run: with adaptive task sampling a task that is
+    solved gets few envs, and shared-weight updates for the others can undo it late."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip: float = 0.2
@@ -413,6 +417,9 @@ def finetune(cfg: PPOConfig) -> dict:
             run_mask = np.zeros(venv.num_envs, bool)
             run_mask[active] = True
             traj = [([], [], []) for _ in range(n_envs)]  # per env: obs, chunk, mask
+        if cfg.anneal_lr:
+            for group, lr in zip(opt.param_groups, (cfg.actor_lr, cfg.critic_lr)):
+                group["lr"] = linear(lr, 0.0, env_steps, cfg.steps)
         if cfg.final_log_std is not None:
             with torch.no_grad():
                 start = prior.gaussian.log_std
@@ -558,6 +565,7 @@ def finetune(cfg: PPOConfig) -> dict:
         tb.add_scalar("schedule/beta_ppo", beta, env_steps)
         tb.add_scalar("schedule/beta_kl", beta_kl, env_steps)
         tb.add_scalar("policy/log_std", policy.gaussian.log_std.mean().item(), env_steps)
+        tb.add_scalar("schedule/actor_lr", opt.param_groups[0]["lr"], env_steps)
         tb.add_scalar("buffer/size", len(buffer), env_steps)
         tb.add_scalar("buffer/agent_fraction", buffer.agent_fraction, env_steps)
         tb.add_scalar("buffer/admitted", buffer.admitted, env_steps)

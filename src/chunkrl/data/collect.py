@@ -40,6 +40,11 @@ class CollectConfig:
     expert_fixes: bool = True
     """Correct known flaws of the shipped scripts (MetaWorld reach: aim the TCP, not the
     hand, at the goal; experts/metaworld.py). --no-expert-fixes: the scripts as shipped."""
+    action_noise: float = 0.0
+    """Std of Gaussian noise added to the action the env executes (then clipped to [-1, 1]);
+    the stored label stays the expert's clean action (DART, Laskey et al. 2017): the demos
+    then show how to recover from small deviations, which a policy trained on noise-free
+    demos never sees. 0: noise-free. The executed actions are stored as `executed_actions`."""
     overwrite: bool = False
     """Replace `out` if it exists."""
 
@@ -50,6 +55,8 @@ class CollectConfig:
             raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if not 0.0 <= self.action_noise <= 1.0:
+            raise ConfigError(f"action_noise must be in [0, 1], got {self.action_noise}")
         last = self.seed + self.max_attempts_factor * self.episodes_per_task
         if last >= EVAL_SEED_BASE:
             raise ConfigError(
@@ -60,21 +67,28 @@ class CollectConfig:
 
 
 def _collect_task(args) -> tuple[list[Episode], int]:
-    env_name, task, n, max_steps, seed, max_attempts, fixes = args
+    env_name, task, n, max_steps, seed, max_attempts, fixes, noise = args
     env = make_env(env_name, task=task, max_episode_steps=max_steps)
     expert = make_expert(env_name, task, fixes)
+    # one noise stream per (seed, task), independent of worker scheduling
+    rng = np.random.default_rng([seed, env.task_index])
     kept, attempts = [], 0
     while len(kept) < n and attempts < max_attempts:
         goal_seed = seed + attempts
         attempts += 1
         obs, _ = env.reset(seed=goal_seed)
-        obs_l, act_l, rew_l, done_l = [], [], [], []
+        obs_l, act_l, exe_l, rew_l, done_l = [], [], [], [], []
         success = False
         for _ in range(max_steps):
             action = expert.act(obs)
+            executed = action
+            if noise > 0:
+                executed = action + rng.normal(0.0, noise, action.shape).astype(np.float32)
+                executed = np.clip(executed, -1.0, 1.0)
             obs_l.append(obs)
             act_l.append(action)
-            obs, r, term, trunc, info = env.step(action)
+            exe_l.append(executed)
+            obs, r, term, trunc, info = env.step(executed)
             rew_l.append(r)
             done_l.append(term)
             if info["success"]:
@@ -92,6 +106,7 @@ def _collect_task(args) -> tuple[list[Episode], int]:
                     task_index=env.task_index,
                     seed=goal_seed,
                     success=True,
+                    executed_actions=np.stack(exe_l) if noise > 0 else None,
                 )
             )
     env.close()
@@ -114,6 +129,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
             cfg.seed,
             cfg.max_attempts_factor * cfg.episodes_per_task,
             cfg.expert_fixes,
+            cfg.action_noise,
         )
         for t in suite.tasks
     ]
@@ -147,6 +163,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
         "seed": cfg.seed,
         "episodes_per_task": cfg.episodes_per_task,
         "expert_fixes": cfg.expert_fixes,
+        "action_noise": cfg.action_noise,
         "expert": per_task,
     }
     write_episodes(cfg.out, episodes, env_args)

@@ -14,7 +14,9 @@ __all__ = ["EVAL_SEED_BASE", "Episode"]
 @dataclass
 class Episode:
     """One trajectory. `obs` is `(T, obs_dim)` (the observation each action was taken in),
-    `actions` `(T, action_dim)`, `rewards` and `dones` `(T,)`."""
+    `actions` `(T, action_dim)`, `rewards` and `dones` `(T,)`. `executed_actions`, when set,
+    is what the env actually ran where it differs from the label in `actions` (demos
+    collected with injected noise: the label is the expert's clean action)."""
 
     obs: np.ndarray
     actions: np.ndarray
@@ -24,6 +26,7 @@ class Episode:
     task_index: int
     seed: int
     success: bool
+    executed_actions: np.ndarray | None = None
 
     @property
     def length(self) -> int:

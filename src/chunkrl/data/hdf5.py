@@ -6,6 +6,8 @@ data/                      attrs: env_args (JSON), total, chunkrl_version
     actions  (T, act_dim)  float32
     rewards  (T,)          float32
     dones    (T,)          uint8
+    executed_actions (T, act_dim) float32  only in demos collected with injected noise:
+                           what the env ran; `actions` holds the expert's clean labels
 """
 
 from __future__ import annotations
@@ -42,6 +44,10 @@ def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: d
                 g.create_dataset("actions", data=ep.actions.astype(np.float32))
                 g.create_dataset("rewards", data=ep.rewards.astype(np.float32))
                 g.create_dataset("dones", data=ep.dones.astype(np.uint8))
+                if ep.executed_actions is not None:
+                    g.create_dataset(
+                        "executed_actions", data=ep.executed_actions.astype(np.float32)
+                    )
                 g.attrs.update(
                     num_samples=ep.length,
                     task=ep.task,
@@ -106,12 +112,18 @@ def read_episodes(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any
                     task_index=int(g.attrs["task_index"]),
                     seed=int(g.attrs["seed"]),
                     success=bool(g.attrs["success"]),
+                    executed_actions=(
+                        g["executed_actions"][()] if "executed_actions" in g else None
+                    ),
                 )
             except (KeyError, OSError) as e:
                 raise DatasetError(
                     f"dataset {path}: data/{k} is incomplete or corrupt ({e})"
                 ) from None
-            if not (len(ep.obs) == len(ep.actions) == len(ep.rewards) == len(ep.dones)):
+            lengths = {len(ep.obs), len(ep.actions), len(ep.rewards), len(ep.dones)}
+            if ep.executed_actions is not None:
+                lengths.add(len(ep.executed_actions))
+            if len(lengths) != 1:
                 raise DatasetError(f"dataset {path}: data/{k} arrays differ in length")
             episodes.append(ep)
     return episodes, meta
