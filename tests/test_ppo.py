@@ -17,7 +17,7 @@ from chunkrl.algos import (
     td_targets,
     train_bc,
 )
-from chunkrl.algos.ppo import ppo_losses, train_env_fns
+from chunkrl.algos.ppo import normalize_per_task, ppo_losses, train_env_fns
 from chunkrl.data import Episode
 from chunkrl.eval import evaluate
 from chunkrl.policies import (
@@ -129,6 +129,30 @@ def test_first_minibatch_ratio_is_one_and_kl_anchor_zero_at_init():
     assert (GaussianChunkHead.kl(p.distribution(obs, 3), prior.distribution(obs, 3)) > 0).all()
 
 
+def test_per_task_advantage_normalisation():
+    # task 0's advantages are 100x task 1's: per task, both end up with mean 0 and std 1
+    adv = torch.tensor([100.0, 300.0, 1.0, 3.0, 2.0, 200.0, 7.0])
+    task = torch.tensor([0, 0, 1, 1, 1, 0, 2])
+    out = normalize_per_task(adv, task)
+    for t in (0, 1):
+        sel = task == t
+        assert out[sel].mean().item() == pytest.approx(0.0, abs=1e-6)
+        assert out[sel].std().item() == pytest.approx(1.0, abs=1e-6)
+    torch.testing.assert_close(out[task == 0], out[task == 1])  # same pattern, 100x scale
+    assert out[6].item() == 0.0  # a lone sample is only centred
+    # ppo_losses leaves already-normalised advantages alone when told to
+    p = _policy(h=2)
+    obs, chunks = torch.randn(4, 6), torch.randn(4, 2, 2)
+    with torch.no_grad():
+        logp = GaussianChunkHead.log_prob(p.distribution(obs, 2), chunks)
+        values = p.value(obs)
+    a = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    raw = ppo_losses(p, obs, chunks, logp, values, a, a, 0.2, None, normalize_adv=False)
+    norm = ppo_losses(p, obs, chunks, logp, values, a, a, 0.2, None)
+    assert raw["policy"].item() == pytest.approx(-2.5)  # ratio 1: -mean(adv)
+    assert norm["policy"].item() == pytest.approx(0.0, abs=1e-6)
+
+
 def test_chunk_log_prob_uses_only_executed_horizon():
     p = _policy(h=4)
     obs = torch.randn(5, 6)
@@ -221,6 +245,7 @@ def test_ppo_resume_continues_identically(weak_bc, tmp_path):
         final_log_std=-1.5,
         value_task_heads=True,
         anneal_lr=True,
+        advantage_norm="task",
     )
     a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
     h = finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))

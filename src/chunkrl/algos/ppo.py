@@ -106,6 +106,10 @@ class PPOConfig:
     """Clip range of the value loss (None: unclipped)."""
     value_target: Literal["gae", "td"] = "gae"
     """Critic target: GAE lambda-return, or the paper's one-chunk TD target."""
+    advantage_norm: Literal["minibatch", "task"] = "minibatch"
+    """minibatch: normalise advantages over each minibatch (standard PPO). task: normalise
+    them within each task over the whole rollout batch, so every task's policy gradient has
+    the same scale whatever its reward scale, horizon or number of envs (multi-task PPO)."""
     vf_coef: float = 0.5
     ent_coef: float = 0.0
     max_grad_norm: float = 0.5
@@ -212,6 +216,10 @@ class PPOConfig:
             require_at_least(self, ("chunk",))
         if not self.train_terminate_on_success and self.buffer_windows != "steps":
             raise ConfigError("train_terminate_on_success=False needs buffer_windows='steps'")
+        if self.advantage_norm not in ("minibatch", "task"):
+            raise ConfigError(
+                f"advantage_norm must be 'minibatch' or 'task', got {self.advantage_norm!r}"
+            )
         if self.task_sampling not in ("uniform", "adaptive"):
             raise ConfigError(
                 f"task_sampling must be 'uniform' or 'adaptive', got {self.task_sampling!r}"
@@ -498,6 +506,8 @@ def finetune(cfg: PPOConfig) -> dict:
         b_obs, b_act = obs_buf.flatten(0, 1), act_buf.flatten(0, 1)
         b_logp, b_val = logp_buf.flatten(), val_buf.flatten()
         b_adv, b_ret = adv.flatten(), ret.flatten()
+        if cfg.advantage_norm == "task":
+            b_adv = normalize_per_task(b_adv, torch.as_tensor(task_idx).repeat(T))
         n = len(b_obs)
         mb = min(cfg.minibatch_size, n)
         stats: dict[str, list[float]] = {}
@@ -516,6 +526,7 @@ def finetune(cfg: PPOConfig) -> dict:
                     b_ret[idx],
                     cfg.clip,
                     cfg.value_clip,
+                    normalize_adv=cfg.advantage_norm == "minibatch",
                 )
                 dist, pg_loss, v_loss, entropy = (
                     out["dist"],
@@ -661,19 +672,42 @@ def train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
     return fns
 
 
+def normalize_per_task(adv: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+    """Advantages standardised within each task's samples (`task` `(N,)` indices); a task
+    with a single sample keeps its advantage centred only."""
+    out = torch.empty_like(adv)
+    for t in task.unique():
+        sel = task == t
+        a = adv[sel] - adv[sel].mean()
+        out[sel] = a / (a.std() + 1e-8) if sel.sum() > 1 else a
+    return out
+
+
 def ppo_losses(
-    policy, obs, chunks, old_logp, old_values, adv, returns, clip: float, value_clip: float | None
+    policy,
+    obs,
+    chunks,
+    old_logp,
+    old_values,
+    adv,
+    returns,
+    clip: float,
+    value_clip: float | None,
+    normalize_adv: bool = True,
 ) -> dict:
     """Clipped surrogate on whole-chunk likelihood ratios, clipped value loss, entropy.
 
     `chunks` `(B, k, A)` normalised; the ratio is `exp(sum of k*A log-prob differences)`.
-    Advantages are normalised per minibatch.
+    Advantages are normalised per minibatch (unless `normalize_adv` is False: the caller
+    normalised them already, e.g. per task).
     """
     k = chunks.shape[1]
     dist = policy.distribution(obs, k)
     log_ratio = GaussianChunkHead.log_prob(dist, chunks) - old_logp
     ratio = log_ratio.exp()
-    a = (adv - adv.mean()) / (adv.std() + 1e-8) if len(adv) > 1 else adv
+    a = adv
+    if normalize_adv and len(adv) > 1:
+        a = (adv - adv.mean()) / (adv.std() + 1e-8)
     pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - clip, 1 + clip)).mean()
     v = policy.value(obs)
     v_loss = (v - returns) ** 2
