@@ -201,6 +201,28 @@ def test_demo_buffer_admission_and_eviction():
     assert len(other) == len(buf) and other.admitted == 4
 
 
+def test_demo_buffer_task_balanced_sampling():
+    buf = DemoBuffer(6, 4, 2, capacity=1_000)
+    buf.add_expert([_ep(0, 90), _ep(1, 10)])  # task 0 has 9x the windows
+    gen = torch.Generator().manual_seed(0)
+    onehot_task = lambda obs: obs[:, 0]  # noqa: E731  (set below: obs[:, 0] = task)
+    obs, _, _, task = buf.tensors()
+    obs[:, 0] = task.float()
+    uniform = onehot_task(buf.sample(4_000, gen)[0]).mean().item()
+    balanced = onehot_task(buf.sample(4_000, gen, balance_tasks=True)[0]).mean().item()
+    assert uniform == pytest.approx(0.1, abs=0.02) and balanced == pytest.approx(0.5, abs=0.03)
+    # every window of the small task is reachable, and only its windows
+    o = buf.sample(2_000, gen, balance_tasks=True)[0]
+    assert set(o[:, 0].tolist()) == {0.0, 1.0}
+    c = lambda n: (np.zeros((n, 6)), np.zeros((n, 4, 2)), np.ones((n, 4), bool))  # noqa: E731
+    assert buf.add_episode(1, True, 10, *c(10))  # the index is rebuilt with the buffer
+    obs, _, _, task = buf.tensors()
+    obs[:, 0] = task.float()
+    assert onehot_task(buf.sample(4_000, gen, balance_tasks=True)[0]).mean().item() == (
+        pytest.approx(0.5, abs=0.03)
+    )
+
+
 def _bc(demos, run_dir, **kw):
     """A small, briefly trained BC policy (a weak start for RL); returns its path."""
     base = dict(steps=150, hidden=(64, 64), batch_size=64, eval_episodes=0, progress=False)
@@ -246,6 +268,7 @@ def test_ppo_resume_continues_identically(weak_bc, tmp_path):
         value_task_heads=True,
         anneal_lr=True,
         advantage_norm="task",
+        bc_task_balance=True,
     )
     a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
     h = finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))

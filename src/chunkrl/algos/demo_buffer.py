@@ -47,6 +47,7 @@ class DemoBuffer:
         self._expert_size = 0
         self.admitted = 0
         self.rejected = 0
+        self._task_cache = None
         self._cache: tuple[torch.Tensor, ...] | None = None
 
     # --- filling --------------------------------------------------------------------------
@@ -150,11 +151,29 @@ class DemoBuffer:
             )
         return self._cache
 
-    def sample(self, batch_size: int, generator: torch.Generator):
-        """`(obs (B, D), chunks (B, k, A) env units, mask (B, k))`."""
-        obs, chunks, mask, _ = self.tensors()
-        idx = torch.randint(len(obs), (batch_size,), generator=generator)
+    def sample(self, batch_size: int, generator: torch.Generator, balance_tasks: bool = False):
+        """`(obs (B, D), chunks (B, k, A) env units, mask (B, k))`, uniform over windows, or
+        with `balance_tasks` a uniform task first and then a uniform window of it (tasks with
+        short episodes, e.g. reach, otherwise get a small share of every BC minibatch)."""
+        obs, chunks, mask, task = self.tensors()
+        if not balance_tasks:
+            idx = torch.randint(len(obs), (batch_size,), generator=generator)
+            return obs[idx], chunks[idx], mask[idx]
+        order, starts, counts = self._task_index(task)
+        pick = torch.randint(len(counts), (batch_size,), generator=generator)
+        offset = (torch.rand(batch_size, generator=generator) * counts[pick]).long()
+        idx = order[starts[pick] + offset.clamp(max=counts[pick] - 1)]
         return obs[idx], chunks[idx], mask[idx]
+
+    def _task_index(self, task: torch.Tensor):
+        """Windows sorted by task, each task's first position and count (cached with the
+        tensors: rebuilt when the buffer changes)."""
+        if self._task_cache is None or self._task_cache[0] is not task:
+            order = torch.argsort(torch.as_tensor(task), stable=True)
+            _, counts = torch.unique_consecutive(torch.as_tensor(task)[order], return_counts=True)
+            starts = torch.cumsum(counts, 0) - counts
+            self._task_cache = (task, (order, starts, counts))
+        return self._task_cache[1]
 
     # --- checkpointing ----------------------------------------------------------------------
     def state_tensors(self) -> dict[str, torch.Tensor]:

@@ -121,6 +121,9 @@ class PPOConfig:
     """Admit the agent's own successful, short-enough episodes (False: fixed expert demos)."""
     bc_coef: float = 1.0
     bc_batch_size: int = 256
+    bc_task_balance: bool = False
+    """Draw BC minibatches task-balanced (a uniform task, then a uniform window of it) instead
+    of uniform over windows, where tasks with long episodes dominate."""
     bc_extra_steps: int = 20
     """BC-only gradient steps per iteration after the PPO epochs (fresh buffer minibatches):
     the env is the bottleneck and the growing buffer needs more updates than PPO's."""
@@ -537,7 +540,9 @@ def finetune(cfg: PPOConfig) -> dict:
                 approx_kl, clipfrac = out["approx_kl"], out["clipfrac"]
                 loss = beta * (pg_loss - cfg.ent_coef * entropy) + cfg.vf_coef * v_loss
                 if cfg.self_bc:
-                    bc_loss = bc_nll(policy, *buffer.sample(cfg.bc_batch_size, bc_gen))
+                    bc_loss = bc_nll(
+                        policy, *buffer.sample(cfg.bc_batch_size, bc_gen, cfg.bc_task_balance)
+                    )
                     loss = loss + cfg.bc_coef * bc_loss
                     _acc(stats, "loss/bc", bc_loss.item())
                 if beta_kl > 0:
@@ -563,7 +568,9 @@ def finetune(cfg: PPOConfig) -> dict:
                 break
         if cfg.self_bc:
             for _ in range(cfg.bc_extra_steps):
-                bc_loss = bc_nll(policy, *buffer.sample(cfg.bc_batch_size, bc_gen))
+                bc_loss = bc_nll(
+                    policy, *buffer.sample(cfg.bc_batch_size, bc_gen, cfg.bc_task_balance)
+                )
                 opt.zero_grad(set_to_none=True)
                 (cfg.bc_coef * bc_loss).backward()
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
