@@ -49,6 +49,7 @@ def main() -> None:
                 if term or trunc:
                     done = True
                     break
+        final = float(np.linalg.norm(env.unwrapped._env.tcp_center - obs[goal]))
         if not info.get("success"):
             failures += 1
             print(
@@ -56,7 +57,7 @@ def main() -> None:
                 f"object {obs[obj]} (start {start[obj]}, lift {lift:.3f}) goal {obs[goal]} | "
                 f"hand→goal {np.linalg.norm(obs[goal] - obs[hand]):.3f} "
                 f"object→goal {np.linalg.norm(obs[goal] - obs[obj]):.3f} | closest TCP→goal "
-                f"{closest:.3f} | gripper {obs[3]:.2f}"
+                f"{closest:.3f} (at the end {final:.3f}) | gripper {obs[3]:.2f}"
             )
     print(f"{args.task}: {failures} of {args.episodes} episodes failed")
 

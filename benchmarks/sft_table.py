@@ -31,6 +31,7 @@ FEATURES: dict[str, dict] = {
     "rel": {"obs_features": "metaworld_relative"},
     "relmh": {"obs_features": "metaworld_relative", "task_heads": True},
     "relfx": {"obs_features": "metaworld_relative", "expert_fixes": True},
+    "relfxw": {"obs_features": "metaworld_relative", "expert_fixes": True, "hidden": (512,) * 3},
 }
 DEMOS = {False: ROOT / "demos_mt10_100.h5", True: ROOT / "demos_mt10_100_fixed.h5"}
 
@@ -54,6 +55,7 @@ DESCRIBE = {
     "rel": ", relative features",
     "relmh": ", relative features, task heads",
     "relfx": ", relative features, demos of the corrected reach script",
+    "relfxw": ", relative features, corrected reach demos, 3 x 512 hidden units",
 }
 
 
@@ -69,7 +71,8 @@ def main() -> None:
         default="",
         help="rel: policies also see hand/object/goal differences (obs_features=metaworld_relative); "
         "relmh: and have one output layer per task (task_heads); relfx: rel, learning from demos "
-        "of the corrected reach script (demos_mt10_100_fixed.h5); "
+        "of the corrected reach script (demos_mt10_100_fixed.h5); relfxw: relfx with 3 x 512 "
+        "hidden units; "
         "runs are sft<N>rel_seed<S>, results sft_mt10_rel.{json,md}",
     )
     args = ap.parse_args()
