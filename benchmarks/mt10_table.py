@@ -204,7 +204,8 @@ def main() -> None:
         choices=sorted(SFT_FEATURES),
         default="",
         help="start from SFT policies with these settings (rel: obs_features=metaworld_relative; "
-        "relmh: + task_heads; relfx: rel, demos of the corrected reach script)",
+        "relmh: + task_heads; relfx: rel, demos of the corrected reach script; relfxw: relfx "
+        "with 3 x 512 hidden units)",
     )
     ap.add_argument("--table", action="store_true")
     ap.add_argument("--plot", action="store_true", help="learning curves -> benchmarks/results/")
