@@ -143,3 +143,30 @@ def test_task_heads_train_on_mt10_and_refuse_single_task_data(mt10_demos, tmp_pa
     collect_demos(CollectConfig(env="metaworld/reach-v3", out=single, episodes_per_task=1))
     with pytest.raises(ConfigError, match=r"task_heads: the observations in .*reach.h5 do not end"):
         train_bc(_cfg(single, tmp_path / "bad", task_heads=True))
+
+
+def test_obs_noise_perturbs_the_state_but_not_the_task_one_hot(mt10_demos, tmp_path, monkeypatch):
+    import chunkrl.algos.bc as bc
+
+    seen = []
+    real_loss = bc.bc_loss
+
+    def spy(policy, obs, actions, mask, kind):
+        seen.append(obs.clone())
+        return real_loss(policy, obs, actions, mask, kind)
+
+    monkeypatch.setattr(bc, "bc_loss", spy)
+    clean = train_bc(_cfg(mt10_demos, tmp_path / "clean", steps=3))
+    clean_obs = seen[0]  # the first batch: the noise draws shift the generator after it
+    seen.clear()
+    train_bc(_cfg(mt10_demos, tmp_path / "noisy", steps=3, obs_noise=0.5))
+    noisy_obs = seen[0]
+    onehot = slice(39, 49)  # MT10: 39 state dims, then the one-hot over 10 tasks
+    assert torch.equal(noisy_obs[:, onehot], clean_obs[:, onehot])
+    assert ((noisy_obs[:, onehot] == 0) | (noisy_obs[:, onehot] == 1)).all()
+    gap = (noisy_obs[:, :39] - clean_obs[:, :39]).abs()
+    std = load_policy(clean["policy"]).normalizer.obs_std[:39]
+    ratio = (gap / std).mean().item()  # mean |N(0, 0.5²)| = 0.4
+    assert 0.3 < ratio < 0.5, ratio
+    with pytest.raises(ConfigError, match="obs_noise must be >= 0"):
+        train_bc(_cfg(mt10_demos, tmp_path / "bad", obs_noise=-1.0))

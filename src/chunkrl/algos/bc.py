@@ -55,6 +55,10 @@ class BCConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
     init_log_std: float = -1.0
+    obs_noise: float = 0.0
+    """Std of Gaussian noise added to every training observation, in units of each dimension's
+    std over the dataset (the task one-hot stays clean): input-noise augmentation, so the
+    policy also sees states a little off the demonstrated paths. 0: off."""
     max_demos_per_task: int | None = None
     """Use only the first N demos of each task (e.g. 2 of a 10-demo file)."""
     seed: int = 0
@@ -86,6 +90,8 @@ class BCConfig:
             ("chunk_size", "steps", "batch_size", "checkpoint_every", "log_every", "num_threads"),
         )
         require_positive(self, ("lr",))
+        if self.obs_noise < 0:
+            raise ConfigError(f"obs_noise must be >= 0, got {self.obs_noise}")
         require_at_least(self, ("eval_episodes", "eval_every", "video"), minimum=0)
         if self.loss not in ("mse", "l1", "nll"):
             raise ConfigError(f"loss must be mse, l1 or nll, got {self.loss!r}")
@@ -103,6 +109,12 @@ def subsample_demos(episodes: list[Episode], per_task: int | None) -> list[Episo
             out.append(ep)
             count[ep.task] = count.get(ep.task, 0) + 1
     return out
+
+
+def _ends_with_onehot(obs: torch.Tensor, num_tasks: int) -> bool:
+    """Whether the last `num_tasks` observation columns are a task one-hot."""
+    onehot = obs[:, -num_tasks:]
+    return bool(((onehot == 0) | (onehot == 1)).all() and (onehot.sum(1) == 1).all())
 
 
 def bc_loss(policy: ChunkPolicy, obs, actions, mask, kind: str) -> torch.Tensor:
@@ -147,8 +159,7 @@ def train_bc(cfg: BCConfig) -> dict:
         tasks=tuple(meta["tasks"]),
     )
     if cfg.task_heads:
-        onehot = windows.obs[:, -len(pcfg.tasks) :]
-        if not ((onehot == 0) | (onehot == 1)).all() or not (onehot.sum(1) == 1).all():
+        if not _ends_with_onehot(windows.obs, len(pcfg.tasks)):
             raise ConfigError(
                 f"task_heads: the observations in {cfg.dataset} do not end with a one-hot over "
                 f"its {len(pcfg.tasks)} tasks (a multi-task env such as metaworld/mt10 has one)"
@@ -183,6 +194,9 @@ def train_bc(cfg: BCConfig) -> dict:
         )
         save_policy(policy, ckpt_dir / "last.safetensors", extra={**data_info, "step": step})
 
+    noise_scale = cfg.obs_noise * policy.normalizer.obs_std.clone()
+    if pcfg.tasks and _ends_with_onehot(windows.obs, len(pcfg.tasks)):
+        noise_scale[-len(pcfg.tasks) :] = 0.0
     n_samples = len(windows)
     log.info("BC on %d windows from %d episodes (%s)", n_samples, len(episodes), cfg.dataset)
     bar = tqdm(
@@ -194,6 +208,9 @@ def train_bc(cfg: BCConfig) -> dict:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
         obs, actions, mask = windows.sample(cfg.batch_size, gen)
+        if cfg.obs_noise > 0:
+            noise = torch.randn(obs.shape, generator=gen) * noise_scale
+            obs = obs + noise
         loss = bc_loss(policy, obs, actions, mask, cfg.loss)
         opt.zero_grad(set_to_none=True)
         loss.backward()
