@@ -63,6 +63,8 @@ PLOT_ROWS = (
     "ppo_selfbc:v3rel_ad",
     "ppo_only:v3rel",
     "ppo_selfbc:v4vh",
+    "ppo_selfbc:v5dense",
+    "ppo_selfbc:v5dense_1m",
 )
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
