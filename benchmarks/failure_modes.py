@@ -8,7 +8,8 @@ Same goals as the benchmark tables (seeds 1 000 000 + k), deterministic chunk me
 "object lift" is the object's highest rise above its start; "closest TCP→goal" is the nearest
 the tool centre point (between the finger pads, 4.5 cm below the reported hand position; reach
 success is judged on it, within 5 cm) came to the goal; "gripper" is the finger opening at the
-end (1 open, about 0.3 closed on nothing). A failed episode that ran to the 500-step limit with
+end (1 open, about 0.3 closed on nothing); "last action" is the first action of the policy's
+last chunk beside the scripted expert's action in the same state. A failed episode that ran to the 500-step limit with
 the hand parked near something is a stall.
 """
 
@@ -21,6 +22,7 @@ import numpy as np
 from chunkrl.core.seeding import EVAL_SEED_BASE
 from chunkrl.envs import make_env
 from chunkrl.envs.metaworld import POSITION_SLICES
+from chunkrl.experts import make_expert
 from chunkrl.policies import load_policy
 
 
@@ -32,6 +34,7 @@ def main() -> None:
     args = ap.parse_args()
     policy = load_policy(args.checkpoint).eval()
     env = make_env(policy.config.env or "metaworld/mt10", task=args.task, reward_mode="sparse")
+    expert = make_expert("metaworld/mt10", args.task)
     hand, obj, goal = (slice(*POSITION_SLICES[n]) for n in ("hand", "object", "goal"))
     np.set_printoptions(precision=3, suppress=True)
     failures = 0
@@ -40,7 +43,9 @@ def main() -> None:
         start, lift, steps, done, info = obs.copy(), 0.0, 0, False, {}
         closest = np.inf
         while not done:
-            for action in policy.predict(obs[None])[0]:
+            chunk = policy.predict(obs[None])[0]
+            last_obs = obs
+            for action in chunk:
                 obs, _, term, trunc, info = env.step(action)
                 steps += 1
                 lift = max(lift, float(obs[obj][2] - start[obj][2]))
@@ -57,7 +62,8 @@ def main() -> None:
                 f"object {obs[obj]} (start {start[obj]}, lift {lift:.3f}) goal {obs[goal]} | "
                 f"hand→goal {np.linalg.norm(obs[goal] - obs[hand]):.3f} "
                 f"object→goal {np.linalg.norm(obs[goal] - obs[obj]):.3f} | closest TCP→goal "
-                f"{closest:.3f} (at the end {final:.3f}) | gripper {obs[3]:.2f}"
+                f"{closest:.3f} (at the end {final:.3f}) | gripper {obs[3]:.2f} | last action "
+                f"{chunk[0]} (expert {expert.act(last_obs)})"
             )
     print(f"{args.task}: {failures} of {args.episodes} episodes failed")
 

@@ -202,25 +202,24 @@ def test_demo_buffer_admission_and_eviction():
 
 
 def test_demo_buffer_task_balanced_sampling():
+    def ep(task_index, T):  # every observation carries its task index, to read back
+        e = _ep(task_index, T)
+        e.obs[:] = task_index
+        return e
+
     buf = DemoBuffer(6, 4, 2, capacity=1_000)
-    buf.add_expert([_ep(0, 90), _ep(1, 10)])  # task 0 has 9x the windows
+    buf.add_expert([ep(0, 90), ep(1, 10)])  # task 0 has 9x the windows
     gen = torch.Generator().manual_seed(0)
-    onehot_task = lambda obs: obs[:, 0]  # noqa: E731  (set below: obs[:, 0] = task)
-    obs, _, _, task = buf.tensors()
-    obs[:, 0] = task.float()
-    uniform = onehot_task(buf.sample(4_000, gen)[0]).mean().item()
-    balanced = onehot_task(buf.sample(4_000, gen, balance_tasks=True)[0]).mean().item()
-    assert uniform == pytest.approx(0.1, abs=0.02) and balanced == pytest.approx(0.5, abs=0.03)
-    # every window of the small task is reachable, and only its windows
-    o = buf.sample(2_000, gen, balance_tasks=True)[0]
-    assert set(o[:, 0].tolist()) == {0.0, 1.0}
-    c = lambda n: (np.zeros((n, 6)), np.zeros((n, 4, 2)), np.ones((n, 4), bool))  # noqa: E731
-    assert buf.add_episode(1, True, 10, *c(10))  # the index is rebuilt with the buffer
-    obs, _, _, task = buf.tensors()
-    obs[:, 0] = task.float()
-    assert onehot_task(buf.sample(4_000, gen, balance_tasks=True)[0]).mean().item() == (
-        pytest.approx(0.5, abs=0.03)
-    )
+    share_of_task_1 = lambda **kw: buf.sample(4_000, gen, **kw)[0][:, 0].mean().item()  # noqa: E731
+    assert share_of_task_1() == pytest.approx(0.1, abs=0.02)
+    assert share_of_task_1(balance_tasks=True) == pytest.approx(0.5, abs=0.03)
+    # the per-task index is rebuilt when the buffer changes: a third task gets its third
+    c = (np.full((10, 6), 2.0), np.zeros((10, 4, 2)), np.ones((10, 4), bool))
+    buf.limits[2] = 10
+    assert buf.add_episode(2, True, 10, *c)
+    tasks = buf.sample(6_000, gen, balance_tasks=True)[0][:, 0]
+    for t in (0, 1, 2):
+        assert (tasks == t).float().mean().item() == pytest.approx(1 / 3, abs=0.03)
 
 
 def _bc(demos, run_dir, **kw):

@@ -169,8 +169,8 @@ class DemoBuffer:
         """Windows sorted by task, each task's first position and count (cached with the
         tensors: rebuilt when the buffer changes)."""
         if self._task_cache is None or self._task_cache[0] is not task:
-            order = torch.argsort(torch.as_tensor(task), stable=True)
-            _, counts = torch.unique_consecutive(torch.as_tensor(task)[order], return_counts=True)
+            order = torch.argsort(task, stable=True)
+            _, counts = torch.unique_consecutive(task[order], return_counts=True)
             starts = torch.cumsum(counts, 0) - counts
             self._task_cache = (task, (order, starts, counts))
         return self._task_cache[1]
