@@ -191,14 +191,17 @@ def test_demo_buffer_admission_and_eviction():
     assert buf.add_episode(1, True, 10, *c(3)) and buf.add_episode(0, True, 5, *c(2))
     assert len(buf) == 65
     assert buf.add_episode(0, True, 5, *c(6))  # 71 > 70: drops the first agent episode (3)
-    assert len(buf) == 68 and (buf.admitted, buf.rejected) == (4, 2)
+    assert len(buf) == 68 and (buf.admitted, buf.rejected, buf.rejected_too_long) == (4, 2, 1)
     obs, chunks, mask = buf.sample(16, torch.Generator().manual_seed(0))
     assert obs.shape == (16, 6) and chunks.shape == (16, 4, 2) and mask.shape == (16, 4)
     state = buf.state_tensors()
     other = DemoBuffer(6, 4, 2, capacity=70)
     other.add_expert([_ep(0, 20), _ep(0, 30), _ep(1, 10)])
     other.load_state_tensors(state)
-    assert len(other) == len(buf) and other.admitted == 4
+    assert len(other) == len(buf) and (other.admitted, other.rejected_too_long) == (4, 1)
+    state["counters"] = state["counters"][:3]  # a checkpoint from before that counter
+    other.load_state_tensors(state)
+    assert other.admitted == 4 and other.rejected_too_long == 0
 
 
 def test_demo_buffer_task_balanced_sampling():

@@ -47,6 +47,7 @@ class DemoBuffer:
         self._expert_size = 0
         self.admitted = 0
         self.rejected = 0
+        self.rejected_too_long = 0  # successes turned away by the length rule
         self._task_cache = None
         self._cache: tuple[torch.Tensor, ...] | None = None
 
@@ -109,6 +110,7 @@ class DemoBuffer:
         start, `chunks` `(C, k, A)` executed actions, `mask` `(C, k)` the steps that ran."""
         if not self.admits(task_index, success, length):
             self.rejected += 1
+            self.rejected_too_long += int(success)
             return False
         self._agent.append(
             (
@@ -178,7 +180,11 @@ class DemoBuffer:
     # --- checkpointing ----------------------------------------------------------------------
     def state_tensors(self) -> dict[str, torch.Tensor]:
         """Agent episodes and counters as tensors (expert part is rebuilt from the dataset)."""
-        out = {"counters": torch.tensor([self.admitted, self.rejected, len(self._agent)])}
+        out = {
+            "counters": torch.tensor(
+                [self.admitted, self.rejected, len(self._agent), self.rejected_too_long]
+            )
+        }
         for i, (o, c, m, t) in enumerate(self._agent):
             out[f"agent.{i}.obs"] = torch.as_tensor(o)
             out[f"agent.{i}.chunks"] = torch.as_tensor(c)
@@ -189,7 +195,10 @@ class DemoBuffer:
         return out
 
     def load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
-        self.admitted, self.rejected, n = (int(x) for x in tensors["counters"])
+        counters = [int(x) for x in tensors["counters"]]
+        self.admitted, self.rejected, n = counters[:3]
+        # checkpoints from before the fourth counter resume with it at 0
+        self.rejected_too_long = counters[3] if len(counters) > 3 else 0
         while self._agent:
             self._drop_oldest()
         lengths = tensors["agent_lengths"].tolist()

@@ -587,6 +587,7 @@ def finetune(cfg: PPOConfig) -> dict:
         tb.add_scalar("buffer/size", len(buffer), env_steps)
         tb.add_scalar("buffer/agent_fraction", buffer.agent_fraction, env_steps)
         tb.add_scalar("buffer/admitted", buffer.admitted, env_steps)
+        tb.add_scalar("buffer/rejected_too_long", buffer.rejected_too_long, env_steps)
         tb.add_scalar("perf/rollout_steps_per_s", rollout_sps, env_steps)
         # per iteration: includes auto-resets and the bookkeeping for the demo buffer
         tb.add_scalar("perf/rollout_over_raw_sim", rollout_sps / raw_sps, env_steps)
