@@ -17,6 +17,7 @@ from chunkrl.algos import (
     td_targets,
     train_bc,
 )
+from chunkrl.algos.advantages import explained_variance
 from chunkrl.algos.ppo import normalize_per_task, ppo_losses, train_env_fns
 from chunkrl.data import Episode
 from chunkrl.eval import evaluate
@@ -86,6 +87,15 @@ def test_action_level_is_standard_gae():
         last = delta + 0.99 * 0.95 * nonterm * last
         ref[t] = last
     torch.testing.assert_close(adv, ref)
+
+
+def test_explained_variance():
+    ret = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    assert explained_variance(ret, ret) == 1.0
+    assert explained_variance(torch.full((4,), 2.5), ret) == 0.0  # the mean only
+    # errors [0.5, -0.5, 0.5, -0.5]: var 1/3 against var(ret) 5/3
+    assert explained_variance(ret + torch.tensor([0.5, -0.5, 0.5, -0.5]), ret) == pytest.approx(0.8)
+    assert math.isnan(explained_variance(ret, torch.ones(4)))
 
 
 def test_td_target():
@@ -278,7 +288,7 @@ def test_ppo_resume_continues_identically(weak_bc, tmp_path):
     b = finetune(_ppo(weak_bc, tmp_path / "b", resume=True, **kw))
     assert a["env_steps"] == b["env_steps"]
     # the buffer options were exercised: episodes were judged and at least one admitted
-    admitted, rejected, _ = load_tensors(tmp_path / "a/checkpoints/last_state.safetensors")[0][
+    admitted, rejected, *_ = load_tensors(tmp_path / "a/checkpoints/last_state.safetensors")[0][
         "extra.buffer.counters"
     ].tolist()
     assert admitted >= 1 and admitted + rejected >= 5
@@ -432,7 +442,7 @@ def test_ppo_episodes_that_go_on_after_success(weak_bc, tmp_path):
     )
     assert r["env_steps"] >= 1_000
     # 2 envs x 512 steps, 100-step episodes that run to the limit: about 10 were judged
-    admitted, rejected, _ = load_tensors(tmp_path / "p/checkpoints/last_state.safetensors")[0][
+    admitted, rejected, *_ = load_tensors(tmp_path / "p/checkpoints/last_state.safetensors")[0][
         "extra.buffer.counters"
     ].tolist()
     assert admitted + rejected >= 6

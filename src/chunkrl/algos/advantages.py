@@ -48,3 +48,12 @@ def td_targets(reward_sum, next_values, steps, terminated, gamma: float) -> torc
     """One-chunk TD target `R_t + gamma^{k_t} V_old(s_{t+k_t})` (the paper's value target)."""
     discount = gamma ** steps.to(next_values.dtype)
     return reward_sum + discount * next_values * (1.0 - terminated.to(next_values.dtype))
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    """1 − Var(returns − values) / Var(returns): 1 for a perfect critic, 0 for one that only
+    knows the mean, negative when worse than that; NaN when the returns do not vary."""
+    var = returns.var()
+    if var == 0:
+        return float("nan")
+    return float(1 - (returns - values).var() / var)

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from chunkrl.algos.advantages import chunk_gae, td_targets
+from chunkrl.algos.advantages import chunk_gae, explained_variance, td_targets
 from chunkrl.algos.bc import subsample_demos
 from chunkrl.algos.demo_buffer import DemoBuffer
 from chunkrl.algos.run_dir import start_run
@@ -581,6 +581,8 @@ def finetune(cfg: PPOConfig) -> dict:
         for name, vals in stats.items():
             tb.add_scalar(name, float(np.mean(vals)), env_steps)
         tb.add_scalar("schedule/beta_ppo", beta, env_steps)
+        # how well the rollout's values (before this update) predicted its returns
+        tb.add_scalar("ppo/explained_variance", explained_variance(b_val, b_ret), env_steps)
         tb.add_scalar("schedule/beta_kl", beta_kl, env_steps)
         tb.add_scalar("policy/log_std", policy.gaussian.log_std.mean().item(), env_steps)
         tb.add_scalar("schedule/actor_lr", opt.param_groups[0]["lr"], env_steps)
