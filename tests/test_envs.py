@@ -203,6 +203,38 @@ def test_reward_modes_and_success_bonus():
         make_env("metaworld/reach-v3", reward_mode="shaped")
 
 
+def test_progress_reward_is_the_discounted_change_of_the_dense_reward():
+    from chunkrl.eval import ScriptedPolicy
+
+    expert = ScriptedPolicy("metaworld/mt10")
+
+    def episode(**kw):
+        env = make_env("metaworld/mt10", task="drawer-close-v3", **kw)
+        rs, dense = [], []
+        for seed in (3, 4):  # the second reset must forget the first episode's last reward
+            obs, _ = env.reset(seed=seed)
+            rs.append([]), dense.append([])
+            for _ in range(200):
+                obs, r, term, trunc, info = env.step(expert.predict(obs)[0, 0])
+                rs[-1].append(r)
+                dense[-1].append(info["dense_reward"])
+                if term or trunc:
+                    break
+            assert term
+        return [np.array(x) for x in rs], [np.array(x) for x in dense]
+
+    (r, r2), (d, d2) = episode(reward_mode="progress", shaping_gamma=0.9, success_bonus=5.0)
+    assert r[0] == pytest.approx(-0.1 * d[0]) and r2[0] == pytest.approx(-0.1 * d2[0])
+    np.testing.assert_allclose(r[1:-1], 0.9 * d[1:-1] - d[:-2], rtol=1e-5, atol=1e-6)
+    assert r[-1] == pytest.approx(0.9 * d[-1] - d[-2] + 5.0)
+    # undiscounted, it telescopes: the episode pays the last shaped reward minus the first
+    (r, _), (d, _) = episode(reward_mode="progress", shaping_gamma=1.0, reward_scale=0.5)
+    assert r.sum() == pytest.approx(0.5 * (d[-1] - d[0]), abs=1e-4)
+    assert d[-1] > d[0] + 1  # the expert made progress: the test is not about zeros
+    with pytest.raises(EnvError, match="shaping_gamma"):
+        make_env("metaworld/reach-v3", reward_mode="progress", shaping_gamma=0.0)
+
+
 class SucceedsFromEnv(CountingEnv):
     """Succeeds at every step from `from_step` on without terminating."""
 

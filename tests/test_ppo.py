@@ -420,6 +420,10 @@ def test_training_envs_get_the_configured_reward_and_episode_limit():
         assert 0 < r < 0.1  # MetaWorld's dense reward (0-10) scaled by 0.01
     finally:
         env.close()
+    progress = PPOConfig(reward_mode="progress", gamma=0.97, envs_per_task=1)
+    env = train_env_fns(progress, "metaworld/mt10", ["reach-v3"])[0]()
+    assert (env.unwrapped.reward_mode, env.unwrapped.shaping_gamma) == ("progress", 0.97)
+    env.close()
     going_on = PPOConfig(train_terminate_on_success=False, envs_per_task=1)
     env = train_env_fns(going_on, "metaworld/mt10", ["reach-v3"])[0]()
     assert not env.unwrapped.terminate_on_success

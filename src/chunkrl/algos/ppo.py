@@ -155,8 +155,10 @@ class PPOConfig:
     """Anneal the log-std linearly from its start to this value over `steps` (set before each
     rollout, not trained) so the sampled policy PPO improves approaches the deterministic
     one that is evaluated (None: learned by the PPO and BC losses)."""
-    reward_mode: Literal["sparse", "dense"] = "sparse"
-    """sparse: 1 at success (episodes end there); dense: MetaWorld's shaped reward."""
+    reward_mode: Literal["sparse", "dense", "progress"] = "sparse"
+    """sparse: 1 at success (episodes end there); dense: MetaWorld's shaped reward; progress:
+    its change, `γ·d_t − d_{t−1}` with this config's γ (potential-based shaping: pays for
+    getting closer, not for lingering close; see MetaWorldEnv)."""
     reward_scale: float = 1.0
     """Multiplies every reward (dense MetaWorld rewards are 0-10 per step)."""
     success_bonus: float = 0.0
@@ -676,6 +678,7 @@ def train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
         reward_mode=cfg.reward_mode,
         reward_scale=cfg.reward_scale,
         success_bonus=cfg.success_bonus,
+        **({"shaping_gamma": cfg.gamma} if cfg.reward_mode == "progress" else {}),
     )
     if adaptive:
         fns = [fns[t * per_task + j] for j in range(per_task) for t in range(len(tasks))]

@@ -64,6 +64,13 @@ class MetaWorldEnv(gym.Env):
     episode by success (dense reward + a bonus of `r_max / (1 - gamma)` makes ending the
     episode as good as staying at the goal forever, so the agent is not paid to dawdle); with `terminate_on_success` the episode
     terminates at the first success (episode length = steps to success, as in the papers).
+    `reward_mode="progress"` pays the change in MetaWorld's shaped reward instead of its level:
+    `γ·d_t − d_{t−1}` with `d_t` the shaped reward of step t (`d_{−1} = d_0`) and `γ =
+    shaping_gamma` — potential-based shaping (Ng et al. 1999) with the shaped reward as the
+    potential, so it telescopes to `γ^T·d_T − d_0` over an episode: the agent is paid for
+    getting closer, not for time spent close, and only the discounted bonus decides the pace.
+    (MetaWorld's shaped rewards are functions of the state reached, up to the gripper terms
+    of a few tasks, so the potential is approximate there.)
     The goal of an episode is fixed by `reset(seed=s)` (or `options={"goal_seed": s}`);
     a reset without either draws the next goal seed from the env's own generator.
     """
@@ -80,6 +87,7 @@ class MetaWorldEnv(gym.Env):
         reward_mode: str = "dense",
         reward_scale: float = 1.0,
         success_bonus: float = 0.0,
+        shaping_gamma: float = 0.99,
         render_mode: str | None = None,
         width: int = 224,
         height: int = 224,
@@ -98,9 +106,15 @@ class MetaWorldEnv(gym.Env):
         self.num_tasks = num_tasks
         self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = terminate_on_success
-        if reward_mode not in ("dense", "sparse"):
-            raise EnvError(f"reward_mode must be 'dense' or 'sparse', got {reward_mode!r}")
+        if reward_mode not in ("dense", "sparse", "progress"):
+            raise EnvError(
+                f"reward_mode must be 'dense', 'sparse' or 'progress', got {reward_mode!r}"
+            )
+        if not 0 < shaping_gamma <= 1:
+            raise EnvError(f"shaping_gamma must be in (0, 1], got {shaping_gamma}")
         self.reward_mode = reward_mode
+        self.shaping_gamma = float(shaping_gamma)
+        self._last_dense: float | None = None  # d_{t-1} for the progress reward
         self.reward_scale = float(reward_scale)
         self.success_bonus = float(success_bonus)
         self.render_mode = render_mode
@@ -153,6 +167,7 @@ class MetaWorldEnv(gym.Env):
             warnings.simplefilter("ignore")
             state, _ = self._env.reset()
         self._steps = 0
+        self._last_dense = None
         info = {"task": self.task, "task_index": self.task_index, "goal_seed": goal_seed}
         return self._obs(state), info
 
@@ -173,6 +188,11 @@ class MetaWorldEnv(gym.Env):
         }
         if self.reward_mode == "sparse":
             reward = float(success)
+        elif self.reward_mode == "progress":
+            dense = float(reward)
+            last = dense if self._last_dense is None else self._last_dense
+            reward = self.shaping_gamma * dense - last
+            self._last_dense = dense
         reward = reward * self.reward_scale
         if terminated:
             reward += self.success_bonus
