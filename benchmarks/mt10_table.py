@@ -55,16 +55,17 @@ TUNED = dict(
     buffer_capacity=200_000,
 )
 # MT10 rows drawn by --plot (the others have their own task sets or suites)
-PLOT_ROWS = (
-    "ppo_selfbc",
+PLOT_ROWS = (  # at most 10: one colour of the default cycle each
     "ppo_selfbc:v3",
     "ppo_only:v3",
-    "ppo_selfbc:v3rel",
     "ppo_selfbc:v3rel_ad",
-    "ppo_only:v3rel",
     "ppo_selfbc:v4vh",
     "ppo_selfbc:v5dense",
     "ppo_selfbc:v5dense_1m",
+    "ppo_selfbc:v5dense_alr_1m",
+    "ppo_selfbc:v5dense_alr_vcn",
+    "ppo_selfbc:v7_fixed",
+    "ppo_only:v7",
 )
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
