@@ -213,7 +213,8 @@ def test_progress_reward_is_the_discounted_change_of_the_dense_reward():
         rs, dense = [], []
         for seed in (3, 4):  # the second reset must forget the first episode's last reward
             obs, _ = env.reset(seed=seed)
-            rs.append([]), dense.append([])
+            rs.append([])
+            dense.append([])
             for _ in range(200):
                 obs, r, term, trunc, info = env.step(expert.predict(obs)[0, 0])
                 rs[-1].append(r)

@@ -678,7 +678,7 @@ def train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
         reward_mode=cfg.reward_mode,
         reward_scale=cfg.reward_scale,
         success_bonus=cfg.success_bonus,
-        **({"shaping_gamma": cfg.gamma} if cfg.reward_mode == "progress" else {}),
+        shaping_gamma=cfg.gamma,  # used by reward_mode="progress"
     )
     if adaptive:
         fns = [fns[t * per_task + j] for j in range(per_task) for t in range(len(tasks))]
