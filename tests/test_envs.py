@@ -139,6 +139,24 @@ def test_vector_env_workers_match_in_process():
     env.close()
 
 
+def test_vector_env_auto_resets_on_the_goals_the_caller_picks():
+    fns = task_env_fns("metaworld/mt10", ["reach-v3", "push-v3"], max_episode_steps=4)
+    with ChunkVecEnv(fns, num_workers=2) as venv:
+        venv.reset([1, 2])
+        # env 0 restarts on goal 77, env 1 (-1) draws its own goal as before
+        s = venv.step(np.zeros((2, 4, 4)), reset_seeds=np.array([77, -1]))
+        assert s.truncated.all()
+        with pytest.raises(EnvError, match="reset_seeds"):
+            venv.step(np.zeros((2, 4, 4)), reset_seeds=np.array([1]))
+    env = fns[0]()
+    expected, _ = env.reset(seed=77)
+    np.testing.assert_allclose(s.obs[0], expected)
+    env.close()
+    env = fns[1]()
+    assert not np.allclose(s.obs[1][36:39], env.reset(seed=77)[0][36:39])
+    env.close()
+
+
 def test_vector_env_partial_lengths_and_inactive():
     fns = task_env_fns("metaworld/mt10", ["reach-v3", "push-v3"])
     with ChunkVecEnv(fns, num_workers=0, autoreset=False) as venv:

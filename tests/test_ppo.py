@@ -18,7 +18,9 @@ from chunkrl.algos import (
     train_bc,
 )
 from chunkrl.algos.advantages import explained_variance
+from chunkrl.algos.goal_replay import FailedGoalReplay
 from chunkrl.algos.ppo import normalize_per_task, ppo_losses, train_env_fns
+from chunkrl.core import ConfigError
 from chunkrl.data import Episode
 from chunkrl.eval import evaluate
 from chunkrl.policies import (
@@ -490,6 +492,7 @@ def test_adaptive_task_sampling_runs_and_resumes_identically(weak_bc, tmp_path):
         rollout_chunks=4,
         train_episode_steps=16,  # episodes end (and are counted) between boundaries
         steps=1_500,
+        goal_replay=0.5,  # replays go through the pool's auto-resets
     )
     a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
     finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))
@@ -497,10 +500,42 @@ def test_adaptive_task_sampling_runs_and_resumes_identically(weak_bc, tmp_path):
     assert a["env_steps"] == b["env_steps"]
     meta = load_tensors(tmp_path / "a/checkpoints/last_state.safetensors")[1]
     assert all(x is not None for x in meta["task_sampler"]["success"])  # both tasks measured
+    replayed, _, _ = meta["goal_replay"]["counters"]
+    assert replayed >= 1  # failed goals were stored and replayed (16-step episodes fail)
     ta, _ = load_tensors(a["policy"])
     tb, _ = load_tensors(b["policy"])
     for key in ta:
         torch.testing.assert_close(ta[key], tb[key], rtol=0, atol=0)
+
+
+def test_failed_goal_replay_keeps_failures_until_solved_or_given_up():
+    replay = FailedGoalReplay(prob=1.0, max_tries=2, capacity=2)
+    rng = np.random.default_rng(0)
+    goal, replayed = replay.next_goal(0, rng, 1000)
+    assert not replayed and 0 <= goal < 1000  # nothing stored yet: a fresh goal
+    replay.record(0, 5, success=True, replayed=False)  # successes are not stored
+    replay.record(0, 6, success=False, replayed=False)
+    replay.record(1, 7, success=False, replayed=False)
+    assert replay.next_goal(0, rng, 1000) == (6, True)  # per task
+    assert replay.next_goal(1, rng, 1000) == (7, True)
+    replay.record(0, 6, success=False, replayed=True)  # one failed retry: kept
+    assert len(replay) == 2
+    replay.record(0, 6, success=False, replayed=True)  # max_tries reached: given up
+    replay.record(1, 7, success=True, replayed=True)  # solved: removed
+    assert len(replay) == 0 and (replay.replayed, replay.solved, replay.dropped) == (3, 1, 1)
+    for g in (1, 2, 3):  # capacity 2 per task: the oldest goes
+        replay.record(0, g, success=False, replayed=False)
+    assert list(replay.goals[0]) == [2, 3]
+    # prob 0 never replays; the draws are the same with or without stored goals
+    never, empty = FailedGoalReplay(0.0), FailedGoalReplay(0.0)
+    never.load_state(replay.state())
+    assert never.goals == replay.goals
+    a, b = np.random.default_rng(1), np.random.default_rng(1)
+    assert [never.next_goal(0, a, 10**6) for _ in range(5)] == [
+        empty.next_goal(0, b, 10**6) for _ in range(5)
+    ]
+    with pytest.raises(ConfigError, match="goal_replay"):
+        FailedGoalReplay(1.5)
 
 
 def test_ppo_with_task_heads_trains_only_the_heads_of_its_tasks(mt10_demos, tmp_path):

@@ -37,6 +37,7 @@ from tqdm import tqdm
 from chunkrl.algos.advantages import chunk_gae, explained_variance, td_targets
 from chunkrl.algos.bc import subsample_demos
 from chunkrl.algos.demo_buffer import DemoBuffer
+from chunkrl.algos.goal_replay import FailedGoalReplay
 from chunkrl.algos.run_dir import start_run
 from chunkrl.algos.schedules import decayed, linear, ppo_weight
 from chunkrl.algos.task_sampling import TaskAllocator
@@ -88,6 +89,11 @@ class PPOConfig:
     """adaptive: envs built per task (the pool the active envs are drawn from)."""
     task_floor: float = 0.05
     """adaptive: a task's weight is max(1 - its training success, this)."""
+    goal_replay: float = 0.0
+    """Probability that a training episode replays a goal its task failed earlier in training
+    instead of a fresh one (algos/goal_replay.py; 0: fresh goals only, as before)."""
+    goal_replay_tries: int = 3
+    """A replayed goal is given up after this many more failures."""
     num_workers: int = 2
     rollout_chunks: int = 16
     """Decisions per env per iteration."""
@@ -236,6 +242,9 @@ class PPOConfig:
                     f"({self.envs_per_task})"
                 )
             require_positive(self, ("task_floor",))
+        if not 0 <= self.goal_replay <= 1:
+            raise ConfigError(f"goal_replay must be in [0, 1], got {self.goal_replay}")
+        require_at_least(self, ("goal_replay_tries",))
 
 
 def finetune(cfg: PPOConfig) -> dict:
@@ -339,6 +348,9 @@ def finetune(cfg: PPOConfig) -> dict:
         )
         if cfg.resume:
             allocator.load_state(meta["task_sampler"])  # same config: start_run checked it
+    replay = FailedGoalReplay(cfg.goal_replay, cfg.goal_replay_tries) if cfg.goal_replay else None
+    if replay is not None and cfg.resume:
+        replay.load_state(meta["goal_replay"])
     if T * k * cfg.checkpoint_every < cfg.train_limit:
         log.warning(
             "episode boundaries every %d steps per env cut episodes shorter than the %d-step "
@@ -372,6 +384,7 @@ def finetune(cfg: PPOConfig) -> dict:
                 "history": history,
                 "rng": rng_state(np_rng),
                 **({"task_sampler": allocator.state()} if allocator else {}),
+                **({"goal_replay": replay.state()} if replay else {}),
             },
             extra,
         )
@@ -425,7 +438,14 @@ def finetune(cfg: PPOConfig) -> dict:
                 for ti, c in zip(allocator.labels, counts):
                     tb.add_scalar(f"task_envs/{suite.tasks[ti]}", c, env_steps)
             task_idx = venv.task_indices[active]
-            seeds = np_rng.integers(EVAL_SEED_BASE, size=n_envs).tolist()
+            if replay is None:
+                seeds = np_rng.integers(EVAL_SEED_BASE, size=n_envs).tolist()
+            else:
+                # each env's current and next goal (the next one is handed to the worker
+                # before the episode ends, for its auto-reset): (seed, replayed?)
+                goal_now = [replay.next_goal(int(t), np_rng, EVAL_SEED_BASE) for t in task_idx]
+                goal_next = [replay.next_goal(int(t), np_rng, EVAL_SEED_BASE) for t in task_idx]
+                seeds = [g for g, _ in goal_now]
             obs = venv.reset_envs(active.tolist(), seeds)
             run_mask = np.zeros(venv.num_envs, bool)
             run_mask[active] = True
@@ -449,12 +469,17 @@ def finetune(cfg: PPOConfig) -> dict:
                 logp = GaussianChunkHead.log_prob(dist, chunk)
                 value = policy.value(obs_t)
             env_chunk = policy.normalizer.unnormalize_actions(chunk).numpy()
+            reset_seeds = None
+            if replay is not None:
+                reset_seeds = np.full(venv.num_envs, -1, np.int64)
+                reset_seeds[active] = [g for g, _ in goal_next]
             if allocator is None:  # every env runs
-                out = venv.step(env_chunk)
+                out = venv.step(env_chunk, reset_seeds=reset_seeds)
             else:  # only the active part of the pool steps
                 pool_chunk = np.zeros((venv.num_envs, k, A), np.float32)
                 pool_chunk[active] = env_chunk
-                out = venv.step(pool_chunk, active=run_mask).select(active)
+                out = venv.step(pool_chunk, active=run_mask, reset_seeds=reset_seeds)
+                out = out.select(active)
             obs_buf[t], act_buf[t], logp_buf[t], val_buf[t] = obs_t, chunk, logp, value
             rew_buf[t] = torch.as_tensor(out.reward_sum, dtype=torch.float32)
             steps_buf[t] = torch.as_tensor(out.steps)
@@ -480,6 +505,10 @@ def finetune(cfg: PPOConfig) -> dict:
                     ep_stats.append((int(task_idx[i]), success, length))
                     if allocator is not None:
                         allocator.record(int(task_idx[i]), success)
+                    if replay is not None:
+                        replay.record(int(task_idx[i]), goal_now[i][0], success, goal_now[i][1])
+                        goal_now[i] = goal_next[i]  # the auto-reset just started it
+                        goal_next[i] = replay.next_goal(int(task_idx[i]), np_rng, EVAL_SEED_BASE)
                     if cfg.self_bc and cfg.grow_buffer:
                         o, c = np.concatenate(traj[i][0]), np.concatenate(traj[i][1])
                         if cfg.buffer_windows == "steps":
@@ -592,6 +621,11 @@ def finetune(cfg: PPOConfig) -> dict:
         tb.add_scalar("buffer/agent_fraction", buffer.agent_fraction, env_steps)
         tb.add_scalar("buffer/admitted", buffer.admitted, env_steps)
         tb.add_scalar("buffer/rejected_too_long", buffer.rejected_too_long, env_steps)
+        if replay is not None:
+            tb.add_scalar("goal_replay/stored", len(replay), env_steps)
+            tb.add_scalar("goal_replay/replayed", replay.replayed, env_steps)
+            tb.add_scalar("goal_replay/solved", replay.solved, env_steps)
+            tb.add_scalar("goal_replay/dropped", replay.dropped, env_steps)
         tb.add_scalar("perf/rollout_steps_per_s", rollout_sps, env_steps)
         # per iteration: includes auto-resets and the bookkeeping for the demo buffer
         tb.add_scalar("perf/rollout_over_raw_sim", rollout_sps / raw_sps, env_steps)

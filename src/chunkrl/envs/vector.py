@@ -101,7 +101,14 @@ class _EnvGroup:
             obs.append(o)
         return np.stack(obs)
 
-    def step(self, chunks: np.ndarray, lengths: np.ndarray, active: np.ndarray, render: set):
+    def step(
+        self,
+        chunks: np.ndarray,
+        lengths: np.ndarray,
+        active: np.ndarray,
+        render: set,
+        reset_seeds: np.ndarray | None = None,
+    ):
         n, h, _ = chunks.shape
         obs_dim = self.last_obs[0].shape[0]
         out = {
@@ -159,7 +166,8 @@ class _EnvGroup:
                 out["episode_success"][i] = self.ep_success[i]
                 out["episode_first_success"][i] = self.ep_first_success[i]
                 if self.autoreset:
-                    obs = self.reset([i], [None])[0]
+                    seed = None if reset_seeds is None or reset_seeds[i] < 0 else reset_seeds[i]
+                    obs = self.reset([i], [seed])[0]
             out["sim_seconds"][i] = time.perf_counter() - t0 - render_s
             self.last_obs[i] = obs
             out["obs"][i] = obs
@@ -195,7 +203,9 @@ class ChunkVecEnv:
     `step(chunks, lengths)` takes `(N, h, action_dim)` chunks and, optionally, how many of
     each chunk's actions to run (`lengths`, default all `h`) and which envs take part
     (`active`, default all). With `autoreset` a finished env is reset at once, drawing its
-    next goal from its own generator; otherwise the caller resets it with `reset_envs`.
+    next goal from its own generator, or on the goal seed `reset_seeds[i]` when given and
+    `>= 0` (the caller picks the goals, e.g. to replay failed ones); otherwise the caller
+    resets it with `reset_envs`.
     """
 
     def __init__(
@@ -297,6 +307,7 @@ class ChunkVecEnv:
         lengths: np.ndarray | None = None,
         active: np.ndarray | None = None,
         render: Sequence[int] = (),
+        reset_seeds: np.ndarray | None = None,
     ) -> VecChunkStep:
         chunks = np.asarray(chunks, dtype=np.float32)
         if chunks.ndim != 3 or chunks.shape[0] != self.num_envs:
@@ -307,12 +318,17 @@ class ChunkVecEnv:
         lengths = np.full(n, h) if lengths is None else np.asarray(lengths)
         active = np.ones(n, bool) if active is None else np.asarray(active, bool)
         render = set(render)
+        if reset_seeds is not None:
+            reset_seeds = np.asarray(reset_seeds, np.int64)
+            if reset_seeds.shape != (n,):
+                raise EnvError(f"reset_seeds must have shape ({n},), got {reset_seeds.shape}")
         args = [
             (
                 chunks[sl],
                 lengths[sl],
                 active[sl],
                 {i - sl.start for i in render if sl.start <= i < sl.stop},
+                None if reset_seeds is None else reset_seeds[sl],
             )
             for sl in self._slices
         ]
