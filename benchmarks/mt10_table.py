@@ -59,13 +59,12 @@ PLOT_ROWS = (  # at most 10: one colour of the default cycle each
     "ppo_selfbc:v3",
     "ppo_only:v3",
     "ppo_selfbc:v3rel_ad",
-    "ppo_selfbc:v4vh",
-    "ppo_selfbc:v5dense",
     "ppo_selfbc:v5dense_1m",
     "ppo_selfbc:v5dense_alr_1m",
     "ppo_selfbc:v5dense_alr_vcn",
     "ppo_selfbc:v7_fixed",
-    "ppo_only:v7",
+    "ppo_selfbc:v7_gr03",
+    "ppo_only:v7_gr03",
 )
 ABLATION_TASKS = ("reach-v3", "pick-place-v3", "peg-insert-side-v3")
 
