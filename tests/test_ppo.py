@@ -536,6 +536,13 @@ def test_failed_goal_replay_keeps_failures_until_solved_or_given_up():
     ]
     with pytest.raises(ConfigError, match="goal_replay"):
         FailedGoalReplay(1.5)
+    # solves=2: a goal stays until it has been solved twice
+    twice = FailedGoalReplay(prob=1.0, solves=2)
+    twice.record(0, 9, success=False, replayed=False)
+    twice.record(0, 9, success=True, replayed=True)
+    assert 9 in twice.goals[0]
+    twice.record(0, 9, success=True, replayed=True)
+    assert 9 not in twice.goals[0] and twice.solved == 1
 
 
 def test_ppo_with_task_heads_trains_only_the_heads_of_its_tasks(mt10_demos, tmp_path):

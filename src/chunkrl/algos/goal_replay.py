@@ -5,9 +5,10 @@ at the far edge of the box, peg positions the policy rarely meets), and uniform 
 visits those tails as rarely in training as the tails are wide. In the spirit of prioritized
 level replay (Jiang et al. 2021), the trainer remembers, per task, the goal seeds of training
 episodes that failed; an env starting a new episode then replays one of them with probability
-`prob` instead of drawing a fresh goal. A replayed goal leaves the store once it is solved, or
-after `max_tries` more failures (some goals even the expert fails), and each task keeps at most
-`capacity` goals (oldest dropped first). Training goal seeds are drawn below
+`prob` instead of drawing a fresh goal. A replayed goal leaves the store once it has been solved
+`solves` times (with `solves > 1` a goal the sampled policy solves only by the luck of its noise
+is trained on again), or after `max_tries` failed replays (some goals even the expert fails), and
+each task keeps at most `capacity` goals (oldest dropped first). Training goal seeds are drawn below
 `EVAL_SEED_BASE`, so held-out evaluation goals are never stored or replayed.
 
 The store is plain ints, saved in the training state's JSON (resume continues identically).
@@ -21,16 +22,17 @@ from chunkrl.core.errors import ConfigError
 
 
 class FailedGoalReplay:
-    def __init__(self, prob: float, max_tries: int = 3, capacity: int = 64):
+    def __init__(self, prob: float, max_tries: int = 3, capacity: int = 64, solves: int = 1):
         if not 0 <= prob <= 1:
             raise ConfigError(f"goal_replay must be in [0, 1], got {prob}")
-        if max_tries < 1 or capacity < 1:
+        if min(max_tries, capacity, solves) < 1:
             raise ConfigError(
-                f"goal_replay_tries and the capacity must be >= 1, got {max_tries}, {capacity}"
+                "goal_replay_tries, goal_replay_solves and the capacity must be >= 1, got "
+                f"{max_tries}, {solves}, {capacity}"
             )
-        self.prob, self.max_tries, self.capacity = prob, max_tries, capacity
-        # task -> {goal seed: failed replays so far}; dicts keep insertion order (oldest first)
-        self.goals: dict[int, dict[int, int]] = {}
+        self.prob, self.max_tries, self.capacity, self.solves = prob, max_tries, capacity, solves
+        # task -> {goal seed: [failed replays, successes] so far}; dicts keep insertion order
+        self.goals: dict[int, dict[int, list[int]]] = {}
         self.replayed = 0  # episodes that replayed a stored goal
         self.solved = 0  # stored goals later solved by a replay
         self.dropped = 0  # stored goals given up after max_tries failed replays, or evicted
@@ -57,27 +59,32 @@ class FailedGoalReplay:
         if replayed:
             self.replayed += 1
         if goal in stored:
+            counts = stored[goal]
             if success:
-                del stored[goal]
-                self.solved += 1
+                counts[1] += 1
+                if counts[1] >= self.solves:
+                    del stored[goal]
+                    self.solved += 1
             elif replayed:
-                stored[goal] += 1
-                if stored[goal] >= self.max_tries:
+                counts[0] += 1
+                if counts[0] >= self.max_tries:
                     del stored[goal]
                     self.dropped += 1
             return
         if not success:
-            stored[goal] = 0
+            stored[goal] = [0, 0]
             if len(stored) > self.capacity:
                 del stored[next(iter(stored))]
                 self.dropped += 1
 
     def state(self) -> dict:
         return {
-            "goals": {str(t): [[g, n] for g, n in d.items()] for t, d in self.goals.items()},
+            "goals": {str(t): [[g, *c] for g, c in d.items()] for t, d in self.goals.items()},
             "counters": [self.replayed, self.solved, self.dropped],
         }
 
     def load_state(self, state: dict) -> None:
-        self.goals = {int(t): {int(g): int(n) for g, n in d} for t, d in state["goals"].items()}
+        self.goals = {
+            int(t): {int(g): [int(f), int(n)] for g, f, n in d} for t, d in state["goals"].items()
+        }
         self.replayed, self.solved, self.dropped = (int(x) for x in state["counters"])

@@ -93,7 +93,10 @@ class PPOConfig:
     """Probability that a training episode replays a goal its task failed earlier in training
     instead of a fresh one (algos/goal_replay.py; 0: fresh goals only, as before)."""
     goal_replay_tries: int = 3
-    """A replayed goal is given up after this many more failures."""
+    """A replayed goal is given up after this many failed replays."""
+    goal_replay_solves: int = 1
+    """A replayed goal leaves the store after this many successes (> 1: a goal solved once by
+    the luck of the exploration noise is trained on again)."""
     num_workers: int = 2
     rollout_chunks: int = 16
     """Decisions per env per iteration."""
@@ -244,7 +247,7 @@ class PPOConfig:
             require_positive(self, ("task_floor",))
         if not 0 <= self.goal_replay <= 1:
             raise ConfigError(f"goal_replay must be in [0, 1], got {self.goal_replay}")
-        require_at_least(self, ("goal_replay_tries",))
+        require_at_least(self, ("goal_replay_tries", "goal_replay_solves"))
 
 
 def finetune(cfg: PPOConfig) -> dict:
@@ -348,7 +351,11 @@ def finetune(cfg: PPOConfig) -> dict:
         )
         if cfg.resume:
             allocator.load_state(meta["task_sampler"])  # same config: start_run checked it
-    replay = FailedGoalReplay(cfg.goal_replay, cfg.goal_replay_tries) if cfg.goal_replay else None
+    replay = None
+    if cfg.goal_replay:
+        replay = FailedGoalReplay(
+            cfg.goal_replay, cfg.goal_replay_tries, solves=cfg.goal_replay_solves
+        )
     if replay is not None and cfg.resume:
         replay.load_state(meta["goal_replay"])
     if T * k * cfg.checkpoint_every < cfg.train_limit:
