@@ -14,7 +14,9 @@ BC-only updates fit the growing buffer (the env, not the update, is the bottlene
 agent episode enters the buffer as a window at every step (`buffer_windows="steps"`, like the
 expert demos) or as the chunks it executed (`"chunks"`, one sample per decision).
 With `task_sampling="adaptive"` the envs that run are re-chosen at every episode boundary from a
-larger pool, so that tasks that fail more get more of them (algos/task_sampling.py).
+larger pool, so that tasks that fail more get more of them (algos/task_sampling.py). With
+`goal_replay > 0` the run picks every training episode's goal itself — fresh, or a goal the task
+failed earlier (algos/goal_replay.py) — and hands it to the worker ahead of the auto-reset.
 
 Resume is exact: checkpoints are written at *episode boundaries* — every
 `checkpoint_every` iterations all envs start fresh episodes with goal seeds drawn from the
