@@ -526,7 +526,7 @@ def test_failed_goal_replay_keeps_failures_until_solved_or_given_up():
     for g in (1, 2, 3):  # capacity 2 per task: the oldest goes
         replay.record(0, g, success=False, replayed=False)
     assert list(replay.goals[0]) == [2, 3]
-    # prob 0 never replays; the draws are the same with or without stored goals
+    # prob 0 never replays: the same goals as with an empty store
     never, empty = FailedGoalReplay(0.0), FailedGoalReplay(0.0)
     never.load_state(replay.state())
     assert never.goals == replay.goals

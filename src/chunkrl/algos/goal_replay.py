@@ -43,8 +43,8 @@ class FailedGoalReplay:
     def next_goal(self, task: int, rng: np.random.Generator, fresh_high: int) -> tuple[int, bool]:
         """The goal seed of `task`'s next episode and whether it is a replay: with probability
         `prob` (and a non-empty store) a uniformly chosen stored goal, else a fresh seed in
-        `[0, fresh_high)`. Both draws come from `rng`, so the stream is the same with or
-        without stored goals."""
+        `[0, fresh_high)`, drawn from `rng` (the fresh seed is drawn even when a stored goal
+        is used)."""
         fresh = int(rng.integers(fresh_high))
         replay = rng.random() < self.prob
         stored = self.goals.get(task)

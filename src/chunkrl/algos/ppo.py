@@ -447,6 +447,7 @@ def finetune(cfg: PPOConfig) -> dict:
                 for ti, c in zip(allocator.labels, counts):
                     tb.add_scalar(f"task_envs/{suite.tasks[ti]}", c, env_steps)
             task_idx = venv.task_indices[active]
+            reset_seeds = None  # auto-reset goals per pool env (None: each env draws its own)
             if replay is None:
                 seeds = np_rng.integers(EVAL_SEED_BASE, size=n_envs).tolist()
             else:
@@ -455,6 +456,8 @@ def finetune(cfg: PPOConfig) -> dict:
                 goal_now = [replay.next_goal(int(t), np_rng, EVAL_SEED_BASE) for t in task_idx]
                 goal_next = [replay.next_goal(int(t), np_rng, EVAL_SEED_BASE) for t in task_idx]
                 seeds = [g for g, _ in goal_now]
+                reset_seeds = np.full(venv.num_envs, -1, np.int64)
+                reset_seeds[active] = [g for g, _ in goal_next]
             obs = venv.reset_envs(active.tolist(), seeds)
             run_mask = np.zeros(venv.num_envs, bool)
             run_mask[active] = True
@@ -478,10 +481,6 @@ def finetune(cfg: PPOConfig) -> dict:
                 logp = GaussianChunkHead.log_prob(dist, chunk)
                 value = policy.value(obs_t)
             env_chunk = policy.normalizer.unnormalize_actions(chunk).numpy()
-            reset_seeds = None
-            if replay is not None:
-                reset_seeds = np.full(venv.num_envs, -1, np.int64)
-                reset_seeds[active] = [g for g, _ in goal_next]
             if allocator is None:  # every env runs
                 out = venv.step(env_chunk, reset_seeds=reset_seeds)
             else:  # only the active part of the pool steps
@@ -518,6 +517,7 @@ def finetune(cfg: PPOConfig) -> dict:
                         replay.record(int(task_idx[i]), goal_now[i][0], success, goal_now[i][1])
                         goal_now[i] = goal_next[i]  # the auto-reset just started it
                         goal_next[i] = replay.next_goal(int(task_idx[i]), np_rng, EVAL_SEED_BASE)
+                        reset_seeds[active[i]] = goal_next[i][0]
                     if cfg.self_bc and cfg.grow_buffer:
                         o, c = np.concatenate(traj[i][0]), np.concatenate(traj[i][1])
                         if cfg.buffer_windows == "steps":
