@@ -198,7 +198,12 @@ def test_reward_modes_and_success_bonus():
 
     expert = ScriptedPolicy("metaworld/mt10")
     rewards = {}
-    for kw in ({}, {"reward_mode": "sparse"}, {"reward_scale": 0.01, "success_bonus": 10.0}):
+    for kw in (
+        {},
+        {"reward_mode": "sparse"},
+        {"reward_scale": 0.01, "success_bonus": 10.0},
+        {"reward_scale": 0.01, "success_bonus": 10.0, "step_penalty": 0.05},
+    ):
         env = make_env("metaworld/mt10", task="drawer-close-v3", **kw)
         obs, _ = env.reset(seed=3)
         rs, dense = [], []
@@ -217,8 +222,12 @@ def test_reward_modes_and_success_bonus():
     np.testing.assert_array_equal(sparse_r, np.eye(len(sparse_r))[-1])  # 1 on the success step
     np.testing.assert_allclose(scaled_r[:-1], 0.01 * raw[:-1], rtol=1e-6)
     assert scaled_r[-1] == pytest.approx(0.01 * raw[-1] + 10.0)
+    penalised_r, _ = rewards[3]  # the same deterministic episode, every step 0.05 cheaper
+    np.testing.assert_allclose(penalised_r, scaled_r - 0.05, rtol=1e-6, atol=1e-7)
     with pytest.raises(EnvError, match="reward_mode"):
         make_env("metaworld/reach-v3", reward_mode="shaped")
+    with pytest.raises(EnvError, match="step_penalty"):
+        make_env("metaworld/reach-v3", step_penalty=-0.1)
 
 
 def test_progress_reward_is_the_discounted_change_of_the_dense_reward():

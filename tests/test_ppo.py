@@ -381,6 +381,8 @@ def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
         finetune(_ppo(weak_bc, tmp_path / "x", admit_quantile=1.5))
     with pytest.raises(ConfigError, match="train_episode_steps must be >= 1"):
         finetune(_ppo(weak_bc, tmp_path / "x", train_episode_steps=0))
+    with pytest.raises(ConfigError, match="step_penalty must be >= 0"):
+        finetune(_ppo(weak_bc, tmp_path / "x", step_penalty=-0.1))
     assert not (tmp_path / "x").exists()
 
 
@@ -409,6 +411,7 @@ def test_training_envs_get_the_configured_reward_and_episode_limit():
         reward_mode="dense",
         reward_scale=0.01,
         success_bonus=10.0,
+        step_penalty=0.02,
         max_episode_steps=500,
         train_episode_steps=200,
         envs_per_task=1,
@@ -416,10 +419,11 @@ def test_training_envs_get_the_configured_reward_and_episode_limit():
     env = train_env_fns(cfg, "metaworld/mt10", ["reach-v3"])[0]()
     try:
         assert env.unwrapped.max_episode_steps == 200
-        assert (env.unwrapped.reward_scale, env.unwrapped.success_bonus) == (0.01, 10.0)
+        u = env.unwrapped
+        assert (u.reward_scale, u.success_bonus, u.step_penalty) == (0.01, 10.0, 0.02)
         env.reset(seed=0)
         _, r, *_ = env.step(np.zeros(4, np.float32))
-        assert 0 < r < 0.1  # MetaWorld's dense reward (0-10) scaled by 0.01
+        assert -0.02 < r < 0.08  # MetaWorld's dense reward (0-10) scaled by 0.01, minus 0.02
     finally:
         env.close()
     progress = PPOConfig(reward_mode="progress", gamma=0.97, envs_per_task=1)

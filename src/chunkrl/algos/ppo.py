@@ -174,6 +174,9 @@ class PPOConfig:
     """Multiplies every reward (dense MetaWorld rewards are 0-10 per step)."""
     success_bonus: float = 0.0
     """Added on the success step, after scaling (see MetaWorldEnv)."""
+    step_penalty: float = 0.0
+    """Subtracted from every training step's reward, after scaling: a price on time, so faster
+    successes are worth more (see MetaWorldEnv)."""
     train_terminate_on_success: bool = True
     """False: training episodes go on after the first success to the training limit, and the
     sparse reward pays every step spent succeeding, so the agent learns to get well inside the
@@ -219,7 +222,7 @@ class PPOConfig:
                 "max_episode_steps",
             ),
         )
-        require_at_least(self, ("bc_extra_steps",), minimum=0)
+        require_at_least(self, ("bc_extra_steps", "step_penalty"), minimum=0)
         if self.train_episode_steps is not None:
             require_at_least(self, ("train_episode_steps",))
         if self.admit_quantile is not None and not 0 < self.admit_quantile <= 1:
@@ -721,6 +724,7 @@ def train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
         reward_mode=cfg.reward_mode,
         reward_scale=cfg.reward_scale,
         success_bonus=cfg.success_bonus,
+        step_penalty=cfg.step_penalty,
         shaping_gamma=cfg.gamma,  # used by reward_mode="progress"
     )
     if adaptive:

@@ -69,6 +69,9 @@ class MetaWorldEnv(gym.Env):
     shaping_gamma` — potential-based shaping (Ng et al. 1999) with the shaped reward as the
     potential, so it telescopes to `γ^T·d_T − d_0` over an episode: the agent is paid for
     getting closer, not for time spent close, and only the discounted bonus decides the pace.
+    `step_penalty` is subtracted from every step's reward (after scaling): an explicit price on
+    time. With the dense reward and the bonus above, a step of delay near the goal costs almost
+    nothing (`r_max` earned against `(1 - γ)·bonus` lost), so the pace is left to chance.
     (MetaWorld's shaped rewards are functions of the state reached, up to the gripper terms
     of a few tasks, so the potential is approximate there.)
     The goal of an episode is fixed by `reset(seed=s)` (or `options={"goal_seed": s}`);
@@ -88,6 +91,7 @@ class MetaWorldEnv(gym.Env):
         reward_scale: float = 1.0,
         success_bonus: float = 0.0,
         shaping_gamma: float = 0.99,
+        step_penalty: float = 0.0,
         render_mode: str | None = None,
         width: int = 224,
         height: int = 224,
@@ -112,6 +116,9 @@ class MetaWorldEnv(gym.Env):
             )
         if not 0 < shaping_gamma <= 1:
             raise EnvError(f"shaping_gamma must be in (0, 1], got {shaping_gamma}")
+        if not step_penalty >= 0:
+            raise EnvError(f"step_penalty must be >= 0, got {step_penalty}")
+        self.step_penalty = float(step_penalty)
         self.reward_mode = reward_mode
         self.shaping_gamma = float(shaping_gamma)
         self._last_dense: float | None = None  # d_{t-1} for the progress reward
@@ -193,7 +200,7 @@ class MetaWorldEnv(gym.Env):
             last = dense if self._last_dense is None else self._last_dense
             reward = self.shaping_gamma * dense - last
             self._last_dense = dense
-        reward = reward * self.reward_scale
+        reward = reward * self.reward_scale - self.step_penalty
         if terminated:
             reward += self.success_bonus
         return self._obs(state), float(reward), terminated, truncated, out
