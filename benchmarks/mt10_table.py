@@ -331,19 +331,36 @@ def _ms(vals) -> str:
     return f"{v.mean():.3f} ± {v.std():.3f}" if len(v) > 1 else f"{v.mean():.3f}"
 
 
+def pooled_ci(runs: list[dict], draws: int = 4000, seed: int = 0) -> tuple[float, float]:
+    """95 % bootstrap interval of the success rate over all runs' evaluation episodes pooled,
+    resampling episodes within each (seed, task) cell: the evaluation noise of the pooled
+    mean, not the seed-to-seed spread (that is the ± column)."""
+    rng = np.random.default_rng(seed)
+    cells = []
+    for r in runs:
+        n = r["mean"]["episodes"] // len(r["tasks"])
+        cells += [(n, rate) for rate in r["tasks"].values()]
+    n, p = np.array([c[0] for c in cells]), np.array([c[1] for c in cells])
+    means = (rng.binomial(n, p, size=(draws, len(cells))) / n).mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def table(store) -> str:
     lines = [
-        "| row | runs | success | mean len (succ.) | len p10 | shortest-10 % | wall-clock / run |",
-        "|---|---|---|---|---|---|---|",
+        "| row | runs | success | pooled 95 % CI | mean len (succ.) | len p10 | shortest-10 % "
+        "| wall-clock / run |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for data in store["rows"].values():
         groups: dict[str, list] = {}
         for r in data["runs"]:
             groups.setdefault(r["name"].rsplit("_seed", 1)[0], []).append(r)
         for name, runs in groups.items():
+            lo, hi = pooled_ci(runs)
             lines.append(
                 f"| {name} | {len(runs)} | {_ms([r['mean']['success'] for r in runs])} | "
-                f"{_ms([r['mean']['length_success'] for r in runs])} | "
+                f"[{lo:.3f}, {hi:.3f}] | {_ms([r['mean']['length_success'] for r in runs])} | "
                 f"{_ms([r['mean']['length_p10'] for r in runs])} | "
                 f"{_ms([r['mean']['length_shortest10_mean'] for r in runs])} | "
                 f"{np.mean([r['seconds'] for r in runs]) / 60:.1f} min |"
