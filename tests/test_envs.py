@@ -157,6 +157,36 @@ def test_vector_env_auto_resets_on_the_goals_the_caller_picks():
     env.close()
 
 
+def test_demo_start_replays_a_demos_first_actions_before_the_episode():
+    fns = task_env_fns("metaworld/mt10", ["push-v3", "reach-v3"], max_episode_steps=4)
+    actions = np.random.default_rng(0).uniform(-1, 1, (6, 4)).astype(np.float32)
+    longer = task_env_fns("metaworld/mt10", ["push-v3"], max_episode_steps=10)[0]()
+    longer.reset(seed=5)
+    for a in actions:
+        expected, *_ = longer.step(a)  # the state six demo actions reach
+    longer.close()
+    env = fns[0]()
+    start, _ = env.reset(seed=5, options={"replay_actions": actions})
+    np.testing.assert_allclose(start, expected)
+    truncs = [env.step(np.zeros(4, np.float32))[3] for _ in range(4)]
+    assert truncs == [False, False, False, True]  # the limit counts from after the replay
+    env.close()
+    with ChunkVecEnv(fns, num_workers=2) as venv:
+        venv.reset([1, 2])
+        s = venv.step(
+            np.zeros((2, 4, 4)),
+            reset_seeds=np.array([5, 9]),
+            reset_prefixes={0: actions},  # env 0's next episode starts from the demo state
+        )
+        assert s.truncated.all()
+        np.testing.assert_allclose(s.obs[0], expected)
+        reach = fns[1]()
+        np.testing.assert_allclose(s.obs[1], reach.reset(seed=9)[0])  # env 1: a plain reset
+        reach.close()
+        again = venv.reset_envs([0], [5], {0: actions})
+        np.testing.assert_allclose(again[0], expected)
+
+
 def test_vector_env_partial_lengths_and_inactive():
     fns = task_env_fns("metaworld/mt10", ["reach-v3", "push-v3"])
     with ChunkVecEnv(fns, num_workers=0, autoreset=False) as venv:

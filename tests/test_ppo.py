@@ -18,6 +18,7 @@ from chunkrl.algos import (
     train_bc,
 )
 from chunkrl.algos.advantages import explained_variance
+from chunkrl.algos.demo_starts import DemoStartCurriculum
 from chunkrl.algos.goal_replay import FailedGoalReplay
 from chunkrl.algos.ppo import normalize_per_task, ppo_losses, train_env_fns
 from chunkrl.core import ConfigError
@@ -497,6 +498,8 @@ def test_adaptive_task_sampling_runs_and_resumes_identically(weak_bc, tmp_path):
         train_episode_steps=16,  # episodes end (and are counted) between boundaries
         steps=1_500,
         goal_replay=0.5,  # replays go through the pool's auto-resets
+        demo_starts=0.3,  # and so do starts from demo states
+        demo_start_stride=3,
     )
     a = finetune(_ppo(weak_bc, tmp_path / "a", **kw))
     finetune(_ppo(weak_bc, tmp_path / "b", halt_at=2, **kw))
@@ -506,10 +509,40 @@ def test_adaptive_task_sampling_runs_and_resumes_identically(weak_bc, tmp_path):
     assert all(x is not None for x in meta["task_sampler"]["success"])  # both tasks measured
     replayed, _, _ = meta["goal_replay"]["counters"]
     assert replayed >= 1  # failed goals were stored and replayed (16-step episodes fail)
+    assert meta["demo_starts"]["starts"] >= 1
     ta, _ = load_tensors(a["policy"])
     tb, _ = load_tensors(b["policy"])
     for key in ta:
         torch.testing.assert_close(ta[key], tb[key], rtol=0, atol=0)
+
+
+def test_demo_start_curriculum_moves_back_after_successes_and_stops_at_the_start():
+    demos = {0: [(11, np.arange(12.0)[:, None]), (12, np.arange(8.0)[:, None])], 1: []}
+    cur = DemoStartCurriculum(1.0, demos, stride=5, window=2, threshold=0.5)
+    rng = np.random.default_rng(0)
+    assert cur.next_start(1, rng) is None  # a task without demos starts at a reset
+    for _ in range(4):
+        seed, prefix = cur.next_start(0, rng)
+        length = {11: 12, 12: 8}[seed]
+        assert len(prefix) == length - 5  # 5 steps before the demo's end
+        np.testing.assert_array_equal(prefix[:, 0], np.arange(length - 5))  # its first actions
+    cur.record(0, True)
+    cur.record(0, False)  # 1 of 2 >= 0.5: five steps further back
+    assert cur.back[0] == 10 and cur.outcomes[0] == []
+    cur.record(0, False)
+    cur.record(0, False)  # 0 of 2: stays
+    assert cur.back[0] == 10
+    _, prefix = cur.next_start(0, rng)
+    assert len(prefix) in (0, 2)  # the 8-step demo from its reset, the 12-step one at step 2
+    saved = cur.state()
+    cur.record(0, True)
+    cur.record(0, True)  # back 15 >= the longest demo: the task's curriculum is done
+    assert not cur.active(0) and cur.next_start(0, rng) is None
+    again = DemoStartCurriculum(1.0, demos, stride=5, window=2)
+    again.load_state(saved)
+    assert again.back == {0: 10} and again.starts == 5
+    with pytest.raises(ConfigError, match="demo_starts"):
+        DemoStartCurriculum(0.0, demos)
 
 
 def test_failed_goal_replay_keeps_failures_until_solved_or_given_up():

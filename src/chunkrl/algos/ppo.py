@@ -39,6 +39,7 @@ from tqdm import tqdm
 from chunkrl.algos.advantages import chunk_gae, explained_variance, td_targets
 from chunkrl.algos.bc import subsample_demos
 from chunkrl.algos.demo_buffer import DemoBuffer
+from chunkrl.algos.demo_starts import DemoStartCurriculum
 from chunkrl.algos.goal_replay import FailedGoalReplay
 from chunkrl.algos.run_dir import start_run
 from chunkrl.algos.schedules import decayed, linear, ppo_weight
@@ -99,6 +100,13 @@ class PPOConfig:
     goal_replay_solves: int = 1
     """A replayed goal leaves the store after this many successes (> 1: a goal solved once by
     the luck of the exploration noise is trained on again)."""
+    demo_starts: float = 0.0
+    """Probability that a training episode starts late in one of its task's expert demos
+    (replaying the demo's first actions on its goal) instead of at a reset, with a backward
+    curriculum per task (algos/demo_starts.py; 0: off)."""
+    demo_start_stride: int = 10
+    """Steps before the demo's end of the first demo starts, and how far each move of the
+    curriculum takes them back (after half of the last 10 starts succeed)."""
     num_workers: int = 2
     rollout_chunks: int = 16
     """Decisions per env per iteration."""
@@ -252,7 +260,9 @@ class PPOConfig:
             require_positive(self, ("task_floor",))
         if not 0 <= self.goal_replay <= 1:
             raise ConfigError(f"goal_replay must be in [0, 1], got {self.goal_replay}")
-        require_at_least(self, ("goal_replay_tries", "goal_replay_solves"))
+        require_at_least(self, ("goal_replay_tries", "goal_replay_solves", "demo_start_stride"))
+        if not 0 <= self.demo_starts <= 1:
+            raise ConfigError(f"demo_starts must be in [0, 1], got {self.demo_starts}")
 
 
 def finetune(cfg: PPOConfig) -> dict:
@@ -284,7 +294,9 @@ def finetune(cfg: PPOConfig) -> dict:
     if cfg.self_bc and demos_path is None:
         raise ConfigError("self_bc needs --demos (the checkpoint records no dataset)")
     expert = []
-    if cfg.self_bc:
+    if cfg.demo_starts and demos_path is None:
+        raise ConfigError("demo_starts needs --demos (the checkpoint records no dataset)")
+    if cfg.self_bc or cfg.demo_starts:
         expert, _ = read_episodes(demos_path)
         expert = subsample_demos([e for e in expert if e.task in tasks], max_demos)
     start_run(cfg)
@@ -363,6 +375,28 @@ def finetune(cfg: PPOConfig) -> dict:
         )
     if replay is not None and cfg.resume:
         replay.load_state(meta["goal_replay"])
+    starts = None
+    if cfg.demo_starts:
+        by_task: dict[int, list] = {}
+        for e in expert:
+            ran = e.actions if e.executed_actions is None else e.executed_actions
+            by_task.setdefault(e.task_index, []).append((e.seed, ran))
+        starts = DemoStartCurriculum(cfg.demo_starts, by_task, stride=cfg.demo_start_stride)
+        if cfg.resume:
+            starts.load_state(meta["demo_starts"])
+    # the run picks every episode's goal itself (else each env draws its own)
+    own_goals = replay is not None or starts is not None
+
+    def pick_goal(task: int) -> tuple[int, bool, np.ndarray | None]:
+        """(goal seed, replayed?, demo actions to replay first or None)."""
+        if starts is not None:
+            start = starts.next_start(task, np_rng)
+            if start is not None:
+                return start[0], False, start[1]
+        if replay is not None:
+            return (*replay.next_goal(task, np_rng, EVAL_SEED_BASE), None)
+        return int(np_rng.integers(EVAL_SEED_BASE)), False, None
+
     if T * k * cfg.checkpoint_every < cfg.train_limit:
         log.warning(
             "episode boundaries every %d steps per env cut episodes shorter than the %d-step "
@@ -397,6 +431,7 @@ def finetune(cfg: PPOConfig) -> dict:
                 "rng": rng_state(np_rng),
                 **({"task_sampler": allocator.state()} if allocator else {}),
                 **({"goal_replay": replay.state()} if replay else {}),
+                **({"demo_starts": starts.state()} if starts else {}),
             },
             extra,
         )
@@ -451,17 +486,24 @@ def finetune(cfg: PPOConfig) -> dict:
                     tb.add_scalar(f"task_envs/{suite.tasks[ti]}", c, env_steps)
             task_idx = venv.task_indices[active]
             reset_seeds = None  # auto-reset goals per pool env (None: each env draws its own)
-            if replay is None:
+            prefixes, reset_prefixes = None, None  # demo actions to replay after a reset
+            if not own_goals:
                 seeds = np_rng.integers(EVAL_SEED_BASE, size=n_envs).tolist()
             else:
                 # each env's current and next goal (the next one is handed to the worker
-                # before the episode ends, for its auto-reset): (seed, replayed?)
-                goal_now = [replay.next_goal(int(t), np_rng, EVAL_SEED_BASE) for t in task_idx]
-                goal_next = [replay.next_goal(int(t), np_rng, EVAL_SEED_BASE) for t in task_idx]
-                seeds = [g for g, _ in goal_now]
+                # before the episode ends, for its auto-reset): (seed, replayed?, prefix)
+                goal_now = [pick_goal(int(t)) for t in task_idx]
+                goal_next = [pick_goal(int(t)) for t in task_idx]
+                seeds = [g[0] for g in goal_now]
                 reset_seeds = np.full(venv.num_envs, -1, np.int64)
-                reset_seeds[active] = [g for g, _ in goal_next]
-            obs = venv.reset_envs(active.tolist(), seeds)
+                reset_seeds[active] = [g[0] for g in goal_next]
+                prefixes = {
+                    int(active[i]): g[2] for i, g in enumerate(goal_now) if g[2] is not None
+                }
+                reset_prefixes = {
+                    int(active[i]): g[2] for i, g in enumerate(goal_next) if g[2] is not None
+                }
+            obs = venv.reset_envs(active.tolist(), seeds, prefixes)
             run_mask = np.zeros(venv.num_envs, bool)
             run_mask[active] = True
             traj = [([], [], []) for _ in range(n_envs)]  # per env: obs, chunk, mask
@@ -485,11 +527,16 @@ def finetune(cfg: PPOConfig) -> dict:
                 value = policy.value(obs_t)
             env_chunk = policy.normalizer.unnormalize_actions(chunk).numpy()
             if allocator is None:  # every env runs
-                out = venv.step(env_chunk, reset_seeds=reset_seeds)
+                out = venv.step(env_chunk, reset_seeds=reset_seeds, reset_prefixes=reset_prefixes)
             else:  # only the active part of the pool steps
                 pool_chunk = np.zeros((venv.num_envs, k, A), np.float32)
                 pool_chunk[active] = env_chunk
-                out = venv.step(pool_chunk, active=run_mask, reset_seeds=reset_seeds)
+                out = venv.step(
+                    pool_chunk,
+                    active=run_mask,
+                    reset_seeds=reset_seeds,
+                    reset_prefixes=reset_prefixes,
+                )
                 out = out.select(active)
             obs_buf[t], act_buf[t], logp_buf[t], val_buf[t] = obs_t, chunk, logp, value
             rew_buf[t] = torch.as_tensor(out.reward_sum, dtype=torch.float32)
@@ -513,14 +560,23 @@ def finetune(cfg: PPOConfig) -> dict:
                     success = bool(out.episode_success[i])
                     # steps to the first success (= the episode when it ends there)
                     length = int(out.episode_first_success[i] if success else out.episode_length[i])
-                    ep_stats.append((int(task_idx[i]), success, length))
-                    if allocator is not None:
-                        allocator.record(int(task_idx[i]), success)
-                    if replay is not None:
+                    from_demo = own_goals and goal_now[i][2] is not None
+                    if from_demo:  # a demo start: only the curriculum learns from its outcome
+                        starts.record(int(task_idx[i]), success)
+                    else:
+                        ep_stats.append((int(task_idx[i]), success, length))
+                        if allocator is not None:
+                            allocator.record(int(task_idx[i]), success)
+                    if replay is not None and not from_demo:
                         replay.record(int(task_idx[i]), goal_now[i][0], success, goal_now[i][1])
+                    if own_goals:
                         goal_now[i] = goal_next[i]  # the auto-reset just started it
-                        goal_next[i] = replay.next_goal(int(task_idx[i]), np_rng, EVAL_SEED_BASE)
+                        goal_next[i] = pick_goal(int(task_idx[i]))
                         reset_seeds[active[i]] = goal_next[i][0]
+                        if goal_next[i][2] is None:
+                            reset_prefixes.pop(int(active[i]), None)
+                        else:
+                            reset_prefixes[int(active[i])] = goal_next[i][2]
                     if cfg.self_bc and cfg.grow_buffer:
                         o, c = np.concatenate(traj[i][0]), np.concatenate(traj[i][1])
                         if cfg.buffer_windows == "steps":
@@ -638,6 +694,10 @@ def finetune(cfg: PPOConfig) -> dict:
             tb.add_scalar("goal_replay/replayed", replay.replayed, env_steps)
             tb.add_scalar("goal_replay/solved", replay.solved, env_steps)
             tb.add_scalar("goal_replay/dropped", replay.dropped, env_steps)
+        if starts is not None:
+            tb.add_scalar("demo_starts/started", starts.starts, env_steps)
+            for t, b in starts.back.items():
+                tb.add_scalar(f"demo_starts/back/{suite.tasks[t]}", b, env_steps)
         tb.add_scalar("perf/rollout_steps_per_s", rollout_sps, env_steps)
         # per iteration: includes auto-resets and the bookkeeping for the demo buffer
         tb.add_scalar("perf/rollout_over_raw_sim", rollout_sps / raw_sps, env_steps)

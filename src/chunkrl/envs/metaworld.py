@@ -76,6 +76,8 @@ class MetaWorldEnv(gym.Env):
     of a few tasks, so the potential is approximate there.)
     The goal of an episode is fixed by `reset(seed=s)` (or `options={"goal_seed": s}`);
     a reset without either draws the next goal seed from the env's own generator.
+    `options={"replay_actions": a}` then steps the actions `a` (a demo's first actions on its
+    own goal seed) before the episode begins: a start from a demo state, without state restore.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
@@ -173,6 +175,14 @@ class MetaWorldEnv(gym.Env):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             state, _ = self._env.reset()
+            # a demo start: replay a demo's first actions on its goal; the episode (its
+            # length, limit and rewards) begins where they end
+            prefix = options.get("replay_actions")
+            prefix = np.zeros((0, ACTION_DIM)) if prefix is None else np.asarray(prefix, np.float32)
+            # MetaWorld's own step limit counts the replayed actions too
+            self._env.max_path_length = max(self.max_episode_steps, 1) + len(prefix)
+            for a in prefix:
+                state, *_ = self._env.step(np.clip(a, -1.0, 1.0))
         self._steps = 0
         self._last_dense = None
         info = {"task": self.task, "task_index": self.task_index, "goal_seed": goal_seed}

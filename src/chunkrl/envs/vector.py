@@ -89,10 +89,12 @@ class _EnvGroup:
         ]
         return env.observation_space, env.action_space, attrs
 
-    def reset(self, ids: Sequence[int], seeds: Sequence[int | None]):
+    def reset(self, ids: Sequence[int], seeds: Sequence[int | None], prefixes: dict | None = None):
         obs = []
         for i, s in zip(ids, seeds):
-            o, _ = self.envs[i].reset(seed=None if s is None else int(s))
+            prefix = None if prefixes is None else prefixes.get(i)
+            options = None if prefix is None else {"replay_actions": prefix}
+            o, _ = self.envs[i].reset(seed=None if s is None else int(s), options=options)
             self.ep_return[i] = 0.0
             self.ep_length[i] = 0
             self.ep_success[i] = False
@@ -108,6 +110,7 @@ class _EnvGroup:
         active: np.ndarray,
         render: set,
         reset_seeds: np.ndarray | None = None,
+        reset_prefixes: dict | None = None,
     ):
         n, h, _ = chunks.shape
         obs_dim = self.last_obs[0].shape[0]
@@ -167,7 +170,7 @@ class _EnvGroup:
                 out["episode_first_success"][i] = self.ep_first_success[i]
                 if self.autoreset:
                     seed = None if reset_seeds is None or reset_seeds[i] < 0 else reset_seeds[i]
-                    obs = self.reset([i], [seed])[0]
+                    obs = self.reset([i], [seed], reset_prefixes)[0]
             out["sim_seconds"][i] = time.perf_counter() - t0 - render_s
             self.last_obs[i] = obs
             out["obs"][i] = obs
@@ -204,7 +207,8 @@ class ChunkVecEnv:
     each chunk's actions to run (`lengths`, default all `h`) and which envs take part
     (`active`, default all). With `autoreset` a finished env is reset at once, drawing its
     next goal from its own generator, or on the goal seed `reset_seeds[i]` when given and
-    `>= 0` (the caller picks the goals, e.g. to replay failed ones); otherwise the caller
+    `>= 0` (the caller picks the goals, e.g. to replay failed ones), after which it steps
+    `reset_prefixes[i]`'s actions when given (a start from a demo state); otherwise the caller
     resets it with `reset_envs`.
     """
 
@@ -273,16 +277,26 @@ class ChunkVecEnv:
         seeds = list(seeds) if seeds is not None else [None] * self.num_envs
         return self.reset_envs(list(range(self.num_envs)), seeds)
 
-    def reset_envs(self, ids: Sequence[int], seeds: Sequence[int | None]) -> np.ndarray:
-        """Reset a subset of envs with the given seeds; returns their observations."""
-        by_group: list[tuple[list[int], list]] = [([], []) for _ in self._slices]
+    def reset_envs(
+        self,
+        ids: Sequence[int],
+        seeds: Sequence[int | None],
+        prefixes: dict[int, np.ndarray] | None = None,
+    ) -> np.ndarray:
+        """Reset a subset of envs with the given seeds; returns their observations.
+        `prefixes[i]`: actions env i steps right after its reset (a start from a demo state,
+        see MetaWorldEnv)."""
+        by_group: list[tuple[list[int], list, dict]] = [([], [], {}) for _ in self._slices]
         where = []
         for i, s in zip(ids, seeds):
             g = self._group_of(i)
-            by_group[g][0].append(i - self._slices[g].start)
+            j = i - self._slices[g].start
+            by_group[g][0].append(j)
             by_group[g][1].append(s)
+            if prefixes and i in prefixes:
+                by_group[g][2][j] = prefixes[i]
             where.append((g, len(by_group[g][0]) - 1))
-        groups = [g for g, (ids_g, _) in enumerate(by_group) if ids_g]
+        groups = [g for g, (ids_g, _, _) in enumerate(by_group) if ids_g]
         if self._local is not None:
             results = {0: self._local.reset(*by_group[0])} if groups else {}
         else:
@@ -308,6 +322,7 @@ class ChunkVecEnv:
         active: np.ndarray | None = None,
         render: Sequence[int] = (),
         reset_seeds: np.ndarray | None = None,
+        reset_prefixes: dict[int, np.ndarray] | None = None,
     ) -> VecChunkStep:
         chunks = np.asarray(chunks, dtype=np.float32)
         if chunks.ndim != 3 or chunks.shape[0] != self.num_envs:
@@ -329,6 +344,11 @@ class ChunkVecEnv:
                 active[sl],
                 {i - sl.start for i in render if sl.start <= i < sl.stop},
                 None if reset_seeds is None else reset_seeds[sl],
+                None
+                if not reset_prefixes
+                else {
+                    i - sl.start: a for i, a in reset_prefixes.items() if sl.start <= i < sl.stop
+                },
             )
             for sl in self._slices
         ]
