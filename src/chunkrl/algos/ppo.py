@@ -16,7 +16,11 @@ expert demos) or as the chunks it executed (`"chunks"`, one sample per decision)
 With `task_sampling="adaptive"` the envs that run are re-chosen at every episode boundary from a
 larger pool, so that tasks that fail more get more of them (algos/task_sampling.py). With
 `goal_replay > 0` the run picks every training episode's goal itself — fresh, or a goal the task
-failed earlier (algos/goal_replay.py) — and hands it to the worker ahead of the auto-reset.
+failed earlier (algos/goal_replay.py) — and hands it to the worker ahead of the auto-reset;
+with `demo_starts > 0` some goals come with a demo's first actions, which the worker replays
+after the reset (a start late in a demo, algos/demo_starts.py); such episodes teach the
+curriculum, the policy and the buffer, but not the task sampler, the goal replay or the
+training-success scalars.
 
 Resume is exact: checkpoints are written at *episode boundaries* — every
 `checkpoint_every` iterations all envs start fresh episodes with goal seeds drawn from the
