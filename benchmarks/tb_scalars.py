@@ -4,8 +4,8 @@ training curves (clip fraction, approx-KL, training success, rollout/raw-simulat
     .venv/bin/python benchmarks/tb_scalars.py runs/bench/ppo/ppo_selfbc_v3_seed0 \
         --tags perf/rollout_over_raw_sim ppo/clipfrac ppo/approx_kl train/success
 
-Per run and tag: the mean of the first and last 5 points, the median, and the mean of each
-fifth of the run.
+Per run and tag: the mean of the first and last 5 points, the median, the mean over the run,
+and the mean of each fifth of the run.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def main() -> None:
             fifths = " ".join(f"{part.mean():.3f}" for part in parts)
             print(
                 f"{run} {tag}: first {v[:5].mean():.3f} last {v[-5:].mean():.3f} "
-                f"median {np.median(v):.3f} | by fifth {fifths}"
+                f"median {np.median(v):.3f} mean {v.mean():.3f} | by fifth {fifths}"
             )
 
 

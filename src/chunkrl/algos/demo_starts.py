@@ -37,13 +37,14 @@ class DemoStartCurriculum:
             raise ConfigError(f"demo_start_stride and window must be >= 1, got {stride}, {window}")
         self.prob, self.stride, self.window, self.threshold = prob, stride, window, threshold
         self.demos = {t: d for t, d in demos.items() if d}
+        self.longest = {t: max(len(a) for _, a in d) for t, d in self.demos.items()}
         self.back = {t: stride for t in self.demos}  # steps before the demo's end
         self.outcomes: dict[int, list[bool]] = {t: [] for t in self.demos}
         self.starts = 0  # demo starts handed out so far
 
     def active(self, task: int) -> bool:
         """Whether the task's curriculum still runs (its starts do not yet cover every demo)."""
-        return task in self.demos and self.back[task] < max(len(a) for _, a in self.demos[task])
+        return task in self.demos and self.back[task] < self.longest[task]
 
     def next_start(self, task: int, rng: np.random.Generator) -> tuple[int, np.ndarray] | None:
         """With probability `prob` (while the task's curriculum runs): a demo's goal seed and
