@@ -1,0 +1,98 @@
+"""Refactor-invariance fixture: a short fixed-seed MT10 `finetune` with goal replay and demo
+starts on. `record(run_dir)` runs it and returns what must not change when the code is
+reshaped: the losses and buffer scalars per iteration, every goal the envs were reset on, and
+a hash of the final weights. `python tests/invariance.py` re-records tests/data/."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+DATA = Path(__file__).parent / "data"
+DEMOS = DATA / "mt10_2.h5"
+BC = DATA / "bc_tiny.safetensors"
+EXPECTED = DATA / "ppo_invariance.json"
+SCALARS = (
+    "loss/policy",
+    "loss/value",
+    "loss/bc",
+    "buffer/size",
+    "buffer/admitted",
+    "goal_replay/replayed",
+    "demo_starts/started",
+)
+
+
+def weights_hash(path: Path) -> str:
+    """Hash of the tensors' bytes, independent of their names (a rename is no change)."""
+    from chunkrl.policies import load_tensors
+
+    tensors, _ = load_tensors(path)
+    digests = sorted(hashlib.sha256(t.contiguous().numpy().tobytes()).hexdigest() for t in tensors.values())
+    return hashlib.sha256("".join(digests).encode()).hexdigest()
+
+
+def tb_scalars(run_dir: Path) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir / "tb"))
+    acc.Reload()
+    return {t: [[e.step, e.value] for e in acc.Scalars(t)] for t in SCALARS}
+
+
+def record(run_dir: Path, finetune_kwargs) -> dict:
+    """Run the fixture's finetune (built by `finetune_kwargs(init, demos, run_dir)`) with
+    every MetaWorld reset recorded."""
+    from chunkrl.envs import metaworld
+
+    goals = []
+    original = metaworld.MetaWorldEnv.reset
+
+    def reset(self, *, seed=None, options=None):
+        prefix = (options or {}).get("replay_actions")
+        goals.append([self.task, seed, 0 if prefix is None else len(prefix)])
+        return original(self, seed=seed, options=options)
+
+    metaworld.MetaWorldEnv.reset = reset
+    try:
+        out = finetune_kwargs(BC, DEMOS, run_dir)
+    finally:
+        metaworld.MetaWorldEnv.reset = original
+    return {
+        "env_steps": out["env_steps"],
+        "scalars": tb_scalars(run_dir),
+        "goals": goals,
+        "weights": weights_hash(Path(out["policy"])),
+    }
+
+
+def make_inputs() -> None:
+    from chunkrl.algos import BCConfig, train_bc
+    from chunkrl.data import CollectConfig, collect_demos
+
+    collect_demos(CollectConfig(env="metaworld/mt10", out=DEMOS, episodes_per_task=2, num_workers=0))
+    tmp = DATA / "_bc_run"
+    train_bc(
+        BCConfig(
+            dataset=DEMOS, run_dir=tmp, steps=100, hidden=(32, 32), batch_size=64,
+            obs_features="metaworld_relative", eval_episodes=0, progress=False, overwrite=True,
+        )
+    )
+    (tmp / "policy.safetensors").rename(BC)
+    import shutil
+
+    shutil.rmtree(tmp)
+
+
+if __name__ == "__main__":
+    import tempfile
+
+    from test_invariance import run_fixture
+
+    if "--inputs" in sys.argv:
+        make_inputs()
+    with tempfile.TemporaryDirectory() as d:
+        EXPECTED.write_text(json.dumps(record(Path(d) / "run", run_fixture), indent=0))
+    print("recorded", EXPECTED)
