@@ -20,8 +20,7 @@ import argparse
 import numpy as np
 
 from chunkrl.core.seeding import EVAL_SEED_BASE
-from chunkrl.envs import make_env
-from chunkrl.envs.metaworld import POSITION_SLICES
+from chunkrl.envs import get_suite, make_env
 from chunkrl.experts import make_expert
 from chunkrl.policies import load_policy
 
@@ -33,9 +32,11 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     args = ap.parse_args()
     policy = load_policy(args.checkpoint).eval()
-    env = make_env(policy.config.env or "metaworld/mt10", task=args.task, reward_mode="sparse")
+    env_name = policy.config.env or "metaworld/mt10"
+    env = make_env(env_name, task=args.task, reward_mode="sparse")
     expert = make_expert("metaworld/mt10", args.task)
-    hand, obj, goal = (slice(*POSITION_SLICES[n]) for n in ("hand", "object", "goal"))
+    slices = get_suite(env_name).obs_slices
+    hand, obj, goal = (slice(*slices[n]) for n in ("hand", "object", "goal"))
     np.set_printoptions(precision=3, suppress=True)
     failures = 0
     for k in range(args.episodes):

@@ -34,7 +34,7 @@ import numpy as np
 from sft_table import FEATURES, bc_settings, demos_file  # benchmarks/ is on sys.path
 
 from chunkrl.algos import BCConfig, PPOConfig, finetune, train_bc
-from chunkrl.data import CollectConfig, collect_demos
+from chunkrl.data.collect import CollectConfig, collect_demos
 
 SFT = Path("runs/bench/sft")
 ROOT = Path("runs/bench/ppo")

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from chunkrl.algos import BCConfig, train_bc
-from chunkrl.data import CollectConfig, collect_demos
+from chunkrl.data.collect import CollectConfig, collect_demos
 
 ROOT = Path("runs/bench/sft")
 PAPER = {10: (0.70, 69.5, 66.62), 100: (0.89, 67.8, 65.65)}

@@ -30,7 +30,9 @@ def weights_hash(path: Path) -> str:
     from chunkrl.policies import load_tensors
 
     tensors, _ = load_tensors(path)
-    digests = sorted(hashlib.sha256(t.contiguous().numpy().tobytes()).hexdigest() for t in tensors.values())
+    digests = sorted(
+        hashlib.sha256(t.contiguous().numpy().tobytes()).hexdigest() for t in tensors.values()
+    )
     return hashlib.sha256("".join(digests).encode()).hexdigest()
 
 
@@ -69,15 +71,21 @@ def record(run_dir: Path, finetune_kwargs) -> dict:
 
 
 def make_inputs() -> None:
-    from chunkrl.algos import BCConfig, train_bc
-    from chunkrl.data import CollectConfig, collect_demos
+    from chunkrl.algos import BCConfig, RunConfig, train_bc
+    from chunkrl.algos.bc import BCEvalConfig, BCOptimConfig, BCPolicyConfig
+    from chunkrl.data.collect import CollectConfig, collect_demos
 
-    collect_demos(CollectConfig(env="metaworld/mt10", out=DEMOS, episodes_per_task=2, num_workers=0))
+    collect_demos(
+        CollectConfig(env="metaworld/mt10", out=DEMOS, episodes_per_task=2, num_workers=0)
+    )
     tmp = DATA / "_bc_run"
     train_bc(
         BCConfig(
-            dataset=DEMOS, run_dir=tmp, steps=100, hidden=(32, 32), batch_size=64,
-            obs_features="metaworld_relative", eval_episodes=0, progress=False, overwrite=True,
+            dataset=DEMOS,
+            run=RunConfig(run_dir=tmp, progress=False, overwrite=True),
+            policy=BCPolicyConfig(hidden=(32, 32), obs_features="metaworld_relative"),
+            optim=BCOptimConfig(steps=100, batch_size=64),
+            eval=BCEvalConfig(episodes=0),
         )
     )
     (tmp / "policy.safetensors").rename(BC)

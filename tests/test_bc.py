@@ -2,26 +2,33 @@ import numpy as np
 import pytest
 import torch
 
-from chunkrl.algos import BCConfig, train_bc
+from chunkrl.algos import BCConfig, RunConfig, train_bc
+from chunkrl.algos.bc import BCEvalConfig, BCOptimConfig, BCPolicyConfig
 from chunkrl.core import ConfigError, EnvError
 from chunkrl.eval import evaluate
-from chunkrl.policies import load_policy, load_tensors
+from chunkrl.policies import MLPChunkPolicy, load_policy, load_tensors
+
+SECTIONS = {
+    "policy": BCPolicyConfig,
+    "optim": BCOptimConfig,
+    "run": RunConfig,
+    "eval": BCEvalConfig,
+}
 
 
 def _cfg(demos, run_dir, **kw):
-    base = dict(
-        dataset=demos,
-        run_dir=run_dir,
-        steps=300,
-        batch_size=64,
-        hidden=(64, 64),
-        eval_episodes=0,
-        log_every=50,
-        checkpoint_every=100,
-        progress=False,
-    )
-    base.update(kw)
-    return BCConfig(**base)
+    """A small BC run; each keyword goes to the config section that has that field."""
+    parts = {
+        "policy": {"hidden": (64, 64)},
+        "optim": {"steps": 300, "batch_size": 64},
+        "run": {"run_dir": run_dir, "checkpoint_every": 100, "progress": False},
+        "eval": {"episodes": 0},
+    }
+    top = {"log_every": 50}
+    for k, v in kw.items():
+        section = [s for s, c in SECTIONS.items() if k in c.__dataclass_fields__]
+        (parts[section[0]] if section else top)[k] = v
+    return BCConfig(dataset=demos, **top, **{s: SECTIONS[s](**f) for s, f in parts.items()})
 
 
 def test_bc_loss_falls_on_real_demos(mt10_demos, tmp_path):
@@ -34,11 +41,15 @@ def test_bc_loss_falls_on_real_demos(mt10_demos, tmp_path):
     assert len(losses) == 4 and losses[-1] < 0.5 * losses[0]
     policy = load_policy(r["policy"])
     assert policy.config.env == "metaworld/mt10" and policy.config.obs_dim == 49
+    # BC writes the plain policy: the RL heads are PPO's (ActorCritic)
+    tensors, meta = load_tensors(r["policy"])
+    assert type(policy) is MLPChunkPolicy and meta["actor_critic"] is None
+    assert not any(k.startswith(("gaussian", "value_head")) for k in tensors)
 
 
 def test_resume_continues_identically(mt10_demos, tmp_path):
     straight = train_bc(_cfg(mt10_demos, tmp_path / "a"))
-    halted = train_bc(_cfg(mt10_demos, tmp_path / "b", halt_at=150))
+    halted = train_bc(_cfg(mt10_demos, tmp_path / "b"), halt_at=150)
     assert halted["halted_at"] == 150
     resumed = train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))
     ta, _ = load_tensors(straight["policy"])
@@ -63,12 +74,15 @@ def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):
     assert (tmp_path / "a" / "policy.safetensors").read_bytes() == before
     with pytest.raises(ConfigError, match="lr must be > 0"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", lr=0.0))
+    with pytest.raises(ConfigError, match="loss must be mse or l1, got 'nll'"):
+        train_bc(_cfg(mt10_demos, tmp_path / "c", loss="nll"))
     assert not (tmp_path / "c").exists()
 
 
 def test_eval_rejects_mismatched_env(mt10_demos, tmp_path):
-    r = train_bc(_cfg(mt10_demos, tmp_path / "a", steps=20))
+    r = train_bc(_cfg(mt10_demos, tmp_path / "a", steps=20, loss="l1"))
     policy = load_policy(r["policy"])
+    assert policy.config.loss == "l1"
     with pytest.raises(EnvError, match="observation size 49 does not match env metaworld/push-v3"):
         evaluate(policy, "metaworld/push-v3", 1)
 
@@ -119,8 +133,8 @@ def test_scripted_expert_through_evaluate():
 
 
 def test_resume_refuses_a_changed_config(mt10_demos, tmp_path):
-    train_bc(_cfg(mt10_demos, tmp_path / "a", halt_at=100))
-    with pytest.raises(ConfigError, match="differs from .* in: lr"):
+    train_bc(_cfg(mt10_demos, tmp_path / "a"), halt_at=100)
+    with pytest.raises(ConfigError, match="differs from .* in: optim.lr"):
         train_bc(_cfg(mt10_demos, tmp_path / "a", resume=True, lr=5e-4))
     with pytest.raises(ConfigError, match="last_state.safetensors not found"):
         train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))
@@ -136,8 +150,9 @@ def test_task_heads_train_on_mt10_and_refuse_single_task_data(mt10_demos, tmp_pa
     assert losses[-1] < 0.5 * losses[0]
     policy = load_policy(r["policy"])
     assert policy.num_tasks == 10 and policy.heads.weight.shape == (10, 64, 16)
+    assert not hasattr(policy, "value_head")
 
-    from chunkrl.data import CollectConfig, collect_demos
+    from chunkrl.data.collect import CollectConfig, collect_demos
 
     single = tmp_path / "reach.h5"
     collect_demos(CollectConfig(env="metaworld/reach-v3", out=single, episodes_per_task=1))
@@ -146,16 +161,14 @@ def test_task_heads_train_on_mt10_and_refuse_single_task_data(mt10_demos, tmp_pa
 
 
 def test_obs_noise_perturbs_the_state_but_not_the_task_one_hot(mt10_demos, tmp_path, monkeypatch):
-    import chunkrl.algos.bc as bc
-
     seen = []
-    real_loss = bc.bc_loss
+    real_loss = MLPChunkPolicy.loss
 
-    def spy(policy, obs, actions, mask, kind):
-        seen.append(obs.clone())
-        return real_loss(policy, obs, actions, mask, kind)
+    def spy(policy, batch):
+        seen.append(batch["obs"].clone())
+        return real_loss(policy, batch)
 
-    monkeypatch.setattr(bc, "bc_loss", spy)
+    monkeypatch.setattr(MLPChunkPolicy, "loss", spy)
     clean = train_bc(_cfg(mt10_demos, tmp_path / "clean", steps=3))
     clean_obs = seen[0]  # the first batch: the noise draws shift the generator after it
     seen.clear()

@@ -66,6 +66,46 @@ def test_corrupt_dataset(tmp_path):
         read_episodes(q)
 
 
+def _poisoned(tmp_path, field="actions", value=np.nan):
+    """A valid dataset of three demos with one bad value in demo_1's `field` at step 2."""
+    path = tmp_path / "bad.h5"
+    eps = [_ep(5), _ep(4, seed=1), _ep(3, seed=2)]
+    eps[1].executed_actions = eps[1].actions.copy()
+    write_episodes(path, eps, {"env": "metaworld/reach-v3", "tasks": ["a"]})
+    with h5py.File(path, "r+") as f:
+        arr = f[f"data/demo_1/{field}"]
+        if arr.ndim == 1:
+            arr[2] = value
+        else:
+            arr[2, 1] = value
+    return path
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("actions", np.nan), ("obs", np.inf), ("rewards", -np.inf), ("executed_actions", np.nan)],
+)
+def test_non_finite_values_are_refused_at_load(tmp_path, field, value):
+    path = _poisoned(tmp_path, field, value)
+    msg = f"dataset {path}: demo_1 has non-finite values in {field} (first at step 2)"
+    with pytest.raises(DatasetError) as e:
+        read_episodes(path)
+    assert str(e.value) == msg
+
+
+def test_cli_train_on_a_poisoned_dataset_prints_one_error_line(tmp_path, capsys):
+    from chunkrl.cli import main
+
+    path = _poisoned(tmp_path)
+    code = main(["train", "--dataset", str(path), "--run.run-dir", str(tmp_path / "run")])
+    out, err = capsys.readouterr()
+    assert code == 2
+    assert err.strip().splitlines() == [
+        f"error: dataset {path}: demo_1 has non-finite values in actions (first at step 2)"
+    ]
+    assert not (tmp_path / "run").exists()
+
+
 def test_normalizer_fit_and_invert():
     obs = torch.randn(100, 3) * 4 + 2
     obs[:, 2] = 1.0  # constant column keeps std 1
@@ -116,7 +156,7 @@ def test_reach_expert_aims_the_tcp_unless_run_as_shipped():
 def test_noisy_collection_stores_clean_labels_and_what_ran(tmp_path):
     """DART-style demos: the env runs label + noise, the dataset's `actions` stay the expert's
     clean labels for the states visited; the same seed gives the same file."""
-    from chunkrl.data import CollectConfig, collect_demos
+    from chunkrl.data.collect import CollectConfig, collect_demos
     from chunkrl.experts import make_expert
 
     def collect(name, noise):

@@ -1,9 +1,28 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+
 import gymnasium as gym
 import numpy as np
 import pytest
 
-from chunkrl.core import EnvError
-from chunkrl.envs import ChunkedEnv, ChunkVecEnv, discounted_sum, make_env, task_env_fns
+from chunkrl.core import ConfigError, EnvError
+from chunkrl.envs import (
+    ChunkedEnv,
+    ChunkVecEnv,
+    ResetSpec,
+    RewardShaping,
+    Suite,
+    discounted_sum,
+    get_suite,
+    make_env,
+    task_env_fns,
+    valid_env_names,
+)
+from chunkrl.envs import registry as env_registry
+from chunkrl.experts import ScriptedPolicy
 
 
 class CountingEnv(gym.Env):
@@ -143,11 +162,11 @@ def test_vector_env_auto_resets_on_the_goals_the_caller_picks():
     fns = task_env_fns("metaworld/mt10", ["reach-v3", "push-v3"], max_episode_steps=4)
     with ChunkVecEnv(fns, num_workers=2) as venv:
         venv.reset([1, 2])
-        # env 0 restarts on goal 77, env 1 (-1) draws its own goal as before
-        s = venv.step(np.zeros((2, 4, 4)), reset_seeds=np.array([77, -1]))
+        # env 0 restarts on goal 77, env 1 (None) draws its own goal as before
+        s = venv.step(np.zeros((2, 4, 4)), next_reset=[ResetSpec(seed=77), None])
         assert s.truncated.all()
-        with pytest.raises(EnvError, match="reset_seeds"):
-            venv.step(np.zeros((2, 4, 4)), reset_seeds=np.array([1]))
+        with pytest.raises(EnvError, match="next_reset must have one entry per env"):
+            venv.step(np.zeros((2, 4, 4)), next_reset=[ResetSpec(seed=1)])
     env = fns[0]()
     expected, _ = env.reset(seed=77)
     np.testing.assert_allclose(s.obs[0], expected)
@@ -175,16 +194,17 @@ def test_demo_start_replays_a_demos_first_actions_before_the_episode():
         venv.reset([1, 2])
         s = venv.step(
             np.zeros((2, 4, 4)),
-            reset_seeds=np.array([5, 9]),
-            reset_prefixes={0: actions},  # env 0's next episode starts from the demo state
+            # env 0's next episode starts from the demo state, env 1's from a plain reset
+            next_reset=[ResetSpec(seed=5, replay_actions=actions), ResetSpec(seed=9)],
         )
         assert s.truncated.all()
         np.testing.assert_allclose(s.obs[0], expected)
         reach = fns[1]()
         np.testing.assert_allclose(s.obs[1], reach.reset(seed=9)[0])  # env 1: a plain reset
         reach.close()
-        again = venv.reset_envs([0], [5], {0: actions})
+        again = venv.reset_envs([0, 1], [ResetSpec(5, actions), 9])  # an int is a seed
         np.testing.assert_allclose(again[0], expected)
+        np.testing.assert_allclose(again[1], s.obs[1])
 
 
 def test_vector_env_partial_lengths_and_inactive():
@@ -223,74 +243,60 @@ def test_vector_env_reports_the_busiest_workers_simulator_time():
     assert s.select(np.array([2, 3])).sim_wall == s.sim_wall
 
 
-def test_reward_modes_and_success_bonus():
-    from chunkrl.eval import ScriptedPolicy
-
+def test_reward_shaping_wrapper_pays_the_formula_bit_for_bit():
+    """`(success if sparse else dense) * scale - step_penalty`, plus the bonus on the
+    terminating step, computed on the env's own reward object in that order (the recorded PPO
+    fixture depends on it: MetaWorld's drawer-close pays float32 rewards on some steps)."""
     expert = ScriptedPolicy("metaworld/mt10")
-    rewards = {}
-    for kw in (
-        {},
+    cases = (
         {"reward_mode": "sparse"},
         {"reward_scale": 0.01, "success_bonus": 10.0},
-        {"reward_scale": 0.01, "success_bonus": 10.0, "step_penalty": 0.05},
-    ):
+        {"reward_mode": "dense", "reward_scale": 0.01, "success_bonus": 10.0, "step_penalty": 0.05},
+        {"reward_mode": "sparse", "reward_scale": 3.0, "success_bonus": 1.0, "step_penalty": 0.1},
+    )
+    plain = make_env("metaworld/mt10", task="drawer-close-v3")
+    assert not isinstance(plain, RewardShaping)  # no reward keywords: no wrapper
+    for kw in cases:
         env = make_env("metaworld/mt10", task="drawer-close-v3", **kw)
         obs, _ = env.reset(seed=3)
-        rs, dense = [], []
+        plain.reset(seed=3)
+        raw_types = set()
         for _ in range(200):
-            obs, r, term, trunc, info = env.step(expert.predict(obs)[0, 0])
-            rs.append(r)
-            dense.append(info["dense_reward"])
+            action = expert.predict(obs)[0, 0]
+            obs, r, term, trunc, info = env.step(action)
+            _, raw, *_, raw_info = plain.step(action)
+            raw_types.add(type(raw))
+            assert raw_info["dense_reward"] == info["dense_reward"] == float(raw)
+            base = float(info["success"]) if kw.get("reward_mode") == "sparse" else raw
+            expected = base * kw.get("reward_scale", 1.0) - kw.get("step_penalty", 0.0)
+            if term:
+                expected += kw.get("success_bonus", 0.0)
+            assert type(r) is float and r == float(expected), kw
             if term or trunc:
                 break
-        assert term and info["success"]
-        rewards[len(rewards)] = (np.array(rs), np.array(dense))
-    dense_r, _ = rewards[0]
-    sparse_r, _ = rewards[1]
-    scaled_r, raw = rewards[2]
-    np.testing.assert_allclose(dense_r, raw)
-    np.testing.assert_array_equal(sparse_r, np.eye(len(sparse_r))[-1])  # 1 on the success step
-    np.testing.assert_allclose(scaled_r[:-1], 0.01 * raw[:-1], rtol=1e-6)
-    assert scaled_r[-1] == pytest.approx(0.01 * raw[-1] + 10.0)
-    penalised_r, _ = rewards[3]  # the same deterministic episode, every step 0.05 cheaper
-    np.testing.assert_allclose(penalised_r, scaled_r - 0.05, rtol=1e-6, atol=1e-7)
+        assert term and info["success"]  # the expert solves it: the bonus was paid
+        assert np.float32 in raw_types  # the precision case is exercised
+        env.close()
+    plain.close()
     with pytest.raises(EnvError, match="reward_mode"):
         make_env("metaworld/reach-v3", reward_mode="shaped")
+    with pytest.raises(EnvError, match="reward_mode"):
+        make_env("metaworld/reach-v3", reward_mode="progress")  # dropped: measured useless
     with pytest.raises(EnvError, match="step_penalty"):
         make_env("metaworld/reach-v3", step_penalty=-0.1)
 
 
-def test_progress_reward_is_the_discounted_change_of_the_dense_reward():
-    from chunkrl.eval import ScriptedPolicy
-
-    expert = ScriptedPolicy("metaworld/mt10")
-
-    def episode(**kw):
-        env = make_env("metaworld/mt10", task="drawer-close-v3", **kw)
-        rs, dense = [], []
-        for seed in (3, 4):  # the second reset must forget the first episode's last reward
-            obs, _ = env.reset(seed=seed)
-            rs.append([])
-            dense.append([])
-            for _ in range(200):
-                obs, r, term, trunc, info = env.step(expert.predict(obs)[0, 0])
-                rs[-1].append(r)
-                dense[-1].append(info["dense_reward"])
-                if term or trunc:
-                    break
-            assert term
-        return [np.array(x) for x in rs], [np.array(x) for x in dense]
-
-    (r, r2), (d, d2) = episode(reward_mode="progress", shaping_gamma=0.9, success_bonus=5.0)
-    assert r[0] == pytest.approx(-0.1 * d[0]) and r2[0] == pytest.approx(-0.1 * d2[0])
-    np.testing.assert_allclose(r[1:-1], 0.9 * d[1:-1] - d[:-2], rtol=1e-5, atol=1e-6)
-    assert r[-1] == pytest.approx(0.9 * d[-1] - d[-2] + 5.0)
-    # undiscounted, it telescopes: the episode pays the last shaped reward minus the first
-    (r, _), (d, _) = episode(reward_mode="progress", shaping_gamma=1.0, reward_scale=0.5)
-    assert r.sum() == pytest.approx(0.5 * (d[-1] - d[0]), abs=1e-4)
-    assert d[-1] > d[0] + 1  # the expert made progress: the test is not about zeros
-    with pytest.raises(EnvError, match="shaping_gamma"):
-        make_env("metaworld/reach-v3", reward_mode="progress", shaping_gamma=0.0)
+def test_reward_wrapper_forwards_what_the_vector_env_reads():
+    """gymnasium 1.x wrappers forward no unknown attributes: ours forward the task ones."""
+    env = make_env("metaworld/mt10", task="push-v3", reward_mode="sparse")
+    env.reset(seed=11)
+    assert (env.task, env.task_index, env.goal_seed) == ("push-v3", 1, 11)
+    env.close()
+    assert getattr(RewardShaping(CountingEnv()), "task", None) is None  # getattr still works
+    fns = task_env_fns("metaworld/mt10", ["window-close-v3", "push-v3"], reward_scale=0.5)
+    with ChunkVecEnv(fns) as venv:
+        assert venv.tasks == ["window-close-v3", "push-v3"]
+        np.testing.assert_array_equal(venv.task_indices, [9, 1])
 
 
 class SucceedsFromEnv(CountingEnv):
@@ -313,3 +319,104 @@ def test_vector_env_reports_the_first_success_of_an_episode_that_goes_on():
     assert s.truncated.all() and (s.episode_length == 10).all()
     np.testing.assert_array_equal(s.episode_success, [True, False])
     np.testing.assert_array_equal(s.episode_first_success, [6, 0])
+
+
+def test_suite_registry_takes_a_new_family(monkeypatch):
+    """A family registers a prefix, a resolver and an env constructor; nothing else changes."""
+    monkeypatch.setattr(env_registry, "_FAMILIES", dict(env_registry._FAMILIES))
+
+    def make(suite, task_index, **kw):
+        return CountingEnv(**kw)
+
+    @env_registry.register_suite("counting", make=make, names=lambda: ["counting/a"])
+    def resolve(rest):
+        if rest != "a":
+            raise env_registry.unknown_env(f"counting/{rest}")
+        return Suite("counting/a", ("a",), False, 100, obs_slices={"t": (0, 1)})
+
+    assert "counting/a" in valid_env_names() and "metaworld/mt10" in valid_env_names()
+    env = make_env("counting/a", task="a", trunc_at=3, reward_scale=2.0)
+    env.reset()
+    assert env.step(np.zeros(2))[1] == 2.0  # CountingEnv pays 1, scaled by the wrapper
+    with pytest.raises(EnvError, match="unknown env 'counting/b'"):
+        get_suite("counting/b")
+    with pytest.raises(EnvError, match="registered twice"):
+        env_registry.register_suite("counting", make=make, names=lambda: [])(resolve)
+
+
+def test_metaworld_suite_declares_its_observation_layout():
+    suite = get_suite("metaworld/mt10")
+    assert suite.obs_slices == {
+        "hand": (0, 3),
+        "object": (4, 7),
+        "object2": (11, 14),
+        "goal": (36, 39),
+    }
+    spec = suite.feature_spec("metaworld_relative")
+    assert spec["pairs"][0] == ["object", "hand"] and spec["scale"] == 0.1
+    spec["scale"] = 1.0  # a copy: the suite's own spec is untouched
+    assert suite.feature_spec("metaworld_relative")["scale"] == 0.1
+    assert suite.feature_spec("") == {}
+    with pytest.raises(ConfigError, match="valid: '', 'metaworld_relative'"):
+        suite.feature_spec("nope")
+    assert get_suite("metaworld/push-v3").obs_slices == suite.obs_slices
+
+
+def test_scripted_policy_reads_the_task_from_the_trailing_one_hot():
+    mt10 = ScriptedPolicy("metaworld/mt10")
+    env = make_env("metaworld/mt10", task="drawer-close-v3")
+    obs, _ = env.reset(seed=3)
+    assert mt10.predict(obs).shape == (1, 1, 4)
+    expected = mt10.experts[5].act(obs)  # drawer-close-v3 is task 5
+    np.testing.assert_array_equal(mt10.predict(obs)[0, 0], expected)
+    single = ScriptedPolicy("metaworld/drawer-close-v3")
+    np.testing.assert_array_equal(single.predict(obs[:39])[0, 0], expected)
+    env.close()
+
+
+def test_a_killed_worker_raises_one_clear_error():
+    venv = ChunkVecEnv([CountingEnv] * 4, num_workers=2)
+    venv.reset()
+    venv.step(np.zeros((4, 2, 2)))
+    pid = venv._procs[1].pid
+    os.kill(pid, signal.SIGKILL)
+    with pytest.raises(EnvError, match=rf"worker 1 \(pid {pid}\) died \(SIGKILL\).*--resume"):
+        venv.step(np.zeros((4, 2, 2)))
+    t0 = time.perf_counter()
+    venv.close()
+    assert time.perf_counter() - t0 < 3 and not any(p.is_alive() for p in venv._procs)
+
+
+def test_render_envs_draw_fast_frames_and_the_same_physics():
+    """Rendering switches off only visual settings: the trajectory is bit-identical."""
+    actions = np.random.default_rng(0).uniform(-1, 1, (10, 4)).astype(np.float32)
+    plain = make_env("metaworld/reach-v3")
+    seen = make_env("metaworld/reach-v3", render_mode="rgb_array", width=64, height=48)
+    a, b = [plain.reset(seed=4)[0]], [seen.reset(seed=4)[0]]
+    for act in actions:
+        a.append(plain.step(act)[0])
+        b.append(seen.step(act)[0])
+    np.testing.assert_array_equal(np.stack(a), np.stack(b))
+    frame = seen.render()
+    assert frame.shape == (48, 64, 3) and frame.std() > 0
+    assert seen.unwrapped._env.model.vis.quality.shadowsize == 0
+    assert plain.unwrapped._env.model.vis.quality.shadowsize > 0  # non-render envs untouched
+    plain.close()
+    seen.close()
+
+
+def test_importing_policies_does_not_import_envs():
+    code = (
+        "import os, sys; import chunkrl.policies; "
+        "assert 'chunkrl.envs' not in sys.modules, 'chunkrl.envs imported'; "
+        "assert 'MUJOCO_GL' not in os.environ, 'MUJOCO_GL set'"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "EGL_PLATFORM")}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
+
+
+def test_importing_envs_sets_no_gl_environment():
+    """MUJOCO_GL / EGL_PLATFORM are set only when an env renders."""
+    code = "import os; import chunkrl.envs; assert 'MUJOCO_GL' not in os.environ"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "EGL_PLATFORM")}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)

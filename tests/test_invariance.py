@@ -5,41 +5,30 @@ import json
 
 from invariance import EXPECTED, record
 
-from chunkrl.algos import PPOConfig, finetune
+from chunkrl.algos import PPOConfig, RunConfig, finetune
+from chunkrl.algos.ppo_config import (
+    PPOCoreConfig,
+    PPOEvalConfig,
+    SelfBCConfig,
+    StartsConfig,
+    TrainEnvConfig,
+)
 
 
 def run_fixture(init, demos, run_dir):
     """MT10, 2 iterations, adaptive task sampling, goal replay and demo starts on."""
     cfg = PPOConfig(
         init=init,
-        demos=demos,
-        run_dir=run_dir,
-        envs_per_task=1,
-        max_envs_per_task=2,
-        task_sampling="adaptive",
-        num_workers=0,
-        rollout_chunks=8,
-        minibatch_size=64,
-        bc_batch_size=64,
-        bc_coef=0.1,
-        bc_extra_steps=2,
-        steps=500,
-        train_episode_steps=16,
-        buffer_windows="steps",
-        value_task_heads=True,
-        reward_mode="dense",
-        reward_scale=0.01,
-        success_bonus=10.0,
-        anneal_lr=True,
-        value_clip=None,
-        goal_replay=0.5,
-        demo_starts=0.5,
-        demo_start_stride=3,
-        warmup_steps=200,
-        eval_every=0,
-        final_eval_episodes=0,
-        checkpoint_every=1,
-        progress=False,
+        run=RunConfig(run_dir=run_dir, num_workers=0, checkpoint_every=1, progress=False),
+        env=TrainEnvConfig(
+            envs_per_task=1, max_envs_per_task=2, reschedule_every=1, episode_steps=16
+        ),
+        ppo=PPOCoreConfig(
+            steps=500, rollout_chunks=8, minibatch_size=64, warmup_steps=200, value_clip=None
+        ),
+        bc=SelfBCConfig(demos=demos, batch_size=64, coef=0.1, extra_steps=2),
+        starts=StartsConfig(goal_replay=0.5, demo_starts=0.5, demo_start_stride=3),
+        eval=PPOEvalConfig(every=0, final_episodes=0),
     )
     return finetune(cfg)
 

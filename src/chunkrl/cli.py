@@ -5,6 +5,7 @@ Every user-facing error is a `ChunkRLError`: printed as one line, exit status 2.
 
 from __future__ import annotations
 
+import copy
 import logging
 import sys
 from dataclasses import dataclass
@@ -60,7 +61,8 @@ class EvalConfig:
 
 
 def run_eval(cfg: EvalConfig) -> dict:
-    from chunkrl.eval import ScriptedPolicy, evaluate, write_report
+    from chunkrl.eval import evaluate, write_report
+    from chunkrl.experts import ScriptedPolicy
     from chunkrl.policies import load_policy
 
     cfg.validate()
@@ -112,7 +114,7 @@ class EnvsConfig:
 
 
 def _cmd_collect(cfg):
-    from chunkrl.data import collect_demos
+    from chunkrl.data.collect import collect_demos
 
     s = collect_demos(cfg)
     for task, v in s["per_task"].items():
@@ -172,16 +174,44 @@ def _print_report(report):
 
 
 def _commands():
-    from chunkrl.algos import BCConfig, PPOConfig
-    from chunkrl.data import CollectConfig
+    from chunkrl.algos import BC_PRESETS, PPO_PRESETS, BCConfig, PPOConfig
+    from chunkrl.data.collect import CollectConfig
 
+    # name -> (config class, function, presets)
     return {
-        "collect": (CollectConfig, _cmd_collect),
-        "train": (BCConfig, _cmd_train),
-        "finetune": (PPOConfig, _cmd_finetune),
-        "eval": (EvalConfig, _cmd_eval),
-        "envs": (EnvsConfig, _cmd_envs),
+        "collect": (CollectConfig, _cmd_collect, {}),
+        "train": (BCConfig, _cmd_train, BC_PRESETS),
+        "finetune": (PPOConfig, _cmd_finetune, PPO_PRESETS),
+        "eval": (EvalConfig, _cmd_eval, {}),
+        "envs": (EnvsConfig, _cmd_envs, {}),
     }
+
+
+def _pop_preset(args: list[str]) -> tuple[str | None, list[str]]:
+    """`--preset NAME` (or `--preset=NAME`) out of `args`."""
+    for i, a in enumerate(args):
+        if a == "--preset":
+            if i + 1 >= len(args):
+                raise ConfigError("--preset needs a name")
+            return args[i + 1], args[:i] + args[i + 2 :]
+        if a.startswith("--preset="):
+            return a.split("=", 1)[1], args[:i] + args[i + 1 :]
+    return None, args
+
+
+def _parse(name: str, cls, presets: dict, args: list[str]):
+    """The command's config: a preset (default: the defaults) with the flags applied on top."""
+    preset, args = _pop_preset(args)
+    default = None
+    if preset is not None:
+        if preset not in presets:
+            valid = ", ".join(presets) or "none for this command"
+            raise ConfigError(f"unknown preset {preset!r} for `chunkrl {name}`; valid: {valid}")
+        default = copy.deepcopy(presets[preset])
+    doc = (cls.__doc__ or "").strip()
+    if presets:
+        doc += f"\n\nPresets (--preset NAME, then any flag on top): {', '.join(presets)}."
+    return tyro.cli(cls, args=args, prog=f"chunkrl {name}", default=default, description=doc)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -199,13 +229,13 @@ def main(argv: list[str] | None = None) -> int:
             f"usage: chunkrl {{{names}}} [--help]\n\n"
             + "\n".join(
                 f"  {n:10s} {(c.__doc__ or '').strip().splitlines()[0]}"
-                for n, (c, _) in commands.items()
+                for n, (c, _, _) in commands.items()
             )
         )
         return 0
-    cls, fn = commands[argv[0]]
-    cfg = tyro.cli(cls, args=argv[1:], prog=f"chunkrl {argv[0]}")
+    cls, fn, presets = commands[argv[0]]
     try:
+        cfg = _parse(argv[0], cls, presets, argv[1:])
         fn(cfg)
     except ChunkRLError as e:
         print(f"error: {e}", file=sys.stderr)

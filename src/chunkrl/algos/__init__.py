@@ -1,21 +1,24 @@
 """Training algorithms: behaviour cloning and chunk/action-level PPO with self-BC."""
 
-from chunkrl.algos.advantages import chunk_gae, td_targets
-from chunkrl.algos.bc import BCConfig, bc_loss, train_bc
+from chunkrl.algos.advantages import chunk_gae
+from chunkrl.algos.bc import BC_PRESETS, BCConfig, train_bc
 from chunkrl.algos.demo_buffer import DemoBuffer
-from chunkrl.algos.ppo import PPOConfig, finetune
-from chunkrl.algos.schedules import decayed, linear, ppo_weight
+from chunkrl.algos.ppo import finetune
+from chunkrl.algos.ppo_config import PRESETS as PPO_PRESETS
+from chunkrl.algos.ppo_config import PPOConfig
+from chunkrl.algos.run_dir import RunConfig
+from chunkrl.algos.schedules import linear, ppo_weight
 
 __all__ = [
+    "BC_PRESETS",
     "BCConfig",
     "DemoBuffer",
     "PPOConfig",
-    "bc_loss",
+    "PPO_PRESETS",
+    "RunConfig",
     "chunk_gae",
-    "decayed",
     "finetune",
     "linear",
     "ppo_weight",
-    "td_targets",
     "train_bc",
 ]

@@ -44,12 +44,6 @@ def chunk_gae(
     return adv, adv + values
 
 
-def td_targets(reward_sum, next_values, steps, terminated, gamma: float) -> torch.Tensor:
-    """One-chunk TD target `R_t + gamma^{k_t} V_old(s_{t+k_t})` (the paper's value target)."""
-    discount = gamma ** steps.to(next_values.dtype)
-    return reward_sum + discount * next_values * (1.0 - terminated.to(next_values.dtype))
-
-
 def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
     """1 − Var(returns − values) / Var(returns): 1 for a perfect critic, 0 for one that only
     knows the mean, negative when worse than that; NaN when the returns do not vary."""
@@ -57,3 +51,28 @@ def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
     if var == 0:
         return float("nan")
     return float(1 - (returns - values).var() / var)
+
+
+def rollout_batch(ac, rollout, gamma: float, lam: float) -> dict[str, torch.Tensor]:
+    """Chunk GAE over a `Rollout` (algos/rollout.py); the flat batch `ppo_update` takes."""
+    T, N = rollout.rewards.shape
+    with torch.no_grad():
+        next_val = ac.value(rollout.final_obs.flatten(0, 1)).view(T, N)
+    adv, ret = chunk_gae(
+        rollout.rewards,
+        rollout.values,
+        next_val,
+        rollout.steps,
+        rollout.terminated,
+        rollout.truncated,
+        gamma,
+        lam,
+    )
+    return {
+        "obs": rollout.obs.flatten(0, 1),
+        "chunks": rollout.chunks.flatten(0, 1),
+        "logp": rollout.logp.flatten(),
+        "values": rollout.values.flatten(),
+        "adv": adv.flatten(),
+        "ret": ret.flatten(),
+    }

@@ -2,11 +2,9 @@
 
 Holds `(obs, chunk, mask)` samples with the task they belong to. It starts with the expert
 demos (every step's window, as in BC) and, after each episode, admits the agent's own
-trajectory — the actions it actually executed, as a window at every step or one sample per
-executed chunk (the caller builds them) — if the episode succeeded and its length is at most
-`limit[task]` (by default the task's longest expert demo). With `admit_quantile = q` it must
-also be no longer than the q-quantile of the lengths of that task's episodes already in the
-buffer, so the bar rises as faster successes come in.
+trajectory — the actions it actually executed, as a window at every step, like the demos — if
+the episode succeeded and its length is at most `limit[task]` (by default the task's longest
+expert demo).
 
 Eviction rule: expert demos are never evicted; when the buffer holds more than `capacity`
 samples, whole agent episodes are dropped, oldest first. So the buffer drifts from expert
@@ -15,7 +13,7 @@ data toward the agent's own fast successes while staying bounded.
 
 from __future__ import annotations
 
-from collections import Counter, deque
+from collections import deque
 
 import numpy as np
 import torch
@@ -32,13 +30,9 @@ class DemoBuffer:
         horizon: int,
         action_dim: int,
         capacity: int = 200_000,
-        admit_quantile: float | None = None,
     ):
         self.obs_dim, self.horizon, self.action_dim = obs_dim, horizon, action_dim
         self.capacity = capacity
-        self.admit_quantile = admit_quantile
-        # task -> Counter of episode lengths in the buffer (for the quantile rule)
-        self._lengths: dict[int, Counter] = {}
         self.limits: dict[int, int] = {}
         self._expert: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._agent: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque()
@@ -48,7 +42,6 @@ class DemoBuffer:
         self.admitted = 0
         self.rejected = 0
         self.rejected_too_long = 0  # successes turned away by the length rule
-        self._task_cache = None
         self._cache: tuple[torch.Tensor, ...] | None = None
 
     # --- filling --------------------------------------------------------------------------
@@ -65,7 +58,6 @@ class DemoBuffer:
                 )
             )
             self._expert_size += ep.length
-            self._lengths.setdefault(ep.task_index, Counter())[ep.length] += 1
             self.limits[ep.task_index] = max(self.limits.get(ep.task_index, 0), ep.length)
         if limits:
             self.limits.update(limits)
@@ -77,25 +69,16 @@ class DemoBuffer:
         self._cache = None
 
     def admits(self, task_index: int, success: bool, length: int) -> bool:
-        """The admission rule: a success no longer than the task's limit (and quantile)."""
-        if not success or length > self.limits.get(task_index, 0):
-            return False
-        if self.admit_quantile is None:
-            return True
-        return length <= self.length_quantile(task_index, self.admit_quantile)
+        """The admission rule: a success no longer than the task's limit."""
+        return success and length <= self.limits.get(task_index, 0)
 
-    def length_quantile(self, task_index: int, q: float) -> float:
-        """q-quantile (lower) of the lengths of the task's episodes in the buffer."""
-        counts = self._lengths.get(task_index)
-        if not counts:
-            return float(self.limits.get(task_index, 0))
-        values = sorted(counts)
-        rank, seen = q * (sum(counts.values()) - 1), 0
-        for v in values:
-            seen += counts[v]
-            if seen > rank:
-                return float(v)
-        return float(values[-1])
+    def add_trajectory(
+        self, task_index: int, success: bool, length: int, obs: np.ndarray, actions: np.ndarray
+    ) -> bool:
+        """Offer one finished agent episode as its steps: `obs` `(L, obs_dim)`, the executed
+        `actions` `(L, A)`; it enters as a window at every step (padded and masked at the end)."""
+        idx, mask = chunk_indices(len(actions), self.horizon)
+        return self.add_episode(task_index, success, length, obs, actions[idx], mask)
 
     def add_episode(
         self,
@@ -106,7 +89,7 @@ class DemoBuffer:
         chunks: np.ndarray,
         mask: np.ndarray,
     ) -> bool:
-        """Offer one finished agent episode in chunk form: `obs` `(C, obs_dim)` at each chunk
+        """Offer one finished agent episode as windows: `obs` `(C, obs_dim)` at each window's
         start, `chunks` `(C, k, A)` executed actions, `mask` `(C, k)` the steps that ran."""
         if not self.admits(task_index, success, length):
             self.rejected += 1
@@ -122,7 +105,6 @@ class DemoBuffer:
         )
         self._agent_size += len(obs)
         self._agent_lengths.append(int(length))
-        self._lengths.setdefault(task_index, Counter())[int(length)] += 1
         while self._agent and self._expert_size + self._agent_size > self.capacity:
             self._drop_oldest()
         self.admitted += 1
@@ -130,12 +112,9 @@ class DemoBuffer:
         return True
 
     def _drop_oldest(self) -> None:
-        _, _, mask, task = self._agent.popleft()
+        _, _, mask, _ = self._agent.popleft()
         self._agent_size -= len(mask)
-        counts, length = self._lengths[int(task[0])], self._agent_lengths.popleft()
-        counts[length] -= 1
-        if not counts[length]:
-            del counts[length]
+        self._agent_lengths.popleft()
 
     # --- using ------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -153,29 +132,11 @@ class DemoBuffer:
             )
         return self._cache
 
-    def sample(self, batch_size: int, generator: torch.Generator, balance_tasks: bool = False):
-        """`(obs (B, D), chunks (B, k, A) env units, mask (B, k))`, uniform over windows, or
-        with `balance_tasks` a uniform task first and then a uniform window of it (tasks with
-        short episodes, e.g. reach, otherwise get a small share of every BC minibatch)."""
-        obs, chunks, mask, task = self.tensors()
-        if not balance_tasks:
-            idx = torch.randint(len(obs), (batch_size,), generator=generator)
-            return obs[idx], chunks[idx], mask[idx]
-        order, starts, counts = self._task_index(task)
-        pick = torch.randint(len(counts), (batch_size,), generator=generator)
-        offset = (torch.rand(batch_size, generator=generator) * counts[pick]).long()
-        idx = order[starts[pick] + offset.clamp(max=counts[pick] - 1)]
+    def sample(self, batch_size: int, generator: torch.Generator):
+        """`(obs (B, D), chunks (B, k, A) env units, mask (B, k))`, uniform over windows."""
+        obs, chunks, mask, _ = self.tensors()
+        idx = torch.randint(len(obs), (batch_size,), generator=generator)
         return obs[idx], chunks[idx], mask[idx]
-
-    def _task_index(self, task: torch.Tensor):
-        """Windows sorted by task, each task's first position and count (cached with the
-        tensors: rebuilt when the buffer changes)."""
-        if self._task_cache is None or self._task_cache[0] is not task:
-            order = torch.argsort(task, stable=True)
-            _, counts = torch.unique_consecutive(task[order], return_counts=True)
-            starts = torch.cumsum(counts, 0) - counts
-            self._task_cache = (task, (order, starts, counts))
-        return self._task_cache[1]
 
     # --- checkpointing ----------------------------------------------------------------------
     def state_tensors(self) -> dict[str, torch.Tensor]:
@@ -197,8 +158,7 @@ class DemoBuffer:
     def load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         counters = [int(x) for x in tensors["counters"]]
         self.admitted, self.rejected, n = counters[:3]
-        # checkpoints from before the fourth counter resume with it at 0
-        self.rejected_too_long = counters[3] if len(counters) > 3 else 0
+        self.rejected_too_long = counters[3]
         while self._agent:
             self._drop_oldest()
         lengths = tensors["agent_lengths"].tolist()
@@ -207,6 +167,5 @@ class DemoBuffer:
             self._agent.append(ep)
             self._agent_lengths.append(int(lengths[i]))
             self._agent_size += len(ep[0])
-            self._lengths.setdefault(int(ep[3][0]), Counter())[int(lengths[i])] += 1
         self.limits = {int(k): int(v) for k, v in tensors["limits"].tolist()}
         self._cache = None

@@ -18,10 +18,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from chunkrl.algos.starts import Start
 from chunkrl.core import ConfigError
 
 
 class DemoStartCurriculum:
+    """An `EpisodeStarts` source: a demo start with probability `prob`, else None."""
+
     def __init__(
         self,
         prob: float,
@@ -54,6 +57,14 @@ class DemoStartCurriculum:
         seed, actions = self.demos[task][int(rng.integers(len(self.demos[task])))]
         self.starts += 1
         return seed, actions[: max(0, len(actions) - self.back[task])]
+
+    def next(self, task: int, rng: np.random.Generator) -> Start | None:
+        start = self.next_start(task, rng)
+        return None if start is None else Start(start[0], "demo", start[1])
+
+    def on_episode_end(self, task: int, start: Start, success: bool) -> None:
+        if start.from_demo:
+            self.record(task, success)
 
     def record(self, task: int, success: bool) -> None:
         """The outcome of a demo start of `task`; every `window` of them decides the next move."""

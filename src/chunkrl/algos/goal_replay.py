@@ -5,10 +5,9 @@ at the far edge of the box, peg positions the policy rarely meets), and uniform 
 visits those tails as rarely in training as the tails are wide. In the spirit of prioritized
 level replay (Jiang et al. 2021), the trainer remembers, per task, the goal seeds of training
 episodes that failed; an env starting a new episode then replays one of them with probability
-`prob` instead of drawing a fresh goal. A replayed goal leaves the store once it has been solved
-`solves` times (with `solves > 1` a goal the sampled policy solves only by the luck of its noise
-is trained on again), or after `max_tries` failed replays (some goals even the expert fails), and
-each task keeps at most `capacity` goals (oldest dropped first). Training goal seeds are drawn below
+`prob` instead of drawing a fresh goal. A replayed goal leaves the store once a replay solves it,
+or after `max_tries` failed replays (some goals even the expert fails), and each task keeps at
+most `capacity` goals (oldest dropped first). Training goal seeds are drawn below
 `EVAL_SEED_BASE`, so held-out evaluation goals are never stored or replayed.
 
 The store is plain ints, saved in the training state's JSON (resume continues identically).
@@ -18,19 +17,20 @@ from __future__ import annotations
 
 import numpy as np
 
+from chunkrl.algos.starts import Start
+from chunkrl.core import EVAL_SEED_BASE
 from chunkrl.core.errors import ConfigError
 
 
 class FailedGoalReplay:
-    def __init__(self, prob: float, max_tries: int = 3, capacity: int = 64, solves: int = 1):
+    """An `EpisodeStarts` source that always answers: a replayed or a fresh goal."""
+
+    def __init__(self, prob: float, max_tries: int = 3, capacity: int = 64):
         if not 0 <= prob <= 1:
-            raise ConfigError(f"goal_replay must be in [0, 1], got {prob}")
-        if min(max_tries, capacity, solves) < 1:
-            raise ConfigError(
-                "goal_replay_tries, goal_replay_solves and the capacity must be >= 1, got "
-                f"{max_tries}, {solves}, {capacity}"
-            )
-        self.prob, self.max_tries, self.capacity, self.solves = prob, max_tries, capacity, solves
+            raise ConfigError(f"starts.goal_replay must be in [0, 1], got {prob}")
+        if min(max_tries, capacity) < 1:
+            raise ConfigError(f"max_tries and capacity must be >= 1, got {max_tries}, {capacity}")
+        self.prob, self.max_tries, self.capacity = prob, max_tries, capacity
         # task -> {goal seed: [failed replays, successes] so far}; dicts keep insertion order
         self.goals: dict[int, dict[int, list[int]]] = {}
         self.replayed = 0  # episodes that replayed a stored goal
@@ -53,6 +53,14 @@ class FailedGoalReplay:
             return seeds[int(rng.integers(len(seeds)))], True
         return fresh, False
 
+    def next(self, task: int, rng: np.random.Generator) -> Start:
+        seed, replayed = self.next_goal(task, rng, EVAL_SEED_BASE)
+        return Start(seed, "replay" if replayed else "fresh")
+
+    def on_episode_end(self, task: int, start: Start, success: bool) -> None:
+        if not start.from_demo:  # a demo start's goal is the demo's, not a training goal
+            self.record(task, start.seed, success, start.source == "replay")
+
     def record(self, task: int, goal: int, success: bool, replayed: bool) -> None:
         """Fold in a finished training episode of `task` on goal seed `goal`."""
         stored = self.goals.setdefault(task, {})
@@ -61,10 +69,8 @@ class FailedGoalReplay:
         if goal in stored:
             counts = stored[goal]
             if success:
-                counts[1] += 1
-                if counts[1] >= self.solves:
-                    del stored[goal]
-                    self.solved += 1
+                del stored[goal]
+                self.solved += 1
             elif replayed:
                 counts[0] += 1
                 if counts[0] >= self.max_tries:

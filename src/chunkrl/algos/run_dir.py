@@ -1,37 +1,75 @@
-"""Run folders: refuse to clobber, resume only with the same config, save config.json."""
+"""Run folders: the settings every run shares, refuse to clobber, resume only with the same
+config, save config.json."""
 
 from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from chunkrl.algos.training_state import latest_state
 from chunkrl.core import ConfigError, atomic_write_json, read_json
+from chunkrl.core.validation import require_at_least
 
-# Fields that may differ between a run and its resumption.
-RUNTIME_FIELDS = {"resume", "overwrite", "halt_at", "progress", "num_workers", "num_threads"}
+
+@dataclass
+class RunConfig:
+    """Where the run lives and how it runs (none of it changes what is learned, except seed)."""
+
+    run_dir: Path = Path("runs/run")
+    """Output folder: config.json, checkpoints/, tb/, eval/, policy.safetensors."""
+    seed: int = 0
+    checkpoint_every: int = 10
+    """Iterations (PPO) or updates (BC) between checkpoints."""
+    num_workers: int = 2
+    """Env worker processes (rollouts and evaluation)."""
+    num_threads: int = 1
+    """torch threads for the update (one is fastest for small MLPs)."""
+    resume: bool = False
+    """Continue from run_dir/checkpoints/last_state.safetensors."""
+    overwrite: bool = False
+    """Delete an existing run_dir first."""
+    progress: bool = True
+
+    def validate(self) -> None:
+        require_at_least(self, ("checkpoint_every", "num_threads"), "run")
+        require_at_least(self, ("num_workers",), "run", minimum=0)
+
+
+# Fields that may differ between a run and its resumption (dotted paths into config.json).
+RUNTIME_FIELDS = {
+    f"run.{name}" for name in ("resume", "overwrite", "progress", "num_workers", "num_threads")
+}
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def start_run(cfg) -> None:
-    """Prepare `cfg.run_dir` for a new or resumed run and write `config.json` into it."""
-    run_dir: Path = cfg.run_dir
+    """Prepare `cfg.run.run_dir` for a new or resumed run and write `config.json` into it."""
+    run_dir: Path = cfg.run.run_dir
     current = json.loads(json.dumps(asdict(cfg), default=str))
-    if cfg.resume:
+    if cfg.run.resume:
         if latest_state(run_dir) is None:
             raise ConfigError(f"--resume: {run_dir}/checkpoints/last_state.safetensors not found")
         saved = read_json(run_dir / "config.json") if (run_dir / "config.json").exists() else {}
-        changed = sorted(
-            k for k in current if k not in RUNTIME_FIELDS and saved.get(k) != current[k]
-        )
+        now, before = _flatten(current), _flatten(saved)
+        changed = sorted(k for k in now if k not in RUNTIME_FIELDS and before.get(k) != now[k])
         if changed:
             raise ConfigError(
                 f"--resume with a config that differs from {run_dir}/config.json in: "
                 f"{', '.join(changed)}"
             )
     elif run_dir.exists() and any(run_dir.iterdir()):
-        if not cfg.overwrite:
+        if not cfg.run.overwrite:
             raise ConfigError(f"run_dir {run_dir} exists; pass --resume to continue or --overwrite")
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

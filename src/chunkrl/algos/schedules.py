@@ -13,11 +13,6 @@ def ppo_weight(env_steps: int, warmup_steps: float) -> float:
     return math.tanh(env_steps / warmup_steps)
 
 
-def decayed(value: float, decay: float, iteration: int) -> float:
-    """`value * decay ** iteration` (the KL anchor's per-iteration decay)."""
-    return value * decay**iteration
-
-
 def linear(start, end, env_steps: int, total_steps: int):
     """`start` at 0 env steps to `end` at `total_steps`, held there after (works on tensors)."""
     frac = min(max(env_steps / max(total_steps, 1), 0.0), 1.0)

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from chunkrl.core.errors import CheckpointError
-from chunkrl.policies import load_tensors, save_tensors
+from chunkrl.core.io import load_tensors, save_tensors
 
 
 def save_training_state(

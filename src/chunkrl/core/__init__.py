@@ -6,6 +6,7 @@ from chunkrl.core.errors import (
     ConfigError,
     DatasetError,
     EnvError,
+    TrainingError,
 )
 from chunkrl.core.io import atomic_write_bytes, atomic_write_json, read_json
 from chunkrl.core.seeding import EVAL_SEED_BASE, rng_state, seed_everything, set_rng_state
@@ -17,6 +18,7 @@ __all__ = [
     "ConfigError",
     "DatasetError",
     "EnvError",
+    "TrainingError",
     "atomic_write_bytes",
     "atomic_write_json",
     "read_json",

@@ -19,3 +19,7 @@ class DatasetError(ChunkRLError, OSError):
 
 class CheckpointError(ChunkRLError, OSError):
     """A checkpoint that is missing, corrupt, or incompatible with the environment."""
+
+
+class TrainingError(ChunkRLError, RuntimeError):
+    """A run that cannot go on (e.g. a non-finite loss); its last good checkpoint is kept."""

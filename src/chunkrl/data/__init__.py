@@ -1,6 +1,9 @@
-"""Episode storage (HDF5, robomimic layout), demo collection, chunk windows, normalisation."""
+"""Episode storage (HDF5, robomimic layout), chunk windows, normalisation.
 
-from chunkrl.data.collect import CollectConfig, collect_demos
+`chunkrl.data.collect` (scripted demos into a dataset) is a pipeline over envs and experts;
+it is not imported here, so `policies/` can use the normaliser without pulling in the envs.
+"""
+
 from chunkrl.data.episodes import Episode
 from chunkrl.data.hdf5 import read_episodes, read_meta, write_episodes
 from chunkrl.data.normalizer import Normalizer
@@ -8,10 +11,8 @@ from chunkrl.data.windows import ChunkWindows, make_chunk_windows
 
 __all__ = [
     "ChunkWindows",
-    "CollectConfig",
     "Episode",
     "Normalizer",
-    "collect_demos",
     "make_chunk_windows",
     "read_episodes",
     "read_meta",

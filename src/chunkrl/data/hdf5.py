@@ -125,5 +125,20 @@ def read_episodes(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any
                 lengths.add(len(ep.executed_actions))
             if len(lengths) != 1:
                 raise DatasetError(f"dataset {path}: data/{k} arrays differ in length")
+            _check_finite(path, k, ep)
             episodes.append(ep)
     return episodes, meta
+
+
+def _check_finite(path, key: str, ep: Episode) -> None:
+    """A NaN or inf in a demo would poison the normaliser and every loss that sees it."""
+    for name in ("obs", "actions", "rewards", "executed_actions"):
+        arr = getattr(ep, name)
+        if arr is None:
+            continue
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            raise DatasetError(
+                f"dataset {path}: {key} has non-finite values in {name} "
+                f"(first at step {int(np.argwhere(bad)[0, 0])})"
+            )

@@ -1,18 +1,32 @@
-"""Environments: factories by name, the chunk-stepping wrapper, and the chunk vector env."""
+"""Environments: suites registered by name, reward wrappers, the chunk-stepping wrapper, and
+the chunk vector env."""
 
+from chunkrl.envs import metaworld as _metaworld  # noqa: F401  (registers the suite family)
 from chunkrl.envs.chunked import ChunkedEnv, ChunkStep, discounted_sum
-from chunkrl.envs.registry import Suite, get_suite, make_env, task_env_fns, valid_env_names
-from chunkrl.envs.vector import ChunkVecEnv, VecChunkStep
+from chunkrl.envs.registry import (
+    Suite,
+    get_suite,
+    make_env,
+    register_suite,
+    task_env_fns,
+    valid_env_names,
+)
+from chunkrl.envs.vector import ChunkVecEnv, ResetSpec, VecChunkStep
+from chunkrl.envs.wrappers import RewardShaping, TaskEnvWrapper
 
 __all__ = [
     "ChunkStep",
     "ChunkVecEnv",
     "ChunkedEnv",
+    "ResetSpec",
+    "RewardShaping",
     "Suite",
+    "TaskEnvWrapper",
     "VecChunkStep",
     "discounted_sum",
     "get_suite",
     "make_env",
+    "register_suite",
     "task_env_fns",
     "valid_env_names",
 ]

@@ -4,6 +4,8 @@ MetaWorld's own `reset(seed=...)` varies nothing in v3: goals only change throug
 `set_task`. We instead give every reset a *goal seed* and let the env draw its random reset
 vector from a generator seeded with it (with MetaWorld's own rejection rules), so any integer
 is a valid, reproducible goal and evaluation seeds can be kept disjoint from demo seeds.
+The suite family "metaworld" (`metaworld/<task>`, `metaworld/mt10`, `metaworld/mt50`)
+registers itself at the end of this module.
 """
 
 from __future__ import annotations
@@ -16,18 +18,25 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-# Offscreen rendering on a headless CPU machine: Mesa's surfaceless EGL is what works here.
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("EGL_PLATFORM", "surfaceless")
-
-from chunkrl.core.errors import EnvError  # noqa: E402
-from chunkrl.core.seeding import EVAL_SEED_BASE  # noqa: E402
+from chunkrl.core.errors import EnvError
+from chunkrl.core.seeding import EVAL_SEED_BASE
+from chunkrl.envs.registry import Suite, register_suite, unknown_env
 
 STATE_DIM = 39
 # where the positions sit in the 39-d state (the previous frame's copy follows at 18:36)
 POSITION_SLICES = {"hand": (0, 3), "object": (4, 7), "object2": (11, 14), "goal": (36, 39)}
 ACTION_DIM = 4
 MAX_EPISODE_STEPS = 500
+
+RELATIVE_FEATURES = {
+    "positions": {k: list(v) for k, v in POSITION_SLICES.items()},
+    "pairs": [["object", "hand"], ["object2", "hand"], ["goal", "object"], ["goal", "hand"]],
+    "scale": 0.1,
+}
+"""`metaworld_relative`: hand->object, hand->second object, object->goal and hand->goal in
+units of 10 cm. MetaWorld's scripted experts act on exactly these differences (move toward
+`object - hand`, switch phase when it is small); a small MLP given only absolute positions
+must learn each subtraction from few demos (see policies/features.py)."""
 
 MT10_TASKS = (
     "reach-v3",
@@ -53,31 +62,42 @@ def mt50_tasks() -> tuple[str, ...]:
     return all_tasks()
 
 
+def _offscreen_gl_defaults() -> None:
+    """Offscreen rendering on a headless CPU machine: Mesa's surfaceless EGL is what works
+    here. Set only when an env renders (MuJoCo's renderer reads these when it starts), so
+    importing chunkrl changes no process environment."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+
+
+def _fast_visuals(model) -> None:
+    """Switch off what makes a frame slow on software GL (Mesa): MetaWorld's 4096x4096 shadow
+    map, 4x multisampling and reflective materials. A 224x224 frame of reach-v3 took 76-116
+    ms with them and 10-14 ms without (50 frames, 2 shared CPU cores, Mesa EGL). These are
+    visual fields only; the physics never reads them."""
+    model.vis.quality.shadowsize = 0
+    model.vis.quality.offsamples = 0
+    model.light_castshadow[:] = 0
+    model.mat_reflectance[:] = 0
+
+
 class MetaWorldEnv(gym.Env):
     """One MetaWorld v3 task with an observable goal.
 
     Observation: the 39-d MetaWorld state, followed by a one-hot of `task_index` over
     `num_tasks` when `num_tasks > 0` (multi-task suites). Action: 4-d in [-1, 1], clipped.
-    `info["success"]` is MetaWorld's success flag; `reward_mode="sparse"` gives reward 1 on
-    the success step and 0 otherwise (MetaWorld's shaped reward stays in `info`); rewards are
-    multiplied by `reward_scale`, and `success_bonus` is added on the step that terminates the
-    episode by success (dense reward + a bonus of `r_max / (1 - gamma)` makes ending the
-    episode as good as staying at the goal forever, so the agent is not paid to dawdle); with `terminate_on_success` the episode
-    terminates at the first success (episode length = steps to success, as in the papers).
-    `reward_mode="progress"` pays the change in MetaWorld's shaped reward instead of its level:
-    `γ·d_t − d_{t−1}` with `d_t` the shaped reward of step t (`d_{−1} = d_0`) and `γ =
-    shaping_gamma` — potential-based shaping (Ng et al. 1999) with the shaped reward as the
-    potential, so it telescopes to `γ^T·d_T − d_0` over an episode: the agent is paid for
-    getting closer, not for time spent close, and only the discounted bonus decides the pace.
-    `step_penalty` is subtracted from every step's reward (after scaling): an explicit price on
-    time. With the dense reward and the bonus above, a step of delay near the goal costs almost
-    nothing (`r_max` earned against `(1 - γ)·bonus` lost), so the pace is left to chance.
-    (MetaWorld's shaped rewards are functions of the state reached, up to the gripper terms
-    of a few tasks, so the potential is approximate there.)
+    Reward: MetaWorld's shaped (dense) reward as MetaWorld returns it (a Python float, or a
+    NumPy float on some steps of a few tasks), also in `info["dense_reward"]` as a float;
+    reshape it with `envs.wrappers.RewardShaping`. `info["success"]` is MetaWorld's success
+    flag, and the episode terminates at the first success (episode length = steps to
+    success, as in the papers); `terminate_on_success=False` runs on to the step limit (for
+    diagnostics and throughput benchmarks that look past success).
     The goal of an episode is fixed by `reset(seed=s)` (or `options={"goal_seed": s}`);
     a reset without either draws the next goal seed from the env's own generator.
     `options={"replay_actions": a}` then steps the actions `a` (a demo's first actions on its
     own goal seed) before the episode begins: a start from a demo state, without state restore.
+    With `render_mode="rgb_array"` frames are rendered without shadows, reflections or
+    anti-aliasing (see `_fast_visuals`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
@@ -89,11 +109,6 @@ class MetaWorldEnv(gym.Env):
         num_tasks: int = 0,
         max_episode_steps: int = MAX_EPISODE_STEPS,
         terminate_on_success: bool = True,
-        reward_mode: str = "dense",
-        reward_scale: float = 1.0,
-        success_bonus: float = 0.0,
-        shaping_gamma: float = 0.99,
-        step_penalty: float = 0.0,
         render_mode: str | None = None,
         width: int = 224,
         height: int = 224,
@@ -112,23 +127,10 @@ class MetaWorldEnv(gym.Env):
         self.num_tasks = num_tasks
         self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = terminate_on_success
-        if reward_mode not in ("dense", "sparse", "progress"):
-            raise EnvError(
-                f"reward_mode must be 'dense', 'sparse' or 'progress', got {reward_mode!r}"
-            )
-        if not 0 < shaping_gamma <= 1:
-            raise EnvError(f"shaping_gamma must be in (0, 1], got {shaping_gamma}")
-        if not step_penalty >= 0:
-            raise EnvError(f"step_penalty must be >= 0, got {step_penalty}")
-        self.step_penalty = float(step_penalty)
-        self.reward_mode = reward_mode
-        self.shaping_gamma = float(shaping_gamma)
-        self._last_dense: float | None = None  # d_{t-1} for the progress reward
-        self.reward_scale = float(reward_scale)
-        self.success_bonus = float(success_bonus)
         self.render_mode = render_mode
         kwargs: dict[str, Any] = {}
         if render_mode is not None:
+            _offscreen_gl_defaults()
             kwargs = dict(
                 render_mode=render_mode, width=width, height=height, camera_name=camera_name
             )
@@ -143,6 +145,8 @@ class MetaWorldEnv(gym.Env):
         self._env.seeded_rand_vec = True
         self._env._set_task_inner(**inner)
         self._env.max_path_length = max(self.max_episode_steps, 1)
+        if render_mode is not None:
+            _fast_visuals(self._env.model)  # before the first render creates the GL context
 
         obs_dim = STATE_DIM + num_tasks
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
@@ -184,7 +188,6 @@ class MetaWorldEnv(gym.Env):
             for a in prefix:
                 state, *_ = self._env.step(np.clip(a, -1.0, 1.0))
         self._steps = 0
-        self._last_dense = None
         info = {"task": self.task, "task_index": self.task_index, "goal_seed": goal_seed}
         return self._obs(state), info
 
@@ -203,17 +206,9 @@ class MetaWorldEnv(gym.Env):
             "task_index": self.task_index,
             "dense_reward": float(reward),
         }
-        if self.reward_mode == "sparse":
-            reward = float(success)
-        elif self.reward_mode == "progress":
-            dense = float(reward)
-            last = dense if self._last_dense is None else self._last_dense
-            reward = self.shaping_gamma * dense - last
-            self._last_dense = dense
-        reward = reward * self.reward_scale - self.step_penalty
-        if terminated:
-            reward += self.success_bonus
-        return self._obs(state), float(reward), terminated, truncated, out
+        # MetaWorld's reward object as it comes (a float32 on some steps of a few tasks):
+        # RewardShaping's arithmetic then runs in the precision it always did
+        return self._obs(state), reward, terminated, truncated, out
 
     def render(self):
         # MuJoCo's offscreen buffer is bottom-up; MetaWorld returns it unflipped.
@@ -272,3 +267,37 @@ class MultiTaskEnv(gym.Env):
     def close(self):
         for env in self._envs.values():
             env.close()
+
+
+def _metaworld_names() -> list[str]:
+    return ["metaworld/mt10", "metaworld/mt50"] + [f"metaworld/{t}" for t in all_tasks()]
+
+
+def _make(suite: Suite, task_index: int | None, **kwargs: Any) -> gym.Env:
+    if task_index is None:
+        if suite.multitask:
+            return MultiTaskEnv(suite.tasks, **kwargs)
+        return MetaWorldEnv(suite.tasks[0], **kwargs)
+    num_tasks = len(suite.tasks) if suite.multitask else 0
+    return MetaWorldEnv(
+        suite.tasks[task_index], task_index=task_index, num_tasks=num_tasks, **kwargs
+    )
+
+
+@register_suite("metaworld", make=_make, names=_metaworld_names)
+def metaworld_suite(rest: str) -> Suite:
+    """`mt10`, `mt50` (multi-task, with a one-hot) or one task name such as `push-v3`."""
+    if rest in ("mt10", "mt50"):
+        tasks, multitask = (MT10_TASKS if rest == "mt10" else mt50_tasks()), True
+    elif rest in all_tasks():
+        tasks, multitask = (rest,), False
+    else:
+        raise unknown_env(f"metaworld/{rest}")
+    return Suite(
+        f"metaworld/{rest}",
+        tasks,
+        multitask,
+        MAX_EPISODE_STEPS,
+        obs_slices=dict(POSITION_SLICES),
+        obs_features={"metaworld_relative": RELATIVE_FEATURES},
+    )

@@ -1,58 +1,114 @@
-"""Env factories by name: `metaworld/<task>`, `metaworld/mt10`, `metaworld/mt50`.
+"""Env factories by name: `<family>/<rest>`, e.g. `metaworld/push-v3`, `metaworld/mt10`.
 
-A name maps to a *suite*: an ordered list of tasks and a constructor for one task's env.
-Multi-task suites put a one-hot of the task index in the observation, so one policy can
-serve all tasks; single-task names do not. New suites (ALOHA, Push-T) register here.
+A name maps to a *suite*: an ordered list of tasks, the observation layout, and a
+constructor for one task's env. Multi-task suites put a one-hot of the task index at the end
+of the observation, so one policy can serve all tasks; single-task names do not. A suite
+family registers itself with `register_suite` (see envs/metaworld.py); this module knows no
+family by name. Reward shaping is a wrapper (envs/wrappers.py) that `make_env` adds.
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 
-from chunkrl.core.errors import EnvError
+from chunkrl.core.errors import ConfigError, EnvError
+from chunkrl.envs.wrappers import RewardShaping
 
 
 @dataclass(frozen=True)
 class Suite:
+    """What a policy or an algorithm needs to know about a suite, without building an env.
+
+    `obs_slices`: where named quantities sit in the observation (`[lo, hi)`).
+    `obs_features`: the feature sets the suite offers a policy, by name; each is a JSON-ready
+    spec (`policies/features.py` computes it, and the checkpoint stores it).
+    """
+
     name: str
     tasks: tuple[str, ...]
     multitask: bool
     max_episode_steps: int
+    obs_slices: dict[str, tuple[int, int]] = field(default_factory=dict)
+    obs_features: dict[str, dict] = field(default_factory=dict)
+
+    def feature_spec(self, name: str) -> dict:
+        """A copy of feature set `name`'s spec ("" = no features: `{}`)."""
+        if not name:
+            return {}
+        if name not in self.obs_features:
+            valid = ", ".join(repr(n) for n in ["", *self.obs_features])
+            raise ConfigError(
+                f"obs_features: {self.name} has no feature set {name!r}; valid: {valid}"
+            )
+        return copy.deepcopy(self.obs_features[name])
 
 
-def _metaworld_suite(rest: str) -> Suite:
-    from chunkrl.envs import metaworld as mw
+@dataclass(frozen=True)
+class SuiteFamily:
+    """A registered family: `resolve(rest)` -> Suite (EnvError if unknown), `make(suite,
+    task_index, **kwargs)` -> env (`task_index` None: the whole suite as one env), and
+    `names()` -> every valid full name (for `chunkrl envs` and error messages)."""
 
-    if rest == "mt10":
-        return Suite("metaworld/mt10", mw.MT10_TASKS, True, mw.MAX_EPISODE_STEPS)
-    if rest == "mt50":
-        return Suite("metaworld/mt50", mw.mt50_tasks(), True, mw.MAX_EPISODE_STEPS)
-    if rest in mw.all_tasks():
-        return Suite(f"metaworld/{rest}", (rest,), False, mw.MAX_EPISODE_STEPS)
-    raise EnvError(_unknown(f"metaworld/{rest}"))
+    prefix: str
+    resolve: Callable[[str], Suite]
+    make: Callable[..., gym.Env]
+    names: Callable[[], list[str]]
+
+
+_FAMILIES: dict[str, SuiteFamily] = {}
+
+
+def register_suite(
+    prefix: str, *, make: Callable[..., gym.Env], names: Callable[[], list[str]]
+) -> Callable[[Callable[[str], Suite]], Callable[[str], Suite]]:
+    """Decorator for a family's resolver: names `<prefix>/<rest>` resolve through it."""
+
+    def register(resolve: Callable[[str], Suite]) -> Callable[[str], Suite]:
+        if prefix in _FAMILIES:
+            raise EnvError(f"suite family {prefix!r} is registered twice")
+        _FAMILIES[prefix] = SuiteFamily(prefix, resolve, make, names)
+        return resolve
+
+    return register
 
 
 def valid_env_names() -> list[str]:
-    from chunkrl.envs import metaworld as mw
-
-    return ["metaworld/mt10", "metaworld/mt50"] + [f"metaworld/{t}" for t in mw.all_tasks()]
+    return [n for family in _FAMILIES.values() for n in family.names()]
 
 
-def _unknown(name: str) -> str:
+def unknown_env(name: str) -> EnvError:
     names = valid_env_names()
-    return f"unknown env {name!r}; valid names: {', '.join(names[:3])}, ... ({len(names)} in all: `chunkrl envs` lists them)"
+    return EnvError(
+        f"unknown env {name!r}; valid names: {', '.join(names[:3])}, ... "
+        f"({len(names)} in all: `chunkrl envs` lists them)"
+    )
+
+
+def _family(name: str) -> tuple[SuiteFamily, str]:
+    prefix, _, rest = name.partition("/")
+    if prefix not in _FAMILIES or not rest:
+        raise unknown_env(name)
+    return _FAMILIES[prefix], rest
 
 
 def get_suite(name: str) -> Suite:
-    family, _, rest = name.partition("/")
-    if family == "metaworld" and rest:
-        return _metaworld_suite(rest)
-    raise EnvError(_unknown(name))
+    family, rest = _family(name)
+    return family.resolve(rest)
+
+
+# make_env's reward keywords -> RewardShaping's arguments
+_REWARD_KWARGS = {
+    "reward_mode": "mode",
+    "reward_scale": "scale",
+    "success_bonus": "success_bonus",
+    "step_penalty": "step_penalty",
+}
 
 
 def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env:
@@ -61,20 +117,20 @@ def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env
     `make_env("metaworld/push-v3")` is one task (39-d obs); `make_env("metaworld/mt10")` is
     the suite as one env that picks a task at each reset (`options={"task": ...}`), and
     `make_env("metaworld/mt10", task="push-v3")` is that task alone with the suite's one-hot.
-    Extra keyword arguments (`max_episode_steps`, `render_mode`, ...) go to the task env.
+    `reward_mode` ("dense" | "sparse"), `reward_scale`, `success_bonus` and `step_penalty`
+    wrap the env in `RewardShaping`; without them it pays the suite's own (dense) reward.
+    Other keyword arguments (`max_episode_steps`, `render_mode`, ...) go to the task env.
     """
-    from chunkrl.envs.metaworld import MetaWorldEnv, MultiTaskEnv
-
+    family, _ = _family(name)
     suite = get_suite(name)
-    if task is None:
-        if not suite.multitask:
-            return MetaWorldEnv(suite.tasks[0], **kwargs)
-        return MultiTaskEnv(suite.tasks, **kwargs)
-    index = task if isinstance(task, int) else _task_index(suite, task)
-    if not 0 <= index < len(suite.tasks):
-        raise EnvError(f"task index {index} outside [0, {len(suite.tasks)}) for {name}")
-    num_tasks = len(suite.tasks) if suite.multitask else 0
-    return MetaWorldEnv(suite.tasks[index], task_index=index, num_tasks=num_tasks, **kwargs)
+    shaping = {_REWARD_KWARGS[k]: kwargs.pop(k) for k in list(kwargs) if k in _REWARD_KWARGS}
+    index = None
+    if task is not None:
+        index = task if isinstance(task, int) else _task_index(suite, task)
+        if not 0 <= index < len(suite.tasks):
+            raise EnvError(f"task index {index} outside [0, {len(suite.tasks)}) for {name}")
+    env = family.make(suite, index, **kwargs)
+    return RewardShaping(env, **shaping) if shaping else env
 
 
 def _task_index(suite: Suite, task: str) -> int:

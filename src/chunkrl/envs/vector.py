@@ -9,6 +9,7 @@ each of them; the policy is queried once per chunk for all envs in one batch.
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -18,6 +19,23 @@ import gymnasium as gym
 import numpy as np
 
 from chunkrl.core.errors import EnvError
+
+
+@dataclass(frozen=True)
+class ResetSpec:
+    """How an env's next episode starts: on goal `seed` (None: the env draws its own), then
+    stepping `replay_actions` `(n, action_dim)` right after the reset (a demo's first actions
+    on its own goal: a start from a demo state; passed as `options={"replay_actions": a}`)."""
+
+    seed: int | None = None
+    replay_actions: np.ndarray | None = None
+
+
+def _as_spec(spec: ResetSpec | int | None) -> ResetSpec | None:
+    """An int is a goal seed; a numpy integer counts as one."""
+    if spec is None or isinstance(spec, ResetSpec):
+        return spec
+    return ResetSpec(seed=int(spec))
 
 
 @dataclass
@@ -89,12 +107,14 @@ class _EnvGroup:
         ]
         return env.observation_space, env.action_space, attrs
 
-    def reset(self, ids: Sequence[int], seeds: Sequence[int | None], prefixes: dict | None = None):
+    def reset(self, ids: Sequence[int], specs: Sequence[ResetSpec | None]):
         obs = []
-        for i, s in zip(ids, seeds):
-            prefix = None if prefixes is None else prefixes.get(i)
-            options = None if prefix is None else {"replay_actions": prefix}
-            o, _ = self.envs[i].reset(seed=None if s is None else int(s), options=options)
+        for i, spec in zip(ids, specs):
+            spec = spec or ResetSpec()
+            seed = None if spec.seed is None else int(spec.seed)
+            replay = spec.replay_actions
+            options = None if replay is None else {"replay_actions": replay}
+            o, _ = self.envs[i].reset(seed=seed, options=options)
             self.ep_return[i] = 0.0
             self.ep_length[i] = 0
             self.ep_success[i] = False
@@ -109,8 +129,7 @@ class _EnvGroup:
         lengths: np.ndarray,
         active: np.ndarray,
         render: set,
-        reset_seeds: np.ndarray | None = None,
-        reset_prefixes: dict | None = None,
+        next_reset: Sequence[ResetSpec | None] | None = None,
     ):
         n, h, _ = chunks.shape
         obs_dim = self.last_obs[0].shape[0]
@@ -155,7 +174,9 @@ class _EnvGroup:
                     break
             steps = k + 1
             out["steps"][i] = steps
-            out["reward_sum"][i] = float(out["rewards"][i, :steps] @ discount[:steps])
+            # elementwise then np.sum (as envs/chunked.py's discounted_sum): one fixed
+            # summation order whatever numpy's dot dispatches to
+            out["reward_sum"][i] = float(np.sum(out["rewards"][i, :steps] * discount[:steps]))
             self.ep_return[i] += out["rewards"][i, :steps].sum()
             self.ep_length[i] += steps
             self.ep_success[i] |= out["success"][i]
@@ -169,8 +190,7 @@ class _EnvGroup:
                 out["episode_success"][i] = self.ep_success[i]
                 out["episode_first_success"][i] = self.ep_first_success[i]
                 if self.autoreset:
-                    seed = None if reset_seeds is None or reset_seeds[i] < 0 else reset_seeds[i]
-                    obs = self.reset([i], [seed], reset_prefixes)[0]
+                    obs = self.reset([i], [None if next_reset is None else next_reset[i]])[0]
             out["sim_seconds"][i] = time.perf_counter() - t0 - render_s
             self.last_obs[i] = obs
             out["obs"][i] = obs
@@ -205,11 +225,10 @@ class ChunkVecEnv:
 
     `step(chunks, lengths)` takes `(N, h, action_dim)` chunks and, optionally, how many of
     each chunk's actions to run (`lengths`, default all `h`) and which envs take part
-    (`active`, default all). With `autoreset` a finished env is reset at once, drawing its
-    next goal from its own generator, or on the goal seed `reset_seeds[i]` when given and
-    `>= 0` (the caller picks the goals, e.g. to replay failed ones), after which it steps
-    `reset_prefixes[i]`'s actions when given (a start from a demo state); otherwise the caller
-    resets it with `reset_envs`.
+    (`active`, default all). With `autoreset` a finished env is reset at once as
+    `next_reset[i]` says (a `ResetSpec`: goal seed and demo actions to replay; None, or no
+    `next_reset`, lets the env draw its next goal from its own generator); otherwise the
+    caller resets it with `reset_envs`. A worker process that dies raises one `EnvError`.
     """
 
     def __init__(
@@ -226,18 +245,16 @@ class ChunkVecEnv:
         num_workers = min(num_workers, self.num_envs)
         self.num_workers = num_workers
         self.gamma = gamma
+        self._closed, self._broken = False, False
+        self._local, self._conns, self._procs = None, [], []
         if num_workers == 0:
             self._local = _EnvGroup(env_fns, gamma, autoreset)
             self._slices = [slice(0, self.num_envs)]
-            self._conns = []
-            self._procs = []
             spaces = [self._local.spaces()]
         else:
-            self._local = None
             bounds = np.linspace(0, self.num_envs, num_workers + 1).round().astype(int)
             self._slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
             ctx = mp.get_context(context)
-            self._conns, self._procs = [], []
             for sl in self._slices:
                 parent, child = ctx.Pipe()
                 p = ctx.Process(
@@ -249,60 +266,83 @@ class ChunkVecEnv:
                 child.close()
                 self._conns.append(parent)
                 self._procs.append(p)
-            for conn in self._conns:
-                self._recv(conn)
-            spaces = self._call_all("spaces", [() for _ in self._slices])
+            try:
+                for g in range(num_workers):
+                    self._recv(g)
+                spaces = self._call_all("spaces", [() for _ in self._slices])
+            except BaseException:
+                self.close()
+                raise
         self.single_observation_space, self.single_action_space = spaces[0][0], spaces[0][1]
         attrs = [a for s in spaces for a in s[2]]
         self.tasks = [a["task"] for a in attrs]
         self.task_indices = np.array([a["task_index"] for a in attrs])
-        self._closed = False
 
-    @staticmethod
-    def _recv(conn):
-        status, payload = conn.recv()
+    def _send(self, g: int, message: tuple) -> None:
+        try:
+            self._conns[g].send(message)
+        except OSError:  # BrokenPipeError / ConnectionResetError: the worker is gone
+            raise self._died(g) from None
+
+    def _recv(self, g: int):
+        try:
+            status, payload = self._conns[g].recv()
+        except (EOFError, OSError):
+            raise self._died(g) from None
         if status == "error":
             raise EnvError(f"vector env worker failed: {payload}")
         return payload
 
+    def _died(self, g: int) -> EnvError:
+        """The one-line error for a worker that vanished (killed, out of memory, crashed)."""
+        self._broken = True
+        p = self._procs[g]
+        p.join(timeout=1)  # its pipe closes a moment before it can be reaped
+        code = p.exitcode
+        if code is None:
+            how = "its pipe closed"
+        elif code < 0:
+            try:
+                how = signal.Signals(-code).name
+            except ValueError:
+                how = f"signal {-code}"
+        else:
+            how = f"exit code {code}"
+        return EnvError(
+            f"vector env worker {g} (pid {p.pid}) died ({how}) — resume the run with --resume"
+        )
+
     def _call_all(self, cmd: str, args_per_group: list[tuple]) -> list[Any]:
         if self._local is not None:
             return [getattr(self._local, cmd)(*args_per_group[0])]
-        for conn, args in zip(self._conns, args_per_group):
-            conn.send((cmd, args))
-        return [self._recv(conn) for conn in self._conns]
+        for g, args in enumerate(args_per_group):
+            self._send(g, (cmd, args))
+        return [self._recv(g) for g in range(len(self._conns))]
 
     def reset(self, seeds: Sequence[int | None] | None = None) -> np.ndarray:
         """Reset every env; `seeds[i]` fixes env i's goal. Returns `(N, obs_dim)`."""
         seeds = list(seeds) if seeds is not None else [None] * self.num_envs
         return self.reset_envs(list(range(self.num_envs)), seeds)
 
-    def reset_envs(
-        self,
-        ids: Sequence[int],
-        seeds: Sequence[int | None],
-        prefixes: dict[int, np.ndarray] | None = None,
-    ) -> np.ndarray:
-        """Reset a subset of envs with the given seeds; returns their observations.
-        `prefixes[i]`: actions env i steps right after its reset (a start from a demo state,
-        see MetaWorldEnv)."""
-        by_group: list[tuple[list[int], list, dict]] = [([], [], {}) for _ in self._slices]
+    def reset_envs(self, ids: Sequence[int], specs: Sequence[ResetSpec | int | None]) -> np.ndarray:
+        """Reset the envs `ids`; `specs[j]` says how env `ids[j]` starts: a `ResetSpec`, a
+        goal seed, or None (the env draws its own goal). Returns `(len(ids), obs_dim)`."""
+        if len(ids) != len(specs):
+            raise EnvError(f"reset_envs: {len(ids)} env ids but {len(specs)} reset specs")
+        by_group: list[tuple[list[int], list]] = [([], []) for _ in self._slices]
         where = []
-        for i, s in zip(ids, seeds):
+        for i, spec in zip(ids, specs):
             g = self._group_of(i)
-            j = i - self._slices[g].start
-            by_group[g][0].append(j)
-            by_group[g][1].append(s)
-            if prefixes and i in prefixes:
-                by_group[g][2][j] = prefixes[i]
+            by_group[g][0].append(i - self._slices[g].start)
+            by_group[g][1].append(_as_spec(spec))
             where.append((g, len(by_group[g][0]) - 1))
-        groups = [g for g, (ids_g, _, _) in enumerate(by_group) if ids_g]
+        groups = [g for g, (ids_g, _) in enumerate(by_group) if ids_g]
         if self._local is not None:
             results = {0: self._local.reset(*by_group[0])} if groups else {}
         else:
             for g in groups:
-                self._conns[g].send(("reset", by_group[g]))
-            results = {g: self._recv(self._conns[g]) for g in groups}
+                self._send(g, ("reset", by_group[g]))
+            results = {g: self._recv(g) for g in groups}
         return np.stack([results[g][j] for g, j in where]) if where else np.zeros((0,))
 
     def worker_of(self, i: int) -> int:
@@ -321,9 +361,10 @@ class ChunkVecEnv:
         lengths: np.ndarray | None = None,
         active: np.ndarray | None = None,
         render: Sequence[int] = (),
-        reset_seeds: np.ndarray | None = None,
-        reset_prefixes: dict[int, np.ndarray] | None = None,
+        next_reset: Sequence[ResetSpec | None] | None = None,
     ) -> VecChunkStep:
+        """Run chunk `i` `(h, action_dim)` in env `i`; `next_reset[i]` is how env i's
+        auto-reset starts its next episode if this one ends in this call."""
         chunks = np.asarray(chunks, dtype=np.float32)
         if chunks.ndim != 3 or chunks.shape[0] != self.num_envs:
             raise EnvError(
@@ -333,22 +374,19 @@ class ChunkVecEnv:
         lengths = np.full(n, h) if lengths is None else np.asarray(lengths)
         active = np.ones(n, bool) if active is None else np.asarray(active, bool)
         render = set(render)
-        if reset_seeds is not None:
-            reset_seeds = np.asarray(reset_seeds, np.int64)
-            if reset_seeds.shape != (n,):
-                raise EnvError(f"reset_seeds must have shape ({n},), got {reset_seeds.shape}")
+        if next_reset is not None:
+            next_reset = list(next_reset)
+            if len(next_reset) != n:
+                raise EnvError(
+                    f"next_reset must have one entry per env ({n}), got {len(next_reset)}"
+                )
         args = [
             (
                 chunks[sl],
                 lengths[sl],
                 active[sl],
                 {i - sl.start for i in render if sl.start <= i < sl.stop},
-                None if reset_seeds is None else reset_seeds[sl],
-                None
-                if not reset_prefixes
-                else {
-                    i - sl.start: a for i, a in reset_prefixes.items() if sl.start <= i < sl.stop
-                },
+                None if next_reset is None else next_reset[sl],
             )
             for sl in self._slices
         ]
@@ -368,15 +406,21 @@ class ChunkVecEnv:
         self._closed = True
         if self._local is not None:
             self._local.close()
-        for conn in self._conns:
+        for conn, p in zip(self._conns, self._procs):
+            if self._broken:
+                # after a worker died the others may be blocked sending replies no one reads
+                p.terminate()
+                continue
             try:
                 conn.send(("close", ()))
-            except (BrokenPipeError, OSError):
+            except OSError:
                 pass
-        for p in self._procs:
+        for conn, p in zip(self._conns, self._procs):
             p.join(timeout=5)
             if p.is_alive():
                 p.terminate()
+                p.join(timeout=5)
+            conn.close()
 
     def __enter__(self):
         return self

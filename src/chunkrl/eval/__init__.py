@@ -1,9 +1,9 @@
 """Rollouts over fixed seeds, metrics, tables, plots and videos."""
 
-from chunkrl.eval.expert import ScriptedPolicy
 from chunkrl.eval.metrics import bootstrap_ci, shortest_fraction_mean, summarize
 from chunkrl.eval.report import markdown_table, summarize_results, write_report
 from chunkrl.eval.rollout import EpisodeResult, evaluate
+from chunkrl.experts import ScriptedPolicy
 
 __all__ = [
     "EpisodeResult",

@@ -147,3 +147,47 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 40) -> None:
         for f in frames:
             w.append_data(np.asarray(f, dtype=np.uint8))
     tmp.replace(path)
+
+
+def eval_point(results: list[EpisodeResult], env_steps: int) -> dict:
+    """One point of a learning curve: mean success, mean successful length, per-task success."""
+    s = summarize_results(results)
+    return {
+        "env_steps": env_steps,
+        "success": s["mean"]["success"],
+        "length_success": s["mean"]["length_success"],
+        "tasks": {t: m["success"] for t, m in s["tasks"].items()},
+    }
+
+
+def plot_learning_curve(curve: dict, path: Path, title: str) -> None:
+    """Training success per iteration (sampled policy) and evaluation points (deterministic).
+
+    `curve = {"train": [[env_steps, success], ...], "eval": [eval_point, ...]}`."""
+    if not curve.get("train") and not curve.get("eval"):
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    if curve.get("train"):
+        x, y = zip(*curve["train"])
+        ax.plot(x, y, lw=1, alpha=0.6, label="training episodes (sampled)")
+    if curve.get("eval"):
+        ax.plot(
+            [p["env_steps"] for p in curve["eval"]],
+            [p["success"] for p in curve["eval"]],
+            marker="o",
+            label="evaluation (deterministic, held-out goals)",
+        )
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("success")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -16,7 +16,7 @@ from tqdm import tqdm
 from chunkrl.core.errors import EnvError
 from chunkrl.data.episodes import EVAL_SEED_BASE
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
-from chunkrl.eval.expert import ScriptedPolicy
+from chunkrl.experts import ScriptedPolicy
 from chunkrl.policies import ChunkPolicy
 from chunkrl.steering import make_executor
 

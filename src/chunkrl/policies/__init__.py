@@ -1,19 +1,22 @@
-"""Chunk policies (one module per family), shared heads, and checkpoints."""
+"""Chunk policies (one module per family), the actor-critic wrapper RL trains, checkpoints."""
 
+from chunkrl.core.io import load_tensors, save_tensors
+from chunkrl.policies.actor_critic import ActorCritic
 from chunkrl.policies.base import ChunkPolicy, PolicyConfig
 from chunkrl.policies.checkpoint import (
     FAMILIES,
     build_policy,
+    load_actor_critic,
     load_policy,
-    load_tensors,
+    register_family,
     save_policy,
-    save_tensors,
 )
 from chunkrl.policies.heads import GaussianChunkHead, ValueHead
 from chunkrl.policies.mlp import MLPChunkPolicy, MLPPolicyConfig
 
 __all__ = [
     "FAMILIES",
+    "ActorCritic",
     "ChunkPolicy",
     "GaussianChunkHead",
     "MLPChunkPolicy",
@@ -21,8 +24,10 @@ __all__ = [
     "PolicyConfig",
     "ValueHead",
     "build_policy",
+    "load_actor_critic",
     "load_policy",
     "load_tensors",
+    "register_family",
     "save_policy",
     "save_tensors",
 ]

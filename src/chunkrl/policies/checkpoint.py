@@ -1,92 +1,140 @@
 """Policy checkpoints: one safetensors file holding weights, normaliser and config.
 
-The config JSON is stored in the safetensors metadata (so the file loads alone) and also
-written beside it as `<name>.json` for people to read. Writes are atomic. No pickle.
+A file holds either a plain `ChunkPolicy` (what BC writes) or an `ActorCritic` (what PPO
+writes: the policy plus its Gaussian and value heads, and the wrapper's settings). The
+metadata (format, family, config, `actor_critic` settings or null, extra) is stored inside
+the safetensors file, so it loads alone, and also written beside it as `<name>.json` for
+people to read. Writes are atomic. No pickle.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
-from safetensors import safe_open
-from safetensors.torch import save as st_save
 
-from chunkrl.core.errors import CheckpointError
-from chunkrl.core.io import atomic_write_bytes, atomic_write_json
+from chunkrl.core.errors import CheckpointError, ChunkRLError
+from chunkrl.core.io import atomic_write_json, load_tensors, save_tensors
+from chunkrl.policies.actor_critic import ActorCritic
 from chunkrl.policies.base import ChunkPolicy
-from chunkrl.policies.mlp import MLPChunkPolicy
 
-FAMILIES: dict[str, type[ChunkPolicy]] = {MLPChunkPolicy.family: MLPChunkPolicy}
-FORMAT = "chunkrl.policy.v1"
+FORMAT = "chunkrl.policy.v2"
+FAMILIES: dict[str, type[ChunkPolicy]] = {}
+"""Family name -> policy class; filled by `register_family`."""
+
+P = TypeVar("P", bound=type[ChunkPolicy])
+
+
+def register_family(cls: P) -> P:
+    """Class decorator: make a `ChunkPolicy` subclass loadable by its `family` name."""
+    known = FAMILIES.get(cls.family)
+    if not cls.family or (known is not None and known is not cls):
+        raise ValueError(f"policy family name {cls.family!r} is empty or already registered")
+    FAMILIES[cls.family] = cls
+    return cls
 
 
 def build_policy(family: str, config: dict[str, Any]) -> ChunkPolicy:
+    """A fresh policy of a registered family from its config as saved (JSON lists -> tuples)."""
     if family not in FAMILIES:
         raise CheckpointError(f"unknown policy family {family!r}; known: {', '.join(FAMILIES)}")
     cls = FAMILIES[family]
-    fields = cls.config_cls.__dataclass_fields__
-    unknown = set(config) - set(fields)
+    unknown = set(config) - set(cls.config_cls.__dataclass_fields__)
     if unknown:
         raise CheckpointError(f"policy config has unknown fields: {', '.join(sorted(unknown))}")
     cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
     return cls(cls.config_cls(**cfg))
 
 
-def save_tensors(
-    path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta: dict[str, Any]
+def save_policy(
+    module: ChunkPolicy | ActorCritic, path: str | os.PathLike, extra: dict | None = None
 ) -> None:
-    """Atomically write tensors plus JSON metadata as one safetensors file."""
-    tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
-    atomic_write_bytes(path, st_save(tensors, metadata={"chunkrl": json.dumps(meta)}))
-
-
-def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = json.loads((f.metadata() or {}).get("chunkrl", "null"))
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as e:  # safetensors raises several types for truncated/garbled files
-        raise CheckpointError(
-            f"checkpoint {path} is corrupt or not a safetensors file ({e})"
-        ) from None
-    if not isinstance(meta, dict):
-        raise CheckpointError(f"checkpoint {path} has no chunkrl metadata")
-    return tensors, meta
-
-
-def save_policy(policy: ChunkPolicy, path: str | os.PathLike, extra: dict | None = None) -> None:
     """Write `path` (.safetensors) and a readable `path.with_suffix('.json')`."""
     path = Path(path)
+    policy = module.policy if isinstance(module, ActorCritic) else module
     meta = {
         "format": FORMAT,
         "family": policy.family,
         "config": policy.config.to_dict(),
+        "actor_critic": module.settings() if isinstance(module, ActorCritic) else None,
         "extra": extra or {},
     }
-    save_tensors(path, policy.state_dict(), meta)
+    save_tensors(path, module.state_dict(), meta)
     atomic_write_json(path.with_suffix(".json"), meta)
 
 
-def load_policy(path: str | os.PathLike) -> ChunkPolicy:
-    """Load a policy from its safetensors file alone."""
-    tensors, meta = load_tensors(path)
-    if meta.get("format") != FORMAT:
+def load_policy(path: str | os.PathLike) -> ChunkPolicy | ActorCritic:
+    """What `save_policy` wrote, from its safetensors file alone, in eval mode: an
+    `ActorCritic` when the file has heads, else the plain `ChunkPolicy`."""
+    tensors, meta = _read(path)
+    module = _build(path, meta)
+    if meta.get("actor_critic") is not None:
+        module = _wrap(path, module, meta["actor_critic"])
+    return _restore(module, tensors, path)
+
+
+def load_actor_critic(path: str | os.PathLike, **settings) -> ActorCritic:
+    """An `ActorCritic` from either kind of file, in eval mode. A plain policy gets fresh
+    heads built with `settings` (`ActorCritic`'s keyword arguments); a file with heads keeps
+    its own, and `settings` may change only `trainable` (asking for other heads is an
+    error rather than silently ignored)."""
+    tensors, meta = _read(path)
+    stored = meta.get("actor_critic")
+    if stored is None:
+        return ActorCritic(_restore(_build(path, meta), tensors, path), **settings).eval()
+    clash = [
+        f"{k}={stored[k]!r} (asked for {v!r})"
+        for k, v in settings.items()
+        if k in stored and k != "trainable" and _canonical(v) != _canonical(stored[k])
+    ]
+    if clash:
         raise CheckpointError(
-            f"checkpoint {path} is not a chunkrl policy (format {meta.get('format')!r})"
+            f"checkpoint {path} already has RL heads with {', '.join(clash)} — start from the "
+            "plain policy it was fine-tuned from to get other heads"
         )
-    policy = build_policy(meta["family"], meta["config"])
+    return _restore(_wrap(path, _build(path, meta), {**stored, **settings}), tensors, path)
+
+
+def _read(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    tensors, meta = load_tensors(path)
+    fmt = meta.get("format")
+    if fmt == "chunkrl.policy.v1":
+        raise CheckpointError(
+            f"checkpoint {path} was written by an older chunkrl ({fmt}); retrain the policy"
+        )
+    if fmt != FORMAT:
+        raise CheckpointError(f"checkpoint {path} is not a chunkrl policy (format {fmt!r})")
+    return tensors, meta
+
+
+def _build(path, meta: dict[str, Any]) -> ChunkPolicy:
+    """The file's policy, freshly initialised (weights not loaded yet)."""
     try:
-        policy.load_state_dict(tensors)
+        return build_policy(meta.get("family", ""), meta.get("config") or {})
+    except (ChunkRLError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {path}: {e}") from None
+
+
+def _wrap(path, policy: ChunkPolicy, settings: dict[str, Any]) -> ActorCritic:
+    """`policy` inside the RL heads a file's `actor_critic` settings describe."""
+    try:
+        return ActorCritic(policy, **{k: _canonical(v) for k, v in settings.items()})
+    except (ChunkRLError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {path}: bad actor_critic settings ({e})") from None
+
+
+def _restore(module: torch.nn.Module, tensors: dict[str, torch.Tensor], path):
+    try:
+        module.load_state_dict(tensors)
     except RuntimeError as e:
         raise CheckpointError(
             f"checkpoint {path} does not match its config: {str(e).splitlines()[0]}"
         ) from None
-    policy.eval()
-    return policy
+    return module.eval()
+
+
+def _canonical(value: Any) -> Any:
+    """JSON gives lists where the settings hold tuples."""
+    return tuple(value) if isinstance(value, list) else value

@@ -1,56 +1,71 @@
 """Observation features a policy computes itself from the raw observation.
 
 A feature set is appended to the normalised observation before the network sees it, so a
-checkpoint carries everything it needs (no env wrapper to remember at evaluation). Features
-are named in `PolicyConfig.obs_features`; "" means the raw observation only.
+checkpoint carries everything it needs (no env wrapper to remember at evaluation). The suite
+declares its feature sets (`Suite.obs_features`, e.g. MetaWorld's `metaworld_relative`);
+training copies the chosen one into `PolicyConfig.obs_feature_spec`, so the checkpoint holds
+the spec itself and this module never imports `envs/`. `PolicyConfig.obs_features` names it;
+"" means the raw observation only.
 
-`metaworld_relative`: the vectors hand→object, hand→second object, object→goal and
-hand→goal, in units of 10 cm. MetaWorld's scripted experts act on exactly these differences
-(move toward `object - hand`, switch phase when it is small); a small MLP given only absolute
-positions must learn each subtraction from few demos, and its failures from 10 demos per task
-are mostly "stops at the wrong place" (measured in BENCHMARKS.md).
+A spec is JSON: `{"positions": {name: [lo, hi]}, "pairs": [[a, b], ...], "scale": s}`; the
+features are `cat([pos(a) - pos(b) for a, b in pairs]) / scale`. Relative positions help
+because scripted experts act on exactly these differences (move toward `object - hand`,
+switch phase when it is small); a small MLP given only absolute positions must learn each
+subtraction from few demos, and its failures from 10 demos per task are mostly "stops at the
+wrong place" (measured in BENCHMARKS.md).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 
 from chunkrl.core.errors import ConfigError
-from chunkrl.envs.metaworld import POSITION_SLICES
 
 
-def _metaworld_relative(obs: torch.Tensor) -> torch.Tensor:
-    def pos(name: str) -> torch.Tensor:
-        lo, hi = POSITION_SLICES[name]
-        return obs[:, lo:hi]
-
-    hand, obj, obj2, goal = pos("hand"), pos("object"), pos("object2"), pos("goal")
-    return torch.cat([obj - hand, obj2 - hand, goal - obj, goal - hand], dim=1) / 0.1
-
-
-# name -> (number of features, function (B, obs_dim) -> (B, n)); the minimum obs_dim it reads
-OBS_FEATURES: dict[str, tuple[int, int, Callable[[torch.Tensor], torch.Tensor]]] = {
-    "metaworld_relative": (12, max(hi for _, hi in POSITION_SLICES.values()), _metaworld_relative),
-}
+def _parse(name: str, spec: dict) -> tuple[list[tuple[slice, slice]], float, int, int]:
+    """-> (slice pairs, scale, number of features, the obs_dim the spec reads up to)."""
+    where = f"policy.obs_feature_spec (feature set {name!r})"
+    try:
+        positions = {k: (int(lo), int(hi)) for k, (lo, hi) in spec["positions"].items()}
+        pairs = [(str(a), str(b)) for a, b in spec["pairs"]]
+        scale = float(spec["scale"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ConfigError(
+            f"{where} must be {{'positions': {{name: [lo, hi]}}, 'pairs': [[a, b], ...], "
+            f"'scale': s}}; got {spec!r} ({type(e).__name__}: {e})"
+        ) from None
+    for a, b in pairs:
+        for p in (a, b):
+            if p not in positions:
+                raise ConfigError(f"{where}: pair {[a, b]} names no position {p!r}")
+        if positions[a][1] - positions[a][0] != positions[b][1] - positions[b][0]:
+            raise ConfigError(f"{where}: positions {a!r} and {b!r} differ in size")
+    if not pairs or not scale > 0:
+        raise ConfigError(f"{where} needs at least one pair and a scale > 0")
+    slices = [(slice(*positions[a]), slice(*positions[b])) for a, b in pairs]
+    dim = sum(sa.stop - sa.start for sa, _ in slices)
+    needs = max(hi for a, b in pairs for _, hi in (positions[a], positions[b]))
+    return slices, scale, dim, needs
 
 
 class ObsFeatures(torch.nn.Module):
     """Parameter-free feature map; `dim` extra inputs (0 for "")."""
 
-    def __init__(self, name: str, obs_dim: int):
+    def __init__(self, name: str, spec: dict, obs_dim: int):
         super().__init__()
         self.name = name
+        self._pairs: list[tuple[slice, slice]] = []
+        self.dim = 0
         if not name:
-            self.dim, self._fn = 0, None
+            if spec:
+                raise ConfigError("policy.obs_feature_spec is set but policy.obs_features is ''")
             return
-        if name not in OBS_FEATURES:
+        if not spec:
             raise ConfigError(
-                f"policy.obs_features: unknown feature set {name!r}; valid: '', "
-                + ", ".join(OBS_FEATURES)
+                f"policy.obs_features: unknown feature set {name!r} (policy.obs_feature_spec "
+                "is empty; training fills it in from the suite's `obs_features`)"
             )
-        self.dim, needs, self._fn = OBS_FEATURES[name]
+        self._pairs, self._scale, self.dim, needs = _parse(name, spec)
         if obs_dim < needs:
             raise ConfigError(
                 f"policy.obs_features={name!r} reads observation dims up to {needs}, "
@@ -58,6 +73,7 @@ class ObsFeatures(torch.nn.Module):
             )
 
     def forward(self, obs_raw: torch.Tensor, obs_norm: torch.Tensor) -> torch.Tensor:
-        if self._fn is None:
+        if not self._pairs:
             return obs_norm
-        return torch.cat([obs_norm, self._fn(obs_raw)], dim=1)
+        diffs = [obs_raw[:, a] - obs_raw[:, b] for a, b in self._pairs]
+        return torch.cat([obs_norm, torch.cat(diffs, dim=1) / self._scale], dim=1)

@@ -1,5 +1,6 @@
-"""Heads shared by every policy family: a Gaussian exploration head over the whole chunk,
-and a value head. Chunked PPO and ACT-RL reuse both."""
+"""Building blocks: an MLP trunk and per-task output layers (families use them), and the
+RL heads `ActorCritic` adds to any family: a Gaussian exploration head over the whole chunk
+and a value head."""
 
 from __future__ import annotations
 

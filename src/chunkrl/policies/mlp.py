@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 
 from chunkrl.core.errors import ConfigError
 from chunkrl.policies.base import ChunkPolicy, PolicyConfig
+from chunkrl.policies.checkpoint import register_family
 from chunkrl.policies.heads import TaskHeads, mlp
 
 
@@ -15,13 +17,18 @@ from chunkrl.policies.heads import TaskHeads, mlp
 class MLPPolicyConfig(PolicyConfig):
     hidden: tuple[int, ...] = (256, 256, 256)
     """Widths of the hidden layers."""
+    loss: Literal["mse", "l1"] = "mse"
+    """BC loss on the predicted chunk, in normalised action units."""
 
     def validate(self) -> None:
         super().validate()
         if not self.hidden or any(w < 1 for w in self.hidden):
             raise ConfigError(f"policy.hidden must be positive widths, got {self.hidden}")
+        if self.loss not in ("mse", "l1"):
+            raise ConfigError(f"policy.loss must be 'mse' or 'l1', got {self.loss!r}")
 
 
+@register_family
 class MLPChunkPolicy(ChunkPolicy):
     family = "mlp"
     config_cls = MLPPolicyConfig
@@ -39,5 +46,12 @@ class MLPChunkPolicy(ChunkPolicy):
             out = self.heads(out, task)
         return out.view(-1, self.config.chunk_size, self.config.action_dim)
 
-    def task_head_layers(self) -> tuple[str, str]:
-        return f"net.{len(self.net) - 1}", "heads"
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Masked MSE or L1 between the predicted and the demonstrated chunk in normalised
+        action units, averaged over the unpadded steps' action dimensions."""
+        target = self.normalizer.normalize_actions(batch["actions"])
+        m = batch["mask"].unsqueeze(-1).float()
+        denom = m.sum() * target.shape[-1]
+        pred = self.mean(batch["obs"])
+        err = (pred - target).abs() if self.config.loss == "l1" else (pred - target) ** 2
+        return (err * m).sum() / denom

@@ -8,8 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from chunkrl.envs import get_suite, make_env
-from chunkrl.envs.metaworld import STATE_DIM
-from chunkrl.experts import make_expert
+from chunkrl.experts.metaworld import make_expert
 
 
 @dataclass
@@ -21,8 +20,9 @@ class _Config:
 
 
 class ScriptedPolicy:
-    """Duck-types the part of `ChunkPolicy` that `evaluate` uses. In multi-task suites the
-    task is read from the observation's one-hot."""
+    """Duck-types the part of `ChunkPolicy` that `evaluate` uses (`config`, `chunk_size`,
+    `eval`, `predict`). In multi-task suites the task is read from the one-hot the
+    observation ends with (its last `len(suite.tasks)` dims)."""
 
     chunk_size = 1
 
@@ -38,6 +38,8 @@ class ScriptedPolicy:
         return self
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Observations `(B, obs_dim)` -> one-action chunks `(B, 1, action_dim)`."""
         obs = np.atleast_2d(obs)
-        tasks = obs[:, STATE_DIM:].argmax(1) if self.multitask else np.zeros(len(obs), int)
+        n = len(self.experts)
+        tasks = obs[:, -n:].argmax(1) if self.multitask else np.zeros(len(obs), int)
         return np.stack([self.experts[t].act(o) for t, o in zip(tasks, obs)])[:, None]

@@ -1,0 +1,125 @@
+"""The run lifecycle every trainer shares (BC and PPO), written once.
+
+    run = RunLifecycle(cfg, total, desc="ppo")   # cfg has a `run: RunConfig` group
+    run.start()                                  # run folder, config.json, seeding
+    state = run.resume(modules, optimizers, generators)   # None for a fresh run
+    run.open_logs(step)                          # TensorBoard + progress bar
+    ... run.log(scalars, step); run.check_finite(losses, step); run.advance(n)
+    ... if run.checkpoint_due(i): run.save(...); if run.halted(i): return run.halt(i)
+    report = run.finish(policy, extra, results, title, meta, curve)
+
+Checkpoints are one safetensors training state (modules, optimisers, generators, counters,
+each stateful part's JSON) plus a loadable policy file, both written atomically. A non-finite
+loss stops the run before anything is written for that step, so the last checkpoint on disk is
+the last good one. `halt_at` (tests) stops after a checkpoint, as if the process were killed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from chunkrl.algos.run_dir import start_run
+from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
+from chunkrl.core import TrainingError, atomic_write_json, seed_everything
+from chunkrl.eval import write_report
+from chunkrl.eval.report import plot_learning_curve
+from chunkrl.policies import save_policy
+
+log = logging.getLogger(__name__)
+
+
+class RunLifecycle:
+    def __init__(self, cfg, total: int, desc: str, unit: str = "step", halt_at: int | None = None):
+        self.cfg, self.rc = cfg, cfg.run
+        self.dir: Path = cfg.run.run_dir
+        self.total, self.desc, self.unit, self.halt_at = total, desc, unit, halt_at
+        self.tb = None
+        self.bar = None
+
+    @property
+    def state_path(self) -> Path:
+        return self.dir / "checkpoints" / "last_state.safetensors"
+
+    def start(self) -> None:
+        """Create (or check, on resume) the run folder and seed every generator."""
+        start_run(self.cfg)
+        torch.set_num_threads(self.rc.num_threads)
+        seed_everything(self.rc.seed)
+
+    def resume(self, modules: dict, optimizers: dict, generators: dict) -> tuple[dict, dict] | None:
+        """Restore the parts in place from the last checkpoint; (meta, extra tensors)."""
+        if not self.rc.resume:
+            return None
+        meta, extra = load_training_state(latest_state(self.dir), modules, optimizers, generators)
+        log.info("resumed %s from %s", self.dir, self.state_path)
+        return meta, extra
+
+    def open_logs(self, step: int) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=step or None)
+        self.bar = tqdm(
+            total=self.total,
+            initial=step,
+            desc=self.desc,
+            unit=self.unit,
+            disable=not self.rc.progress,
+        )
+
+    def log(self, scalars: dict[str, float], step: int) -> None:
+        for name, value in scalars.items():
+            self.tb.add_scalar(name, value, step)
+
+    def check_finite(self, losses: dict[str, float], step: int) -> None:
+        """Stop the run on a NaN/inf loss; the last checkpoint stays the last good one."""
+        bad = [name for name, v in losses.items() if not math.isfinite(v)]
+        if bad:
+            kept = self.state_path if self.state_path.exists() else "none yet"
+            self.close()
+            raise TrainingError(
+                f"non-finite {', '.join(bad)} at {self.unit} {step} of {self.dir}; stopped "
+                f"(last good checkpoint: {kept}) — check the data and the learning rates"
+            )
+
+    def checkpoint_due(self, i: int) -> bool:
+        return i % self.rc.checkpoint_every == 0
+
+    def save(self, modules, optimizers, generators, meta, extra, policy, policy_extra) -> None:
+        save_training_state(self.state_path, modules, optimizers, generators, meta, extra)
+        save_policy(policy, self.dir / "checkpoints" / "last.safetensors", extra=policy_extra)
+
+    def halted(self, i: int) -> bool:
+        return self.halt_at is not None and i >= self.halt_at
+
+    def halt(self, i: int) -> dict:
+        self.close()
+        return {"halted_at": i, "run_dir": str(self.dir)}
+
+    def finish(
+        self, policy, policy_extra, results, title, meta: dict, curve: dict, step: int
+    ) -> dict:
+        """Final policy, evaluation report, learning-curve data and plot."""
+        self.bar.close()
+        final = self.dir / "policy.safetensors"
+        save_policy(policy, final, extra=policy_extra)
+        report = None
+        if results:
+            report = write_report(
+                results, self.dir / "eval", {"title": title, "checkpoint": str(final), **meta}
+            )
+            self.tb.add_scalar("eval/success", report["summary"]["mean"]["success"], step)
+        atomic_write_json(self.dir / "learning_curve.json", curve)
+        plot_learning_curve(curve, self.dir / "learning_curve.png", title)
+        self.close()
+        return {"policy": str(final), "run_dir": str(self.dir), "report": report}
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        if self.tb is not None:
+            self.tb.close()

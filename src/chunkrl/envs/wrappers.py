@@ -1,0 +1,69 @@
+"""Gymnasium wrappers that change what an env pays, not how it simulates.
+
+Wrappers here forward the attributes chunkrl reads off a task env (`task`, `task_index`,
+`goal_seed`): gymnasium 1.x wrappers no longer forward unknown attributes, and
+`ChunkVecEnv` and the data collector read them with `getattr`.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from chunkrl.core.errors import EnvError
+
+
+class TaskEnvWrapper(gym.Wrapper):
+    """A wrapper that still looks like a chunkrl task env (an inner env without the
+    attribute raises AttributeError, so `getattr(env, "task", None)` keeps working)."""
+
+    @property
+    def task(self):
+        return self.env.task
+
+    @property
+    def task_index(self):
+        return self.env.task_index
+
+    @property
+    def goal_seed(self):
+        return self.env.goal_seed
+
+
+class RewardShaping(TaskEnvWrapper):
+    """`reward = base * scale - step_penalty`, plus `success_bonus` on the step that ends the
+    episode by termination (success). `base` is the env's own reward (`mode="dense"`; the
+    shaped reward for MetaWorld) or 1 on a success step and 0 otherwise (`"sparse"`, read
+    from `info["success"]`).
+
+    Dense reward plus a bonus of `r_max / (1 - gamma)` makes ending the episode as good as
+    staying at the goal forever, so the agent is not paid to dawdle. `step_penalty` is an
+    explicit price on time.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        mode: str = "dense",
+        scale: float = 1.0,
+        success_bonus: float = 0.0,
+        step_penalty: float = 0.0,
+    ):
+        super().__init__(env)
+        if mode not in ("dense", "sparse"):
+            raise EnvError(f"reward_mode must be 'dense' or 'sparse', got {mode!r}")
+        if not step_penalty >= 0:
+            raise EnvError(f"step_penalty must be >= 0, got {step_penalty}")
+        self.mode = mode
+        self.scale = float(scale)
+        self.success_bonus = float(success_bonus)
+        self.step_penalty = float(step_penalty)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        # in this order and in the reward's own type (MetaWorld returns a float32 on some
+        # steps; NumPy then computes in float32), so recorded runs match bit for bit
+        base = float(info.get("success", False)) if self.mode == "sparse" else reward
+        reward = base * self.scale - self.step_penalty
+        if terminated:
+            reward += self.success_bonus
+        return obs, float(reward), terminated, truncated, info
