@@ -15,12 +15,13 @@ from chunkrl.cli import main
 
 STEPS = [
     "collect --env metaworld/mt10 --episodes-per-task 10 --out runs/demo/demos_mt10_10.h5 --overwrite",
-    "train --dataset runs/demo/demos_mt10_10.h5 --run-dir runs/demo/bc --chunk-size 4 --steps 20000 "
-    "--eval-episodes 20 --video 1 --overwrite",
-    "finetune --init runs/demo/bc/policy.safetensors --run-dir runs/demo/ppo --steps 60000 "
-    "--envs-per-task 2 --rollout-chunks 32 --minibatch-size 256 --train-episode-steps 200 "
-    "--eval-every 0 "
-    "--final-eval-episodes 20 --overwrite",
+    "train --preset mt10 --dataset runs/demo/demos_mt10_10.h5 --run.run-dir runs/demo/bc "
+    "--eval.episodes 20 --eval.video 1 --run.overwrite",
+    # the mt10-500k recipe (the defaults) on a 60 k-step budget with half the envs
+    "finetune --init runs/demo/bc/policy.safetensors --run.run-dir runs/demo/ppo "
+    "--ppo.steps 60000 --env.envs-per-task 2 --env.max-envs-per-task 4 --ppo.rollout-chunks 32 "
+    "--ppo.minibatch-size 256 --eval.every 15000 --eval.episodes 5 --eval.final-episodes 20 "
+    "--run.overwrite",
 ]
 
 

@@ -1,7 +1,7 @@
 """Where does a policy fail? Roll it out on one MetaWorld task and print, for every failed
 episode, where the hand, the object and the goal ended up (MT10/MT50 one-hot observations).
 
-    .venv/bin/python benchmarks/failure_modes.py --checkpoint runs/bench/ppo/<run>/policy.safetensors \
+    .venv/bin/python benchmarks/failure_modes.py --checkpoint runs/bench/mt10-500k_seed0/policy.safetensors \
         --task peg-insert-side-v3 [--episodes 50]
 
 Same goals as the benchmark tables (seeds 1 000 000 + k), deterministic chunk mean, open loop.

@@ -1,6 +1,6 @@
 """Is the arm stuck where failed reach episodes end? Drive the hand to such a pose (far edge of
-the workspace, low: where v6's failed reach episodes end, BENCHMARKS.md) and apply 10 steps of
-each unit action; print how far the hand moved.
+the workspace, low: where the failed reach episodes of MT10 fine-tunes end, BENCHMARKS.md) and
+apply 10 steps of each unit action; print how far the hand moved.
 
     .venv/bin/python benchmarks/reach_stall_pose.py [--pose 0.15 0.9 0.107]
 """

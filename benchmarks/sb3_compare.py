@@ -1,28 +1,35 @@
 """chunkrl chunked PPO + self-BC vs Stable-Baselines3 PPO on one MetaWorld task, same env-step
-budget, same machine, one script (issue 3).
+budget, same machine, one script.
 
-    .venv/bin/python benchmarks/sb3_compare.py --init runs/bench/sft/sft10_seed0/policy.safetensors \
-        --task reach-v3 --steps 100000
+    .venv/bin/python benchmarks/sb3_compare.py --init runs/bench/sft_mt10_seed0/policy.safetensors \
+        --task reach-v3 --steps 100000 --out benchmarks/results/sb3_compare_mt10-500k.json
 
-SB3 is used as users use it: MlpPolicy, default hyper-parameters, one env per step, MetaWorld's
-dense reward, from scratch (SB3 has no chunked-BC start). chunkrl starts from the given BC
-checkpoint. Both are evaluated deterministically on the same 50 held-out goals.
+SB3 is used as users use it: MlpPolicy, default hyper-parameters, one env, MetaWorld's dense
+reward, from scratch (SB3 has no chunked-BC start). chunkrl runs `chunkrl finetune --preset
+mt10-500k` on the one task (8 envs) from the given BC checkpoint. Both are evaluated
+deterministically on the same held-out goals.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
+import platform
 import time
+from dataclasses import replace
+from datetime import date
 from pathlib import Path
 
 import numpy as np
 
-from chunkrl.algos import PPOConfig, finetune
+from chunkrl.algos import PPO_PRESETS, finetune
 from chunkrl.core import EVAL_SEED_BASE
 from chunkrl.envs import make_env
 from chunkrl.eval import evaluate
 from chunkrl.policies import load_policy
+
+PRESET = "mt10-500k"
 
 
 def sb3_run(task: str, steps: int, episodes: int, seed: int) -> dict:
@@ -48,29 +55,14 @@ def sb3_run(task: str, steps: int, episodes: int, seed: int) -> dict:
 
 def chunkrl_run(init: str, task: str, steps: int, episodes: int, seed: int, run_dir: Path) -> dict:
     before = evaluate(load_policy(init), "metaworld/mt10", episodes, tasks=[task], progress=False)
+    cfg = copy.deepcopy(PPO_PRESETS[PRESET])
+    cfg = replace(cfg, init=Path(init))
+    cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
+    cfg.env = replace(cfg.env, tasks=(task,), envs_per_task=8, max_envs_per_task=8)
+    cfg.ppo = replace(cfg.ppo, steps=steps)
+    cfg.eval = replace(cfg.eval, every=0, final_episodes=0)  # evaluated below, like SB3
     t0 = time.perf_counter()
-    r = finetune(
-        PPOConfig(
-            init=Path(init),
-            tasks=(task,),
-            run_dir=run_dir,
-            overwrite=True,
-            steps=steps,
-            envs_per_task=8,
-            rollout_chunks=32,
-            minibatch_size=64,
-            actor_lr=3e-4,
-            bc_coef=0.1,
-            # the settings the stored result was measured with (PPOConfig's defaults then)
-            bc_extra_steps=0,
-            buffer_windows="chunks",
-            buffer_capacity=200_000,
-            eval_every=0,
-            final_eval_episodes=0,
-            seed=seed,
-            progress=False,
-        )
-    )
+    r = finetune(cfg)
     wall = time.perf_counter() - t0
     after = evaluate(
         load_policy(r["policy"]), "metaworld/mt10", episodes, tasks=[task], progress=False
@@ -90,6 +82,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100_000)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--run-dir", type=Path, default=Path("runs/bench/sb3_compare/chunkrl"))
+    ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args()
     out = {
         "chunkrl": chunkrl_run(
@@ -98,11 +92,22 @@ def main() -> None:
             args.steps,
             args.episodes,
             args.seed,
-            Path("runs/bench/sb3_compare/chunkrl"),
+            args.run_dir,
         ),
         "sb3": sb3_run(args.task, args.steps, args.episodes, args.seed),
     }
-    print(json.dumps({"args": vars(args), **out}, indent=2))
+    record = {
+        "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "chunkrl_preset": PRESET,
+        **out,
+        "date": str(date.today()),
+        "machine": f"{platform.node()} {platform.processor()}, 2 cores",
+    }
+    text = json.dumps(record, indent=2)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
 
 
 if __name__ == "__main__":

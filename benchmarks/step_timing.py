@@ -1,6 +1,6 @@
 """Where the time of a policy-in-the-loop chunk step goes (companion to throughput.py).
 
-    .venv/bin/python benchmarks/step_timing.py --checkpoint runs/bench/sft/sft10_seed0/policy.safetensors
+    .venv/bin/python benchmarks/step_timing.py --checkpoint runs/bench/sft_mt10_seed0/policy.safetensors
 
 Times, per vector-env call (10 MT10 envs, 2 workers, h = 4): the policy call, the env step that
 follows it, and the same env step when the recorded chunks are replayed without the policy.

@@ -1,8 +1,8 @@
 """Summaries of TensorBoard scalars of finished runs, for the claims BENCHMARKS.md makes about
 training curves (clip fraction, approx-KL, training success, rollout/raw-simulator ratio).
 
-    .venv/bin/python benchmarks/tb_scalars.py runs/bench/ppo/ppo_selfbc_v3_seed0 \
-        --tags perf/rollout_over_raw_sim ppo/clipfrac ppo/approx_kl train/success
+    .venv/bin/python benchmarks/tb_scalars.py runs/bench/mt10-500k_seed0 \
+        --tags perf/rollout_over_sim_time ppo/clipfrac ppo/approx_kl train/success
 
 Per run and tag: the mean of the first and last 5 points, the median, the mean over the run,
 and the mean of each fifth of the run.

@@ -1,6 +1,7 @@
-"""Rollout throughput against the raw simulator, measured in one run (issue 2).
+"""Rollout throughput against the raw simulator, measured in one run.
 
-    .venv/bin/python benchmarks/throughput.py [--checkpoint runs/demo/bc/policy.safetensors]
+    .venv/bin/python benchmarks/throughput.py --checkpoint runs/bench/sft_mt10_seed0/policy.safetensors \
+        --steps 20000 --repeats 5 --chunk 4 --out benchmarks/results/throughput.json
 
 Three loops over the same 10 MT10 envs (one per task), interleaved and repeated:
   raw-loop : one process, `env.step` with random actions (what the simulator alone gives)
@@ -19,7 +20,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import platform
 import time
+from datetime import date
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -67,6 +71,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, help="also write the results JSON here")
     args = ap.parse_args()
     torch.set_num_threads(1)
     tasks = list(get_suite("metaworld/mt10").tasks)
@@ -109,6 +114,15 @@ def main() -> None:
             flush=True,
         )
     print(json.dumps(results, indent=2))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        record = {
+            "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+            "results": results,
+            "date": str(date.today()),
+            "machine": f"{platform.node()} {platform.processor()}, 2 cores",
+        }
+        args.out.write_text(json.dumps(record, indent=2) + "\n")
 
 
 if __name__ == "__main__":

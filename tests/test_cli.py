@@ -30,16 +30,16 @@ def test_cli_end_to_end(tmp_path):
         "train",
         "--dataset",
         str(demos),
-        "--run-dir",
+        "--run.run-dir",
         str(run),
-        "--steps",
+        "--optim.steps",
         "200",
-        "--hidden",
+        "--policy.hidden",
         "64",
         "64",
-        "--eval-episodes",
+        "--eval.episodes",
         "1",
-        "--no-progress",
+        "--run.no-progress",
     )
     assert r.returncode == 0, r.stderr
     assert "| **mean** | 10 |" in r.stdout
@@ -70,6 +70,33 @@ def test_cli_end_to_end(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     assert list((run / "eval_temporal_ensemble" / "videos").glob("reach-v3_seed*.mp4"))
+    ppo = tmp_path / "ppo"
+    r = run_cli(
+        "finetune",
+        "--preset",
+        "mt10-500k",
+        "--init",
+        str(run / "policy.safetensors"),
+        "--run.run-dir",
+        str(ppo),
+        "--run.num-workers",
+        "0",
+        "--env.tasks",
+        "reach-v3",
+        "--env.envs-per-task",
+        "1",
+        "--env.max-envs-per-task",
+        "1",
+        "--ppo.steps",
+        "300",
+        "--eval.every",
+        "0",
+        "--eval.final-episodes",
+        "1",
+        "--run.no-progress",
+    )
+    assert r.returncode == 0, r.stderr
+    assert "rollout throughput" in r.stdout and (ppo / "learning_curve.png").exists()
 
 
 def _one_line_error(capsys, rc):
@@ -86,11 +113,11 @@ def test_cli_unknown_env(tmp_path, capsys):
 
 
 def test_cli_missing_and_corrupt_dataset(tmp_path, capsys):
-    rc = main(["train", "--dataset", str(tmp_path / "none.h5"), "--run-dir", str(tmp_path / "r")])
+    rc = main(["train", "--dataset", str(tmp_path / "none.h5"), "--run.run-dir", str(tmp_path / "r")])
     assert "none.h5 does not exist" in _one_line_error(capsys, rc)
     bad = tmp_path / "bad.h5"
     bad.write_text("garbage")
-    rc = main(["train", "--dataset", str(bad), "--run-dir", str(tmp_path / "r")])
+    rc = main(["train", "--dataset", str(bad), "--run.run-dir", str(tmp_path / "r")])
     assert "bad.h5 is not a readable HDF5" in _one_line_error(capsys, rc)
     assert not (tmp_path / "r").exists()
 
@@ -101,13 +128,13 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
             "train",
             "--dataset",
             str(mt10_demos),
-            "--run-dir",
+            "--run.run-dir",
             str(tmp_path / "r"),
-            "--batch-size",
+            "--optim.batch-size",
             "0",
         ]
     )
-    assert "batch_size must be >= 1" in _one_line_error(capsys, rc)
+    assert "optim.batch_size must be >= 1" in _one_line_error(capsys, rc)
     rc = main(["collect", "--episodes-per-task", "0", "--out", str(tmp_path / "y.h5")])
     assert "episodes_per_task" in _one_line_error(capsys, rc)
 
@@ -118,13 +145,13 @@ def test_cli_checkpoint_obs_mismatch_and_corrupt(mt10_demos, tmp_path, capsys):
             "train",
             "--dataset",
             str(mt10_demos),
-            "--run-dir",
+            "--run.run-dir",
             str(tmp_path / "r"),
-            "--steps",
+            "--optim.steps",
             "10",
-            "--eval-episodes",
+            "--eval.episodes",
             "0",
-            "--no-progress",
+            "--run.no-progress",
         ]
     )
     assert rc == 0

@@ -380,7 +380,7 @@ def test_a_killed_worker_raises_one_clear_error():
     venv.step(np.zeros((4, 2, 2)))
     pid = venv._procs[1].pid
     os.kill(pid, signal.SIGKILL)
-    with pytest.raises(EnvError, match=rf"worker 1 \(pid {pid}\) died \(SIGKILL\).*--resume"):
+    with pytest.raises(EnvError, match=rf"worker 1 \(pid {pid}\) died \(SIGKILL\)"):
         venv.step(np.zeros((4, 2, 2)))
     t0 = time.perf_counter()
     venv.close()

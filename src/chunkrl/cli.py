@@ -14,7 +14,7 @@ from typing import Literal
 
 import tyro
 
-from chunkrl.core.errors import ChunkRLError, ConfigError
+from chunkrl.core.errors import ChunkRLError, ConfigError, WorkerDiedError
 
 log = logging.getLogger("chunkrl")
 
@@ -130,7 +130,7 @@ def _cmd_train(cfg):
 
     r = train_bc(cfg)
     if "halted_at" in r:
-        print(f"halted at step {r['halted_at']}; resume with --resume --run-dir {r['run_dir']}")
+        print(f"halted at update {r['halted_at']}; continue with --run.resume")
         return
     _print_report(r.get("report"))
     print(f"policy: {r['policy']}\nrun folder: {r['run_dir']}")
@@ -139,11 +139,15 @@ def _cmd_train(cfg):
 def _cmd_finetune(cfg):
     from chunkrl.algos import finetune
 
-    r = finetune(cfg)
+    try:
+        r = finetune(cfg)
+    except WorkerDiedError as e:  # the last checkpoint is intact: say how to go on
+        raise WorkerDiedError(
+            f"{e}; the run stopped — continue it from its last checkpoint with the same flags "
+            f"plus --run.resume (run folder {cfg.run.run_dir})"
+        ) from None
     if "halted_at" in r:
-        print(
-            f"halted at iteration {r['halted_at']}; resume with --resume --run-dir {r['run_dir']}"
-        )
+        print(f"halted at iteration {r['halted_at']}; continue with --run.resume")
         return
     _print_report(r.get("report"))
     if r.get("rollout_over_sim_time") is not None:

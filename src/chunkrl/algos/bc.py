@@ -209,7 +209,9 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
         if cfg.optim.obs_noise > 0:
             obs = obs + torch.randn(obs.shape, generator=gens["batches"]) * noise_scale
         loss = policy.loss({"obs": obs, "actions": actions, "mask": mask})
-        run.check_finite({"bc/loss": loss.item()}, step + 1)  # before the step: weights stay good
+        run.check_finite(
+            {"bc/loss": loss.item()}, f"update {step + 1}"
+        )  # before the step: weights stay good
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)

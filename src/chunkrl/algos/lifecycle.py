@@ -4,7 +4,7 @@
     run.start()                                  # run folder, config.json, seeding
     state = run.resume(modules, optimizers, generators)   # None for a fresh run
     run.open_logs(step)                          # TensorBoard + progress bar
-    ... run.log(scalars, step); run.check_finite(losses, step); run.advance(n)
+    ... run.log(scalars, step); run.check_finite(losses, "iteration 3")
     ... if run.checkpoint_due(i): run.save(...); if run.halted(i): return run.halt(i)
     report = run.finish(policy, extra, results, title, meta, curve)
 
@@ -75,14 +75,15 @@ class RunLifecycle:
         for name, value in scalars.items():
             self.tb.add_scalar(name, value, step)
 
-    def check_finite(self, losses: dict[str, float], step: int) -> None:
-        """Stop the run on a NaN/inf loss; the last checkpoint stays the last good one."""
+    def check_finite(self, losses: dict[str, float], where: str) -> None:
+        """Stop the run on a NaN/inf loss (`where`: e.g. "iteration 3"); the last checkpoint
+        stays the last good one."""
         bad = [name for name, v in losses.items() if not math.isfinite(v)]
         if bad:
             kept = self.state_path if self.state_path.exists() else "none yet"
             self.close()
             raise TrainingError(
-                f"non-finite {', '.join(bad)} at {self.unit} {step} of {self.dir}; stopped "
+                f"non-finite {', '.join(bad)} at {where} of {self.dir}; stopped "
                 f"(last good checkpoint: {kept}) — check the data and the learning rates"
             )
 

@@ -80,7 +80,7 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
         if p.self_bc is not None and cfg.bc.extra_steps:
             losses = p.self_bc.extra_steps(p.ac, p.opt, cfg.bc.extra_steps, cfg.ppo.max_grad_norm)
             stats["loss/bc_extra"] = float(np.mean(losses))
-        run.check_finite(stats, iteration)
+        run.check_finite(stats, f"iteration {iteration}")
 
         sim_ratios.append(rollout.sim_wall / rollout.wall)
         train = [e for e in ends if not e.start.from_demo]

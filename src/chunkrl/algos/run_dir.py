@@ -59,18 +59,22 @@ def start_run(cfg) -> None:
     current = json.loads(json.dumps(asdict(cfg), default=str))
     if cfg.run.resume:
         if latest_state(run_dir) is None:
-            raise ConfigError(f"--resume: {run_dir}/checkpoints/last_state.safetensors not found")
+            raise ConfigError(
+                f"--run.resume: {run_dir}/checkpoints/last_state.safetensors not found"
+            )
         saved = read_json(run_dir / "config.json") if (run_dir / "config.json").exists() else {}
         now, before = _flatten(current), _flatten(saved)
         changed = sorted(k for k in now if k not in RUNTIME_FIELDS and before.get(k) != now[k])
         if changed:
             raise ConfigError(
-                f"--resume with a config that differs from {run_dir}/config.json in: "
+                f"--run.resume with a config that differs from {run_dir}/config.json in: "
                 f"{', '.join(changed)}"
             )
     elif run_dir.exists() and any(run_dir.iterdir()):
         if not cfg.run.overwrite:
-            raise ConfigError(f"run_dir {run_dir} exists; pass --resume to continue or --overwrite")
+            raise ConfigError(
+                f"run_dir {run_dir} exists; pass --run.resume to continue or --run.overwrite"
+            )
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", current)

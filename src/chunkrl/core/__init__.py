@@ -7,6 +7,7 @@ from chunkrl.core.errors import (
     DatasetError,
     EnvError,
     TrainingError,
+    WorkerDiedError,
 )
 from chunkrl.core.io import atomic_write_bytes, atomic_write_json, read_json
 from chunkrl.core.seeding import EVAL_SEED_BASE, rng_state, seed_everything, set_rng_state
@@ -19,6 +20,7 @@ __all__ = [
     "DatasetError",
     "EnvError",
     "TrainingError",
+    "WorkerDiedError",
     "atomic_write_bytes",
     "atomic_write_json",
     "read_json",

@@ -23,3 +23,7 @@ class CheckpointError(ChunkRLError, OSError):
 
 class TrainingError(ChunkRLError, RuntimeError):
     """A run that cannot go on (e.g. a non-finite loss); its last good checkpoint is kept."""
+
+
+class WorkerDiedError(EnvError):
+    """An env worker process died (killed, crashed); the run stops, its checkpoint is kept."""

@@ -18,7 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from chunkrl.core.errors import EnvError
+from chunkrl.core.errors import EnvError, WorkerDiedError
 
 
 @dataclass(frozen=True)
@@ -308,9 +308,7 @@ class ChunkVecEnv:
                 how = f"signal {-code}"
         else:
             how = f"exit code {code}"
-        return EnvError(
-            f"vector env worker {g} (pid {p.pid}) died ({how}) — resume the run with --resume"
-        )
+        return WorkerDiedError(f"vector env worker {g} (pid {p.pid}) died ({how})")
 
     def _call_all(self, cmd: str, args_per_group: list[tuple]) -> list[Any]:
         if self._local is not None:

@@ -53,104 +53,121 @@ def evaluate(
 
     The first `video_episodes` episodes of each task keep their rendered frames.
     """
-    suite = get_suite(env_name)
-    tasks = list(suite.tasks) if tasks is None else list(tasks)
+    tasks = list(get_suite(env_name).tasks) if tasks is None else list(tasks)
     envs_per_task = max(1, min(envs_per_task, episodes_per_task))
     kwargs = {}
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
     if video_episodes > 0:
         kwargs.update(render_mode="rgb_array", width=video_size, height=video_size)
-    fns = task_env_fns(env_name, tasks, envs_per_task, **kwargs)
-    venv = ChunkVecEnv(fns, num_workers=num_workers, autoreset=False)
+    venv = ChunkVecEnv(
+        task_env_fns(env_name, tasks, envs_per_task, **kwargs),
+        num_workers=num_workers,
+        autoreset=False,
+    )
+    try:
+        _check_obs_size(policy, venv, env_name)
+        h, a = policy.chunk_size, policy.config.action_dim
+        ex = make_executor(executor, venv.num_envs, h, a, **(executor_kwargs or {}))
+        book = _Episodes(venv, ex, envs_per_task, episodes_per_task, seed_base, video_episodes)
+        bar = tqdm(
+            total=len(tasks) * episodes_per_task,
+            desc=f"eval {env_name}",
+            unit="ep",
+            disable=not progress,
+        )
+        policy.eval()
+        results: list[EpisodeResult] = []
+        while book.active.any():
+            ask = book.active & ex.needs_query()
+            if ask.any():
+                ids = np.nonzero(ask)[0]
+                ex.update(ids, policy.predict(book.obs[ids], deterministic=deterministic))
+                book.queries[ids] += 1
+            plan, lengths = ex.plan()
+            render = np.nonzero(book.active & book.recording)[0].tolist()
+            out = venv.step(plan, lengths=lengths, active=book.active, render=render)
+            finished = book.advance(out)
+            results += [book.result(i, out) for i in finished]
+            bar.update(len(finished))
+            book.start(finished)
+        bar.close()
+    finally:
+        venv.close()
+    order = {t: j for j, t in enumerate(tasks)}
+    results.sort(key=lambda r: (order[r.task], r.seed))
+    return results
+
+
+def _check_obs_size(policy, venv: ChunkVecEnv, env_name: str) -> None:
     env_obs_dim = venv.single_observation_space.shape[0]
     if policy.config.obs_dim != env_obs_dim:
-        venv.close()
         raise EnvError(
             f"policy observation size {policy.config.obs_dim} does not match env {env_name} "
             f"({env_obs_dim}) — evaluate it on the env it was trained on "
             f"({policy.config.env or 'unknown'})"
         )
-    n = venv.num_envs
-    h, a = policy.chunk_size, policy.config.action_dim
-    ex = make_executor(executor, n, h, a, **(executor_kwargs or {}))
 
-    # env i runs episodes k = slot, slot + envs_per_task, ... of its task
-    slot = np.arange(n) % envs_per_task
-    next_k = slot.copy()
-    current_k = np.full(n, -1)
-    active = next_k < episodes_per_task
-    results: list[EpisodeResult] = []
-    queries = np.zeros(n, np.int64)
-    t_start = np.zeros(n)
 
-    obs = np.zeros((n, policy.config.obs_dim), np.float32)
-    recording = np.zeros(n, bool)
-    frames: dict[int, list] = {}
+class _Episodes:
+    """Which episode each env runs: env i runs episodes k = slot, slot + envs_per_task, ...
+    of its task (goal seed `seed_base + k`), and retires when its list is done."""
 
-    def start(ids):
+    def __init__(self, venv, executor, envs_per_task, episodes_per_task, seed_base, video):
+        n = venv.num_envs
+        self.venv, self.ex, self.step_k, self.total = (
+            venv,
+            executor,
+            envs_per_task,
+            episodes_per_task,
+        )
+        self.seed_base, self.video = seed_base, video
+        self.next_k = np.arange(n) % envs_per_task
+        self.current_k = np.full(n, -1)
+        self.active = self.next_k < episodes_per_task
+        self.queries = np.zeros(n, np.int64)
+        self.t_start = np.zeros(n)
+        self.obs = np.zeros((n, venv.single_observation_space.shape[0]), np.float32)
+        self.recording = np.zeros(n, bool)
+        self.frames: dict[int, list] = {}
+        self.start(range(n))
+
+    def start(self, ids) -> None:
         """Begin each env's next episode, or retire the env when its list is done."""
         ids = list(ids)
         for i in ids:
-            active[i] = next_k[i] < episodes_per_task
-        ids = [i for i in ids if active[i]]
+            self.active[i] = self.next_k[i] < self.total
+        ids = [i for i in ids if self.active[i]]
         if not ids:
             return
-        obs[ids] = venv.reset_envs(ids, [seed_base + int(next_k[i]) for i in ids])
+        self.obs[ids] = self.venv.reset_envs(
+            ids, [self.seed_base + int(self.next_k[i]) for i in ids]
+        )
         for i in ids:
-            current_k[i] = next_k[i]
-            next_k[i] += envs_per_task
-            queries[i] = 0
-            t_start[i] = time.perf_counter()
-            recording[i] = current_k[i] < video_episodes
-            frames[i] = []
-        ex.reset(ids)
+            self.current_k[i] = self.next_k[i]
+            self.next_k[i] += self.step_k
+            self.queries[i] = 0
+            self.t_start[i] = time.perf_counter()
+            self.recording[i] = self.current_k[i] < self.video
+            self.frames[i] = []
+        self.ex.reset(ids)
 
-    start(range(n))
-    bar = tqdm(
-        total=len(tasks) * episodes_per_task,
-        desc=f"eval {env_name}",
-        unit="ep",
-        disable=not progress,
-    )
-    policy.eval()
-    try:
-        while active.any():
-            ask = active & ex.needs_query()
-            if ask.any():
-                ids = np.nonzero(ask)[0]
-                ex.update(ids, policy.predict(obs[ids], deterministic=deterministic))
-                queries[ids] += 1
-            plan, lengths = ex.plan()
-            out = venv.step(
-                plan,
-                lengths=lengths,
-                active=active,
-                render=np.nonzero(active & recording)[0].tolist(),
-            )
-            ex.advance(np.where(active, out.steps, 0))
-            obs[active] = out.obs[active]
-            for i, fr in out.frames.items():
-                frames[i].extend(fr)
-            finished = np.nonzero(active & out.done)[0]
-            for i in finished:
-                results.append(
-                    EpisodeResult(
-                        task=venv.tasks[i],
-                        seed=seed_base + int(current_k[i]),
-                        success=bool(out.episode_success[i]),
-                        ret=float(out.episode_return[i]),
-                        length=int(out.episode_length[i]),
-                        queries=int(queries[i]),
-                        seconds=time.perf_counter() - t_start[i],
-                        frames=frames[i] if recording[i] else [],
-                    )
-                )
-                bar.update()
-            start(finished)
-    finally:
-        bar.close()
-        venv.close()
-    order = {t: j for j, t in enumerate(tasks)}
-    results.sort(key=lambda r: (order[r.task], r.seed))
-    return results
+    def advance(self, out) -> np.ndarray:
+        """Fold in a vector step; the envs whose episode just ended."""
+        self.ex.advance(np.where(self.active, out.steps, 0))
+        self.obs[self.active] = out.obs[self.active]
+        for i, fr in out.frames.items():
+            self.frames[i].extend(fr)
+        return np.nonzero(self.active & out.done)[0]
+
+    def result(self, i: int, out) -> EpisodeResult:
+        return EpisodeResult(
+            task=self.venv.tasks[i],
+            seed=self.seed_base + int(self.current_k[i]),
+            success=bool(out.episode_success[i]),
+            ret=float(out.episode_return[i]),
+            length=int(out.episode_length[i]),
+            queries=int(self.queries[i]),
+            seconds=time.perf_counter() - self.t_start[i],
+            frames=self.frames[i] if self.recording[i] else [],
+        )
