@@ -174,7 +174,9 @@ def plot_learning_curve(curve: dict, path: Path, title: str) -> None:
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
     if curve.get("train"):
         x, y = zip(*curve["train"])
-        ax.plot(x, y, lw=1, alpha=0.6, label="training episodes (sampled)")
+        # a handful of episodes end per iteration: a running mean over 10 iterations
+        smooth = [np.mean(y[max(0, i - 9) : i + 1]) for i in range(len(y))]
+        ax.plot(x, smooth, lw=1.2, alpha=0.8, label="training episodes (sampled)")
     if curve.get("eval"):
         ax.plot(
             [p["env_steps"] for p in curve["eval"]],
