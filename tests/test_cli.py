@@ -113,7 +113,9 @@ def test_cli_unknown_env(tmp_path, capsys):
 
 
 def test_cli_missing_and_corrupt_dataset(tmp_path, capsys):
-    rc = main(["train", "--dataset", str(tmp_path / "none.h5"), "--run.run-dir", str(tmp_path / "r")])
+    rc = main(
+        ["train", "--dataset", str(tmp_path / "none.h5"), "--run.run-dir", str(tmp_path / "r")]
+    )
     assert "none.h5 does not exist" in _one_line_error(capsys, rc)
     bad = tmp_path / "bad.h5"
     bad.write_text("garbage")

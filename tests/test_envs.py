@@ -244,15 +244,15 @@ def test_vector_env_reports_the_busiest_workers_simulator_time():
 
 
 def test_reward_shaping_wrapper_pays_the_formula_bit_for_bit():
-    """`(success if sparse else dense) * scale - step_penalty`, plus the bonus on the
+    """`(success if sparse else dense) * scale`, plus the bonus on the
     terminating step, computed on the env's own reward object in that order (the recorded PPO
     fixture depends on it: MetaWorld's drawer-close pays float32 rewards on some steps)."""
     expert = ScriptedPolicy("metaworld/mt10")
     cases = (
         {"reward_mode": "sparse"},
         {"reward_scale": 0.01, "success_bonus": 10.0},
-        {"reward_mode": "dense", "reward_scale": 0.01, "success_bonus": 10.0, "step_penalty": 0.05},
-        {"reward_mode": "sparse", "reward_scale": 3.0, "success_bonus": 1.0, "step_penalty": 0.1},
+        {"reward_mode": "dense", "reward_scale": 0.01, "success_bonus": 10.0},
+        {"reward_mode": "sparse", "reward_scale": 3.0, "success_bonus": 1.0},
     )
     plain = make_env("metaworld/mt10", task="drawer-close-v3")
     assert not isinstance(plain, RewardShaping)  # no reward keywords: no wrapper
@@ -268,7 +268,7 @@ def test_reward_shaping_wrapper_pays_the_formula_bit_for_bit():
             raw_types.add(type(raw))
             assert raw_info["dense_reward"] == info["dense_reward"] == float(raw)
             base = float(info["success"]) if kw.get("reward_mode") == "sparse" else raw
-            expected = base * kw.get("reward_scale", 1.0) - kw.get("step_penalty", 0.0)
+            expected = base * kw.get("reward_scale", 1.0)
             if term:
                 expected += kw.get("success_bonus", 0.0)
             assert type(r) is float and r == float(expected), kw
@@ -282,8 +282,8 @@ def test_reward_shaping_wrapper_pays_the_formula_bit_for_bit():
         make_env("metaworld/reach-v3", reward_mode="shaped")
     with pytest.raises(EnvError, match="reward_mode"):
         make_env("metaworld/reach-v3", reward_mode="progress")  # dropped: measured useless
-    with pytest.raises(EnvError, match="step_penalty"):
-        make_env("metaworld/reach-v3", step_penalty=-0.1)
+    with pytest.raises(TypeError, match="step_penalty"):  # dropped: faster, less successful
+        make_env("metaworld/reach-v3", step_penalty=0.1)
 
 
 def test_reward_wrapper_forwards_what_the_vector_env_reads():

@@ -107,7 +107,6 @@ _REWARD_KWARGS = {
     "reward_mode": "mode",
     "reward_scale": "scale",
     "success_bonus": "success_bonus",
-    "step_penalty": "step_penalty",
 }
 
 
@@ -117,7 +116,7 @@ def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env
     `make_env("metaworld/push-v3")` is one task (39-d obs); `make_env("metaworld/mt10")` is
     the suite as one env that picks a task at each reset (`options={"task": ...}`), and
     `make_env("metaworld/mt10", task="push-v3")` is that task alone with the suite's one-hot.
-    `reward_mode` ("dense" | "sparse"), `reward_scale`, `success_bonus` and `step_penalty`
+    `reward_mode` ("dense" | "sparse"), `reward_scale` and `success_bonus`
     wrap the env in `RewardShaping`; without them it pays the suite's own (dense) reward.
     Other keyword arguments (`max_episode_steps`, `render_mode`, ...) go to the task env.
     """

@@ -30,14 +30,13 @@ class TaskEnvWrapper(gym.Wrapper):
 
 
 class RewardShaping(TaskEnvWrapper):
-    """`reward = base * scale - step_penalty`, plus `success_bonus` on the step that ends the
+    """`reward = base * scale`, plus `success_bonus` on the step that ends the
     episode by termination (success). `base` is the env's own reward (`mode="dense"`; the
     shaped reward for MetaWorld) or 1 on a success step and 0 otherwise (`"sparse"`, read
     from `info["success"]`).
 
     Dense reward plus a bonus of `r_max / (1 - gamma)` makes ending the episode as good as
-    staying at the goal forever, so the agent is not paid to dawdle. `step_penalty` is an
-    explicit price on time.
+    staying at the goal forever, so the agent is not paid to dawdle.
     """
 
     def __init__(
@@ -46,24 +45,20 @@ class RewardShaping(TaskEnvWrapper):
         mode: str = "dense",
         scale: float = 1.0,
         success_bonus: float = 0.0,
-        step_penalty: float = 0.0,
     ):
         super().__init__(env)
         if mode not in ("dense", "sparse"):
             raise EnvError(f"reward_mode must be 'dense' or 'sparse', got {mode!r}")
-        if not step_penalty >= 0:
-            raise EnvError(f"step_penalty must be >= 0, got {step_penalty}")
         self.mode = mode
         self.scale = float(scale)
         self.success_bonus = float(success_bonus)
-        self.step_penalty = float(step_penalty)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         # in this order and in the reward's own type (MetaWorld returns a float32 on some
         # steps; NumPy then computes in float32), so recorded runs match bit for bit
         base = float(info.get("success", False)) if self.mode == "sparse" else reward
-        reward = base * self.scale - self.step_penalty
+        reward = base * self.scale
         if terminated:
             reward += self.success_bonus
         return obs, float(reward), terminated, truncated, info
