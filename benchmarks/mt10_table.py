@@ -37,11 +37,12 @@ DEMOS = ROOT / "demos_mt10_10.h5"
 RESULTS = Path("benchmarks/results/mt10_presets.json")
 # which BC preset each PPO preset starts from
 SFT_OF = {"mt10-500k": "mt10", "mt10-1m": "mt10", "low-data": "low-data"}
-# the paper's ablations, as changes to a preset (data, like the presets)
+# the paper's ablations: fields changed on top of a preset, group by group (data, like the
+# presets); action level keeps the env steps per iteration (4 x the decisions of k = 4)
 ABLATIONS = {
-    "ppo-only": lambda c: replace(c, bc=replace(c.bc, enabled=False)),
-    "fixed-demos": lambda c: replace(c, bc=replace(c.bc, grow=False)),
-    "action-level": lambda c: replace(c, ppo=replace(c.ppo, chunk=1)),
+    "ppo-only": {"bc": {"enabled": False}},
+    "fixed-demos": {"bc": {"grow": False}},
+    "action-level": {"ppo": {"chunk": 1, "rollout_chunks": 64}},
 }
 
 
@@ -61,8 +62,8 @@ def run(preset: str, ablation: str | None, seed: int) -> dict:
     row = preset + (f":{ablation}" if ablation else "")
     init = sft(SFT_OF[preset], seed)
     cfg = copy.deepcopy(PPO_PRESETS[preset])
-    if ablation:
-        cfg = ABLATIONS[ablation](cfg)
+    for group, fields in ABLATIONS.get(ablation, {}).items():
+        cfg = replace(cfg, **{group: replace(getattr(cfg, group), **fields)})
     run_dir = ROOT / f"{row.replace(':', '_')}_seed{seed}"
     cfg = replace(cfg, init=init)
     cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)

@@ -282,7 +282,7 @@ def test_reward_shaping_wrapper_pays_the_formula_bit_for_bit():
         make_env("metaworld/reach-v3", reward_mode="shaped")
     with pytest.raises(EnvError, match="reward_mode"):
         make_env("metaworld/reach-v3", reward_mode="progress")  # dropped: measured useless
-    with pytest.raises(TypeError, match="step_penalty"):  # dropped: faster, less successful
+    with pytest.raises(EnvError, match="step_penalty"):  # dropped: faster, less successful
         make_env("metaworld/reach-v3", step_penalty=0.1)
 
 

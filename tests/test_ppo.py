@@ -103,8 +103,10 @@ def test_resumed_run_is_bit_identical_when_halted_at_a_re_division(weak_bc, tmp_
     assert admitted + rejected >= 5  # the buffer judged episodes
 
 
-def test_how_often_a_run_checkpoints_does_not_change_what_it_learns(weak_bc, tmp_path):
-    kw = dict(env={"episode_steps": 60}, starts={"goal_replay": 0.5})
+@pytest.mark.parametrize("sampling", ["uniform", "adaptive"])
+def test_how_often_a_run_checkpoints_does_not_change_what_it_learns(weak_bc, tmp_path, sampling):
+    env = {"episode_steps": 60, "task_sampling": sampling, "max_envs_per_task": 3}
+    kw = dict(env={**env, "reschedule_every": 3}, starts={"goal_replay": 0.5})
     often = finetune(_ppo(weak_bc, tmp_path / "a", run={"checkpoint_every": 1}, **kw))
     rarely = finetune(_ppo(weak_bc, tmp_path / "b", run={"checkpoint_every": 5}, **kw))
     _same_weights(often["policy"], rarely["policy"])
@@ -212,6 +214,35 @@ def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+def test_inputs_that_do_not_fit_together_are_refused_before_anything_is_written(
+    weak_bc, mt10_demos, tmp_path
+):
+    from chunkrl.data import read_episodes, write_episodes
+
+    bad = [
+        ({"env": {"name": "metaworld/reach-v3"}}, "49-d observations but metaworld/reach-v3"),
+        ({"bc": {"capacity": 10}}, "bc.capacity 10 is below the"),
+    ]
+    episodes, meta = read_episodes(mt10_demos)
+    reach_only = tmp_path / "reach.h5"
+    write_episodes(reach_only, [e for e in episodes if e.task == "reach-v3"], meta)
+    bad.append(({"env": {"tasks": ("push-v3",)}, "bc": {"demos": reach_only}}, "no demos of push"))
+    for groups, message in bad:
+        with pytest.raises(ConfigError, match=message):
+            finetune(_ppo(weak_bc, tmp_path / "x", **groups))
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_frozen_family_trains_only_its_heads(weak_bc, tmp_path):
+    """`--ppo.trainable heads` (a pretrained backbone kept as it is): the policy's weights
+    come out exactly as they went in, the log-std and value head move."""
+    r = finetune(_ppo(weak_bc, tmp_path / "h", ppo={"trainable": "heads", "steps": 400}))
+    before, after = load_tensors(weak_bc)[0], load_tensors(r["policy"])[0]
+    for key, value in before.items():
+        torch.testing.assert_close(after[f"policy.{key}"], value, rtol=0, atol=0)
+    assert not torch.all(after["gaussian.log_std"] == -1.0)
+
+
 def test_training_envs_get_the_configured_reward_and_episode_limit():
     cfg = _ppo("unused", "unused", env={"episode_steps": 20, "envs_per_task": 1})
     env = _train_env_fns(cfg, "metaworld/mt10", ["reach-v3"])[0]()
@@ -253,15 +284,31 @@ def test_a_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(
     assert not (tmp_path / "n/policy.safetensors").exists()
 
 
+def _changed(preset) -> dict:
+    from dataclasses import asdict
+
+    from chunkrl.algos.run_dir import _flatten
+
+    base, mine = _flatten(asdict(PPOConfig())), _flatten(asdict(preset))
+    return {k: v for k, v in mine.items() if v != base[k]}
+
+
 def test_presets_are_configs_that_differ_only_where_a_result_needs_it():
     assert PPO_PRESETS["mt10-500k"] == PPOConfig()  # the defaults are the 500 k recipe
     for preset in PPO_PRESETS.values():
         preset.validate()
-    one_m = PPO_PRESETS["mt10-1m"]
-    assert one_m.ppo.steps == 1_000_000 and one_m.ppo.value_clip == 0.2
-    assert one_m.starts.goal_replay == 0.0 and one_m.bc == PPOConfig().bc
-    low = PPO_PRESETS["low-data"]
-    assert low.bc.length_limit == 200 and low.starts.demo_starts == 0.5
+    assert _changed(PPO_PRESETS["mt10-1m"]) == {
+        "ppo.steps": 1_000_000,
+        "ppo.value_clip": 0.2,
+        "starts.goal_replay": 0.0,
+    }
+    assert _changed(PPO_PRESETS["low-data"]) == {
+        "ppo.anneal_lr": False,
+        "ppo.value_clip": 0.2,
+        "bc.length_limit": 200,
+        "starts.goal_replay": 0.0,
+        "starts.demo_starts": 0.5,
+    }
 
 
 def test_cli_presets_and_flags_on_top(capsys):

@@ -340,7 +340,11 @@ def test_demo_starts_and_goal_replay_keep_their_outcomes_apart():
     goal = chain.next(1, rng)  # task 1 has no demos: replay's answer (fresh, empty store)
     assert goal.source == "fresh"
     chain.on_episode_end(1, goal, False)
-    assert list(replay.goals[1]) == [goal.seed] and chain.next(1, rng) == Start(goal.seed, "replay")
+    again = chain.next(1, rng)
+    assert list(replay.goals[1]) == [goal.seed] and (again.seed, again.source) == (
+        goal.seed,
+        "replay",
+    )
     chain.on_episode_end(0, demo, True)  # the curriculum moves back after a success
     assert curriculum.back[0] == 10
     again = Start.from_json(demo.to_json())

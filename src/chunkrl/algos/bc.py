@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -26,18 +26,22 @@ from chunkrl.data.episodes import Episode
 from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import eval_point
-from chunkrl.policies import MLPChunkPolicy, MLPPolicyConfig
+from chunkrl.policies import FAMILIES, PolicyConfig
+from chunkrl.policies.features import ObsFeatures
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class BCPolicyConfig:
-    """The MLP chunk policy to train (its observation and action sizes come from the data)."""
+    """The chunk policy to train (its observation and action sizes come from the data)."""
 
+    family: str = "mlp"
+    """A registered policy family (policies/checkpoint.py `register_family`)."""
     chunk_size: int = 4
     """h: actions per predicted chunk."""
     hidden: tuple[int, ...] = (256, 256, 256)
+    """mlp: widths of the hidden layers."""
     obs_features: str = ""
     """Extra inputs the suite offers (e.g. "metaworld_relative": hand, object and goal
     position differences), computed inside the policy."""
@@ -74,7 +78,7 @@ class BCEvalConfig:
 
 @dataclass
 class BCConfig:
-    """`chunkrl train`: behaviour cloning of an MLP chunk policy."""
+    """`chunkrl train`: behaviour cloning of a chunk policy (the family's own loss)."""
 
     dataset: Path = Path("runs/demos/mt10_10.h5")
     """HDF5 demos written by `chunkrl collect`."""
@@ -136,27 +140,31 @@ def lr_at(step: int, cfg: BCOptimConfig) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
 
 
-def _policy_config(cfg: BCConfig, windows, meta: dict) -> MLPPolicyConfig:
-    """The family config, checked against the data before anything is written."""
+def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
+    """The family's config (sizes from the data, features from the suite), fully checked
+    before anything is written. `policy.*` settings the family's config lacks are ignored."""
     p, tasks = cfg.policy, tuple(meta["tasks"])
+    if p.family not in FAMILIES:
+        raise ConfigError(f"policy.family {p.family!r} unknown; registered: {', '.join(FAMILIES)}")
     spec = get_suite(meta["env"]).feature_spec(p.obs_features) if p.obs_features else {}
     if p.task_heads and not _ends_with_onehot(windows.obs, len(tasks)):
         raise ConfigError(
             f"policy.task_heads: the observations in {cfg.dataset} do not end with a one-hot "
             f"over its {len(tasks)} tasks (a multi-task env such as metaworld/mt10 has one)"
         )
-    return MLPPolicyConfig(
+    config_cls = FAMILIES[p.family].config_cls
+    own = {k: v for k, v in asdict(p).items() if k in config_cls.__dataclass_fields__}
+    pcfg = config_cls(
+        **own,
         obs_dim=windows.obs.shape[1],
         action_dim=windows.actions.shape[2],
-        chunk_size=p.chunk_size,
-        hidden=tuple(p.hidden),
-        obs_features=p.obs_features,
         obs_feature_spec=spec,
-        task_heads=p.task_heads,
-        loss=p.loss,
         env=meta["env"],
         tasks=tasks,
     )
+    pcfg.validate()
+    ObsFeatures(pcfg.obs_features, spec, pcfg.obs_dim)  # checks the spec against the data
+    return pcfg
 
 
 def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
@@ -169,7 +177,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     pcfg = _policy_config(cfg, windows, meta)
     run = RunLifecycle(cfg, cfg.optim.steps, "bc", halt_at=halt_at)
     run.start()
-    policy = MLPChunkPolicy(pcfg)  # after seeding: the initial weights follow the seed
+    policy = FAMILIES[cfg.policy.family](pcfg)  # after seeding: weights follow the seed
     policy.normalizer.fit(windows.obs, windows.actions[windows.mask])
     opt = torch.optim.AdamW(
         policy.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay

@@ -8,8 +8,8 @@
     ... if run.checkpoint_due(i): run.save(...); if run.halted(i): return run.halt(i)
     report = run.finish(policy, extra, results, title, meta, curve)
 
-Checkpoints are one safetensors training state (modules, optimisers, generators, counters,
-each stateful part's JSON) plus a loadable policy file, both written atomically. A non-finite
+Checkpoints are one safetensors training state (modules, optimisers, generators, the global
+RNGs, counters, each stateful part's JSON) plus a loadable policy file, both written atomically. A non-finite
 loss stops the run before anything is written for that step, so the last checkpoint on disk is
 the last good one. `halt_at` (tests) stops after a checkpoint, as if the process were killed.
 """
@@ -25,7 +25,13 @@ from tqdm import tqdm
 
 from chunkrl.algos.run_dir import start_run
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
-from chunkrl.core import TrainingError, atomic_write_json, seed_everything
+from chunkrl.core import (
+    TrainingError,
+    atomic_write_json,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+)
 from chunkrl.eval import write_report
 from chunkrl.eval.report import plot_learning_curve
 from chunkrl.policies import save_policy
@@ -56,6 +62,7 @@ class RunLifecycle:
         if not self.rc.resume:
             return None
         meta, extra = load_training_state(latest_state(self.dir), modules, optimizers, generators)
+        set_rng_state(meta["global_rng"])  # torch, numpy and Python's global generators
         log.info("resumed %s from %s", self.dir, self.state_path)
         return meta, extra
 
@@ -91,6 +98,7 @@ class RunLifecycle:
         return i % self.rc.checkpoint_every == 0
 
     def save(self, modules, optimizers, generators, meta, extra, policy, policy_extra) -> None:
+        meta = {**meta, "global_rng": rng_state()}
         save_training_state(self.state_path, modules, optimizers, generators, meta, extra)
         save_policy(policy, self.dir / "checkpoints" / "last.safetensors", extra=policy_extra)
 

@@ -21,6 +21,7 @@ checkpoints never changes what it learns.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -45,76 +46,103 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
     run = RunLifecycle(cfg, cfg.ppo.steps, f"ppo k={k}", halt_at=halt_at)
     run.start()
     p = build_parts(cfg, inputs, k)
-    iteration, env_steps, curve = 0, 0, {"train": [], "eval": []}
-    resumed = run.resume({"policy": p.ac}, {"opt": p.opt}, p.gens)
-    if resumed is not None:
-        meta = resumed[0]
-        iteration, env_steps, curve = meta["iteration"], meta["env_steps"], meta["curve"]
-        p.load_state(*resumed)
-    run.open_logs(env_steps)
-    raw_sps, sim_ratios = throughput_probe(p.venv, p.ac, k), []
-    if not curve["eval"] and cfg.eval.every:
+    try:
+        progress = _Progress()
+        resumed = run.resume({"policy": p.ac}, {"opt": p.opt}, p.gens)
+        if resumed is not None:
+            meta = resumed[0]
+            progress.iteration, progress.env_steps = meta["iteration"], meta["env_steps"]
+            progress.curve = meta["curve"]
+            p.load_state(*resumed)
+            if not p.scheduler.boundary(progress.iteration):
+                progress.restore = meta["collector"]
+        run.open_logs(progress.env_steps)
+        progress.raw_sps = throughput_probe(p.venv, p.ac, k)
+        halted = _train(cfg, run, p, inputs, progress)
+    except BaseException:
+        run.close()  # logs flushed; the last checkpoint on disk is the last good state
+        raise
+    finally:
+        p.venv.close()
+    if halted is not None:
+        return halted
+    out = _finish(cfg, run, p, inputs, k, progress.env_steps, progress.curve)
+    ratio = float(np.median(progress.sim_ratios)) if progress.sim_ratios else None
+    return {**out, "raw_sps": progress.raw_sps, "rollout_over_sim_time": ratio}
+
+
+@dataclass
+class _Progress:
+    iteration: int = 0
+    env_steps: int = 0
+    curve: dict = field(default_factory=lambda: {"train": [], "eval": []})
+    restore: dict | None = None
+    """A resumed run's interrupted episodes (when it resumes between two re-divisions)."""
+    raw_sps: float = 0.0
+    sim_ratios: list = field(default_factory=list)
+
+
+def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) -> dict | None:
+    """The iterations: collect, admit to the buffer, advantages, update, log, evaluate,
+    checkpoint. Returns the halt result when `halt_at` stops it."""
+    curve, every = s.curve, cfg.eval.every
+    if not curve["eval"] and every:
         curve["eval"].append(eval_point(_evaluate(cfg, p, inputs, cfg.eval.episodes), 0))
-    every = cfg.eval.every
-    next_eval = (env_steps // every + 1) * every if every else None
-    restore = resumed[0]["collector"] if resumed and not p.scheduler.boundary(iteration) else None
-    while env_steps < cfg.ppo.steps:
-        _start_episodes(run, p, inputs, iteration, env_steps, restore)
-        restore = False  # only the first iteration of a resumed run restores
+    next_eval = (s.env_steps // every + 1) * every if every else None
+    first = True
+    while s.env_steps < cfg.ppo.steps:
+        _start_episodes(run, p, inputs, s.iteration, s.env_steps, s.restore, first)
+        first = False
         if cfg.ppo.anneal_lr:
             for group, lr in zip(p.opt.param_groups, (cfg.ppo.actor_lr, cfg.ppo.critic_lr)):
-                group["lr"] = linear(lr, 0.0, env_steps, cfg.ppo.steps)
+                group["lr"] = linear(lr, 0.0, s.env_steps, cfg.ppo.steps)
         rollout, ends = p.collector.collect(p.ac, cfg.ppo.rollout_chunks)
         for e in ends:
             if not e.start.from_demo:  # a demo start only teaches its curriculum
                 p.scheduler.record(e.task, e.success)
             if cfg.bc.enabled and cfg.bc.grow:
                 p.buffer.add_trajectory(e.task, e.success, e.length, e.obs, e.actions)
-        env_steps += rollout.env_steps
-        iteration += 1
+        s.env_steps += rollout.env_steps
+        s.iteration += 1
 
         batch = rollout_batch(p.ac, rollout, cfg.ppo.gamma, cfg.ppo.gae_lambda)
-        beta = ppo_weight(env_steps, cfg.ppo.warmup_steps)
-        p.kl.set_iteration(iteration - 1)
+        beta = ppo_weight(s.env_steps, cfg.ppo.warmup_steps)
+        p.kl.set_iteration(s.iteration - 1)
         stats = ppo_update(p.ac, p.opt, batch, cfg.ppo, beta, p.aux, p.gens["minibatch"])
         if p.self_bc is not None and cfg.bc.extra_steps:
             losses = p.self_bc.extra_steps(p.ac, p.opt, cfg.bc.extra_steps, cfg.ppo.max_grad_norm)
             stats["loss/bc_extra"] = float(np.mean(losses))
-        run.check_finite(stats, f"iteration {iteration}")
+        run.check_finite(stats, f"iteration {s.iteration}")
 
-        sim_ratios.append(rollout.sim_wall / rollout.wall)
+        s.sim_ratios.append(rollout.sim_wall / rollout.wall)
         train = [e for e in ends if not e.start.from_demo]
         if train:
-            curve["train"].append([env_steps, float(np.mean([e.success for e in train]))])
-        scalars = ppo_scalars(stats, batch, rollout, train, p, raw_sps, inputs.task_names)
-        run.log({**scalars, "schedule/beta_ppo": beta, "schedule/beta_kl": p.kl.beta}, env_steps)
+            curve["train"].append([s.env_steps, float(np.mean([e.success for e in train]))])
+        scalars = ppo_scalars(stats, batch, rollout, train, p, s.raw_sps, inputs.task_names)
+        run.log({**scalars, "schedule/beta_ppo": beta, "schedule/beta_kl": p.kl.beta}, s.env_steps)
         run.bar.set_postfix(succ=f"{scalars.get('train/success', float('nan')):.2f}")
         run.bar.update(rollout.env_steps)
-        if next_eval is not None and next_eval <= env_steps < cfg.ppo.steps:
-            point = eval_point(_evaluate(cfg, p, inputs, cfg.eval.episodes), env_steps)
+        if next_eval is not None and next_eval <= s.env_steps < cfg.ppo.steps:
+            point = eval_point(_evaluate(cfg, p, inputs, cfg.eval.episodes), s.env_steps)
             curve["eval"].append(point)
-            run.log({"eval/success": point["success"]}, env_steps)
+            run.log({"eval/success": point["success"]}, s.env_steps)
             next_eval += every
-        if run.checkpoint_due(iteration):
+        if run.checkpoint_due(s.iteration) or s.env_steps >= cfg.ppo.steps:
             meta, extra = p.state()
-            meta.update(iteration=iteration, env_steps=env_steps, curve=curve)
-            policy_extra = {"env_steps": env_steps, "dataset": str(inputs.demos_path)}
+            meta.update(iteration=s.iteration, env_steps=s.env_steps, curve=curve)
+            policy_extra = {"env_steps": s.env_steps, "dataset": str(inputs.demos_path)}
             run.save({"policy": p.ac}, {"opt": p.opt}, p.gens, meta, extra, p.ac, policy_extra)
-            if run.halted(iteration):
-                p.venv.close()
-                return run.halt(iteration)
-    p.venv.close()
-    out = _finish(cfg, run, p, inputs, k, env_steps, curve)
-    ratio = float(np.median(sim_ratios)) if sim_ratios else None
-    return {**out, "raw_sps": raw_sps, "rollout_over_sim_time": ratio}
+            if run.halted(s.iteration):
+                return run.halt(s.iteration)
+    return None
 
 
-def _start_episodes(run, p: PPOParts, inputs, iteration: int, env_steps: int, restore) -> None:
+def _start_episodes(run, p: PPOParts, inputs, iteration, env_steps, restore, first) -> None:
     """Fresh episodes where the env split changes (and at the start); on the first iteration
     of a run resumed between two changes, the interrupted episodes again."""
-    if restore:
+    if first and restore is not None:
         p.collector.restore(restore)
-    elif restore is None or p.scheduler.boundary(iteration):
+    elif first or p.scheduler.boundary(iteration):
         p.collector.begin(p.scheduler.reschedule())
         names = inputs.task_names
         run.log({f"task_envs/{names[t]}": c for t, c in p.scheduler.counts().items()}, env_steps)

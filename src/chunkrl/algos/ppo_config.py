@@ -86,6 +86,9 @@ class PPOCoreConfig:
     """Log-std of the Gaussian head when the checkpoint has none (a BC policy)."""
     value_task_heads: bool = True
     """One value output layer per task (needs a task one-hot in the observation)."""
+    trainable: Literal["all", "heads"] = "all"
+    """What the policy loss trains: everything, or only the Gaussian head's log-std (the
+    family's weights frozen, e.g. a pretrained ACT); the value head always trains."""
     kl_coef: float = 0.0
     """beta_KL of the anchor KL(pi || pi_0) to the initial policy (0: off)."""
     kl_decay: float = 1.0
@@ -158,7 +161,15 @@ class PPOConfig:
         require_at_least(p, ("steps", "rollout_chunks", "epochs", "minibatch_size"), "ppo")
         require_at_least(b, ("batch_size", "capacity"), "bc")
         require_at_least(b, ("extra_steps",), "bc", minimum=0)
-        require_positive(p, ("actor_lr", "critic_lr", "clip"), "ppo")
+        require_positive(p, ("actor_lr", "critic_lr", "clip", "max_grad_norm"), "ppo")
+        require_at_least(p, ("vf_coef", "ent_coef", "kl_coef", "warmup_steps"), "ppo", minimum=0)
+        for name in ("value_clip", "target_kl"):
+            if getattr(p, name) is not None:
+                require_positive(p, (name,), "ppo")
+        if not 0 < p.kl_decay <= 1:
+            raise ConfigError(f"ppo.kl_decay must be in (0, 1], got {p.kl_decay}")
+        require_positive(e.reward, ("scale",), "env.reward")
+        require_at_least(e.reward, ("success_bonus",), "env.reward", minimum=0)
         require_at_least(self.eval, ("every", "episodes", "final_episodes"), "eval", minimum=0)
         require_at_least(self.eval, ("max_episode_steps",), "eval")
         if not 0 < p.gamma <= 1 or not 0 <= p.gae_lambda <= 1:
@@ -175,7 +186,8 @@ class PPOConfig:
                     f"env.max_envs_per_task ({e.max_envs_per_task}) must be >= "
                     f"env.envs_per_task ({e.envs_per_task})"
                 )
-            require_positive(e, ("task_floor",), "env")
+            if not 0 < e.task_floor <= 1:
+                raise ConfigError(f"env.task_floor must be in (0, 1], got {e.task_floor}")
         if e.reward.mode not in ("sparse", "dense"):
             raise ConfigError(f"env.reward.mode must be sparse or dense, got {e.reward.mode!r}")
         for name in ("goal_replay", "demo_starts"):

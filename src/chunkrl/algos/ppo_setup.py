@@ -21,7 +21,7 @@ from chunkrl.algos.ppo_config import PPOConfig
 from chunkrl.algos.ppo_update import KLAnchor, SelfBC
 from chunkrl.algos.rollout import ChunkRolloutCollector
 from chunkrl.algos.starts import Chain, FreshGoals
-from chunkrl.core import ConfigError, rng_state, set_rng_state
+from chunkrl.core import ConfigError
 from chunkrl.data import read_episodes
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
 from chunkrl.policies import ActorCritic, load_actor_critic, load_policy, load_tensors
@@ -66,9 +66,10 @@ class PPOParts:
         return next((a for a in self.aux if isinstance(a, SelfBC)), None)
 
     def state(self) -> tuple[dict, dict]:
-        """(JSON meta, tensors) of everything but the model, optimiser and generators."""
+        """(JSON meta, tensors) of everything but the model, optimiser, torch generators and
+        global RNGs (the lifecycle saves those)."""
         meta = {
-            "rng": rng_state(self.rng),
+            "rng": self.rng.bit_generator.state,
             "scheduler": self.scheduler.state(),
             "starts": self.starts.state(),
             "collector": self.collector.state(),
@@ -76,7 +77,7 @@ class PPOParts:
         return meta, {f"buffer.{n}": v for n, v in self.buffer.state_tensors().items()}
 
     def load_state(self, meta: dict, extra: dict) -> None:
-        set_rng_state(meta["rng"], self.rng)
+        self.rng.bit_generator.state = meta["rng"]
         self.buffer.load_state_tensors(
             {n[7:]: v for n, v in extra.items() if n.startswith("buffer.")}
         )
@@ -130,15 +131,7 @@ def build_parts(cfg: PPOConfig, inputs: PPOInputs, k: int) -> PPOParts:
 
 def load_inputs(cfg: PPOConfig) -> PPOInputs:
     """(actor-critic, env name, tasks, expert demos, demos path), checked before any write."""
-    ac = load_policy(cfg.init)
-    if isinstance(ac, ActorCritic):  # a fine-tuned policy keeps its heads
-        ac = load_actor_critic(cfg.init, value_task_heads=cfg.ppo.value_task_heads)
-    else:
-        with torch.random.fork_rng():  # fresh heads are seeded, apart from the run's stream
-            torch.manual_seed(cfg.run.seed)
-            ac = ActorCritic(
-                ac, init_log_std=cfg.ppo.init_log_std, value_task_heads=cfg.ppo.value_task_heads
-            )
+    ac = _load_actor_critic(cfg)
     env_name = cfg.env.name or ac.config.env
     suite = get_suite(env_name)
     tasks = list(cfg.env.tasks) or list(suite.tasks)
@@ -149,23 +142,59 @@ def load_inputs(cfg: PPOConfig) -> PPOInputs:
         raise ConfigError(
             f"ppo.chunk {cfg.ppo.chunk} exceeds the policy's chunk size {ac.chunk_size}"
         )
+    env = task_env_fns(env_name, tasks[:1], 1)[0]()
+    obs_dim = env.observation_space.shape[0]
+    env.close()
+    if obs_dim != ac.config.obs_dim:
+        raise ConfigError(
+            f"policy {cfg.init} takes {ac.config.obs_dim}-d observations but {env_name} gives "
+            f"{obs_dim}-d: fine-tune it on the env it was trained for ({ac.config.env})"
+        )
+    expert, demos_path = _load_demos(cfg, ac, tasks)
+    return PPOInputs(ac, env_name, tasks, expert, demos_path)
+
+
+def _load_actor_critic(cfg: PPOConfig) -> ActorCritic:
+    """The init checkpoint as an actor-critic: a fine-tuned one keeps its heads, a plain
+    policy gets fresh ones (seeded apart from the run's stream)."""
+    ac = load_policy(cfg.init)
+    settings = {"value_task_heads": cfg.ppo.value_task_heads, "trainable": cfg.ppo.trainable}
+    if isinstance(ac, ActorCritic):
+        return load_actor_critic(cfg.init, **settings)
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg.run.seed)
+        return ActorCritic(ac, init_log_std=cfg.ppo.init_log_std, **settings)
+
+
+def _load_demos(cfg: PPOConfig, ac: ActorCritic, tasks: list[str]) -> tuple[list, Path | None]:
+    """The expert demos for the buffer and demo starts: by default the ones the BC policy
+    saw (the dataset and per-task count its checkpoint records)."""
     recorded = load_tensors(cfg.init)[1].get("extra", {})
     demos_path = cfg.bc.demos or recorded.get("dataset")
     demos_path = Path(demos_path) if demos_path else None
-    # default: the same demos the BC policy saw (e.g. the first 10 per task of a bigger file)
     max_demos = cfg.bc.max_demos_per_task
     if max_demos is None and cfg.bc.demos is None:
         max_demos = recorded.get("max_demos_per_task")
-    needs_demos = cfg.bc.enabled or cfg.starts.demo_starts > 0
-    if needs_demos and demos_path is None:
+    if not (cfg.bc.enabled or cfg.starts.demo_starts > 0):
+        return [], demos_path
+    if demos_path is None:
         raise ConfigError(
             "self-BC and demo starts need --bc.demos (the checkpoint records no dataset)"
         )
-    expert = []
-    if needs_demos:
-        expert = [e for e in read_episodes(demos_path)[0] if e.task in tasks]
-        expert = subsample_demos(expert, max_demos)
-    return PPOInputs(ac, env_name, tasks, expert, demos_path)
+    episodes = read_episodes(demos_path)[0]
+    expert = subsample_demos([e for e in episodes if e.task in tasks], max_demos)
+    missing = sorted(set(tasks) - {e.task for e in expert})
+    if missing:
+        raise ConfigError(f"dataset {demos_path} has no demos of {', '.join(missing)}")
+    if expert[0].obs.shape[1] != ac.config.obs_dim:
+        raise ConfigError(
+            f"dataset {demos_path} has {expert[0].obs.shape[1]}-d observations, the policy "
+            f"takes {ac.config.obs_dim}-d"
+        )
+    size = sum(e.length for e in expert)
+    if cfg.bc.enabled and size > cfg.bc.capacity:
+        raise ConfigError(f"bc.capacity {cfg.bc.capacity} is below the {size} expert samples")
+    return expert, demos_path
 
 
 def _train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:

@@ -37,9 +37,18 @@ class RunConfig:
         require_at_least(self, ("num_workers",), "run", minimum=0)
 
 
-# Fields that may differ between a run and its resumption (dotted paths into config.json).
+# Fields that may differ between a run and its resumption (dotted paths into config.json):
+# none of them changes what is learned.
 RUNTIME_FIELDS = {
-    f"run.{name}" for name in ("resume", "overwrite", "progress", "num_workers", "num_threads")
+    f"run.{name}"
+    for name in (
+        "resume",
+        "overwrite",
+        "progress",
+        "num_workers",
+        "num_threads",
+        "checkpoint_every",
+    )
 }
 
 

@@ -24,7 +24,7 @@ from chunkrl.core import EVAL_SEED_BASE
 from chunkrl.envs import ResetSpec
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds an array: compared by identity
 class Start:
     seed: int
     """Goal seed (training seeds lie below EVAL_SEED_BASE)."""

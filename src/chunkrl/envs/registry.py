@@ -128,7 +128,10 @@ def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env
         index = task if isinstance(task, int) else _task_index(suite, task)
         if not 0 <= index < len(suite.tasks):
             raise EnvError(f"task index {index} outside [0, {len(suite.tasks)}) for {name}")
-    env = family.make(suite, index, **kwargs)
+    try:
+        env = family.make(suite, index, **kwargs)
+    except TypeError as e:  # an unknown keyword: say which env refused it
+        raise EnvError(f"make_env({name!r}): {e}") from None
     return RewardShaping(env, **shaping) if shaping else env
 
 

@@ -59,6 +59,6 @@ class RewardShaping(TaskEnvWrapper):
         # steps; NumPy then computes in float32), so recorded runs match bit for bit
         base = float(info.get("success", False)) if self.mode == "sparse" else reward
         reward = base * self.scale
-        if terminated:
+        if terminated and info.get("success", False):  # not for a failure that ends it
             reward += self.success_bonus
         return obs, float(reward), terminated, truncated, info

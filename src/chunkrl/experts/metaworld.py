@@ -8,6 +8,7 @@ import numpy as np
 
 from chunkrl.core.errors import EnvError
 from chunkrl.envs.metaworld import POSITION_SLICES, STATE_DIM
+from chunkrl.experts.registry import register_expert
 
 TCP_BELOW_HAND = 0.045
 """The TCP (between the finger pads, where reach success is measured) sits this far below
@@ -46,8 +47,4 @@ class MetaWorldExpert:
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
-def make_expert(env_name: str, task: str, fixes: bool = True):
-    """The scripted expert for `task` of env `env_name` (`fixes`: see `MetaWorldExpert`)."""
-    if env_name.startswith("metaworld/"):
-        return MetaWorldExpert(task, fixes)
-    raise EnvError(f"no scripted expert for env {env_name!r}")
+register_expert("metaworld", MetaWorldExpert)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from chunkrl.envs import get_suite, make_env
-from chunkrl.experts.metaworld import make_expert
+from chunkrl.experts.registry import make_expert
 
 
 @dataclass
