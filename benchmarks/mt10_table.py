@@ -138,6 +138,29 @@ def table() -> str:
     return "\n".join(lines)
 
 
+def sft_table() -> str:
+    """The SFT starts of the stored preset runs (their final evaluations, 50 goals per task)."""
+    runs = json.loads(RESULTS.read_text())["runs"]
+    lines = [
+        "| SFT preset | seeds | MT10 success | per seed | mean length (succ.) | shortest-10 % |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in dict.fromkeys(SFT_OF.values()):
+        seeds = sorted({r["seed"] for r in runs if SFT_OF.get(r["row"].split(":")[0]) == name})
+        paths = [ROOT / f"sft_{name}_seed{s}" / "eval/results.json" for s in seeds]
+        summ = [json.loads(p.read_text())["summary"]["mean"] for p in paths if p.exists()]
+        if not summ:
+            continue
+        succ = np.array([m["success"] for m in summ])
+        lines.append(
+            f"| {name} | {', '.join(map(str, seeds))} | {succ.mean():.3f} ± {succ.std():.3f} "
+            f"| {' / '.join(f'{x:.3f}' for x in succ)} "
+            f"| {np.mean([m['length_success'] for m in summ]):.1f} "
+            f"| {np.mean([m['length_shortest10_mean'] for m in summ]):.1f} |"
+        )
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=sorted(SFT_OF))
@@ -146,7 +169,7 @@ def main() -> None:
     ap.add_argument("--table", action="store_true", help="print the table of stored runs")
     args = ap.parse_args()
     if args.table:
-        print(table())
+        print(table() + "\n\n" + sft_table())
         return
     if args.preset is None:
         ap.error("give --preset (or --table)")
