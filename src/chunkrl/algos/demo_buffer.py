@@ -36,7 +36,6 @@ class DemoBuffer:
         self.limits: dict[int, int] = {}
         self._expert: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._agent: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque()
-        self._agent_lengths: deque[int] = deque()  # episode length of each agent entry
         self._agent_size = 0
         self._expert_size = 0
         self.admitted = 0
@@ -104,7 +103,6 @@ class DemoBuffer:
             )
         )
         self._agent_size += len(obs)
-        self._agent_lengths.append(int(length))
         while self._agent and self._expert_size + self._agent_size > self.capacity:
             self._drop_oldest()
         self.admitted += 1
@@ -114,7 +112,6 @@ class DemoBuffer:
     def _drop_oldest(self) -> None:
         _, _, mask, _ = self._agent.popleft()
         self._agent_size -= len(mask)
-        self._agent_lengths.popleft()
 
     # --- using ------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -151,7 +148,6 @@ class DemoBuffer:
             out[f"agent.{i}.chunks"] = torch.as_tensor(c)
             out[f"agent.{i}.mask"] = torch.as_tensor(m)
             out[f"agent.{i}.task"] = torch.as_tensor(t)
-        out["agent_lengths"] = torch.tensor(list(self._agent_lengths), dtype=torch.long)
         out["limits"] = torch.tensor(sorted(self.limits.items())).reshape(-1, 2)
         return out
 
@@ -161,11 +157,9 @@ class DemoBuffer:
         self.rejected_too_long = counters[3]
         while self._agent:
             self._drop_oldest()
-        lengths = tensors["agent_lengths"].tolist()
         for i in range(n):
             ep = tuple(tensors[f"agent.{i}.{k}"].numpy() for k in ("obs", "chunks", "mask", "task"))
             self._agent.append(ep)
-            self._agent_lengths.append(int(lengths[i]))
             self._agent_size += len(ep[0])
         self.limits = {int(k): int(v) for k, v in tensors["limits"].tolist()}
         self._cache = None

@@ -31,8 +31,8 @@ class FailedGoalReplay:
         if min(max_tries, capacity) < 1:
             raise ConfigError(f"max_tries and capacity must be >= 1, got {max_tries}, {capacity}")
         self.prob, self.max_tries, self.capacity = prob, max_tries, capacity
-        # task -> {goal seed: [failed replays, successes] so far}; dicts keep insertion order
-        self.goals: dict[int, dict[int, list[int]]] = {}
+        # task -> {goal seed: failed replays so far}; dicts keep insertion order
+        self.goals: dict[int, dict[int, int]] = {}
         self.replayed = 0  # episodes that replayed a stored goal
         self.solved = 0  # stored goals later solved by a replay
         self.dropped = 0  # stored goals given up after max_tries failed replays, or evicted
@@ -67,30 +67,27 @@ class FailedGoalReplay:
         if replayed:
             self.replayed += 1
         if goal in stored:
-            counts = stored[goal]
             if success:
                 del stored[goal]
                 self.solved += 1
             elif replayed:
-                counts[0] += 1
-                if counts[0] >= self.max_tries:
+                stored[goal] += 1
+                if stored[goal] >= self.max_tries:
                     del stored[goal]
                     self.dropped += 1
             return
         if not success:
-            stored[goal] = [0, 0]
+            stored[goal] = 0
             if len(stored) > self.capacity:
                 del stored[next(iter(stored))]
                 self.dropped += 1
 
     def state(self) -> dict:
         return {
-            "goals": {str(t): [[g, *c] for g, c in d.items()] for t, d in self.goals.items()},
+            "goals": {str(t): [[g, f] for g, f in d.items()] for t, d in self.goals.items()},
             "counters": [self.replayed, self.solved, self.dropped],
         }
 
     def load_state(self, state: dict) -> None:
-        self.goals = {
-            int(t): {int(g): [int(f), int(n)] for g, f, n in d} for t, d in state["goals"].items()
-        }
+        self.goals = {int(t): {int(g): int(f) for g, f in d} for t, d in state["goals"].items()}
         self.replayed, self.solved, self.dropped = (int(x) for x in state["counters"])
