@@ -29,8 +29,9 @@ class CollectConfig:
     """HDF5 file to write (robomimic layout)."""
     episodes_per_task: int = 10
     """Successful episodes to keep per task."""
-    max_steps: int = 200
-    """An attempt that has not succeeded within this many steps is discarded."""
+    max_steps: int = 0
+    """An attempt that has not succeeded within this many steps is discarded (0: the
+    suite's `demo_max_steps`: 200 for MetaWorld, the 400-step episode for ALOHA)."""
     seed: int = 0
     """First goal seed; attempt j of a task uses goal seed `seed + j`."""
     max_attempts_factor: int = 4
@@ -51,8 +52,10 @@ class CollectConfig:
     def validate(self) -> None:
         if self.episodes_per_task < 1:
             raise ConfigError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
-        if self.max_steps < 1:
-            raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.max_steps < 0:
+            raise ConfigError(
+                f"max_steps must be >= 0 (0: the suite's limit), got {self.max_steps}"
+            )
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if not 0.0 <= self.action_noise <= 1.0:
@@ -77,6 +80,8 @@ def _collect_task(args) -> tuple[list[Episode], int]:
         goal_seed = seed + attempts
         attempts += 1
         obs, _ = env.reset(seed=goal_seed)
+        if hasattr(expert, "reset"):  # experts that plan per episode (ALOHA)
+            expert.reset()
         obs_l, act_l, exe_l, rew_l, done_l = [], [], [], [], []
         success = False
         for _ in range(max_steps):
@@ -84,7 +89,7 @@ def _collect_task(args) -> tuple[list[Episode], int]:
             executed = action
             if noise > 0:
                 executed = action + rng.normal(0.0, noise, action.shape).astype(np.float32)
-                executed = np.clip(executed, -1.0, 1.0)
+                executed = np.clip(executed, env.action_space.low, env.action_space.high)
             obs_l.append(obs)
             act_l.append(action)
             exe_l.append(executed)
@@ -120,12 +125,13 @@ def collect_demos(cfg: CollectConfig) -> dict:
     """
     cfg.validate()
     suite = get_suite(cfg.env)
+    max_steps = cfg.max_steps or suite.demo_max_steps or suite.max_episode_steps
     jobs = [
         (
             cfg.env,
             t,
             cfg.episodes_per_task,
-            cfg.max_steps,
+            max_steps,
             cfg.seed,
             cfg.max_attempts_factor * cfg.episodes_per_task,
             cfg.expert_fixes,
@@ -159,7 +165,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
     env_args = {
         "env": cfg.env,
         "tasks": list(suite.tasks),
-        "max_steps": cfg.max_steps,
+        "max_steps": max_steps,
         "seed": cfg.seed,
         "episodes_per_task": cfg.episodes_per_task,
         "expert_fixes": cfg.expert_fixes,

@@ -300,4 +300,5 @@ def metaworld_suite(rest: str) -> Suite:
         MAX_EPISODE_STEPS,
         obs_slices=dict(POSITION_SLICES),
         obs_features={"metaworld_relative": RELATIVE_FEATURES},
+        demo_max_steps=200,  # the scripts succeed well within it; a slower attempt is dropped
     )

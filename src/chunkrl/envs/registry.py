@@ -36,6 +36,9 @@ class Suite:
     max_episode_steps: int
     obs_slices: dict[str, tuple[int, int]] = field(default_factory=dict)
     obs_features: dict[str, dict] = field(default_factory=dict)
+    demo_max_steps: int = 0
+    """Steps a scripted demo may take before `chunkrl collect` discards it (0: the episode
+    limit)."""
 
     def feature_spec(self, name: str) -> dict:
         """A copy of feature set `name`'s spec ("" = no features: `{}`)."""

@@ -1,8 +1,10 @@
 """Scripted experts that make demonstrations, one module per suite, and `ScriptedPolicy`,
 which runs them through the same evaluation as learned policies."""
 
+from chunkrl.experts import aloha as _aloha  # noqa: F401  (registers the ALOHA expert)
+from chunkrl.experts.aloha import AlohaExpert
 from chunkrl.experts.metaworld import MetaWorldExpert
 from chunkrl.experts.registry import make_expert, register_expert
 from chunkrl.experts.scripted import ScriptedPolicy
 
-__all__ = ["MetaWorldExpert", "ScriptedPolicy", "make_expert", "register_expert"]
+__all__ = ["AlohaExpert", "MetaWorldExpert", "ScriptedPolicy", "make_expert", "register_expert"]
