@@ -68,11 +68,16 @@ def rollout_batch(ac, rollout, gamma: float, lam: float) -> dict[str, torch.Tens
         gamma,
         lam,
     )
-    return {
-        "obs": rollout.obs.flatten(0, 1),
+    obs = rollout.obs.flatten(0, 1)
+    batch = {
+        "obs": obs,
         "chunks": rollout.chunks.flatten(0, 1),
         "logp": rollout.logp.flatten(),
         "values": rollout.values.flatten(),
         "adv": adv.flatten(),
         "ret": ret.flatten(),
     }
+    cache = ac.frozen_output(obs)  # a frozen family runs once per rollout, not per epoch
+    if cache is not None:
+        batch["cache"] = cache
+    return batch

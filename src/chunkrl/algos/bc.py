@@ -27,6 +27,7 @@ from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import eval_point
 from chunkrl.policies import FAMILIES, PolicyConfig
+from chunkrl.policies.act import ACTSettings
 from chunkrl.policies.features import ObsFeatures
 
 log = logging.getLogger(__name__)
@@ -48,7 +49,19 @@ class BCPolicyConfig:
     task_heads: bool = False
     """One output layer per task on shared hidden layers (needs a task one-hot observation)."""
     loss: Literal["mse", "l1"] = "mse"
-    """MSE or L1 on the predicted chunk (normalised action units)."""
+    """mlp: MSE or L1 on the predicted chunk (normalised action units)."""
+    act: ACTSettings = field(default_factory=ACTSettings)
+    """act: sizes, CVAE and beta_KL (policies/act.py)."""
+
+    def family_settings(self) -> dict:
+        """The shared fields plus the chosen family's own group (e.g. `act`)."""
+        shared = {k: v for k, v in asdict(self).items() if k not in _FAMILY_GROUPS}
+        group = getattr(self, self.family, None) if self.family in _FAMILY_GROUPS else None
+        return {**shared, **(asdict(group) if group is not None else {})}
+
+
+_FAMILY_GROUPS = ("act",)
+"""BCPolicyConfig fields that hold one family's own settings, named after the family."""
 
 
 @dataclass
@@ -153,7 +166,10 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
             f"over its {len(tasks)} tasks (a multi-task env such as metaworld/mt10 has one)"
         )
     config_cls = FAMILIES[p.family].config_cls
-    own = {k: v for k, v in asdict(p).items() if k in config_cls.__dataclass_fields__}
+    fields = config_cls.__dataclass_fields__
+    own = {k: v for k, v in p.family_settings().items() if k in fields}
+    if "token_slices" in fields:  # one token per named observation group of the suite
+        own["token_slices"] = {k: list(v) for k, v in get_suite(meta["env"]).obs_slices.items()}
     pcfg = config_cls(
         **own,
         obs_dim=windows.obs.shape[1],

@@ -108,6 +108,8 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) ->
         batch = rollout_batch(p.ac, rollout, cfg.ppo.gamma, cfg.ppo.gae_lambda)
         beta = ppo_weight(s.env_steps, cfg.ppo.warmup_steps)
         p.kl.set_iteration(s.iteration - 1)
+        if p.kl.beta > 0:
+            batch["prior_mean"] = p.kl.prior_means(batch["obs"])
         stats = ppo_update(p.ac, p.opt, batch, cfg.ppo, beta, p.aux, p.gens["minibatch"])
         if p.self_bc is not None and cfg.bc.extra_steps:
             losses = p.self_bc.extra_steps(p.ac, p.opt, cfg.bc.extra_steps, cfg.ppo.max_grad_norm)

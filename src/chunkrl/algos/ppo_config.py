@@ -86,9 +86,11 @@ class PPOCoreConfig:
     """Log-std of the Gaussian head when the checkpoint has none (a BC policy)."""
     value_task_heads: bool = True
     """One value output layer per task (needs a task one-hot in the observation)."""
-    trainable: Literal["all", "heads"] = "all"
-    """What the policy loss trains: everything, or only the Gaussian head's log-std (the
-    family's weights frozen, e.g. a pretrained ACT); the value head always trains."""
+    trainable: Literal["all", "heads", "action_head", "residual"] = "all"
+    """What the policy loss trains besides the log-std (the value head always trains):
+    the whole family ("all"), nothing more ("heads": the family frozen, e.g. a pretrained
+    ACT), the family's output layer ("action_head", ACT), or a zero-initialised residual
+    MLP added to the frozen family's chunk ("residual")."""
     kl_coef: float = 0.0
     """beta_KL of the anchor KL(pi || pi_0) to the initial policy (0: off)."""
     kl_decay: float = 1.0
@@ -214,4 +216,37 @@ PRESETS: dict[str, PPOConfig] = {
         bc={"length_limit": 200},
         starts={"goal_replay": 0.0, "demo_starts": 0.5},
     ),
+    # ACT-RL (SPEC 2.2) on ALOHA from an ACT checkpoint: the ACT frozen, k = 8 of its chunk,
+    # no self-BC; --env.name aloha/insertion for the cross-task runs (BENCHMARKS.md)
+    "aloha-chunk": _preset(
+        env={
+            "task_sampling": "uniform",
+            "episode_steps": 400,
+            # staged 0-4 a step -> at most 0.05; the bonus is 0.05 / (1 - gamma)
+            "reward": RewardConfig(scale=0.0125, success_bonus=10.0),
+        },
+        ppo={
+            "steps": 1_000_000,
+            "chunk": 8,
+            "rollout_chunks": 64,  # 4 envs x 64 x 8 = 2048 steps an iteration
+            "minibatch_size": 64,
+            "actor_lr": 3e-5,
+            "gamma": 0.995,
+            "clip": 0.1,
+            "warmup_steps": 0,
+            "init_log_std": -2.0,
+            "value_task_heads": False,
+            "trainable": "heads",
+            "kl_coef": 1e-4,
+            "kl_decay": 0.995,
+        },
+        bc={"enabled": False},
+        starts={"goal_replay": 0.0},
+        eval={"every": 100_000, "episodes": 10, "max_episode_steps": 400},
+    ),
 }
+# action level: the same with k = 1 (2048 steps an iteration as well)
+PRESETS["aloha-action"] = replace(
+    PRESETS["aloha-chunk"],
+    ppo=replace(PRESETS["aloha-chunk"].ppo, chunk=1, rollout_chunks=512),
+)

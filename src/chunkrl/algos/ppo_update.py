@@ -16,13 +16,16 @@ from chunkrl.algos.demo_buffer import DemoBuffer
 from chunkrl.policies import GaussianChunkHead
 
 
-def ppo_losses(ac, obs, chunks, old_logp, old_values, adv, returns, clip, value_clip) -> dict:
+def ppo_losses(
+    ac, obs, chunks, old_logp, old_values, adv, returns, clip, value_clip, cache=None
+) -> dict:
     """Clipped surrogate on whole-chunk likelihood ratios, (clipped) value loss, entropy.
 
     `chunks` `(B, k, A)` normalised; the ratio is `exp(sum of k*A log-prob differences)`;
-    advantages are normalised per minibatch."""
+    advantages are normalised per minibatch. `cache`: the frozen family's output
+    (`ActorCritic.frozen_output`), computed once per rollout."""
     k = chunks.shape[1]
-    dist = ac.distribution(obs, k)
+    dist = ac.distribution(obs, k, cache)
     log_ratio = GaussianChunkHead.log_prob(dist, chunks) - old_logp
     ratio = log_ratio.exp()
     a = adv
@@ -64,7 +67,7 @@ class SelfBC:
     def __init__(self, buffer: DemoBuffer, coef: float, batch_size: int, gen: torch.Generator):
         self.buffer, self.coef, self.batch_size, self.gen = buffer, coef, batch_size, gen
 
-    def loss(self, ac, obs, dist) -> tuple[torch.Tensor, float] | None:
+    def loss(self, ac, obs, dist, **_) -> tuple[torch.Tensor, float] | None:
         bc = bc_nll(ac, *self.buffer.sample(self.batch_size, self.gen))
         return self.coef * bc, bc.item()
 
@@ -92,11 +95,20 @@ class KLAnchor:
     def set_iteration(self, iteration: int) -> None:
         self.beta = self.coef * self.decay**iteration
 
-    def loss(self, ac, obs, dist) -> tuple[torch.Tensor, float] | None:
+    def prior_means(self, obs: torch.Tensor) -> torch.Tensor:
+        """The prior's chunk means for a rollout's observations (once per rollout)."""
+        with torch.no_grad():
+            return self.prior.mean(obs)
+
+    def loss(self, ac, obs, dist, prior_mean=None) -> tuple[torch.Tensor, float] | None:
         if self.beta <= 0:
             return None
         with torch.no_grad():
-            prior = self.prior.distribution(obs, dist.loc.shape[1])
+            k = dist.loc.shape[1]
+            if prior_mean is None:
+                prior = self.prior.distribution(obs, k)
+            else:
+                prior = self.prior.gaussian.distribution(prior_mean[:, :k])
         kl = GaussianChunkHead.kl(dist, prior).mean()
         return self.beta * kl, kl.item()
 
@@ -116,12 +128,14 @@ def ppo_update(ac, opt, batch: dict, cfg, beta: float, aux: list, gen: torch.Gen
                 *(batch[key][idx] for key in ("obs", "chunks", "logp", "values", "adv", "ret")),
                 cfg.clip,
                 cfg.value_clip,
+                batch["cache"][idx] if "cache" in batch else None,
             )
             loss = (
                 beta * (out["policy"] - cfg.ent_coef * out["entropy"]) + cfg.vf_coef * out["value"]
             )
             for term in aux:
-                got = term.loss(ac, batch["obs"][idx], out["dist"])
+                extra = {"prior_mean": batch["prior_mean"][idx]} if "prior_mean" in batch else {}
+                got = term.loss(ac, batch["obs"][idx], out["dist"], **extra)
                 if got is not None:
                     loss = loss + got[0]
                     stats.setdefault(term.name, []).append(got[1])

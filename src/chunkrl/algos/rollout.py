@@ -53,7 +53,7 @@ class EpisodeEnd:
     obs: np.ndarray
     """`(length, obs_dim)`: the observation each step was taken in."""
     actions: np.ndarray
-    """`(length, action_dim)`: the actions the env executed (clipped to [-1, 1])."""
+    """`(length, action_dim)`: the actions the env executed (clipped to its action space)."""
 
 
 class ChunkRolloutCollector:
@@ -135,7 +135,8 @@ class ChunkRolloutCollector:
             buf["final_obs"][t] = torch.as_tensor(out.final_obs)
             env_steps += int(out.steps.sum())
             sim_wall += out.sim_wall
-            ends += self._bookkeep(out, np.clip(env_chunk, -1.0, 1.0))
+            space = self.venv.single_action_space  # what the env executes: clipped to it
+            ends += self._bookkeep(out, np.clip(env_chunk, space.low, space.high))
             self.obs = out.obs
         rollout = Rollout(
             **buf,

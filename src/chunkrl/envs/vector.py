@@ -49,7 +49,8 @@ class VecChunkStep:
     `steps`), so a caller can keep every step of an episode, not only chunk starts.
     Episode statistics (`episode_*`) are valid where `terminated | truncated`;
     `episode_first_success` is the step of the first success (0: none), which is the episode's
-    length when it terminates on success.
+    length when it terminates on success; `episode_max_stage` the highest `info["stage"]` of
+    the episode (suites with staged rewards, e.g. ALOHA's 0-4; 0 elsewhere).
     `sim_seconds` is the time each env spent simulating its part of the call (its steps and
     an auto-reset; not rendering) and `sim_wall` the busiest worker's total: what the call
     would have taken with nothing but the simulator running.
@@ -68,6 +69,7 @@ class VecChunkStep:
     episode_length: np.ndarray
     episode_success: np.ndarray
     episode_first_success: np.ndarray
+    episode_max_stage: np.ndarray
     sim_seconds: np.ndarray
     frames: dict[int, list[np.ndarray]]
     sim_wall: float = 0.0
@@ -97,6 +99,7 @@ class _EnvGroup:
         self.ep_length = np.zeros(n, np.int64)
         self.ep_success = np.zeros(n, bool)
         self.ep_first_success = np.zeros(n, np.int64)
+        self.ep_max_stage = np.zeros(n, np.int64)
         self.last_obs = [None] * n
 
     def spaces(self):
@@ -119,6 +122,7 @@ class _EnvGroup:
             self.ep_length[i] = 0
             self.ep_success[i] = False
             self.ep_first_success[i] = 0
+            self.ep_max_stage[i] = 0
             self.last_obs[i] = o
             obs.append(o)
         return np.stack(obs)
@@ -147,6 +151,7 @@ class _EnvGroup:
             "episode_length": np.zeros(n, np.int64),
             "episode_success": np.zeros(n, bool),
             "episode_first_success": np.zeros(n, np.int64),
+            "episode_max_stage": np.zeros(n, np.int64),
             "sim_seconds": np.zeros(n),
             "frames": {},
         }
@@ -162,6 +167,7 @@ class _EnvGroup:
                 out["step_obs"][i, k] = obs
                 obs, r, term, trunc, info = env.step(chunks[i, k])
                 out["rewards"][i, k] = r
+                self.ep_max_stage[i] = max(self.ep_max_stage[i], info.get("stage", 0))
                 if info.get("success", False):
                     out["success"][i] = True
                     if not self.ep_first_success[i]:
@@ -189,6 +195,7 @@ class _EnvGroup:
                 out["episode_length"][i] = self.ep_length[i]
                 out["episode_success"][i] = self.ep_success[i]
                 out["episode_first_success"][i] = self.ep_first_success[i]
+                out["episode_max_stage"][i] = self.ep_max_stage[i]
                 if self.autoreset:
                     obs = self.reset([i], [None if next_reset is None else next_reset[i]])[0]
             out["sim_seconds"][i] = time.perf_counter() - t0 - render_s

@@ -28,8 +28,10 @@ def shortest_fraction_mean(lengths, fraction: float = 0.1) -> float:
     return float(x[:k].mean())
 
 
-def summarize(successes, returns, lengths, queries=None, seconds=None) -> dict:
-    """Per-group metrics. `lengths` are episode lengths (steps to success for successes)."""
+def summarize(successes, returns, lengths, queries=None, seconds=None, stages=None) -> dict:
+    """Per-group metrics. `lengths` are episode lengths (steps to success for successes);
+    `stages` each episode's highest reward stage (staged suites: the mean, and the rate of
+    reaching stage 4, which is gym-aloha's own success)."""
     s = np.asarray(successes, bool)
     lengths = np.asarray(lengths, dtype=np.float64)
     ok = lengths[s]
@@ -45,6 +47,10 @@ def summarize(successes, returns, lengths, queries=None, seconds=None) -> dict:
     }
     if queries is not None:
         out["queries_per_episode"] = float(np.mean(queries))
+    if stages is not None and len(stages) and max(stages) > 0:
+        st = np.asarray(stages, dtype=np.float64)
+        out["max_stage"] = float(st.mean())
+        out["stage4"] = float((st >= 4).mean())
     if seconds is not None and lengths.sum() > 0:
         out["ms_per_step"] = 1000.0 * float(np.sum(seconds)) / float(lengths.sum())
     return out

@@ -24,6 +24,8 @@ def summarize_results(results: list[EpisodeResult]) -> dict:
     per_task = {t: _summ(rs) for t, rs in tasks.items()}
     pooled = _summ(results)
     pooled["success"] = float(np.mean([m["success"] for m in per_task.values()]))
+    if all("stage4" in m for m in per_task.values()):  # staged suites: tasks weigh equally
+        pooled["stage4"] = float(np.mean([m["stage4"] for m in per_task.values()]))
     return {"tasks": per_task, "mean": pooled}
 
 
@@ -34,6 +36,7 @@ def _summ(rs: list[EpisodeResult]) -> dict:
         [r.length for r in rs],
         [r.queries for r in rs],
         [r.seconds for r in rs],
+        [r.max_stage for r in rs],
     )
 
 
@@ -157,6 +160,7 @@ def eval_point(results: list[EpisodeResult], env_steps: int) -> dict:
         "success": s["mean"]["success"],
         "length_success": s["mean"]["length_success"],
         "tasks": {t: m["success"] for t, m in s["tasks"].items()},
+        **{k: s["mean"][k] for k in ("max_stage", "stage4") if k in s["mean"]},
     }
 
 

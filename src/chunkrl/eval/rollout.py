@@ -30,6 +30,8 @@ class EpisodeResult:
     length: int
     queries: int
     seconds: float
+    max_stage: int = 0
+    """Highest reward stage reached (staged suites: ALOHA's 0-4; 0 elsewhere)."""
     frames: list = field(default_factory=list, repr=False)
 
 
@@ -169,5 +171,6 @@ class _Episodes:
             length=int(out.episode_length[i]),
             queries=int(self.queries[i]),
             seconds=time.perf_counter() - self.t_start[i],
+            max_stage=int(out.episode_max_stage[i]),
             frames=self.frames[i] if self.recording[i] else [],
         )

@@ -1,6 +1,7 @@
 """Chunk policies (one module per family), the actor-critic wrapper RL trains, checkpoints."""
 
 from chunkrl.core.io import load_tensors, save_tensors
+from chunkrl.policies.act import ACTPolicy, ACTPolicyConfig
 from chunkrl.policies.actor_critic import ActorCritic
 from chunkrl.policies.base import ChunkPolicy, PolicyConfig
 from chunkrl.policies.checkpoint import (
@@ -15,6 +16,8 @@ from chunkrl.policies.heads import GaussianChunkHead, ValueHead
 from chunkrl.policies.mlp import MLPChunkPolicy, MLPPolicyConfig
 
 __all__ = [
+    "ACTPolicy",
+    "ACTPolicyConfig",
     "FAMILIES",
     "ActorCritic",
     "ChunkPolicy",

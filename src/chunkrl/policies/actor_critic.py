@@ -16,16 +16,23 @@ from torch.distributions import Normal
 
 from chunkrl.core.errors import ConfigError
 from chunkrl.policies.base import ChunkPolicy
-from chunkrl.policies.heads import GaussianChunkHead, ValueHead
+from chunkrl.policies.heads import GaussianChunkHead, ValueHead, mlp
 
-TRAINABLE = ("all", "heads")
+TRAINABLE = ("all", "heads", "action_head", "residual")
+FROZEN_MEAN = ("heads", "residual")
+"""Modes in which the family's chunk is a constant of the RL parameters."""
 
 
 class ActorCritic(nn.Module):
     """`policy` plus a Gaussian head and a value head.
 
     `trainable`: "all" trains the family's weights and both heads; "heads" freezes the
-    family (log-std and value head train; the chunk mean stays the policy's own).
+    family (log-std and value head train; the chunk mean stays the policy's own);
+    "action_head" also trains the family's output layer (a family that names one:
+    `policy.action_head` reading `policy.head_features(obs_in)`, e.g. ACT); "residual" adds a small MLP on the encoded observation
+    whose output (zero at the start) is added to the frozen family's chunk.
+    With the family frozen its per-observation output is a constant of the update:
+    `frozen_output(obs)` computes it once per rollout, `mean(obs, cache=...)` reuses it.
     `value_task_heads`: one value output layer per task, picked by the task one-hot the
     observation ends with (one entry per `policy.config.tasks`).
     """
@@ -36,12 +43,17 @@ class ActorCritic(nn.Module):
         init_log_std: float = -1.0,
         value_hidden: tuple[int, ...] = (256, 256),
         value_task_heads: bool = False,
-        trainable: Literal["all", "heads"] = "all",
+        trainable: Literal["all", "heads", "action_head", "residual"] = "all",
     ):
         super().__init__()
         cfg = policy.config
         if trainable not in TRAINABLE:
-            raise ConfigError(f"trainable must be 'all' or 'heads', got {trainable!r}")
+            raise ConfigError(f"trainable must be one of {', '.join(TRAINABLE)}; got {trainable!r}")
+        if trainable == "action_head" and not hasattr(policy, "head_features"):
+            raise ConfigError(
+                f"trainable='action_head': the {policy.family} family names no action head "
+                "(act does)"
+            )
         if not value_hidden or any(w < 1 for w in value_hidden):
             raise ConfigError(f"value_hidden must be positive widths, got {value_hidden}")
         if value_task_heads and not 0 < len(cfg.tasks) < cfg.obs_dim:
@@ -59,8 +71,16 @@ class ActorCritic(nn.Module):
         value_tasks = len(cfg.tasks) if value_task_heads else 0
         self.value_head = ValueHead(policy.input_dim, self.value_hidden, value_tasks)
         self.policy = policy
-        if trainable == "heads":
+        if trainable != "all":
             policy.requires_grad_(False)
+        if trainable == "action_head":
+            policy.action_head.requires_grad_(True)
+        self.residual = None
+        if trainable == "residual":  # after the policy: earlier modules' RNG draws unchanged
+            out = cfg.chunk_size * cfg.action_dim
+            self.residual = mlp(policy.input_dim, self.value_hidden, out)
+            nn.init.zeros_(self.residual[-1].weight)
+            nn.init.zeros_(self.residual[-1].bias)
 
     @property
     def config(self):
@@ -85,15 +105,41 @@ class ActorCritic(nn.Module):
 
     def train(self, mode: bool = True) -> ActorCritic:
         super().train(mode)
-        if self.trainable == "heads":
+        if self.trainable != "all":
             self.policy.eval()  # frozen: it runs as at inference (no dropout) while heads train
         return self
 
-    def distribution(self, obs: torch.Tensor, horizon: int | None = None) -> Normal:
+    def frozen_output(self, obs: torch.Tensor) -> torch.Tensor | None:
+        """What the frozen family computes for raw obs `(B, obs_dim)` (None when it trains):
+        its chunk `(B, h, A)`, or for "action_head" the features the head reads."""
+        if self.trainable == "all":
+            return None
+        with torch.no_grad():
+            obs_in = self.policy.encode_obs(obs)
+            if self.trainable == "action_head":
+                return self.policy.head_features(obs_in)
+            return self.policy.mean_chunk(obs_in, self.policy.task_onehot(obs))
+
+    def mean(self, obs: torch.Tensor, cache: torch.Tensor | None = None) -> torch.Tensor:
+        """The Gaussian's mean, a normalised chunk `(B, h, A)`; `cache` is
+        `frozen_output(obs)` computed earlier (the frozen part is then not run again)."""
+        if self.trainable == "all":
+            return self.policy.mean(obs)
+        cache = self.frozen_output(obs) if cache is None else cache
+        if self.trainable == "action_head":
+            return self.policy.action_head(cache)
+        if self.residual is not None:
+            delta = self.residual(self.policy.encode_obs(obs))
+            return cache + delta.view_as(cache)
+        return cache
+
+    def distribution(
+        self, obs: torch.Tensor, horizon: int | None = None, cache: torch.Tensor | None = None
+    ) -> Normal:
         """Raw obs `(B, obs_dim)` -> Gaussian over normalised chunks `(B, k, A)` for the first
         `k = horizon` actions (default all `h`): RL that executes only `k` actions scores
-        only those."""
-        mean = self.policy.mean(obs)
+        only those. `cache`: see `mean`."""
+        mean = self.mean(obs, cache)
         return self.gaussian.distribution(mean[:, : horizon or self.chunk_size])
 
     def log_prob(
@@ -112,16 +158,23 @@ class ActorCritic(nn.Module):
     def predict(self, obs: np.ndarray | torch.Tensor, deterministic: bool = True) -> np.ndarray:
         """Env-space chunks `(B, h, A)`: the policy's own, or (`deterministic=False`) a
         sample from the Gaussian around it."""
-        if deterministic:
-            return self.policy.predict(obs)
         obs_t = self.policy.obs_tensor(obs)
-        chunk = self.gaussian.distribution(self.policy.mean(obs_t)).sample()
+        if deterministic:
+            return self.normalizer.unnormalize_actions(self.mean(obs_t)).numpy()
+        chunk = self.gaussian.distribution(self.mean(obs_t)).sample()
         return self.normalizer.unnormalize_actions(chunk).numpy()
 
     def actor_parameters(self) -> list[nn.Parameter]:
-        """What the policy loss trains: the log-std, and the family unless frozen."""
-        frozen = self.trainable == "heads"
-        return list(self.gaussian.parameters()) + ([] if frozen else list(self.policy.parameters()))
+        """What the policy loss trains: the log-std, and what `trainable` unfreezes."""
+        extra = {
+            "all": self.policy,
+            "heads": None,
+            "action_head": getattr(self.policy, "action_head", None),
+            "residual": self.residual,
+        }[self.trainable]
+        return list(self.gaussian.parameters()) + (
+            [] if extra is None else list(extra.parameters())
+        )
 
     def critic_parameters(self) -> list[nn.Parameter]:
         return list(self.value_head.parameters())

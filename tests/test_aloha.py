@@ -1,0 +1,252 @@
+"""ALOHA suites, scripted experts, the ACT family and ACT-RL's trainable modes."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from chunkrl.algos.bc import BCConfig, BCEvalConfig, BCOptimConfig, BCPolicyConfig, train_bc
+from chunkrl.algos.ppo_update import ppo_update
+from chunkrl.algos.run_dir import RunConfig
+from chunkrl.core import ConfigError
+from chunkrl.data import make_chunk_windows, read_episodes
+from chunkrl.data.collect import CollectConfig, collect_demos
+from chunkrl.envs import ChunkVecEnv, ResetSpec, make_env, task_env_fns
+from chunkrl.envs.aloha import OBS_SLICES, sample_object_pose, stage_and_strict
+from chunkrl.eval import evaluate
+from chunkrl.experts.aloha import AlohaExpert
+from chunkrl.policies import ActorCritic, MLPChunkPolicy, MLPPolicyConfig, load_policy
+from chunkrl.policies.act import ACTPolicy, ACTPolicyConfig
+
+TOKENS = {k: list(v) for k, v in OBS_SLICES.items()}
+LEFT, RIGHT = "vx300s_left/10_left_gripper_finger", "vx300s_right/10_right_gripper_finger"
+
+
+def _act(chunk=5, cvae=True, seed=0, **kw) -> ACTPolicy:
+    torch.manual_seed(seed)
+    cfg = ACTPolicyConfig(
+        obs_dim=51,
+        action_dim=14,
+        chunk_size=chunk,
+        d_model=32,
+        heads=2,
+        enc_layers=1,
+        ff_dim=64,
+        latent_dim=4,
+        cvae=cvae,
+        token_slices=TOKENS,
+        **kw,
+    )
+    return ACTPolicy(cfg)
+
+
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
+def test_scripted_expert_succeeds_strictly(task):
+    env = make_env(f"aloha/{task}")
+    for seed in (0, 1):
+        expert = AlohaExpert(task)
+        obs, _ = env.reset(seed=seed)
+        stages = []
+        for _ in range(400):
+            obs, reward, term, trunc, info = env.step(expert.act(obs))
+            stages.append(info["stage"])
+            if term or trunc:
+                break
+        assert info["success"] and term and reward == 4.0, (task, seed)
+        assert max(stages) == 4 and 250 < len(stages) < 400
+
+
+def test_object_poses_are_per_env_and_seeded():
+    # two workers, two envs each; the same seed gives the same pose in any worker, and an
+    # env keeps its own pose while its neighbours reset to others (no shared BOX_POSE)
+    fns = task_env_fns("aloha/insertion", envs_per_task=4)
+    venv = ChunkVecEnv(fns, num_workers=2, autoreset=False)
+    try:
+        obs = venv.reset_envs([0, 1, 2, 3], [ResetSpec(seed=s) for s in (5, 6, 5, 7)])
+        objects = obs[:, 35:49]
+        np.testing.assert_allclose(objects[0], sample_object_pose("insertion", 5), atol=1e-6)
+        np.testing.assert_array_equal(objects[0], objects[2])
+        assert not np.allclose(objects[0], objects[1]) and not np.allclose(objects[1], objects[3])
+        assert np.all(obs[:, 28:35] == 0) and np.all(obs[:, 49:] == [0, 1])  # no cube; one-hot
+        again = venv.reset_envs([1], [ResetSpec(seed=6)])
+        np.testing.assert_array_equal(again[0, 35:49], objects[1])
+    finally:
+        venv.close()
+
+
+def test_strict_success_on_hand_made_contacts():
+    peg_in = {("red_peg", "pin"), ("red_peg", RIGHT), ("socket-1", LEFT)}
+    assert stage_and_strict("insertion", peg_in) == (4, True)
+    knocked_in = {("red_peg", "pin"), ("socket-1", LEFT)}  # peg not held: gym-aloha's 4 only
+    assert stage_and_strict("insertion", knocked_in) == (4, False)
+    resting = peg_in | {("socket-2", "table")}
+    assert stage_and_strict("insertion", resting) == (4, False)
+    assert stage_and_strict("insertion", {("red_peg", RIGHT), ("socket-3", LEFT)}) == (2, False)
+    both_hold = {("red_box", LEFT), ("red_box", RIGHT)}  # mid handover: gym-aloha's 4
+    assert stage_and_strict("transfer_cube", both_hold) == (4, False)
+    assert stage_and_strict("transfer_cube", {("red_box", LEFT)}) == (4, True)
+    assert stage_and_strict("transfer_cube", {("red_box", LEFT), ("red_box", "table")}) == (
+        3,
+        False,
+    )
+    assert stage_and_strict("transfer_cube", {("red_box", RIGHT), ("red_box", "table")}) == (
+        1,
+        False,
+    )
+
+
+def test_act_shapes_and_deterministic_mean():
+    policy = _act(chunk=6).eval()
+    obs = torch.randn(3, 51)
+    assert policy.mean(obs).shape == (3, 6, 14)
+    assert torch.equal(policy.mean(obs), policy.mean(obs))  # z = 0 at inference
+    assert policy.predict(obs.numpy()).shape == (3, 6, 14)
+    # one token per observation group plus the latent
+    assert policy.tokens(policy.encode_obs(obs), torch.zeros(3, 4)).shape == (3, 7, 32)
+
+
+def test_act_kl_term_matches_the_closed_form(monkeypatch):
+    policy = _act(chunk=4, kl_weight=2.0)
+    mu = torch.tensor([[0.5, -1.0, 0.0, 2.0], [0.0, 0.0, 0.0, 0.0]])
+    logvar = torch.tensor([[0.0, math.log(4.0), -1.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    monkeypatch.setattr(policy, "posterior", lambda *a: (mu, logvar))
+    batch = {
+        "obs": torch.randn(2, 51),
+        "actions": torch.randn(2, 4, 14),
+        "mask": torch.ones(2, 4, dtype=torch.bool),
+    }
+    # KL(N(mu, s^2) || N(0, 1)) = (s^2 + mu^2 - 1 - log s^2) / 2 per dim, summed, batch-mean
+    row0 = 0.5 * ((1 + 0.25 - 1 - 0) + (4 + 1 - 1 - math.log(4)) + (math.exp(-1) + 1 - 1))
+    row0 += 0.5 * (1 + 4 - 1 - 0)
+    terms = policy.loss_terms(batch)
+    assert terms["kl"].item() == pytest.approx(2.0 * row0 / 2, rel=1e-5)
+
+
+def test_act_loss_ignores_padding():
+    policy = _act(chunk=4, cvae=False).eval()
+    obs = torch.randn(2, 51)
+    actions = torch.randn(2, 4, 14)
+    mask = torch.tensor([[True, True, False, False], [True, True, True, True]])
+    base = policy.loss({"obs": obs, "actions": actions, "mask": mask})
+    actions[0, 2:] += 100.0  # padded steps change: the loss must not
+    assert policy.loss({"obs": obs, "actions": actions, "mask": mask}).item() == pytest.approx(
+        base.item()
+    )
+
+
+@pytest.fixture(scope="module")
+def cube_demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("aloha") / "cube.h5"
+    collect_demos(
+        CollectConfig(env="aloha/transfer_cube", out=out, episodes_per_task=2, num_workers=0)
+    )
+    return out
+
+
+def test_collect_keeps_strict_successes(cube_demos):
+    episodes, meta = read_episodes(cube_demos)
+    assert len(episodes) == 2 and meta["max_steps"] == 400
+    assert all(e.success and e.dones[-1] and e.obs.shape[1] == 51 for e in episodes)
+
+
+def test_tiny_act_bc_loss_falls_and_runs_with_every_executor(cube_demos, tmp_path):
+    cfg = BCConfig(
+        dataset=cube_demos,
+        run=RunConfig(run_dir=tmp_path / "bc", seed=0, num_workers=0),
+        policy=BCPolicyConfig(family="act", chunk_size=10),
+        optim=BCOptimConfig(steps=80, batch_size=32, lr=1e-3),
+        eval=BCEvalConfig(episodes=0),
+        log_every=20,
+    )
+    cfg.policy.act.d_model, cfg.policy.act.heads, cfg.policy.act.enc_layers = 32, 2, 1
+    cfg.policy.act.ff_dim = 64
+    out = train_bc(cfg)
+    policy = load_policy(out["policy"]).eval()
+    assert isinstance(policy, ACTPolicy) and policy.config.token_slices["peg"] == [35, 42]
+    torch.manual_seed(0)
+    fresh = ACTPolicy(policy.config).eval()  # the same network before training
+    fresh.normalizer.load_state_dict(policy.normalizer.state_dict())
+    windows = make_chunk_windows(read_episodes(cube_demos)[0], 10)
+    obs, actions, mask = windows.sample(256, torch.Generator().manual_seed(1))
+
+    def l1(p):  # the inference chunk (z = 0) against the demos
+        err = (p.mean(obs) - p.normalizer.normalize_actions(actions)).abs()
+        return (err * mask[..., None]).sum().item() / (mask.sum().item() * 14)
+
+    with torch.no_grad():
+        assert l1(policy) < 0.7 * l1(fresh), (l1(fresh), l1(policy))
+    for executor in ("open_loop", "temporal_ensemble"):
+        res = evaluate(
+            policy,
+            "aloha/transfer_cube",
+            1,
+            executor=executor,
+            num_workers=0,
+            max_episode_steps=30,
+            progress=False,
+        )
+        assert res[0].length == 30 and res[0].queries == (3 if executor == "open_loop" else 30)
+
+
+def _fake_batch(n=16, k=4):
+    g = torch.Generator().manual_seed(0)
+    return {
+        "obs": torch.randn(n, 51, generator=g),
+        "chunks": torch.randn(n, k, 14, generator=g),
+        "logp": torch.full((n,), -50.0),
+        "values": torch.zeros(n),
+        "adv": torch.randn(n, generator=g),
+        "ret": torch.randn(n, generator=g),
+    }
+
+
+class _Core:
+    epochs, minibatch_size, clip, value_clip, ent_coef, vf_coef = 2, 8, 0.1, None, 0.0, 0.5
+    max_grad_norm, target_kl = 0.5, None
+
+
+def _update(ac, batch):
+    opt = torch.optim.Adam(
+        [{"params": ac.actor_parameters(), "lr": 1e-3}, {"params": ac.critic_parameters()}],
+        lr=1e-2,
+    )
+    with torch.no_grad():  # sampled by this policy: every ratio starts at 1
+        batch = {**batch, "logp": ac.log_prob(batch["obs"], batch["chunks"])}
+    cache = ac.frozen_output(batch["obs"])
+    if cache is not None:
+        batch = {**batch, "cache": cache}
+    ppo_update(ac, opt, batch, _Core, 1.0, [], torch.Generator().manual_seed(0))
+
+
+def test_log_std_only_act_rl_leaves_the_mean_unchanged():
+    ac = ActorCritic(_act(chunk=4), trainable="heads").train()
+    batch = _fake_batch()
+    mean0 = ac.mean(batch["obs"]).clone()
+    weights0 = {k: v.clone() for k, v in ac.policy.state_dict().items()}
+    log_std0 = ac.gaussian.log_std.detach().clone()
+    _update(ac, batch)
+    assert torch.equal(ac.mean(batch["obs"]), mean0)
+    assert all(torch.equal(v, weights0[k]) for k, v in ac.policy.state_dict().items())
+    assert not torch.equal(ac.gaussian.log_std, log_std0)  # only the spread could move
+
+
+@pytest.mark.parametrize("mode", ["action_head", "residual"])
+def test_act_rl_modes_move_the_mean_and_keep_the_backbone(mode):
+    ac = ActorCritic(_act(chunk=4), trainable=mode).train()
+    batch = _fake_batch()
+    mean0 = ac.mean(batch["obs"]).detach().clone()
+    torch.testing.assert_close(mean0, ac.policy.mean(batch["obs"]).detach())  # starts as ACT
+    encoder0 = {k: v.clone() for k, v in ac.policy.encoder.state_dict().items()}
+    # the cache stands in for the frozen part exactly
+    cache = ac.frozen_output(batch["obs"])
+    torch.testing.assert_close(ac.mean(batch["obs"], cache), ac.mean(batch["obs"]))
+    _update(ac, batch)
+    assert not torch.allclose(ac.mean(batch["obs"]), mean0)
+    assert all(torch.equal(v, encoder0[k]) for k, v in ac.policy.encoder.state_dict().items())
+
+
+def test_action_head_mode_needs_a_family_that_names_one():
+    mlp = MLPChunkPolicy(MLPPolicyConfig(obs_dim=5, action_dim=2, chunk_size=3, hidden=(8,)))
+    with pytest.raises(ConfigError, match="names no action head"):
+        ActorCritic(mlp, trainable="action_head")
