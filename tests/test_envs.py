@@ -83,7 +83,7 @@ def test_discounted_sum():
 
 
 def test_unknown_env_lists_valid_names():
-    with pytest.raises(EnvError, match="valid names: metaworld/mt10"):
+    with pytest.raises(EnvError, match="valid names: aloha/transfer_cube, metaworld/mt10"):
         make_env("metaworld/nope-v3")
     with pytest.raises(EnvError, match="unknown env"):
         make_env("atari/pong")

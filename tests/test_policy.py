@@ -206,7 +206,7 @@ def test_trainable_heads_leaves_the_policy_untouched():
     for k, v in p.state_dict().items():
         assert torch.equal(v, before[k]), k
     assert not torch.equal(ac.gaussian.log_std, torch.full((3, 2), -1.0))
-    with pytest.raises(ConfigError, match="trainable must be 'all' or 'heads', got 'head'"):
+    with pytest.raises(ConfigError, match="trainable must be one of all, heads, .*; got 'head'"):
         ActorCritic(p, trainable="head")
 
 

@@ -126,6 +126,18 @@ BC_PRESETS: dict[str, BCConfig] = {
     "low-data": BCConfig(
         max_demos_per_task=2, policy=BCPolicyConfig(obs_features="metaworld_relative")
     ),
+    # ACT on 50 ALOHA demos (pass --dataset for Insertion): sizes that train here at
+    # ~7 updates/s on 2 cores (BENCHMARKS.md)
+    "aloha-act": BCConfig(
+        dataset=Path("runs/demos/aloha_transfer_cube_50.h5"),
+        policy=BCPolicyConfig(
+            family="act",
+            chunk_size=20,
+            act=ACTSettings(d_model=128, heads=4, enc_layers=2, ff_dim=512),
+        ),
+        optim=BCOptimConfig(steps=6000, batch_size=64, lr=3e-4),
+        eval=BCEvalConfig(episodes=50),
+    ),
 }
 
 

@@ -86,9 +86,11 @@ def valid_env_names() -> list[str]:
 
 
 def unknown_env(name: str) -> EnvError:
+    """One example per family (its first name), and where to find the rest."""
     names = valid_env_names()
+    firsts = [family.names()[0] for family in _FAMILIES.values()]
     return EnvError(
-        f"unknown env {name!r}; valid names: {', '.join(names[:3])}, ... "
+        f"unknown env {name!r}; valid names: {', '.join(firsts)}, ... "
         f"({len(names)} in all: `chunkrl envs` lists them)"
     )
 

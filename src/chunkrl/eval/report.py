@@ -76,6 +76,7 @@ def write_report(
             "return": r.ret,
             "length": r.length,
             "queries": r.queries,
+            "max_stage": r.max_stage,
         }
         for r in results
     ]

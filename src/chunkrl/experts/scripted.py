@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from chunkrl.core.errors import EnvError
 from chunkrl.envs import get_suite, make_env
 from chunkrl.experts.registry import make_expert
 
@@ -32,6 +33,11 @@ class ScriptedPolicy:
         self.config = _Config(env.observation_space.shape[0], env.action_space.shape[0], env_name)
         env.close()
         self.experts = [make_expert(env_name, t, fixes) for t in suite.tasks]
+        if any(hasattr(e, "reset") for e in self.experts):
+            raise EnvError(
+                f"the {env_name} experts plan once per episode and cannot run as a batched "
+                "policy; `chunkrl collect` reports their success rate"
+            )
         self.multitask = suite.multitask
 
     def eval(self):

@@ -1,0 +1,271 @@
+"""The ACT-RL table on ALOHA: ACT by BC, then chunk- vs action-level PPO on the frozen ACT.
+
+    .venv/bin/python benchmarks/aloha_act_rl.py --rows bc --seeds 0
+    .venv/bin/python benchmarks/aloha_act_rl.py --rows cross in-task --trainable residual --seeds 0
+    .venv/bin/python benchmarks/aloha_act_rl.py --table
+
+Rows (strict and gym-aloha success, mean max stage and return over 50 evaluation episodes,
+held-out seeds; one MP4 each):
+  bc:       ACT (cube) on cube; ACT (cube) zero-shot on insertion; ACT (insertion) on insertion
+  cross:    ACT (cube) + chunk-PPO / action-PPO on insertion, each back on cube (retention)
+  in-task:  ACT (insertion) + chunk-PPO on insertion
+Demos: 50 scripted episodes per task (`chunkrl collect`, into runs/bench/aloha/). ACT:
+`chunkrl train --preset aloha-act` per task and seed. PPO: `chunkrl finetune --preset
+aloha-chunk | aloha-action --ppo.trainable <mode>` with the run's seed. Each row appends to
+benchmarks/results/aloha_act_rl.json; `--table` prints the stored rows (mean ± std over
+seeds, a bootstrap 95 % interval over the pooled episodes) and plots the learning curves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import fcntl
+import json
+import platform
+import time
+from dataclasses import replace
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
+from chunkrl.data.collect import CollectConfig, collect_demos
+from chunkrl.eval import evaluate
+from chunkrl.eval.metrics import bootstrap_ci
+from chunkrl.eval.report import write_report
+from chunkrl.policies import load_policy
+
+ROOT = Path("runs/bench/aloha")
+RESULTS = Path("benchmarks/results/aloha_act_rl.json")
+CURVES = Path("benchmarks/results/aloha_act_rl_curves.png")
+TASKS = ("transfer_cube", "insertion")
+EPISODES = 50
+BC_EXECUTOR = {"executor": "open_loop", "executor_kwargs": {"n_exec": 8}}
+"""ACT rows run k = 8 of each 20-action chunk open loop, as the RL rows do (chunk level)."""
+
+
+def demos(task: str) -> Path:
+    path = ROOT / f"demos_{task}_50.h5"
+    if not path.exists():
+        collect_demos(CollectConfig(env=f"aloha/{task}", out=path, episodes_per_task=50))
+    return path
+
+
+def act(task: str, seed: int) -> Path:
+    """`chunkrl train --preset aloha-act --dataset <task demos>` (reused if it exists)."""
+    run_dir = ROOT / f"act_{task}_seed{seed}"
+    if not (run_dir / "policy.safetensors").exists():
+        cfg = copy.deepcopy(BC_PRESETS["aloha-act"])
+        cfg = replace(cfg, dataset=demos(task))
+        cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
+        cfg.eval = replace(cfg.eval, episodes=0)  # the rows below evaluate it
+        t0 = time.time()
+        train_bc(cfg)
+        (run_dir / "train_seconds.txt").write_text(f"{time.time() - t0:.0f}\n")
+    return run_dir / "policy.safetensors"
+
+
+def eval_row(row: str, seed: int, policy_path: Path, task: str, extra: dict) -> dict:
+    """50 episodes of `policy_path` on `task` (deterministic), one video; stored."""
+    policy = load_policy(policy_path)
+    k = extra.get("k")
+    kwargs = BC_EXECUTOR if k is None else {"executor_kwargs": {"n_exec": k}}
+    t0 = time.time()
+    results = evaluate(
+        policy, f"aloha/{task}", EPISODES, video_episodes=1, progress=False, **kwargs
+    )
+    out_dir = ROOT / f"{row}_seed{seed}".replace(" ", "_").replace("/", "-")
+    report = write_report(results, out_dir / "eval", {"title": f"{row}, seed {seed}"}, fps=50)
+    m = report["summary"]["mean"]
+    result = {
+        "row": row,
+        "seed": seed,
+        "task": task,
+        "policy": str(policy_path),
+        "eval_dir": str(out_dir / "eval"),
+        "eval_seconds": time.time() - t0,
+        "strict_success": m["success"],
+        "gym_success": m.get("stage4", 0.0),
+        "max_stage": m.get("max_stage", 0.0),
+        "return": m["return"],
+        "length_success": m["length_success"],
+        "video": report["videos"][0] if report["videos"] else None,
+        **extra,
+    }
+    print(
+        f"{row} seed {seed}: strict {m['success']:.2f}, gym-aloha {result['gym_success']:.2f}, "
+        f"max stage {result['max_stage']:.2f}",
+        flush=True,
+    )
+    store(result)
+    return result
+
+
+def bc_rows(seed: int) -> None:
+    cube, ins = act("transfer_cube", seed), act("insertion", seed)
+    for path, task, row in [
+        (cube, "transfer_cube", "ACT (cube) on cube"),
+        (cube, "insertion", "ACT (cube) zero-shot on insertion"),
+        (ins, "insertion", "ACT (insertion) on insertion"),
+    ]:
+        secs = float((path.parent / "train_seconds.txt").read_text())
+        eval_row(row, seed, path, task, {"train_seconds": secs})
+
+
+def ppo(init: Path, preset: str, trainable: str, seed: int, steps: int, name: str) -> dict:
+    """`chunkrl finetune --preset <preset> --env.name aloha/insertion` from `init`."""
+    cfg = copy.deepcopy(PPO_PRESETS[preset])
+    run_dir = ROOT / f"{name}_seed{seed}"
+    cfg = replace(cfg, init=init)
+    cfg.env = replace(cfg.env, name="aloha/insertion")
+    cfg.ppo = replace(cfg.ppo, trainable=trainable, steps=steps)
+    cfg.eval = replace(cfg.eval, final_episodes=0)  # eval_row runs the 50 episodes
+    cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
+    t0 = time.time()
+    r = finetune(cfg)
+    return {
+        "policy": run_dir / "policy.safetensors",
+        "k": cfg.ppo.chunk,
+        "trainable": trainable,
+        "env_steps": r["env_steps"],
+        "seconds": time.time() - t0,
+        "raw_sps": r["raw_sps"],
+        "rollout_over_sim_time": r["rollout_over_sim_time"],
+        "curve": r["history"],
+    }
+
+
+def rl_rows(which: str, seed: int, trainable: str, steps: int) -> None:
+    runs = []
+    if which == "cross":
+        cube = act("transfer_cube", seed)
+        runs = [
+            ("chunk-PPO", "aloha-chunk", cube, True),
+            ("action-PPO", "aloha-action", cube, True),
+        ]
+    else:
+        runs = [("chunk-PPO", "aloha-chunk", act("insertion", seed), False)]
+    for label, preset, init, cross in runs:
+        src = "cube" if cross else "insertion"
+        name = f"{label} [{trainable}] from ACT ({src})"
+        r = ppo(init, preset, trainable, seed, steps, name.replace(" ", "_").replace("/", "-"))
+        info = {k: v for k, v in r.items() if k != "policy"}
+        eval_row(
+            f"ACT ({src}) + {label} [{trainable}] on insertion",
+            seed,
+            r["policy"],
+            "insertion",
+            info,
+        )
+        if cross:
+            eval_row(
+                f"ACT ({src}) + {label} [{trainable}] back on cube",
+                seed,
+                r["policy"],
+                "transfer_cube",
+                {"k": r["k"], "trainable": trainable, "env_steps": r["env_steps"]},
+            )
+
+
+def store(result: dict) -> None:
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    with open(RESULTS.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"runs": []}
+        key = (result["row"], result["seed"])
+        data["runs"] = [r for r in data["runs"] if (r["row"], r["seed"]) != key]
+        data["runs"].append({**result, "date": str(date.today()), "machine": platform.node()})
+        RESULTS.write_text(json.dumps(data, indent=1, default=str))
+
+
+def converged_at(curve: list[dict], final: float) -> int | None:
+    """Env steps of the first periodic evaluation within 0.05 of the run's final success."""
+    for point in curve:
+        if point["success"] >= final - 0.05:
+            return int(point["env_steps"])
+    return None
+
+
+def table() -> str:
+    runs = json.loads(RESULTS.read_text())["runs"]
+    lines = [
+        "| row | seeds | strict success | per seed | pooled 95 % CI | gym-aloha success "
+        "| max stage | return | env steps | converged at | minutes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in dict.fromkeys(r["row"] for r in runs):
+        rs = sorted((r for r in runs if r["row"] == row), key=lambda r: r["seed"])
+        s = np.array([r["strict_success"] for r in rs])
+        eps = []
+        for r in rs:
+            p = Path(r["eval_dir"]) / "results.json"
+            eps += (
+                [float(e["success"]) for e in json.loads(p.read_text())["episodes"]]
+                if p.exists()
+                else []
+            )
+        lo, hi = bootstrap_ci(eps) if eps else (float("nan"), float("nan"))
+        steps = [r.get("env_steps") for r in rs if r.get("env_steps")]
+        conv = [converged_at(r["curve"], r["strict_success"]) for r in rs if r.get("curve")]
+        secs = [x for x in (r.get("seconds") or r.get("train_seconds") for r in rs) if x]
+        lines.append(
+            f"| {row} | {', '.join(str(r['seed']) for r in rs)} | {s.mean():.2f} ± {s.std():.2f} "
+            f"| {' / '.join(f'{x:.2f}' for x in s)} | [{lo:.2f}, {hi:.2f}] "
+            f"| {np.mean([r['gym_success'] for r in rs]):.2f} "
+            f"| {np.mean([r['max_stage'] for r in rs]):.2f} "
+            f"| {np.mean([r['return'] for r in rs]):.1f} "
+            f"| {int(np.mean(steps)) if steps else '—'} "
+            f"| {', '.join(str(c) for c in conv) if conv else '—'} "
+            f"| {np.mean(secs) / 60 if secs else float('nan'):.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_curves() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [r for r in json.loads(RESULTS.read_text())["runs"] if r.get("curve")]
+    if not runs:
+        return
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    for r in runs:
+        x = [p["env_steps"] for p in r["curve"]]
+        label = f"{r['row'].replace(' on insertion', '')} s{r['seed']}"
+        a1.plot(x, [p["success"] for p in r["curve"]], marker="o", label=label)
+        a2.plot(x, [p.get("max_stage", 0) for p in r["curve"]], marker="o", label=label)
+    a1.set(xlabel="env steps", ylabel="strict success (insertion, 10 ep.)", ylim=(-0.02, 1.02))
+    a2.set(xlabel="env steps", ylabel="mean max stage (0-4)", ylim=(0, 4.1))
+    a1.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(CURVES, dpi=120)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", nargs="+", choices=("bc", "cross", "in-task"), default=["bc"])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument(
+        "--trainable", default="heads", choices=("heads", "action_head", "residual", "all")
+    )
+    ap.add_argument("--steps", type=int, default=1_000_000, help="PPO env steps per run")
+    ap.add_argument("--table", action="store_true", help="print the stored rows, plot curves")
+    args = ap.parse_args()
+    if args.table:
+        print(table())
+        plot_curves()
+        return
+    for seed in args.seeds:
+        for which in args.rows:
+            if which == "bc":
+                bc_rows(seed)
+            else:
+                rl_rows(which, seed, args.trainable, args.steps)
+
+
+if __name__ == "__main__":
+    main()
