@@ -163,7 +163,7 @@ def test_tiny_act_bc_loss_falls_and_runs_with_every_executor(cube_demos, tmp_pat
     cfg.policy.act.ff_dim = 64
     out = train_bc(cfg)
     policy = load_policy(out["policy"]).eval()
-    assert isinstance(policy, ACTPolicy) and policy.config.token_slices["peg"] == [35, 42]
+    assert isinstance(policy, ACTPolicy) and policy.config.token_slices["scene"] == [28, 51]
     torch.manual_seed(0)
     fresh = ACTPolicy(policy.config).eval()  # the same network before training
     fresh.normalizer.load_state_dict(policy.normalizer.state_dict())

@@ -133,7 +133,7 @@ BC_PRESETS: dict[str, BCConfig] = {
         policy=BCPolicyConfig(
             family="act",
             chunk_size=20,
-            act=ACTSettings(d_model=128, heads=4, enc_layers=2, ff_dim=512),
+            act=ACTSettings(d_model=128, heads=4, enc_layers=2, ff_dim=512, action_patch=4),
         ),
         optim=BCOptimConfig(steps=6000, batch_size=64, lr=3e-4),
         eval=BCEvalConfig(episodes=50),
@@ -180,8 +180,10 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
     config_cls = FAMILIES[p.family].config_cls
     fields = config_cls.__dataclass_fields__
     own = {k: v for k, v in p.family_settings().items() if k in fields}
-    if "token_slices" in fields:  # one token per named observation group of the suite
-        own["token_slices"] = {k: list(v) for k, v in get_suite(meta["env"]).obs_slices.items()}
+    if "token_slices" in fields:  # one token per observation group of the suite
+        suite = get_suite(meta["env"])
+        groups = suite.obs_groups or suite.obs_slices
+        own["token_slices"] = {k: list(v) for k, v in groups.items()}
     pcfg = config_cls(
         **own,
         obs_dim=windows.obs.shape[1],

@@ -49,6 +49,9 @@ OBS_SLICES = {
     "task": (49, 51),
 }
 OBS_DIM = 51
+# ACT's tokens: the robot's joints, and the scene (object slots + task one-hot), as LeRobot's
+# observation.state / observation.environment_state
+OBS_GROUPS = {"joints": (0, 28), "scene": (28, 51)}
 # which slots a task's free joints (qpos[16:]) fill, in order
 TASK_OBJECTS = {"transfer_cube": ("cube",), "insertion": ("peg", "socket")}
 
@@ -317,4 +320,11 @@ def aloha_suite(rest: str) -> Suite:
     """`transfer_cube` or `insertion`: one task each, in the shared 51-d layout."""
     if rest not in TASKS:
         raise unknown_env(f"aloha/{rest}")
-    return Suite(f"aloha/{rest}", (rest,), False, MAX_EPISODE_STEPS, obs_slices=dict(OBS_SLICES))
+    return Suite(
+        f"aloha/{rest}",
+        (rest,),
+        False,
+        MAX_EPISODE_STEPS,
+        obs_slices=dict(OBS_SLICES),
+        obs_groups=dict(OBS_GROUPS),
+    )

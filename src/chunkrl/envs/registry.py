@@ -36,6 +36,9 @@ class Suite:
     max_episode_steps: int
     obs_slices: dict[str, tuple[int, int]] = field(default_factory=dict)
     obs_features: dict[str, dict] = field(default_factory=dict)
+    obs_groups: dict[str, tuple[int, int]] = field(default_factory=dict)
+    """The observation's input groups for token-based policies (ACT: one token each), e.g.
+    proprioception and objects; {}: `obs_slices` (or the whole observation)."""
     demo_max_steps: int = 0
     """Steps a scripted demo may take before `chunkrl collect` discards it (0: the episode
     limit)."""

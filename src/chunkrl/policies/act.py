@@ -38,6 +38,9 @@ class ACTSettings:
     """Train with the CVAE encoder (False: z is always 0, plain L1 regression)."""
     kl_weight: float = 10.0
     """beta_KL (ACT's default)."""
+    action_patch: int = 1
+    """Consecutive actions per token, in the CVAE encoder's input and the decoder's queries
+    (`h / action_patch` queries, each decoding that many actions): 1 is ACT as published."""
 
 
 @dataclass
@@ -51,6 +54,10 @@ class ACTPolicyConfig(PolicyConfig, ACTSettings):
         for name in ("d_model", "heads", "enc_layers", "dec_layers", "ff_dim", "latent_dim"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
+        if self.action_patch < 1 or self.chunk_size % self.action_patch:
+            raise ConfigError(
+                f"policy.action_patch {self.action_patch} must divide chunk_size {self.chunk_size}"
+            )
         if self.d_model % self.heads:
             raise ConfigError(
                 f"policy.d_model {self.d_model} is not divisible by heads {self.heads}"
@@ -79,7 +86,8 @@ class ACTPolicy(ChunkPolicy):
 
     def __init__(self, config: ACTPolicyConfig):
         super().__init__(config)
-        d, h = config.d_model, config.chunk_size
+        d, p = config.d_model, config.action_patch
+        n_patches = config.chunk_size // p
         slices = config.token_slices or {"obs": [0, config.obs_dim]}
         self.slices = [tuple(v) for v in slices.values()]
         if self.input_dim > config.obs_dim:  # the policy's features: one more token
@@ -92,14 +100,14 @@ class ACTPolicy(ChunkPolicy):
             d, config.heads, config.ff_dim, config.dropout, batch_first=True, norm_first=True
         )
         self.decoder = nn.TransformerDecoder(dec, config.dec_layers)
-        self.queries = nn.Parameter(torch.randn(h, d) * 0.02)
+        self.queries = nn.Parameter(torch.randn(n_patches, d) * 0.02)
         self.norm = nn.LayerNorm(d)
-        self.action_head = nn.Linear(d, config.action_dim)
+        self.action_head = nn.Linear(d, p * config.action_dim)
         if config.cvae:  # q(z | actions, obs): used in training only
             self.cvae_cls = nn.Parameter(torch.randn(1, d) * 0.02)
             self.cvae_state = nn.Linear(self.input_dim, d)
-            self.cvae_action = nn.Linear(config.action_dim, d)
-            self.cvae_pos = nn.Parameter(torch.randn(2 + h, d) * 0.02)
+            self.cvae_action = nn.Linear(p * config.action_dim, d)
+            self.cvae_pos = nn.Parameter(torch.randn(2 + n_patches, d) * 0.02)
             self.cvae_encoder = _encoder(config, config.enc_layers)
             self.cvae_out = nn.Linear(d, 2 * config.latent_dim)
 
@@ -111,32 +119,38 @@ class ACTPolicy(ChunkPolicy):
         return torch.stack(toks, 1) + self.pos
 
     def decode(self, obs_in: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """-> the decoder's output features `(B, h, d)` (the action head reads them)."""
+        """-> the decoder's output features `(B, h / action_patch, d)`."""
         memory = self.encoder(self.tokens(obs_in, z))
         tgt = self.queries.expand(len(obs_in), -1, -1)
         return self.norm(self.decoder(tgt, memory))
 
     def head_features(self, obs_in: torch.Tensor) -> torch.Tensor:
-        """What the action head reads at inference (z = 0): `(B, h, d)`."""
+        """What the action head reads at inference (z = 0): `(B, h / action_patch, d)`."""
         return self.decode(obs_in, obs_in.new_zeros(len(obs_in), self.config.latent_dim))
 
+    def action_chunk(self, features: torch.Tensor) -> torch.Tensor:
+        """The action head on decoder features -> normalised chunk `(B, h, A)`."""
+        return self.action_head(features).view(len(features), -1, self.config.action_dim)
+
     def mean_chunk(self, obs_in: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
-        return self.action_head(self.head_features(obs_in))
+        return self.action_chunk(self.head_features(obs_in))
 
     def posterior(
         self, obs_in: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """`q(z | a, o)`: normalised chunk `(B, h, A)` with `mask` `(B, h)` -> (mu, logvar)."""
-        b = len(obs_in)
+        b, p = len(obs_in), self.config.action_patch
+        patches = actions.reshape(b, -1, p * actions.shape[-1])
         seq = torch.cat(
             [
                 self.cvae_cls.expand(b, 1, -1),
                 self.cvae_state(obs_in)[:, None],
-                self.cvae_action(actions),
+                self.cvae_action(patches),
             ],
             1,
         )
-        pad = torch.cat([mask.new_zeros(b, 2), ~mask], 1)  # True: ignore (past the episode)
+        # True: ignore (a patch wholly past the episode's end)
+        pad = torch.cat([mask.new_zeros(b, 2), ~mask.view(b, -1, p).any(-1)], 1)
         out = self.cvae_encoder(seq + self.cvae_pos, src_key_padding_mask=pad)
         mu, logvar = self.cvae_out(out[:, 0]).chunk(2, -1)
         return mu, logvar
@@ -158,7 +172,7 @@ class ACTPolicy(ChunkPolicy):
         else:
             z = obs_in.new_zeros(len(obs_in), self.config.latent_dim)
             kl = obs_in.new_zeros(())
-        pred = self.action_head(self.decode(obs_in, z))
+        pred = self.action_chunk(self.decode(obs_in, z))
         m = mask.unsqueeze(-1).float()
         l1 = ((pred - target).abs() * m).sum() / (m.sum() * target.shape[-1])
         return {"l1": l1, "kl": self.config.kl_weight * kl}

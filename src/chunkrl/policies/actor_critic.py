@@ -29,7 +29,8 @@ class ActorCritic(nn.Module):
     `trainable`: "all" trains the family's weights and both heads; "heads" freezes the
     family (log-std and value head train; the chunk mean stays the policy's own);
     "action_head" also trains the family's output layer (a family that names one:
-    `policy.action_head` reading `policy.head_features(obs_in)`, e.g. ACT); "residual" adds a small MLP on the encoded observation
+    `policy.action_head`, used as `policy.action_chunk(policy.head_features(obs_in))`,
+    e.g. ACT); "residual" adds a small MLP on the encoded observation
     whose output (zero at the start) is added to the frozen family's chunk.
     With the family frozen its per-observation output is a constant of the update:
     `frozen_output(obs)` computes it once per rollout, `mean(obs, cache=...)` reuses it.
@@ -49,7 +50,7 @@ class ActorCritic(nn.Module):
         cfg = policy.config
         if trainable not in TRAINABLE:
             raise ConfigError(f"trainable must be one of {', '.join(TRAINABLE)}; got {trainable!r}")
-        if trainable == "action_head" and not hasattr(policy, "head_features"):
+        if trainable == "action_head" and not hasattr(policy, "action_chunk"):
             raise ConfigError(
                 f"trainable='action_head': the {policy.family} family names no action head "
                 "(act does)"
@@ -127,7 +128,7 @@ class ActorCritic(nn.Module):
             return self.policy.mean(obs)
         cache = self.frozen_output(obs) if cache is None else cache
         if self.trainable == "action_head":
-            return self.policy.action_head(cache)
+            return self.policy.action_chunk(cache)
         if self.residual is not None:
             delta = self.residual(self.policy.encode_obs(obs))
             return cache + delta.view_as(cache)
