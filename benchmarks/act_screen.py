@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/act_screen.py --task insertion --seeds 0 1 --patch 4 --tokens groups
 
-`--tokens groups` is the suite's `obs_groups` (joints, scene: 2 tokens); `slices` one token per
-`obs_slices` entry (6). Each run is `chunkrl train --preset aloha-act` with those settings
+`--tokens groups` is the suite's `obs_groups` (ALOHA: joint positions, scene: 2 tokens);
+`slices` one token per `obs_slices` entry (6, joint velocities included). Each run is `chunkrl train --preset aloha-act` with those settings
 changed; evaluation runs k = 20 (the whole chunk) and k = 8 open loop. Rows are appended to
 benchmarks/results/act_screen.json.
 """
@@ -29,7 +29,8 @@ RESULTS = Path("benchmarks/results/act_screen.json")
 
 def run(task: str, seed: int, patch: int, tokens: str, steps: int) -> dict:
     cfg = copy.deepcopy(BC_PRESETS["aloha-act"])
-    name = f"{task}_p{patch}_{tokens}_{steps}_seed{seed}"
+    groups = "-".join(get_suite(f"aloha/{task}").obs_groups) if tokens == "groups" else "slices"
+    name = f"{task}_p{patch}_{groups}_{steps}_seed{seed}"
     cfg = replace(cfg, dataset=Path(f"runs/bench/aloha/demos_{task}_50.h5"))
     cfg.policy.act = replace(cfg.policy.act, action_patch=patch)
     cfg.optim = replace(cfg.optim, steps=steps)

@@ -42,8 +42,9 @@ RESULTS = Path("benchmarks/results/aloha_act_rl.json")
 CURVES = Path("benchmarks/results/aloha_act_rl_curves.png")
 TASKS = ("transfer_cube", "insertion")
 EPISODES = 50
-BC_EXECUTOR = {"executor": "open_loop", "executor_kwargs": {"n_exec": 8}}
-"""ACT rows run k = 8 of each 20-action chunk open loop, as the RL rows do (chunk level)."""
+BC_K = (20, 8)
+"""The ACT rows run each 20-action chunk whole (k = 20, open loop) and, as the RL rows do,
+its first 8 actions (k = 8)."""
 
 
 def demos(task: str) -> Path:
@@ -70,11 +71,14 @@ def act(task: str, seed: int) -> Path:
 def eval_row(row: str, seed: int, policy_path: Path, task: str, extra: dict) -> dict:
     """50 episodes of `policy_path` on `task` (deterministic), one video; stored."""
     policy = load_policy(policy_path)
-    k = extra.get("k")
-    kwargs = BC_EXECUTOR if k is None else {"executor_kwargs": {"n_exec": k}}
     t0 = time.time()
     results = evaluate(
-        policy, f"aloha/{task}", EPISODES, video_episodes=1, progress=False, **kwargs
+        policy,
+        f"aloha/{task}",
+        EPISODES,
+        executor_kwargs={"n_exec": extra["k"]},
+        video_episodes=1,
+        progress=False,
     )
     out_dir = ROOT / f"{row}_seed{seed}".replace(" ", "_").replace("/", "-")
     report = write_report(results, out_dir / "eval", {"title": f"{row}, seed {seed}"}, fps=50)
@@ -111,7 +115,8 @@ def bc_rows(seed: int) -> None:
         (ins, "insertion", "ACT (insertion) on insertion"),
     ]:
         secs = float((path.parent / "train_seconds.txt").read_text())
-        eval_row(row, seed, path, task, {"train_seconds": secs})
+        for k in BC_K:
+            eval_row(f"{row}, k={k}", seed, path, task, {"train_seconds": secs, "k": k})
 
 
 def ppo(init: Path, preset: str, trainable: str, seed: int, steps: int, name: str) -> dict:

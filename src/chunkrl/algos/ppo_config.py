@@ -234,7 +234,7 @@ PRESETS: dict[str, PPOConfig] = {
             "gamma": 0.995,
             "clip": 0.1,
             "warmup_steps": 0,
-            "init_log_std": -2.0,
+            "init_log_std": -4.0,  # std 0.018: insertion fails under more (BENCHMARKS.md)
             "value_task_heads": False,
             "trainable": "heads",
             "kl_coef": 1e-4,

@@ -49,9 +49,11 @@ OBS_SLICES = {
     "task": (49, 51),
 }
 OBS_DIM = 51
-# ACT's tokens: the robot's joints, and the scene (object slots + task one-hot), as LeRobot's
-# observation.state / observation.environment_state
-OBS_GROUPS = {"joints": (0, 28), "scene": (28, 51)}
+# ACT's tokens: the joint positions, and the scene (object slots + task one-hot), as LeRobot's
+# observation.state / observation.environment_state. Joint velocities stay out (ACT reads
+# positions only): noisy exploration actions make them jump, and a policy that reads them
+# fails under noise it would otherwise absorb (BENCHMARKS.md).
+OBS_GROUPS = {"joints": (0, 14), "scene": (28, 51)}
 # which slots a task's free joints (qpos[16:]) fill, in order
 TASK_OBJECTS = {"transfer_cube": ("cube",), "insertion": ("peg", "socket")}
 
