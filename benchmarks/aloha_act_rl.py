@@ -80,7 +80,7 @@ def eval_row(row: str, seed: int, policy_path: Path, task: str, extra: dict) -> 
         video_episodes=1,
         progress=False,
     )
-    out_dir = ROOT / f"{row}_seed{seed}".replace(" ", "_").replace("/", "-")
+    out_dir = ROOT / _slug(f"{row}_seed{seed}")
     report = write_report(results, out_dir / "eval", {"title": f"{row}, seed {seed}"}, fps=50)
     m = report["summary"]["mean"]
     result = {
@@ -119,13 +119,17 @@ def bc_rows(seed: int) -> None:
             eval_row(f"{row}, k={k}", seed, path, task, {"train_seconds": secs, "k": k})
 
 
-def ppo(init: Path, preset: str, trainable: str, seed: int, steps: int, name: str) -> dict:
+def ppo(
+    init: Path, preset: str, trainable: str, seed: int, steps: int, name: str, actor_lr=None
+) -> dict:
     """`chunkrl finetune --preset <preset> --env.name aloha/insertion` from `init`."""
     cfg = copy.deepcopy(PPO_PRESETS[preset])
     run_dir = ROOT / f"{name}_seed{seed}"
     cfg = replace(cfg, init=init)
     cfg.env = replace(cfg.env, name="aloha/insertion")
     cfg.ppo = replace(cfg.ppo, trainable=trainable, steps=steps)
+    if actor_lr is not None:
+        cfg.ppo = replace(cfg.ppo, actor_lr=actor_lr)
     cfg.eval = replace(cfg.eval, final_episodes=0)  # eval_row runs the 50 episodes
     cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
     t0 = time.time()
@@ -142,7 +146,7 @@ def ppo(init: Path, preset: str, trainable: str, seed: int, steps: int, name: st
     }
 
 
-def rl_rows(which: str, seed: int, trainable: str, steps: int) -> None:
+def rl_rows(which: str, seed: int, trainable: str, steps: int, actor_lr=None) -> None:
     runs = []
     if which == "cross":
         cube = act("transfer_cube", seed)
@@ -154,11 +158,12 @@ def rl_rows(which: str, seed: int, trainable: str, steps: int) -> None:
         runs = [("chunk-PPO", "aloha-chunk", act("insertion", seed), False)]
     for label, preset, init, cross in runs:
         src = "cube" if cross else "insertion"
-        name = f"{label} [{trainable}] from ACT ({src})"
-        r = ppo(init, preset, trainable, seed, steps, name.replace(" ", "_").replace("/", "-"))
+        mode = trainable + (f", lr {actor_lr:g}" if actor_lr is not None else "")
+        name = f"{label} [{mode}] from ACT ({src})"
+        r = ppo(init, preset, trainable, seed, steps, _slug(name), actor_lr)
         info = {k: v for k, v in r.items() if k != "policy"}
         eval_row(
-            f"ACT ({src}) + {label} [{trainable}] on insertion",
+            f"ACT ({src}) + {label} [{mode}] on insertion",
             seed,
             r["policy"],
             "insertion",
@@ -166,12 +171,17 @@ def rl_rows(which: str, seed: int, trainable: str, steps: int) -> None:
         )
         if cross:
             eval_row(
-                f"ACT ({src}) + {label} [{trainable}] back on cube",
+                f"ACT ({src}) + {label} [{mode}] back on cube",
                 seed,
                 r["policy"],
                 "transfer_cube",
                 {"k": r["k"], "trainable": trainable, "env_steps": r["env_steps"]},
             )
+
+
+def _slug(name: str) -> str:
+    """A folder name for a row: letters, digits, `.-_` only."""
+    return "".join(c if c.isalnum() or c in ".-_" else "_" for c in name).strip("_")
 
 
 def store(result: dict) -> None:
@@ -186,7 +196,8 @@ def store(result: dict) -> None:
 
 
 def converged_at(curve: list[dict], final: float) -> int | None:
-    """Env steps of the first periodic evaluation within 0.05 of the run's final success."""
+    """Env steps of the first periodic evaluation within 0.05 of the run's final success
+    (10 episodes each; a run that never succeeds has none)."""
     for point in curve:
         if point["success"] >= final - 0.05:
             return int(point["env_steps"])
@@ -213,7 +224,11 @@ def table() -> str:
             )
         lo, hi = bootstrap_ci(eps) if eps else (float("nan"), float("nan"))
         steps = [r.get("env_steps") for r in rs if r.get("env_steps")]
-        conv = [converged_at(r["curve"], r["strict_success"]) for r in rs if r.get("curve")]
+        conv = [
+            converged_at(r["curve"], r["strict_success"])
+            for r in rs
+            if r.get("curve") and r["strict_success"] > 0
+        ]
         secs = [x for x in (r.get("seconds") or r.get("train_seconds") for r in rs) if x]
         lines.append(
             f"| {row} | {', '.join(str(r['seed']) for r in rs)} | {s.mean():.2f} ± {s.std():.2f} "
@@ -223,7 +238,7 @@ def table() -> str:
             f"| {np.mean([r['return'] for r in rs]):.1f} "
             f"| {int(np.mean(steps)) if steps else '—'} "
             f"| {', '.join(str(c) for c in conv) if conv else '—'} "
-            f"| {np.mean(secs) / 60 if secs else float('nan'):.1f} |"
+            f"| {f'{np.mean(secs) / 60:.1f}' if secs else '—'} |"
         )
     return "\n".join(lines)
 
@@ -258,6 +273,9 @@ def main() -> None:
         "--trainable", default="heads", choices=("heads", "action_head", "residual", "all")
     )
     ap.add_argument("--steps", type=int, default=1_000_000, help="PPO env steps per run")
+    ap.add_argument(
+        "--actor-lr", type=float, help="PPO actor learning rate (default: the preset's)"
+    )
     ap.add_argument("--table", action="store_true", help="print the stored rows, plot curves")
     args = ap.parse_args()
     if args.table:
@@ -269,7 +287,7 @@ def main() -> None:
             if which == "bc":
                 bc_rows(seed)
             else:
-                rl_rows(which, seed, args.trainable, args.steps)
+                rl_rows(which, seed, args.trainable, args.steps, args.actor_lr)
 
 
 if __name__ == "__main__":
