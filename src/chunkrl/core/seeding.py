@@ -14,6 +14,16 @@ import torch
 EVAL_SEED_BASE = 1_000_000
 
 
+def episode_seed(seed: int | None, options: dict, np_random: np.random.Generator) -> int:
+    """The goal (or object-pose) seed of an env's next episode: `options["goal_seed"]`, else
+    `reset(seed=...)`, else a draw from the env's own generator (below the eval seeds)."""
+    if "goal_seed" in options:
+        return int(options["goal_seed"])
+    if seed is not None:
+        return int(seed)
+    return int(np_random.integers(EVAL_SEED_BASE))
+
+
 def seed_everything(seed: int) -> np.random.Generator:
     """Seed the global RNGs and return a fresh numpy Generator for explicit use."""
     random.seed(seed)

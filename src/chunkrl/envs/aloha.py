@@ -32,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 
 from chunkrl.core.errors import EnvError
-from chunkrl.core.seeding import EVAL_SEED_BASE
+from chunkrl.core.seeding import episode_seed
 from chunkrl.envs.registry import Suite, register_suite, unknown_env
 
 TASKS = ("transfer_cube", "insertion")
@@ -267,13 +267,7 @@ class AlohaEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = options or {}
-        if "goal_seed" in options:
-            goal_seed = int(options["goal_seed"])
-        elif seed is not None:
-            goal_seed = int(seed)
-        else:
-            goal_seed = int(self.np_random.integers(EVAL_SEED_BASE))
-        self.goal_seed = goal_seed
+        goal_seed = self.goal_seed = episode_seed(seed, options, self.np_random)
         self.sim.reset(sample_object_pose(self.task, goal_seed))
         for a in np.asarray(options.get("replay_actions", np.zeros((0, JOINT_DIM)))):
             self.sim.step_joints(self._clip(a))

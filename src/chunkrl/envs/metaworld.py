@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 from chunkrl.core.errors import EnvError
-from chunkrl.core.seeding import EVAL_SEED_BASE
+from chunkrl.core.seeding import EVAL_SEED_BASE, episode_seed
 from chunkrl.envs.registry import Suite, register_suite, unknown_env
 
 STATE_DIM = 39
@@ -167,13 +167,7 @@ class MetaWorldEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = options or {}
-        if "goal_seed" in options:
-            goal_seed = int(options["goal_seed"])
-        elif seed is not None:
-            goal_seed = int(seed)
-        else:
-            goal_seed = int(self.np_random.integers(EVAL_SEED_BASE))
-        self.goal_seed = goal_seed
+        goal_seed = self.goal_seed = episode_seed(seed, options, self.np_random)
         # The env samples (with rejection) its reset vector from this generator.
         self._env.np_random = np.random.Generator(np.random.PCG64([goal_seed, self._task_key]))
         with warnings.catch_warnings():
