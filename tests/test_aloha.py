@@ -250,3 +250,16 @@ def test_action_head_mode_needs_a_family_that_names_one():
     mlp = MLPChunkPolicy(MLPPolicyConfig(obs_dim=5, action_dim=2, chunk_size=3, hidden=(8,)))
     with pytest.raises(ConfigError, match="names no action head"):
         ActorCritic(mlp, trainable="action_head")
+
+
+def test_reset_replays_a_demo_prefix():
+    env = make_env("aloha/transfer_cube")
+    expert = AlohaExpert("transfer_cube")
+    obs, _ = env.reset(seed=3)
+    actions = []
+    for _ in range(30):
+        actions.append(expert.act(obs))
+        obs, *_ = env.step(actions[-1])
+    start, _ = env.reset(seed=3, options={"replay_actions": np.stack(actions)})
+    np.testing.assert_array_equal(start, obs)  # the same state, and the episode counts from 0
+    assert env.reset(seed=3, options={"replay_actions": None})[0][:14].tolist() != obs[:14].tolist()

@@ -269,7 +269,8 @@ class AlohaEnv(gym.Env):
         options = options or {}
         goal_seed = self.goal_seed = episode_seed(seed, options, self.np_random)
         self.sim.reset(sample_object_pose(self.task, goal_seed))
-        for a in np.asarray(options.get("replay_actions", np.zeros((0, JOINT_DIM)))):
+        prefix = options.get("replay_actions")
+        for a in np.zeros((0, JOINT_DIM)) if prefix is None else np.asarray(prefix):
             self.sim.step_joints(self._clip(a))
         self._steps = 0
         info = {"task": self.task, "task_index": self.task_index, "goal_seed": goal_seed}

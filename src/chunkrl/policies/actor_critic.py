@@ -30,8 +30,8 @@ class ActorCritic(nn.Module):
     family (log-std and value head train; the chunk mean stays the policy's own);
     "action_head" also trains the family's output layer (a family that names one:
     `policy.action_head`, used as `policy.action_chunk(policy.head_features(obs_in))`,
-    e.g. ACT); "residual" adds a small MLP on the encoded observation
-    whose output (zero at the start) is added to the frozen family's chunk.
+    e.g. ACT); "residual" adds an MLP (widths `value_hidden`) on the encoded
+    observation whose output (zero at the start) is added to the frozen family's chunk.
     With the family frozen its per-observation output is a constant of the update:
     `frozen_output(obs)` computes it once per rollout, `mean(obs, cache=...)` reuses it.
     `value_task_heads`: one value output layer per task, picked by the task one-hot the
