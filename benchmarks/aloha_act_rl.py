@@ -237,7 +237,7 @@ def table() -> str:
             f"| {np.mean([r['max_stage'] for r in rs]):.2f} "
             f"| {np.mean([r['return'] for r in rs]):.1f} "
             f"| {int(np.mean(steps)) if steps else '—'} "
-            f"| {', '.join(str(c) for c in conv) if conv else '—'} "
+            f"| {', '.join(str(c) if c else '—' for c in conv) if conv else '—'} "
             f"| {f'{np.mean(secs) / 60:.1f}' if secs else '—'} |"
         )
     return "\n".join(lines)

@@ -250,3 +250,9 @@ PRESETS["aloha-action"] = replace(
     PRESETS["aloha-chunk"],
     ppo=replace(PRESETS["aloha-chunk"].ppo, chunk=1, rollout_chunks=512),
 )
+# what moved the Insertion ACT (2 seeds: 0.24 -> 0.54, 0.16 -> 0.70 in 1 M steps): a residual
+# MLP on the frozen ACT's chunk at 1e-4 (at 3e-5 it did not move in 200 k steps)
+PRESETS["aloha-residual"] = replace(
+    PRESETS["aloha-chunk"],
+    ppo=replace(PRESETS["aloha-chunk"].ppo, trainable="residual", actor_lr=1e-4),
+)
