@@ -1,9 +1,8 @@
 """ACT settings screen on ALOHA: BC from 50 demos, strict success over 50 held-out episodes.
 
-    .venv/bin/python benchmarks/act_screen.py --task insertion --seeds 0 1 --patch 4 --tokens groups
+    .venv/bin/python benchmarks/act_screen.py --task insertion --seeds 0 1 --patch 4
 
-`--tokens groups` is the suite's `obs_groups` (ALOHA: joint positions, scene: 2 tokens);
-`slices` one token per `obs_slices` entry (6, joint velocities included). Each run is `chunkrl train --preset aloha-act` with those settings
+The tokens are the suite's `obs_groups` (ALOHA: joint positions, scene), as the preset has them. Each run is `chunkrl train --preset aloha-act` with those settings
 changed; evaluation runs k = 20 (the whole chunk) and k = 8 open loop. Rows are appended to
 benchmarks/results/act_screen.json.
 """
@@ -27,9 +26,9 @@ from chunkrl.policies import load_policy
 RESULTS = Path("benchmarks/results/act_screen.json")
 
 
-def run(task: str, seed: int, patch: int, tokens: str, steps: int) -> dict:
+def run(task: str, seed: int, patch: int, steps: int) -> dict:
     cfg = copy.deepcopy(BC_PRESETS["aloha-act"])
-    groups = "-".join(get_suite(f"aloha/{task}").obs_groups) if tokens == "groups" else "slices"
+    groups = "-".join(get_suite(f"aloha/{task}").obs_groups)
     name = f"{task}_p{patch}_{groups}_{steps}_seed{seed}"
     cfg = replace(cfg, dataset=Path(f"runs/bench/aloha/demos_{task}_50.h5"))
     cfg.policy.act = replace(cfg.policy.act, action_patch=patch)
@@ -38,14 +37,11 @@ def run(task: str, seed: int, patch: int, tokens: str, steps: int) -> dict:
     cfg.run = replace(
         cfg.run, run_dir=Path(f"runs/screen/{name}"), seed=seed, overwrite=True, progress=False
     )
-    suite = get_suite(f"aloha/{task}")
-    if tokens == "slices":  # the same suite with its finer groups as tokens
-        object.__setattr__(suite, "obs_groups", {})
     t0 = time.time()
     out = train_bc(cfg)
     secs = time.time() - t0
     policy = load_policy(out["policy"])
-    row = {"name": name, "task": task, "seed": seed, "patch": patch, "tokens": tokens}
+    row = {"name": name, "task": task, "seed": seed, "patch": patch, "tokens": groups}
     row.update(steps=steps, train_seconds=secs)
     for k in (20, 8):
         res = evaluate(policy, f"aloha/{task}", 50, executor_kwargs={"n_exec": k}, progress=False)
@@ -59,11 +55,10 @@ def main() -> None:
     ap.add_argument("--task", default="insertion")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--patch", type=int, default=4)
-    ap.add_argument("--tokens", choices=("groups", "slices"), default="groups")
     ap.add_argument("--steps", type=int, default=6000)
     args = ap.parse_args()
     for seed in args.seeds:
-        row = run(args.task, seed, args.patch, args.tokens, args.steps)
+        row = run(args.task, seed, args.patch, args.steps)
         data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"runs": []}
         row.update(date=str(date.today()), machine=platform.node())
         data["runs"] = [r for r in data["runs"] if r["name"] != row["name"]] + [row]

@@ -25,7 +25,6 @@ The suite family "aloha" (`aloha/transfer_cube`, `aloha/insertion`) registers at
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import gymnasium as gym
@@ -33,7 +32,7 @@ import numpy as np
 
 from chunkrl.core.errors import EnvError
 from chunkrl.core.seeding import episode_seed
-from chunkrl.envs.registry import Suite, register_suite, unknown_env
+from chunkrl.envs.registry import Suite, offscreen_gl_defaults, register_suite, unknown_env
 
 TASKS = ("transfer_cube", "insertion")
 MAX_EPISODE_STEPS = 400
@@ -87,11 +86,6 @@ def sample_object_pose(task: str, seed: int) -> np.ndarray:
     return np.concatenate([peg, quat, socket, quat])
 
 
-def _offscreen_gl_defaults() -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("EGL_PLATFORM", "surfaceless")
-
-
 class AlohaSim:
     """One ALOHA scene's physics: reset to a pose, step 50 Hz controls, read contacts.
 
@@ -102,7 +96,7 @@ class AlohaSim:
     """
 
     def __init__(self, task: str, end_effector: bool = False, weld_fix: bool = True):
-        _offscreen_gl_defaults()  # before dm_control loads: it picks its GL backend on import
+        offscreen_gl_defaults()  # before dm_control loads: it picks its GL backend on import
         from dm_control import mujoco
         from gym_aloha.constants import ASSETS_DIR
 

@@ -10,7 +10,6 @@ registers itself at the end of this module.
 
 from __future__ import annotations
 
-import os
 import warnings
 import zlib
 from typing import Any
@@ -20,7 +19,7 @@ import numpy as np
 
 from chunkrl.core.errors import EnvError
 from chunkrl.core.seeding import EVAL_SEED_BASE, episode_seed
-from chunkrl.envs.registry import Suite, register_suite, unknown_env
+from chunkrl.envs.registry import Suite, offscreen_gl_defaults, register_suite, unknown_env
 
 STATE_DIM = 39
 # where the positions sit in the 39-d state (the previous frame's copy follows at 18:36)
@@ -60,14 +59,6 @@ def all_tasks() -> tuple[str, ...]:
 
 def mt50_tasks() -> tuple[str, ...]:
     return all_tasks()
-
-
-def _offscreen_gl_defaults() -> None:
-    """Offscreen rendering on a headless CPU machine: Mesa's surfaceless EGL is what works
-    here. Set only when an env renders (MuJoCo's renderer reads these when it starts), so
-    importing chunkrl changes no process environment."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
 
 def _fast_visuals(model) -> None:
@@ -130,7 +121,7 @@ class MetaWorldEnv(gym.Env):
         self.render_mode = render_mode
         kwargs: dict[str, Any] = {}
         if render_mode is not None:
-            _offscreen_gl_defaults()
+            offscreen_gl_defaults()
             kwargs = dict(
                 render_mode=render_mode, width=width, height=height, camera_name=camera_name
             )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -108,6 +109,14 @@ def _family(name: str) -> tuple[SuiteFamily, str]:
 def get_suite(name: str) -> Suite:
     family, rest = _family(name)
     return family.resolve(rest)
+
+
+def offscreen_gl_defaults() -> None:
+    """Offscreen rendering on a headless CPU machine: Mesa's surfaceless EGL is what works
+    here. Called by an env family before its renderer starts (MuJoCo and dm_control read
+    these then), so importing chunkrl changes no process environment."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
 
 # make_env's reward keywords -> RewardShaping's arguments
