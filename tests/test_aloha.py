@@ -263,3 +263,28 @@ def test_reset_replays_a_demo_prefix():
     start, _ = env.reset(seed=3, options={"replay_actions": np.stack(actions)})
     np.testing.assert_array_equal(start, obs)  # the same state, and the episode counts from 0
     assert env.reset(seed=3, options={"replay_actions": None})[0][:14].tolist() != obs[:14].tolist()
+
+
+def test_diffusion_trains_and_evaluates_on_aloha(cube_demos, tmp_path):
+    cfg = BCConfig(
+        dataset=cube_demos,
+        run=RunConfig(run_dir=tmp_path / "dp", seed=0, num_workers=0),
+        policy=BCPolicyConfig(family="diffusion", chunk_size=8),
+        optim=BCOptimConfig(steps=20, batch_size=16),
+        eval=BCEvalConfig(episodes=0),
+        log_every=10,
+    )
+    cfg.policy.diffusion.unet_dims, cfg.policy.diffusion.time_dim = (16, 32), 16
+    policy = load_policy(train_bc(cfg)["policy"]).eval()
+    assert policy.config.obs_dim == 3 * 51
+    res = evaluate(
+        policy,
+        "aloha/transfer_cube",
+        1,
+        executor="ema",
+        num_workers=0,
+        max_episode_steps=6,
+        progress=False,
+        perturb=1.0,
+    )
+    assert res[0].length == 6 and res[0].evaluations == 6 * 10

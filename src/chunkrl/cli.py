@@ -15,12 +15,13 @@ from typing import Literal
 import tyro
 
 from chunkrl.core.errors import ChunkRLError, ConfigError, WorkerDiedError
+from chunkrl.steering.methods import SteeringConfig
 
 log = logging.getLogger("chunkrl")
 
 
 @dataclass
-class EvalConfig:
+class EvalConfig(SteeringConfig):
     """`chunkrl eval`: roll out a checkpoint over fixed evaluation seeds."""
 
     checkpoint: Path | None = None
@@ -36,6 +37,7 @@ class EvalConfig:
     tasks: tuple[str, ...] = ()
     """Subset of the suite's tasks (default: all)."""
     executor: Literal["open_loop", "closed_loop", "temporal_ensemble"] = "open_loop"
+    """How chunks run when --steer picks no executor (ac, ema and bid pick their own)."""
     n_exec: int | None = None
     """Open loop: actions run per chunk (default h)."""
     ensemble_m: float = 0.01
@@ -43,6 +45,14 @@ class EvalConfig:
     envs_per_task: int = 2
     num_workers: int = 2
     max_episode_steps: int | None = None
+    perturb: float = 0.0
+    """Push the env's object by (P, P) a step (Push-T: pixels; BID's stochastic setting)."""
+    sampler: Literal["ddim", "ddpm"] | None = None
+    """Diffusion policies: override the checkpoint's sampler ..."""
+    sample_steps: int | None = None
+    """... and its number of denoising steps."""
+    bid_weak: Path | None = None
+    """--steer bid: the weaker checkpoint forward contrast pushes away from."""
     video: int = 0
     """Write MP4s of the first K episodes of each task."""
     out: Path | None = None
@@ -58,46 +68,70 @@ class EvalConfig:
             raise ConfigError("give either --checkpoint or --expert")
         if self.expert and (self.env is None or self.out is None):
             raise ConfigError("--expert needs --env and --out")
+        if "bid" in self.steer and self.bid_weak is None:
+            raise ConfigError("--steer bid needs --bid-weak (an earlier, weaker checkpoint)")
 
 
 def run_eval(cfg: EvalConfig) -> dict:
     from chunkrl.eval import evaluate, write_report
     from chunkrl.experts import ScriptedPolicy
     from chunkrl.policies import load_policy
+    from chunkrl.steering import BIDSource
+    from chunkrl.steering.methods import SteeringPlan, apply_sampling, plan_steering
 
     cfg.validate()
     policy = (
         ScriptedPolicy(cfg.env, cfg.expert_fixes) if cfg.expert else load_policy(cfg.checkpoint)
     )
     env = cfg.env or policy.config.env
-    kwargs = {}
-    if cfg.executor == "open_loop":
+    steering = plan_steering(cfg)
+    executor, kwargs = steering.executor or cfg.executor, dict(steering.executor_kwargs)
+    if executor == "open_loop":
         kwargs["n_exec"] = cfg.n_exec
-    elif cfg.executor == "temporal_ensemble":
+    elif executor == "temporal_ensemble":
         kwargs["m"] = cfg.ensemble_m
+    if cfg.sampler or cfg.sample_steps:
+        apply_sampling(
+            policy,
+            SteeringPlan(None, sampling={"sampler": cfg.sampler, "sample_steps": cfg.sample_steps}),
+        )
+    apply_sampling(policy, steering)
+    source = None
+    if steering.bid:
+        weak = load_policy(cfg.bid_weak).eval()
+        apply_sampling(
+            weak, SteeringPlan(None, sampling=dict(getattr(policy, "sampling", {}), sg_weight=0.0))
+        )
+        source = BIDSource(policy, weak, cfg.bid_samples, cfg.bid_rho)
     results = evaluate(
         policy,
         env,
         cfg.episodes,
         tasks=list(cfg.tasks) or None,
-        executor=cfg.executor,
+        executor=executor,
         executor_kwargs=kwargs,
+        perturb=cfg.perturb,
+        chunk_source=source,
         envs_per_task=cfg.envs_per_task,
         num_workers=cfg.num_workers,
         max_episode_steps=cfg.max_episode_steps,
         video_episodes=cfg.video,
         progress=cfg.progress,
     )
-    out = cfg.out or _default_eval_dir(cfg.checkpoint, cfg.executor)
+    method = cfg.steer or executor
+    out = cfg.out or _default_eval_dir(cfg.checkpoint, method.replace("+", "_"))
     return write_report(
         results,
         out,
         {
-            "title": f"{'scripted expert' if cfg.expert else cfg.checkpoint} on {env} ({cfg.executor})",
+            "title": f"{'scripted expert' if cfg.expert else cfg.checkpoint} on {env} ({method})",
             "checkpoint": str(cfg.checkpoint),
             "env": env,
-            "executor": cfg.executor,
-            "executor_kwargs": kwargs,
+            "executor": executor,
+            "executor_kwargs": {k: v for k, v in kwargs.items() if k != "action_mean"},
+            "steer": cfg.steer,
+            "sampling": getattr(policy, "sampling", None),
+            "perturb": cfg.perturb,
             "episodes_per_task": cfg.episodes,
         },
     )

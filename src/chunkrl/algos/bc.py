@@ -25,9 +25,10 @@ from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.data.episodes import Episode
 from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
-from chunkrl.eval.report import eval_point
+from chunkrl.eval.report import eval_point, plot_loss_curve
 from chunkrl.policies import FAMILIES, PolicyConfig
 from chunkrl.policies.act import ACTSettings
+from chunkrl.policies.diffusion import DiffusionSettings
 from chunkrl.policies.features import ObsFeatures
 
 log = logging.getLogger(__name__)
@@ -52,6 +53,13 @@ class BCPolicyConfig:
     """mlp: MSE or L1 on the predicted chunk (normalised action units)."""
     act: ACTSettings = field(default_factory=ACTSettings)
     """act: sizes, CVAE and beta_KL (policies/act.py)."""
+    diffusion: DiffusionSettings = field(default_factory=DiffusionSettings)
+    """diffusion: denoiser, history, schedule and sampler (policies/diffusion.py)."""
+
+    def obs_frames(self) -> int:
+        """Observations stacked per input: a diffusion policy's history plus the one frame
+        self-guidance conditions on (policies/diffusion.py); 1 otherwise."""
+        return self.diffusion.obs_history + 1 if self.family == "diffusion" else 1
 
     def family_settings(self) -> dict:
         """The shared fields plus the chosen family's own group (e.g. `act`)."""
@@ -60,7 +68,7 @@ class BCPolicyConfig:
         return {**shared, **(asdict(group) if group is not None else {})}
 
 
-_FAMILY_GROUPS = ("act",)
+_FAMILY_GROUPS = ("act", "diffusion")
 """BCPolicyConfig fields that hold one family's own settings, named after the family."""
 
 
@@ -138,6 +146,16 @@ BC_PRESETS: dict[str, BCConfig] = {
         optim=BCOptimConfig(steps=6000, batch_size=64, lr=3e-4),
         eval=BCEvalConfig(episodes=50),
     ),
+    # diffusion policy on Push-T demos (h 16, history 2, DDIM-10 from EMA weights) with the
+    # MLP denoiser: what the benchmark's 3 seeds x 24 evaluations fit on 2 cores
+    "pusht-dp": BCConfig(
+        dataset=Path("runs/demos/pusht_500.h5"),
+        policy=BCPolicyConfig(
+            family="diffusion", chunk_size=16, diffusion=DiffusionSettings(denoiser="mlp")
+        ),
+        optim=BCOptimConfig(steps=20_000, batch_size=256, lr=3e-4),
+        eval=BCEvalConfig(episodes=50, executor="closed_loop"),
+    ),
 }
 
 
@@ -180,6 +198,17 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
     config_cls = FAMILIES[p.family].config_cls
     fields = config_cls.__dataclass_fields__
     own = {k: v for k, v in p.family_settings().items() if k in fields}
+    if "raw_obs_dim" in fields:
+        own["raw_obs_dim"] = windows.obs.shape[1] // p.obs_frames()
+        origin = p.diffusion.action_origin
+        if origin:
+            slices = get_suite(meta["env"]).obs_slices
+            if origin not in slices:
+                raise ConfigError(
+                    f"policy.diffusion.action_origin {origin!r} is not an observation slice "
+                    f"of {meta['env']}; valid: {', '.join(slices)}"
+                )
+            own["origin_columns"] = tuple(slices[origin])
     if "token_slices" in fields:  # one token per observation group of the suite
         suite = get_suite(meta["env"])
         groups = suite.obs_groups or suite.obs_slices
@@ -187,6 +216,7 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
     pcfg = config_cls(
         **own,
         obs_dim=windows.obs.shape[1],
+        obs_frames=p.obs_frames(),
         action_dim=windows.actions.shape[2],
         obs_feature_spec=spec,
         env=meta["env"],
@@ -203,17 +233,17 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     cfg.validate()
     episodes, meta = read_episodes(cfg.dataset)  # fails before touching run_dir
     episodes = subsample_demos(episodes, cfg.max_demos_per_task)
-    windows = make_chunk_windows(episodes, cfg.policy.chunk_size)
+    windows = make_chunk_windows(episodes, cfg.policy.chunk_size, cfg.policy.obs_frames())
     pcfg = _policy_config(cfg, windows, meta)
     run = RunLifecycle(cfg, cfg.optim.steps, "bc", halt_at=halt_at)
     run.start()
     policy = FAMILIES[cfg.policy.family](pcfg)  # after seeding: weights follow the seed
-    policy.normalizer.fit(windows.obs, windows.actions[windows.mask])
+    policy.fit_normalizer(windows.obs, windows.actions, windows.mask)
     opt = torch.optim.AdamW(
         policy.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay
     )
     gens = {"batches": torch.Generator().manual_seed(cfg.run.seed)}
-    start, curve = 0, {"train": [], "eval": []}
+    start, curve = 0, {"train": [], "eval": [], "loss": []}
     resumed = run.resume({"policy": policy}, {"opt": opt}, gens)
     if resumed is not None:
         start, curve = int(resumed[0]["step"]), resumed[0]["curve"]
@@ -254,6 +284,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
         opt.step()
+        policy.after_update()
         loss_acc += loss.item()
         done = step + 1
         run.bar.update()
@@ -262,6 +293,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
             scalars = {"bc/loss": loss_acc / cfg.log_every, "perf/updates_per_s": sps}
             run.log({**scalars, "bc/lr": opt.param_groups[0]["lr"]}, done)
             run.bar.set_postfix(loss=f"{loss_acc / cfg.log_every:.4f}")
+            curve.setdefault("loss", []).append([done, loss_acc / cfg.log_every])
             t0, loss_acc = time.perf_counter(), 0.0
         if cfg.eval.every and done % cfg.eval.every == 0 and done < cfg.optim.steps:
             curve["eval"].append(eval_point(run_eval(cfg.eval.episodes_during), done))
@@ -276,4 +308,5 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     title = f"BC h={cfg.policy.chunk_size} on {cfg.dataset.name}, seed {cfg.run.seed}"
     meta_out = {"executor": cfg.eval.executor, "episodes_per_task": cfg.eval.episodes}
     extra = {**data_info, "step": cfg.optim.steps}
+    plot_loss_curve(curve.get("loss", []), cfg.run.run_dir / "loss_curve.png", title)
     return run.finish(policy, extra, results, title, meta_out, curve, cfg.optim.steps)

@@ -101,6 +101,10 @@ class RunLifecycle:
         meta = {**meta, "global_rng": rng_state()}
         save_training_state(self.state_path, modules, optimizers, generators, meta, extra)
         save_policy(policy, self.dir / "checkpoints" / "last.safetensors", extra=policy_extra)
+        step = meta.get("step", meta.get("iteration"))  # BC updates, PPO iterations
+        if self.rc.keep_checkpoints and step is not None:
+            name = f"policy_{int(step):07d}.safetensors"
+            save_policy(policy, self.dir / "checkpoints" / name, extra=policy_extra)
 
     def halted(self, i: int) -> bool:
         return self.halt_at is not None and i >= self.halt_at

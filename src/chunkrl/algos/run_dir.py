@@ -22,6 +22,9 @@ class RunConfig:
     seed: int = 0
     checkpoint_every: int = 10
     """Iterations (PPO) or updates (BC) between checkpoints."""
+    keep_checkpoints: bool = False
+    """Also keep the policy of every checkpoint as checkpoints/policy_<step>.safetensors
+    (e.g. an early one as BID's weak policy); otherwise only the last is kept."""
     num_workers: int = 2
     """Env worker processes (rollouts and evaluation)."""
     num_threads: int = 1
@@ -48,6 +51,7 @@ RUNTIME_FIELDS = {
         "num_workers",
         "num_threads",
         "checkpoint_every",
+        "keep_checkpoints",
     )
 }
 

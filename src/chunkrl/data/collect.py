@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,18 +71,18 @@ class CollectConfig:
 
 
 def _collect_task(args) -> tuple[list[Episode], int]:
-    env_name, task, n, max_steps, seed, max_attempts, fixes, noise = args
+    env_name, task, n, max_steps, seed, max_attempts, fixes, noise, shard, shards = args
     env = make_env(env_name, task=task, max_episode_steps=max_steps)
     expert = make_expert(env_name, task, fixes)
     # one noise stream per (seed, task), independent of worker scheduling
     rng = np.random.default_rng([seed, env.task_index])
     kept, attempts = [], 0
     while len(kept) < n and attempts < max_attempts:
-        goal_seed = seed + attempts
+        goal_seed = seed + shard + shards * attempts  # shards interleave one task's seeds
         attempts += 1
         obs, _ = env.reset(seed=goal_seed)
-        if hasattr(expert, "reset"):  # experts that plan per episode (ALOHA)
-            expert.reset()
+        if hasattr(expert, "reset"):  # experts that plan per episode (ALOHA, Push-T)
+            expert.reset(goal_seed)
         obs_l, act_l, exe_l, rew_l, done_l = [], [], [], [], []
         success = False
         for _ in range(max_steps):
@@ -126,19 +127,17 @@ def collect_demos(cfg: CollectConfig) -> dict:
     cfg.validate()
     suite = get_suite(cfg.env)
     max_steps = cfg.max_steps or suite.demo_max_steps or suite.max_episode_steps
+    # one job per task; a single-task suite splits its task into one shard per worker
+    shards = max(1, cfg.num_workers) if len(suite.tasks) == 1 else 1
+    n, f = cfg.episodes_per_task, cfg.max_attempts_factor
+    quota = [n // shards + (w < n % shards) for w in range(shards)]
     jobs = [
-        (
-            cfg.env,
-            t,
-            cfg.episodes_per_task,
-            max_steps,
-            cfg.seed,
-            cfg.max_attempts_factor * cfg.episodes_per_task,
-            cfg.expert_fixes,
-            cfg.action_noise,
-        )
+        (cfg.env, t, q, max_steps, cfg.seed, f * q, cfg.expert_fixes, cfg.action_noise, w, shards)
         for t in suite.tasks
+        for w, q in enumerate(quota)
+        if q > 0
     ]
+    t0 = time.perf_counter()
     results = []
     bar = tqdm(total=len(jobs), desc=f"collect {cfg.env}", unit="task")
     if cfg.num_workers > 0 and len(jobs) > 1:
@@ -151,8 +150,12 @@ def collect_demos(cfg: CollectConfig) -> dict:
             results.append(_collect_task(job))
             bar.update()
     bar.close()
+    seconds = time.perf_counter() - t0
     episodes, per_task = [], {}
-    for task, (kept, attempts) in zip(suite.tasks, results):
+    for task in suite.tasks:
+        parts = [r for job, r in zip(jobs, results) if job[1] == task]
+        kept = sorted((e for k, _ in parts for e in k), key=lambda e: e.seed)
+        attempts = sum(a for _, a in parts)
         episodes.extend(kept)
         per_task[task] = {
             "kept": len(kept),
@@ -171,6 +174,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
         "expert_fixes": cfg.expert_fixes,
         "action_noise": cfg.action_noise,
         "expert": per_task,
+        "collect_seconds": seconds,
     }
     write_episodes(cfg.out, episodes, env_args)
     total_kept = sum(v["kept"] for v in per_task.values())
@@ -180,4 +184,5 @@ def collect_demos(cfg: CollectConfig) -> dict:
         "episodes": len(episodes),
         "per_task": per_task,
         "expert_success": total_kept / max(total_att, 1),
+        "seconds": seconds,
     }

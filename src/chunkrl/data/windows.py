@@ -42,7 +42,16 @@ def chunk_indices(length: int, h: int) -> tuple[np.ndarray, np.ndarray]:
     return np.minimum(raw, length - 1), raw < length
 
 
-def make_chunk_windows(episodes: list[Episode], chunk_size: int) -> ChunkWindows:
+def stack_frames(obs: np.ndarray, frames: int) -> np.ndarray:
+    """`(T, D)` -> `(T, frames * D)`: each step's last `frames` observations, oldest first,
+    the first repeated before the episode began (as `envs.wrappers.ObsHistory` does)."""
+    if frames == 1:
+        return obs
+    idx = np.maximum(np.arange(len(obs))[:, None] + np.arange(1 - frames, 1)[None], 0)
+    return obs[idx].reshape(len(obs), -1)
+
+
+def make_chunk_windows(episodes: list[Episode], chunk_size: int, frames: int = 1) -> ChunkWindows:
     if not episodes:
         raise DatasetError("no episodes to build chunk windows from")
     if chunk_size < 1:
@@ -50,7 +59,7 @@ def make_chunk_windows(episodes: list[Episode], chunk_size: int) -> ChunkWindows
     obs, acts, masks, ep_ids, tasks = [], [], [], [], []
     for i, ep in enumerate(episodes):
         idx, mask = chunk_indices(ep.length, chunk_size)
-        obs.append(ep.obs)
+        obs.append(stack_frames(ep.obs, frames))
         acts.append(ep.actions[idx])
         masks.append(mask)
         ep_ids.append(np.full(ep.length, i))

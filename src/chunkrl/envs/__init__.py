@@ -3,6 +3,7 @@ the chunk vector env."""
 
 from chunkrl.envs import aloha as _aloha  # noqa: F401  (registers the suite family)
 from chunkrl.envs import metaworld as _metaworld  # noqa: F401  (registers the suite family)
+from chunkrl.envs import pusht as _pusht  # noqa: F401  (registers the suite family)
 from chunkrl.envs.chunked import ChunkedEnv, ChunkStep, discounted_sum
 from chunkrl.envs.registry import (
     Suite,

@@ -291,6 +291,11 @@ class AlohaEnv(gym.Env):
         }
         return self._obs(), reward, terminated, truncated, info
 
+    def perturb(self, p: float) -> None:
+        """Move the first object (the cube; the peg) by `(p, p)` millimetres in x, y
+        (envs/wrappers.py `Perturbation`)."""
+        self.sim.physics.data.qpos[16:18] += p / 1000.0
+
     def render(self):
         return self.sim.render(*self._render_args)
 

@@ -195,6 +195,16 @@ class MetaWorldEnv(gym.Env):
         # RewardShaping's arithmetic then runs in the precision it always did
         return self._obs(state), reward, terminated, truncated, out
 
+    def perturb(self, p: float) -> None:
+        """Move the task's object by `(p, p)` millimetres in x, y (envs/wrappers.py
+        `Perturbation`); tasks whose object MetaWorld cannot place refuse."""
+        env = self._env
+        if not hasattr(env, "_set_obj_xyz"):
+            raise EnvError(f"MetaWorld {self.task} cannot move its object: no perturbation")
+        pos = np.array(env._get_pos_objects()[:3], np.float64)
+        pos[:2] += p / 1000.0
+        env._set_obj_xyz(pos)
+
     def render(self):
         # MuJoCo's offscreen buffer is bottom-up; MetaWorld returns it unflipped.
         frame = self._env.render()

@@ -19,7 +19,7 @@ from typing import Any
 import gymnasium as gym
 
 from chunkrl.core.errors import ConfigError, EnvError
-from chunkrl.envs.wrappers import RewardShaping
+from chunkrl.envs.wrappers import ObsHistory, Perturbation, RewardShaping
 
 
 @dataclass(frozen=True)
@@ -135,11 +135,15 @@ def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env
     `make_env("metaworld/mt10", task="push-v3")` is that task alone with the suite's one-hot.
     `reward_mode` ("dense" | "sparse"), `reward_scale` and `success_bonus`
     wrap the env in `RewardShaping`; without them it pays the suite's own (dense) reward.
+    `perturb=P` pushes the env's object every step (`Perturbation`); `obs_frames=n` stacks
+    the last n observations (`ObsHistory`, for policies with an observation history).
     Other keyword arguments (`max_episode_steps`, `render_mode`, ...) go to the task env.
     """
     family, _ = _family(name)
     suite = get_suite(name)
     shaping = {_REWARD_KWARGS[k]: kwargs.pop(k) for k in list(kwargs) if k in _REWARD_KWARGS}
+    perturb = float(kwargs.pop("perturb", 0.0))
+    frames = int(kwargs.pop("obs_frames", 1))
     index = None
     if task is not None:
         index = task if isinstance(task, int) else _task_index(suite, task)
@@ -149,7 +153,11 @@ def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env
         env = family.make(suite, index, **kwargs)
     except TypeError as e:  # an unknown keyword: say which env refused it
         raise EnvError(f"make_env({name!r}): {e}") from None
-    return RewardShaping(env, **shaping) if shaping else env
+    if perturb:
+        env = Perturbation(env, perturb)
+    if shaping:
+        env = RewardShaping(env, **shaping)
+    return ObsHistory(env, frames) if frames != 1 else env
 
 
 def _task_index(suite: Suite, task: str) -> int:

@@ -50,7 +50,9 @@ class VecChunkStep:
     Episode statistics (`episode_*`) are valid where `terminated | truncated`;
     `episode_first_success` is the step of the first success (0: none), which is the episode's
     length when it terminates on success; `episode_max_stage` the highest `info["stage"]` of
-    the episode (suites with staged rewards, e.g. ALOHA's 0-4; 0 elsewhere).
+    the episode (suites with staged rewards, e.g. ALOHA's 0-4; 0 elsewhere);
+    `episode_score` the highest `info["score"]` (Push-T: coverage / 0.95, capped at 1;
+    suites without a score: 1 if the episode succeeded, else 0).
     `sim_seconds` is the time each env spent simulating its part of the call (its steps and
     an auto-reset; not rendering) and `sim_wall` the busiest worker's total: what the call
     would have taken with nothing but the simulator running.
@@ -70,6 +72,7 @@ class VecChunkStep:
     episode_success: np.ndarray
     episode_first_success: np.ndarray
     episode_max_stage: np.ndarray
+    episode_score: np.ndarray
     sim_seconds: np.ndarray
     frames: dict[int, list[np.ndarray]]
     sim_wall: float = 0.0
@@ -100,6 +103,7 @@ class _EnvGroup:
         self.ep_success = np.zeros(n, bool)
         self.ep_first_success = np.zeros(n, np.int64)
         self.ep_max_stage = np.zeros(n, np.int64)
+        self.ep_score = np.zeros(n)
         self.last_obs = [None] * n
 
     def spaces(self):
@@ -123,6 +127,7 @@ class _EnvGroup:
             self.ep_success[i] = False
             self.ep_first_success[i] = 0
             self.ep_max_stage[i] = 0
+            self.ep_score[i] = 0.0
             self.last_obs[i] = o
             obs.append(o)
         return np.stack(obs)
@@ -152,6 +157,7 @@ class _EnvGroup:
             "episode_success": np.zeros(n, bool),
             "episode_first_success": np.zeros(n, np.int64),
             "episode_max_stage": np.zeros(n, np.int64),
+            "episode_score": np.zeros(n),
             "sim_seconds": np.zeros(n),
             "frames": {},
         }
@@ -168,6 +174,8 @@ class _EnvGroup:
                 obs, r, term, trunc, info = env.step(chunks[i, k])
                 out["rewards"][i, k] = r
                 self.ep_max_stage[i] = max(self.ep_max_stage[i], info.get("stage", 0))
+                score = info.get("score", float(info.get("success", False)))
+                self.ep_score[i] = max(self.ep_score[i], score)
                 if info.get("success", False):
                     out["success"][i] = True
                     if not self.ep_first_success[i]:
@@ -196,6 +204,7 @@ class _EnvGroup:
                 out["episode_success"][i] = self.ep_success[i]
                 out["episode_first_success"][i] = self.ep_first_success[i]
                 out["episode_max_stage"][i] = self.ep_max_stage[i]
+                out["episode_score"][i] = self.ep_score[i]
                 if self.autoreset:
                     obs = self.reset([i], [None if next_reset is None else next_reset[i]])[0]
             out["sim_seconds"][i] = time.perf_counter() - t0 - render_s

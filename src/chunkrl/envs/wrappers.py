@@ -7,7 +7,10 @@ Wrappers here forward the attributes chunkrl reads off a task env (`task`, `task
 
 from __future__ import annotations
 
+from collections import deque
+
 import gymnasium as gym
+import numpy as np
 
 from chunkrl.core.errors import EnvError
 
@@ -62,3 +65,52 @@ class RewardShaping(TaskEnvWrapper):
         if terminated and info.get("success", False):  # not for a failure that ends it
             reward += self.success_bonus
         return obs, float(reward), terminated, truncated, info
+
+
+class ObsHistory(TaskEnvWrapper):
+    """The last `frames` observations as one flat vector, oldest first; at reset the first
+    observation fills every slot (as `data.windows.stack_frames` does for training)."""
+
+    def __init__(self, env: gym.Env, frames: int):
+        super().__init__(env)
+        if frames < 1:
+            raise EnvError(f"obs_frames must be >= 1, got {frames}")
+        self.frames = int(frames)
+        space = env.observation_space
+        self.observation_space = gym.spaces.Box(
+            np.tile(space.low, frames), np.tile(space.high, frames), dtype=space.dtype
+        )
+        self._stack: deque = deque(maxlen=frames)
+
+    def _obs(self) -> np.ndarray:
+        return np.concatenate(list(self._stack))
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._stack.extend([obs] * self.frames)
+        return self._obs(), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._stack.append(obs)
+        return self._obs(), reward, terminated, truncated, info
+
+
+class Perturbation(TaskEnvWrapper):
+    """An outside push every step: the env moves its object by `scale` along (+x, +y) —
+    Bidirectional Decoding's Push-T perturbation (Liu et al. 2024: the block moved by
+    (P, P) pixels a step), for any env with a `perturb(p)` method (Push-T: pixels). The push
+    comes just before each action's physics, so the observation and reward the step returns
+    see it (BID pushes after the physics and before the reward: the same sequence, one
+    physics step earlier)."""
+
+    def __init__(self, env: gym.Env, scale: float):
+        super().__init__(env)
+        if not hasattr(env.unwrapped, "perturb"):
+            raise EnvError(f"{type(env.unwrapped).__name__} has no perturb(p): cannot perturb it")
+        self.scale = float(scale)
+
+    def step(self, action):
+        if self.scale:
+            self.env.unwrapped.perturb(self.scale)
+        return self.env.step(action)

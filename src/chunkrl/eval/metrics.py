@@ -28,10 +28,23 @@ def shortest_fraction_mean(lengths, fraction: float = 0.1) -> float:
     return float(x[:k].mean())
 
 
-def summarize(successes, returns, lengths, queries=None, seconds=None, stages=None) -> dict:
+def summarize(
+    successes,
+    returns,
+    lengths,
+    queries=None,
+    seconds=None,
+    stages=None,
+    scores=None,
+    evaluations=None,
+    policy_seconds=None,
+) -> dict:
     """Per-group metrics. `lengths` are episode lengths (steps to success for successes);
     `stages` each episode's highest reward stage (staged suites: the mean, and the rate of
-    reaching stage 4, which is gym-aloha's own success)."""
+    reaching stage 4, which is gym-aloha's own success); `scores` each episode's score
+    (Push-T's max coverage ratio) -> mean with a bootstrap CI; `evaluations` and
+    `policy_seconds` each episode's network evaluations and policy time -> per control
+    step."""
     s = np.asarray(successes, bool)
     lengths = np.asarray(lengths, dtype=np.float64)
     ok = lengths[s]
@@ -51,6 +64,14 @@ def summarize(successes, returns, lengths, queries=None, seconds=None, stages=No
         st = np.asarray(stages, dtype=np.float64)
         out["max_stage"] = float(st.mean())
         out["stage4"] = float((st >= 4).mean())
-    if seconds is not None and lengths.sum() > 0:
-        out["ms_per_step"] = 1000.0 * float(np.sum(seconds)) / float(lengths.sum())
+    steps = float(lengths.sum())
+    if seconds is not None and steps > 0:
+        out["ms_per_step"] = 1000.0 * float(np.sum(seconds)) / steps
+    if scores is not None and len(scores):
+        out["score"] = float(np.mean(scores))
+        out["score_ci95"] = list(bootstrap_ci(scores))
+    if evaluations is not None and steps > 0 and np.sum(evaluations) > 0:
+        out["evaluations_per_step"] = float(np.sum(evaluations)) / steps
+    if policy_seconds is not None and steps > 0:
+        out["policy_ms_per_step"] = 1000.0 * float(np.sum(policy_seconds)) / steps
     return out

@@ -37,6 +37,9 @@ def _summ(rs: list[EpisodeResult]) -> dict:
         [r.queries for r in rs],
         [r.seconds for r in rs],
         [r.max_stage for r in rs],
+        scores=[r.score for r in rs],
+        evaluations=[r.evaluations for r in rs],
+        policy_seconds=[r.policy_seconds for r in rs],
     )
 
 
@@ -77,6 +80,9 @@ def write_report(
             "length": r.length,
             "queries": r.queries,
             "max_stage": r.max_stage,
+            "score": r.score,
+            "evaluations": r.evaluations,
+            "policy_seconds": r.policy_seconds,
         }
         for r in results
     ]
@@ -195,6 +201,28 @@ def plot_learning_curve(curve: dict, path: Path, title: str) -> None:
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_loss_curve(points: list, path: Path, title: str) -> None:
+    """Training loss `[[update, loss], ...]` (log scale) as a PNG."""
+    if not points:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    x, y = zip(*points)
+    ax.plot(x, y, lw=1.2)
+    ax.set_yscale("log")
+    ax.set_xlabel("update")
+    ax.set_ylabel("training loss")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -19,6 +19,7 @@ from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
 from chunkrl.experts import ScriptedPolicy
 from chunkrl.policies import ChunkPolicy
 from chunkrl.steering import make_executor
+from chunkrl.steering.executors import NORMALISED_EXECUTORS
 
 
 @dataclass
@@ -32,6 +33,13 @@ class EpisodeResult:
     seconds: float
     max_stage: int = 0
     """Highest reward stage reached (staged suites: ALOHA's 0-4; 0 elsewhere)."""
+    score: float = 0.0
+    """The episode's highest `info["score"]` (Push-T's metric; else success as 0/1)."""
+    evaluations: float = 0.0
+    """Network evaluations spent on this episode (one per sample row per forward pass;
+    diffusion: x denoising steps, x2 with self-guidance), where the policy counts them."""
+    policy_seconds: float = 0.0
+    """Wall-clock of the policy calls, this env's share of each batched call."""
     frames: list = field(default_factory=list, repr=False)
 
 
@@ -50,16 +58,26 @@ def evaluate(
     video_size: int = 224,
     deterministic: bool = True,
     progress: bool = True,
+    perturb: float = 0.0,
+    chunk_source=None,
 ) -> list[EpisodeResult]:
     """Roll out `policy` and return one result per episode (ordered by task, then seed).
 
-    The first `video_episodes` episodes of each task keep their rendered frames.
+    The first `video_episodes` episodes of each task keep their rendered frames. `perturb`
+    pushes each env's object every step (envs/wrappers.py `Perturbation`). `chunk_source`
+    replaces `policy.predict` as the source of chunks: `chunk_source(obs, env_ids,
+    executor)` (BID, steering/bid.py). A policy with `reseed` is reseeded with `seed_base`.
     """
     tasks = list(get_suite(env_name).tasks) if tasks is None else list(tasks)
     envs_per_task = max(1, min(envs_per_task, episodes_per_task))
     kwargs = {}
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
+    if perturb:
+        kwargs["perturb"] = perturb
+    frames = getattr(policy.config, "obs_frames", 1)
+    if frames != 1:
+        kwargs["obs_frames"] = frames
     if video_episodes > 0:
         kwargs.update(render_mode="rgb_array", width=video_size, height=video_size)
     venv = ChunkVecEnv(
@@ -70,8 +88,20 @@ def evaluate(
     try:
         _check_obs_size(policy, venv, env_name)
         h, a = policy.chunk_size, policy.config.action_dim
-        ex = make_executor(executor, venv.num_envs, h, a, **(executor_kwargs or {}))
+        ex_kwargs = dict(executor_kwargs or {})
+        if executor in NORMALISED_EXECUTORS and hasattr(policy, "normalizer"):
+            ex_kwargs.setdefault("action_mean", policy.normalizer.act_mean.numpy())
+            ex_kwargs.setdefault("action_std", policy.normalizer.act_std.numpy())
+        ex = make_executor(executor, venv.num_envs, h, a, **ex_kwargs)
         book = _Episodes(venv, ex, envs_per_task, episodes_per_task, seed_base, video_episodes)
+        if hasattr(policy, "reseed"):
+            policy.reseed(seed_base)
+        counter = chunk_source if hasattr(chunk_source, "evaluations") else policy
+        if chunk_source is None:
+
+            def chunk_source(obs, ids, ex):
+                return policy.predict(obs, deterministic=deterministic)
+
         bar = tqdm(
             total=len(tasks) * episodes_per_task,
             desc=f"eval {env_name}",
@@ -84,8 +114,10 @@ def evaluate(
             ask = book.active & ex.needs_query()
             if ask.any():
                 ids = np.nonzero(ask)[0]
-                ex.update(ids, policy.predict(book.obs[ids], deterministic=deterministic))
-                book.queries[ids] += 1
+                before, t0 = getattr(counter, "evaluations", 0), time.perf_counter()
+                ex.update(ids, chunk_source(book.obs[ids], ids, ex))
+                spent = getattr(counter, "evaluations", 0) - before
+                book.charge(ids, time.perf_counter() - t0, spent)
             plan, lengths = ex.plan()
             render = np.nonzero(book.active & book.recording)[0].tolist()
             out = venv.step(plan, lengths=lengths, active=book.active, render=render)
@@ -128,6 +160,8 @@ class _Episodes:
         self.current_k = np.full(n, -1)
         self.active = self.next_k < episodes_per_task
         self.queries = np.zeros(n, np.int64)
+        self.evaluations = np.zeros(n)
+        self.policy_seconds = np.zeros(n)
         self.t_start = np.zeros(n)
         self.obs = np.zeros((n, venv.single_observation_space.shape[0]), np.float32)
         self.recording = np.zeros(n, bool)
@@ -148,11 +182,17 @@ class _Episodes:
         for i in ids:
             self.current_k[i] = self.next_k[i]
             self.next_k[i] += self.step_k
-            self.queries[i] = 0
+            self.queries[i] = self.evaluations[i] = self.policy_seconds[i] = 0
             self.t_start[i] = time.perf_counter()
             self.recording[i] = self.current_k[i] < self.video
             self.frames[i] = []
         self.ex.reset(ids)
+
+    def charge(self, ids: np.ndarray, seconds: float, evaluations: float) -> None:
+        """One policy call for `ids`: each gets a query and an equal share of its cost."""
+        self.queries[ids] += 1
+        self.policy_seconds[ids] += seconds / len(ids)
+        self.evaluations[ids] += evaluations / len(ids)
 
     def advance(self, out) -> np.ndarray:
         """Fold in a vector step; the envs whose episode just ended."""
@@ -172,5 +212,8 @@ class _Episodes:
             queries=int(self.queries[i]),
             seconds=time.perf_counter() - self.t_start[i],
             max_stage=int(out.episode_max_stage[i]),
+            score=float(out.episode_score[i]),
+            evaluations=float(self.evaluations[i]),
+            policy_seconds=float(self.policy_seconds[i]),
             frames=self.frames[i] if self.recording[i] else [],
         )

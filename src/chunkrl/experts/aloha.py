@@ -121,7 +121,8 @@ class AlohaExpert:
         self.plan: np.ndarray | None = None
         self.t = 0
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode (the plan is made from its first observation; `seed` unused)."""
         self.plan, self.t = None, 0
 
     def objects(self, obs: np.ndarray) -> np.ndarray:

@@ -12,6 +12,7 @@ from chunkrl.policies.checkpoint import (
     register_family,
     save_policy,
 )
+from chunkrl.policies.diffusion import DiffusionPolicy, DiffusionPolicyConfig
 from chunkrl.policies.heads import GaussianChunkHead, ValueHead
 from chunkrl.policies.mlp import MLPChunkPolicy, MLPPolicyConfig
 
@@ -21,6 +22,8 @@ __all__ = [
     "FAMILIES",
     "ActorCritic",
     "ChunkPolicy",
+    "DiffusionPolicy",
+    "DiffusionPolicyConfig",
     "GaussianChunkHead",
     "MLPChunkPolicy",
     "MLPPolicyConfig",

@@ -37,12 +37,15 @@ class PolicyConfig:
     task_heads: bool = False
     """One actor output layer per task, picked by the task one-hot the observation ends with
     (one entry per `tasks`); the hidden layers stay shared."""
+    obs_frames: int = 1
+    """Consecutive observations the env stacks into one (oldest first; `make_env(...,
+    obs_frames=n)`): `obs_dim` is their total width. 1: the observation alone."""
     env: str = ""
     """Env the policy was trained for (informational; checked at eval)."""
     tasks: tuple[str, ...] = field(default_factory=tuple)
 
     def validate(self) -> None:
-        for name in ("obs_dim", "action_dim", "chunk_size"):
+        for name in ("obs_dim", "action_dim", "chunk_size", "obs_frames"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
         if self.task_heads and not 0 < len(self.tasks) < self.obs_dim:
@@ -92,6 +95,13 @@ class ChunkPolicy(nn.Module):
         `(B, h, A)` in env units, `mask` `(B, h)` bool (False: padding past an episode's
         end)."""
         raise NotImplementedError
+
+    def fit_normalizer(self, obs: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor) -> None:
+        """Fit the normaliser on training windows (`actions` `(N, h, A)`, `mask` `(N, h)`)."""
+        self.normalizer.fit(obs, actions[mask])
+
+    def after_update(self) -> None:
+        """Called by the trainer after each optimiser step (diffusion: the EMA weights)."""
 
     # --- shared -------------------------------------------------------------------------
     def task_onehot(self, obs: torch.Tensor) -> torch.Tensor | None:

@@ -115,11 +115,110 @@ class TemporalEnsemble(Executor):
         pass
 
 
+class _QueryEveryStep(Executor):
+    """A queue of planned actions per env, a new chunk offered every step, one action run
+    per step. Subclasses decide how a new chunk meets the queue (`merge`)."""
+
+    def __init__(self, num_envs: int, chunk_size: int, action_dim: int):
+        super().__init__(num_envs, chunk_size, action_dim)
+        self.queue = np.zeros((num_envs, chunk_size, action_dim), np.float32)
+        self.remaining = np.zeros(num_envs, np.int64)
+        self.replaced = 0
+        """How many offered chunks replaced the queue (adaptive chunking's statistic)."""
+
+    def reset(self, env_ids) -> None:
+        self.remaining[env_ids] = 0
+
+    def needs_query(self) -> np.ndarray:
+        return np.ones(self.num_envs, bool)
+
+    def planned(self, env_ids) -> tuple[np.ndarray, np.ndarray]:
+        """The queued actions `(n, h, A)` and how many are valid, for `env_ids`."""
+        return self.queue[env_ids].copy(), self.remaining[env_ids].copy()
+
+    def merge(self, i: int, chunk: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def update(self, env_ids, chunks) -> None:
+        for i, chunk in zip(env_ids, chunks):
+            if self.remaining[i] == 0:
+                self.queue[i], self.remaining[i] = chunk, self.chunk_size
+                self.replaced += 1
+            else:
+                self.merge(int(i), chunk)
+
+    def plan(self):
+        out = np.zeros_like(self.queue)
+        out[:, 0] = self.queue[:, 0]
+        return out, np.minimum(self.remaining, 1)
+
+    def advance(self, steps) -> None:
+        for i in np.nonzero(steps)[0]:
+            self.queue[i] = np.roll(self.queue[i], -1, axis=0)
+        self.remaining -= np.minimum(steps, self.remaining)
+
+
+class AdaptiveChunking(_QueryEveryStep):
+    """Adaptive chunking (So et al. 2025): keep the queue while the new chunk's first action
+    agrees with it — cosine similarity of the two first actions, in normalised units
+    (`(a - mean) / std`, the policy's action statistics), at least `tau` — and replace the
+    whole queue with the new chunk when it does not (or when the queue has run out)."""
+
+    def __init__(
+        self, num_envs, chunk_size, action_dim, tau: float = 0.97, action_mean=0.0, action_std=1.0
+    ):
+        super().__init__(num_envs, chunk_size, action_dim)
+        if not -1.0 <= tau <= 1.0:
+            raise ConfigError(f"adaptive chunking tau must be in [-1, 1], got {tau}")
+        self.tau = tau
+        self.mean = np.asarray(action_mean, np.float32)
+        self.std = np.asarray(action_std, np.float32)
+
+    def similarity(self, a: np.ndarray, b: np.ndarray) -> float:
+        a, b = (a - self.mean) / self.std, (b - self.mean) / self.std
+        return float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-8))
+
+    def merge(self, i, chunk) -> None:
+        if self.similarity(self.queue[i, 0], chunk[0]) < self.tau:
+            self.queue[i], self.remaining[i] = chunk, self.chunk_size
+            self.replaced += 1
+
+
+class Replan(_QueryEveryStep):
+    """Closed loop that keeps each new chunk as the plan (what BID is coherent with)."""
+
+    def merge(self, i, chunk) -> None:
+        self.queue[i], self.remaining[i] = chunk, self.chunk_size
+
+
+class ChunkEMA(_QueryEveryStep):
+    """EMA of consecutive chunks: the queued plan becomes `lam * new + (1 - lam) * queued`
+    where the queue still has actions, the new chunk beyond them."""
+
+    def __init__(self, num_envs, chunk_size, action_dim, lam: float = 0.5):
+        super().__init__(num_envs, chunk_size, action_dim)
+        if not 0.0 < lam <= 1.0:
+            raise ConfigError(f"chunk EMA lambda must be in (0, 1], got {lam}")
+        self.lam = lam
+
+    def merge(self, i, chunk) -> None:
+        n = int(self.remaining[i])
+        mixed = chunk.copy()
+        mixed[:n] = self.lam * chunk[:n] + (1 - self.lam) * self.queue[i, :n]
+        self.queue[i], self.remaining[i] = mixed, self.chunk_size
+
+
 EXECUTORS = {
     "open_loop": OpenLoop,
     "closed_loop": ClosedLoop,
     "temporal_ensemble": TemporalEnsemble,
+    "adaptive": AdaptiveChunking,
+    "ema": ChunkEMA,
+    "replan": Replan,
 }
+NORMALISED_EXECUTORS = ("adaptive",)
+"""Executors that compare actions in the policy's normalised units (evaluate passes its
+action statistics)."""
 
 
 def make_executor(name: str, num_envs: int, chunk_size: int, action_dim: int, **kwargs) -> Executor:

@@ -1,0 +1,209 @@
+"""Self-guidance and adaptive chunking on Push-T: So et al.'s Table 1 on our Push-T.
+
+    .venv/bin/python benchmarks/pusht_sg_ac.py --rows train --seeds 0 1 2
+    .venv/bin/python benchmarks/pusht_sg_ac.py --rows table --seeds 0 1 2
+    .venv/bin/python benchmarks/pusht_sg_ac.py --rows static compute --seeds 0
+    .venv/bin/python benchmarks/pusht_sg_ac.py --table
+
+Demos: 500 scripted episodes (`chunkrl collect --env pusht/pusht`). Policy: `chunkrl train
+--preset pusht-dp` per seed, keeping the update-2000 checkpoint as BID's weak policy.
+Rows (Push-T score = max over the episode of min(coverage / 0.95, 1), and success, over
+`--episodes` held-out starts per cell; the perturbation moves the block (P, P) px a step):
+  table:    closed loop (a new chunk every step), P = 0..3, methods vanilla DP, EMA
+            (lambda 0.5), BID (N = 15 and 15 weak samples), SG (w 2.23), AC (tau 0.97),
+            SG+AC — So et al.'s stochastic setting
+  static:   open loop, 8 of the 16 actions per chunk, P = 0: DP vs SG+AC (w 4.42, tau 0.99)
+  compute:  network evaluations and policy latency per control step at batch 1
+Each cell appends to benchmarks/results/pusht_sg_ac.json; `--table` prints mean ± std over
+seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import platform
+import time
+from dataclasses import replace
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+from chunkrl.algos import BC_PRESETS, train_bc
+from chunkrl.data.collect import CollectConfig, collect_demos
+from chunkrl.eval import evaluate
+from chunkrl.eval.report import summarize_results, write_report
+from chunkrl.policies import load_policy
+from chunkrl.steering import BIDSource
+
+ROOT = Path("runs/bench/pusht")
+DEMOS = ROOT / "pusht_500.h5"
+RESULTS = Path("benchmarks/results/pusht_sg_ac.json")
+WEAK_STEP = 2000
+METHODS = {  # name -> (executor, executor kwargs, self-guidance weight, BID)
+    "DP": ("closed_loop", {}, 0.0, False),
+    "EMA": ("ema", {"lam": 0.5}, 0.0, False),
+    "BID": ("replan", {}, 0.0, True),
+    "SG": ("closed_loop", {}, 2.23, False),
+    "AC": ("adaptive", {"tau": 0.97}, 0.0, False),
+    "SG+AC": ("adaptive", {"tau": 0.97}, 2.23, False),
+}
+STATIC = {
+    "DP": ("open_loop", {"n_exec": 8}, 0.0, False),
+    "SG+AC": ("adaptive", {"tau": 0.99}, 4.42, False),
+}
+
+
+def demos() -> Path:
+    if not DEMOS.exists():
+        collect_demos(CollectConfig(env="pusht/pusht", out=DEMOS, episodes_per_task=500))
+    return DEMOS
+
+
+def train(seed: int) -> Path:
+    run_dir = ROOT / f"dp_seed{seed}"
+    if not (run_dir / "policy.safetensors").exists():
+        cfg = copy.deepcopy(BC_PRESETS["pusht-dp"])
+        cfg.dataset = demos()
+        cfg.run = replace(
+            cfg.run,
+            run_dir=run_dir,
+            seed=seed,
+            keep_checkpoints=True,
+            checkpoint_every=WEAK_STEP,
+            overwrite=True,
+        )
+        cfg.eval = replace(cfg.eval, episodes=0)
+        t0 = time.perf_counter()
+        train_bc(cfg)
+        (run_dir / "train_seconds.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
+    return run_dir
+
+
+def run_cell(seed, method, spec, perturb, episodes, envs, video=0, setting="closed") -> dict:
+    run_dir = train(seed)
+    policy = load_policy(run_dir / "policy.safetensors").eval()
+    executor, kwargs, w, bid = spec
+    policy.set_sampling(sg_weight=w)
+    source = None
+    if bid:
+        weak = load_policy(run_dir / "checkpoints" / f"policy_{WEAK_STEP:07d}.safetensors").eval()
+        source = BIDSource(policy, weak, samples=15)
+    t0 = time.perf_counter()
+    results = evaluate(
+        policy,
+        "pusht/pusht",
+        episodes,
+        executor=executor,
+        executor_kwargs=dict(kwargs),
+        envs_per_task=envs,
+        perturb=perturb,
+        chunk_source=source,
+        video_episodes=video,
+        progress=False,
+    )
+    seconds = time.perf_counter() - t0
+    name = f"{setting}_{method.replace('+', '_')}_P{perturb:g}_seed{seed}"
+    meta = {"title": f"{method} P={perturb:g} seed {seed} ({setting})", "perturb": perturb}
+    report = write_report(results, ROOT / "eval" / name, meta, fps=10) if video else None
+    m = summarize_results(results)["mean"]
+    return {
+        "setting": setting,
+        "method": method,
+        "perturb": perturb,
+        "seed": seed,
+        "episodes": episodes,
+        "score": m["score"],
+        "success": m["success"],
+        "evaluations_per_step": m.get("evaluations_per_step"),
+        "policy_ms_per_step": m.get("policy_ms_per_step"),
+        "eval_seconds": seconds,
+        "batch_envs": envs,
+        "videos": report["videos"] if report else [],
+        "machine": f"{platform.machine()}, 2 CPU cores",
+        "date": str(date.today()),
+    }
+
+
+def store(row: dict) -> None:
+    rows = json.loads(RESULTS.read_text()) if RESULTS.exists() else []
+    key = ("setting", "method", "perturb", "seed", "batch_envs")
+    rows = [r for r in rows if tuple(r[k] for k in key) != tuple(row[k] for k in key)]
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(rows + [row], indent=1) + "\n")
+    print(
+        json.dumps(
+            {k: row[k] for k in ("setting", "method", "perturb", "seed", "score", "success")}
+        )
+    )
+
+
+def table() -> str:
+    rows = json.loads(RESULTS.read_text())
+    lines = []
+    for setting, methods, ps in (("closed", METHODS, (0, 1, 2, 3)), ("static", STATIC, (0,))):
+        cells = [r for r in rows if r["setting"] == setting and r["batch_envs"] > 1]
+        if not cells:
+            continue
+        lines += [f"\n{setting} loop: score (success), mean ± std over seeds", ""]
+        lines += [
+            "| method | " + " | ".join(f"P = {p}" for p in ps) + " |",
+            "|---" * (len(ps) + 1) + "|",
+        ]
+        for m in methods:
+            out = []
+            for p in ps:
+                rs = [r for r in cells if r["method"] == m and r["perturb"] == p]
+                if not rs:
+                    out.append("—")
+                    continue
+                sc, su = np.array([r["score"] for r in rs]), np.array([r["success"] for r in rs])
+                out.append(f"{sc.mean():.3f} ± {sc.std():.3f} ({su.mean():.2f}; {len(rs)} seeds)")
+            lines.append(f"| {m} | " + " | ".join(out) + " |")
+    comp = [r for r in rows if r["batch_envs"] == 1]
+    if comp:
+        lines += ["\ncompute at batch 1 (network evaluations, policy ms per control step)", ""]
+        lines += ["| method | evaluations / step | policy ms / step |", "|---|---|---|"]
+        for r in comp:
+            lines.append(
+                f"| {r['method']} | {r['evaluations_per_step']:.1f} | {r['policy_ms_per_step']:.2f} |"
+            )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument(
+        "--rows", nargs="*", default=[], choices=["train", "table", "static", "compute"]
+    )
+    ap.add_argument("--seeds", nargs="*", type=int, default=[0])
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--perturb", nargs="*", type=float, default=[0, 1, 2, 3])
+    ap.add_argument("--methods", nargs="*", default=list(METHODS))
+    ap.add_argument("--table", action="store_true")
+    args = ap.parse_args()
+    for seed in args.seeds:
+        if "train" in args.rows:
+            train(seed)
+        if "table" in args.rows:
+            for p in args.perturb:
+                for m in args.methods:
+                    store(
+                        run_cell(
+                            seed, m, METHODS[m], p, args.episodes, 50, video=1 if seed == 0 else 0
+                        )
+                    )
+        if "static" in args.rows:
+            for m, spec in STATIC.items():
+                store(run_cell(seed, m, spec, 0.0, args.episodes, 50, setting="static"))
+        if "compute" in args.rows:
+            for m in ("DP", "SG+AC", "BID"):
+                store(run_cell(seed, m, METHODS[m], 0.0, 2, 1, setting="closed"))
+    if args.table:
+        print(table())
+
+
+if __name__ == "__main__":
+    main()
