@@ -10,9 +10,9 @@ Demos: 500 scripted episodes (`chunkrl collect --env pusht/pusht`). Policy: `chu
 Rows (Push-T score = max over the episode of min(coverage / 0.95, 1), and success, over
 `--episodes` held-out starts per cell; the perturbation moves the block (P, P) px a step):
   table:    closed loop (a new chunk every step), P = 0..3, methods vanilla DP, EMA
-            (lambda 0.5), BID (N = 15 and 15 weak samples), SG (w 2.23), AC (tau 0.97),
+            (lambda 0.5), BID (N = 15 and 15 weak samples), SG (w 0.25), AC (tau 0.97),
             SG+AC — So et al.'s stochastic setting
-  static:   open loop, 8 of the 16 actions per chunk, P = 0: DP vs SG+AC (w 4.42, tau 0.99)
+  static:   open loop, 8 of the 16 actions per chunk, P = 0: DP vs SG+AC (w 0.25, tau 0.99)
   compute:  network evaluations and policy latency per control step at batch 1
 Each cell appends to benchmarks/results/pusht_sg_ac.json; `--table` prints mean ± std over
 seeds.
@@ -41,18 +41,22 @@ from chunkrl.steering import BIDSource
 ROOT = Path("runs/bench/pusht")
 DEMOS = ROOT / "pusht_500.h5"
 RESULTS = Path("benchmarks/results/pusht_sg_ac.json")
+CURVES = Path("benchmarks/results/pusht_sg_ac_loss.png")
 WEAK_STEP = 2000
+SG_WEIGHT = 0.25
+"""Chosen on seeds 0 and 1 at P = 0 from 0.1, 0.25, 0.5, 1, 2.23 (the paper's 2.23 halves the
+score of these policies: benchmarks/results/pusht_sg_tuning.json)."""
 METHODS = {  # name -> (executor, executor kwargs, self-guidance weight, BID)
     "DP": ("closed_loop", {}, 0.0, False),
     "EMA": ("ema", {"lam": 0.5}, 0.0, False),
     "BID": ("replan", {}, 0.0, True),
-    "SG": ("closed_loop", {}, 2.23, False),
+    "SG": ("closed_loop", {}, SG_WEIGHT, False),
     "AC": ("adaptive", {"tau": 0.97}, 0.0, False),
-    "SG+AC": ("adaptive", {"tau": 0.97}, 2.23, False),
+    "SG+AC": ("adaptive", {"tau": 0.97}, SG_WEIGHT, False),
 }
 STATIC = {
     "DP": ("open_loop", {"n_exec": 8}, 0.0, False),
-    "SG+AC": ("adaptive", {"tau": 0.99}, 4.42, False),
+    "SG+AC": ("adaptive", {"tau": 0.99}, SG_WEIGHT, False),
 }
 
 
@@ -173,6 +177,30 @@ def table() -> str:
     return "\n".join(lines)
 
 
+def plot_curves() -> None:
+    """Training loss of every seed's run, one PNG beside the results."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for run in sorted(ROOT.glob("dp_seed*")):
+        curve = json.loads((run / "learning_curve.json").read_text()).get("loss", [])
+        if curve:
+            x, y = zip(*curve)
+            ax.plot(x, y, lw=1, label=run.name)
+    ax.set_yscale("log")
+    ax.set_xlabel("update")
+    ax.set_ylabel("noise-prediction loss")
+    ax.set_title("pusht-dp training (runs/bench/pusht)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(CURVES, dpi=110)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument(
@@ -180,6 +208,7 @@ def main() -> None:
     )
     ap.add_argument("--seeds", nargs="*", type=int, default=[0])
     ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--bid-episodes", type=int, default=50, help="BID costs 30x: fewer episodes")
     ap.add_argument("--perturb", nargs="*", type=float, default=[0, 1, 2, 3])
     ap.add_argument("--methods", nargs="*", default=list(METHODS))
     ap.add_argument("--table", action="store_true")
@@ -190,11 +219,9 @@ def main() -> None:
         if "table" in args.rows:
             for p in args.perturb:
                 for m in args.methods:
-                    store(
-                        run_cell(
-                            seed, m, METHODS[m], p, args.episodes, 50, video=1 if seed == 0 else 0
-                        )
-                    )
+                    n = args.bid_episodes if m == "BID" else args.episodes
+                    video = 1 if seed == 0 else 0
+                    store(run_cell(seed, m, METHODS[m], p, n, 50, video=video))
         if "static" in args.rows:
             for m, spec in STATIC.items():
                 store(run_cell(seed, m, spec, 0.0, args.episodes, 50, setting="static"))
@@ -203,6 +230,7 @@ def main() -> None:
                 store(run_cell(seed, m, METHODS[m], 0.0, 2, 1, setting="closed"))
     if args.table:
         print(table())
+        plot_curves()
 
 
 if __name__ == "__main__":

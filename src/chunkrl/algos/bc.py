@@ -148,12 +148,13 @@ BC_PRESETS: dict[str, BCConfig] = {
     ),
     # diffusion policy on Push-T demos (h 16, history 2, DDIM-10 from EMA weights) with the
     # MLP denoiser: what the benchmark's 3 seeds x 24 evaluations fit on 2 cores
+    # (BENCHMARKS.md); 40 000 updates, 10 min
     "pusht-dp": BCConfig(
         dataset=Path("runs/demos/pusht_500.h5"),
         policy=BCPolicyConfig(
             family="diffusion", chunk_size=16, diffusion=DiffusionSettings(denoiser="mlp")
         ),
-        optim=BCOptimConfig(steps=20_000, batch_size=256, lr=3e-4),
+        optim=BCOptimConfig(steps=40_000, batch_size=256, lr=1e-3),
         eval=BCEvalConfig(episodes=50, executor="closed_loop"),
     ),
 }
@@ -200,15 +201,6 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
     own = {k: v for k, v in p.family_settings().items() if k in fields}
     if "raw_obs_dim" in fields:
         own["raw_obs_dim"] = windows.obs.shape[1] // p.obs_frames()
-        origin = p.diffusion.action_origin
-        if origin:
-            slices = get_suite(meta["env"]).obs_slices
-            if origin not in slices:
-                raise ConfigError(
-                    f"policy.diffusion.action_origin {origin!r} is not an observation slice "
-                    f"of {meta['env']}; valid: {', '.join(slices)}"
-                )
-            own["origin_columns"] = tuple(slices[origin])
     if "token_slices" in fields:  # one token per observation group of the suite
         suite = get_suite(meta["env"])
         groups = suite.obs_groups or suite.obs_slices
@@ -238,7 +230,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     run = RunLifecycle(cfg, cfg.optim.steps, "bc", halt_at=halt_at)
     run.start()
     policy = FAMILIES[cfg.policy.family](pcfg)  # after seeding: weights follow the seed
-    policy.fit_normalizer(windows.obs, windows.actions, windows.mask)
+    policy.normalizer.fit(windows.obs, windows.actions[windows.mask])
     opt = torch.optim.AdamW(
         policy.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay
     )

@@ -96,10 +96,6 @@ class ChunkPolicy(nn.Module):
         end)."""
         raise NotImplementedError
 
-    def fit_normalizer(self, obs: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor) -> None:
-        """Fit the normaliser on training windows (`actions` `(N, h, A)`, `mask` `(N, h)`)."""
-        self.normalizer.fit(obs, actions[mask])
-
     def after_update(self) -> None:
         """Called by the trainer after each optimiser step (diffusion: the EMA weights)."""
 

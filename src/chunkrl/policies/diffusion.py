@@ -60,10 +60,6 @@ class DiffusionSettings:
     clip_sample: float = 4.0
     """Predicted clean chunks are clipped to +-this (normalised units)."""
     ema_decay: float = 0.999
-    action_origin: str = ""
-    """Model each chunk relative to this observation slice of the newest frame (a suite
-    `obs_slices` name as wide as the action, e.g. Push-T's "agent": targets relative to the
-    agent); "" : absolute actions."""
 
 
 SAMPLING_FIELDS = ("sampler", "sample_steps", "eta", "sg_weight")
@@ -74,8 +70,7 @@ SAMPLING_FIELDS = ("sampler", "sample_steps", "eta", "sg_weight")
 class DiffusionPolicyConfig(PolicyConfig, DiffusionSettings):
     raw_obs_dim: int = 0
     """One frame's width (`obs_dim = obs_frames * raw_obs_dim`); filled at training time."""
-    origin_columns: tuple[int, ...] = ()
-    """`[lo, hi)` of `action_origin` in one frame; filled at training time."""
+
     sampling: dict = field(default_factory=dict)
     """Unused in training; kept so a checkpoint's config round-trips (see set_sampling)."""
 
@@ -102,14 +97,6 @@ class DiffusionPolicyConfig(PolicyConfig, DiffusionSettings):
             )
         if self.eta < 0 or self.sg_weight < 0 or self.clip_sample <= 0:
             raise ConfigError("policy.eta and policy.sg_weight must be >= 0, clip_sample > 0")
-        if self.action_origin and (
-            len(self.origin_columns) != 2
-            or self.origin_columns[1] - self.origin_columns[0] != self.action_dim
-        ):
-            raise ConfigError(
-                f"policy.action_origin {self.action_origin!r} must be an observation slice "
-                f"as wide as the action ({self.action_dim}), got columns {self.origin_columns}"
-            )
         if not 0 <= self.ema_decay < 1:
             raise ConfigError(f"policy.ema_decay must be in [0, 1), got {self.ema_decay}")
 
@@ -262,23 +249,10 @@ class DiffusionPolicy(ChunkPolicy):
         width = self.config.obs_history * self.config.raw_obs_dim
         return obs_in[:, -width:], obs_in[:, :width]
 
-    def origin(self, obs: torch.Tensor) -> torch.Tensor | float:
-        """What chunks are relative to: `(B, 1, A)` from the newest raw frame, or 0."""
-        if not self.config.action_origin:
-            return 0.0
-        lo, hi = self.config.origin_columns
-        base = self.config.obs_dim - self.config.raw_obs_dim
-        return obs[:, None, base + lo : base + hi]
-
-    def fit_normalizer(self, obs: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor) -> None:
-        """Statistics of the modelled (possibly relative) actions."""
-        rel = actions - self.origin(obs)
-        self.normalizer.fit(obs, rel[mask])
-
     # --- training -----------------------------------------------------------------------
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Masked MSE between the true and the predicted noise at a random step."""
-        a0 = self.normalizer.normalize_actions(batch["actions"] - self.origin(batch["obs"]))
+        a0 = self.normalizer.normalize_actions(batch["actions"])
         cond, _ = self.conditions(self.encode_obs(batch["obs"]))
         k = torch.randint(self.config.train_steps, (len(a0),))
         noise = torch.randn_like(a0)
@@ -362,6 +336,5 @@ class DiffusionPolicy(ChunkPolicy):
     @torch.no_grad()
     def predict(self, obs, deterministic: bool = True) -> np.ndarray:
         """Env-space chunks `(B, h, A)`, sampled (reproducible after `reseed`)."""
-        obs_t = self.obs_tensor(obs)
-        chunk = self.normalizer.unnormalize_actions(self.sample(self.encode_obs(obs_t)))
-        return (chunk + self.origin(obs_t)).numpy()
+        chunk = self.sample(self.encode_obs(self.obs_tensor(obs)))
+        return self.normalizer.unnormalize_actions(chunk).numpy()
