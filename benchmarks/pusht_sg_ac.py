@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import fcntl
 import json
 import platform
 import time
@@ -132,11 +133,14 @@ def run_cell(seed, method, spec, perturb, episodes, envs, video=0, setting="clos
 
 
 def store(row: dict) -> None:
-    rows = json.loads(RESULTS.read_text()) if RESULTS.exists() else []
-    key = ("setting", "method", "perturb", "seed", "batch_envs")
-    rows = [r for r in rows if tuple(r[k] for k in key) != tuple(row[k] for k in key)]
+    """Append (or replace) one cell; a lock lets seeds run as parallel processes."""
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(rows + [row], indent=1) + "\n")
+    with open(RESULTS.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        rows = json.loads(RESULTS.read_text()) if RESULTS.exists() else []
+        key = ("setting", "method", "perturb", "seed", "batch_envs")
+        rows = [r for r in rows if tuple(r[k] for k in key) != tuple(row[k] for k in key)]
+        RESULTS.write_text(json.dumps(rows + [row], indent=1) + "\n")
     print(
         json.dumps(
             {k: row[k] for k in ("setting", "method", "perturb", "seed", "score", "success")}

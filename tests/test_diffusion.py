@@ -137,19 +137,22 @@ class _FixedSampler:
         return self.chunks[: len(obs)]
 
 
-def test_bid_prefers_the_chunk_coherent_with_the_plan_and_unlike_the_weak_policy():
+def test_bid_keeps_the_chunks_coherent_with_the_plan_then_contrasts_with_the_weak_policy():
     cfg = _dp().config
     obs = np.zeros((1, 12), np.float32)
-    # symmetric: forward contrast cannot tell +1 from -1, so the previous plan decides
-    strong = np.stack([np.ones((8, 2)), -np.ones((8, 2))]).astype(np.float32)
-    weak = np.stack([np.full((8, 2), 3.0), np.full((8, 2), -3.0)]).astype(np.float32)
-    bid = BIDSource(_FixedSampler(strong, cfg), _FixedSampler(weak, cfg), samples=2)
+    # two modes of the strong policy (+1, -1) and a weak policy spread over both: the
+    # previous plan decides the mode, forward contrast the sample within it
+    levels = [1.0, 1.05, -1.0, -1.05]
+    strong = np.stack([np.full((8, 2), v) for v in levels]).astype(np.float32)
+    weak = np.stack([np.full((8, 2), v) for v in (3.0, 3.0, -3.0, -3.0)]).astype(np.float32)
+    bid = BIDSource(_FixedSampler(strong, cfg), _FixedSampler(weak, cfg), samples=4)
     for sign in (1.0, -1.0):
         plan = Replan(1, 8, 2)
         plan.reset([0])
         plan.update(np.array([0]), np.full((1, 8, 2), sign * 0.9, np.float32))
-        assert np.allclose(bid(obs, np.array([0]), plan)[0], sign)
-    # forward contrast alone: the sample where the weak policy puts its mass loses
+        chosen = bid(obs, np.array([0]), plan)[0]
+        assert np.sign(chosen).min() == np.sign(chosen).max() == sign
+    # forward contrast alone: the sample in the weak policy's mode loses
     strong = np.stack([np.ones((8, 2)), np.full((8, 2), 1.1), np.full((8, 2), -3.0)])
     weak = np.full((3, 8, 2), -3.0)
     cost = BIDSource.forward_contrast(torch.tensor(strong)[None], torch.tensor(weak)[None])

@@ -1,15 +1,19 @@
 """Bidirectional Decoding (BID, Liu et al. 2024): pick one of N sampled chunks a step.
 
 Each step draws `n` chunks from the policy and `n` from a weaker one (an early checkpoint)
-for every env, and keeps the chunk `c` with the lowest
+for every env, in the policy's normalised action units, then, as the reference code does:
 
-    backward coherence  sum_t rho^t |c_t - p_t|^2   over the still-planned actions p of the
-                        previous decision (the executor's queue), plus
-    forward contrast    mean_{c' strong, != c} |c - c'|^2 - mean_{c' weak} |c - c'|^2,
+1. **backward coherence**: with a plan from the previous step (the executor's queue), keep
+   the half of each set closest to it — distance `sum_t w_t |c_t - p_t|` over the planned
+   steps, `w_t ~ rho^t` normalised;
+2. **forward contrast**: among the kept strong samples pick the one whose mean distance to
+   its `k` nearest other strong samples minus its mean distance to its `k` nearest weak
+   samples is lowest (`k` = half the kept samples): a chunk in a dense mode of the strong
+   policy and away from the weak policy's.
 
-in the policy's normalised action units. Run it with the `replan` executor (closed loop
-that keeps the chosen chunk as the plan the next step is coherent with). Its cost is `2n`
-sampled chunks a step: that is the point of the comparison with self-guidance.
+Run it with the `replan` executor (closed loop that keeps the chosen chunk as the plan the
+next step is coherent with). Its cost is `2n` sampled chunks a step: that is the point of
+the comparison with self-guidance.
 """
 
 from __future__ import annotations
@@ -44,27 +48,35 @@ class BIDSource:
     def __call__(self, obs: np.ndarray, env_ids: np.ndarray, executor) -> np.ndarray:
         strong = self._samples(self.policy, obs)
         weak = self._samples(self.weak, obs)
-        cost = self.forward_contrast(strong, weak)
         if hasattr(executor, "planned"):
             plan, valid = executor.planned(env_ids)
             prior = self.policy.normalizer.normalize_actions(torch.as_tensor(plan))
-            cost = cost + self.backward_coherence(strong, prior, torch.as_tensor(valid))
-        best = strong[torch.arange(len(obs)), cost.argmin(1)]
+            valid = torch.as_tensor(valid)
+            strong = self.most_coherent(strong, prior, valid)
+            weak = self.most_coherent(weak, prior, valid)
+        best = strong[torch.arange(len(obs)), self.forward_contrast(strong, weak).argmin(1)]
         return self.policy.normalizer.unnormalize_actions(best).numpy()
 
-    def backward_coherence(self, cand, prior, valid) -> torch.Tensor:
-        """`(B, n)`: decayed squared distance to the previous plan over its valid steps."""
-        h = cand.shape[2]
+    def most_coherent(self, samples, prior, valid) -> torch.Tensor:
+        """The half of `samples` `(B, n, h, A)` closest to the previous plan `(B, h, A)`
+        over its `valid` steps (an env without a plan keeps an arbitrary half: its samples
+        are independent draws)."""
+        h = samples.shape[2]
         t = torch.arange(h)
         w = (self.rho**t)[None] * (t[None] < valid[:, None])  # (B, h)
-        d = ((cand - prior[:, None]) ** 2).sum(-1)  # (B, n, h)
-        return (d * w[:, None]).sum(-1)
+        w = w / w.sum(1, keepdim=True).clamp(min=1e-12)
+        dist = (samples - prior[:, None]).norm(dim=-1)  # (B, n, h)
+        cost = (dist * w[:, None]).sum(-1)
+        keep = cost.argsort(1)[:, : max(2, samples.shape[1] // 2)]
+        return samples[torch.arange(len(samples))[:, None], keep]
 
     @staticmethod
     def forward_contrast(strong, weak) -> torch.Tensor:
-        """`(B, n)`: mean distance to the other strong samples minus to the weak ones."""
+        """`(B, m)`: mean distance to the `k` nearest other strong samples minus to the `k`
+        nearest weak samples, `k = max(1, m // 2)`."""
         flat_s, flat_w = strong.flatten(2), weak.flatten(2)
-        d_pos = torch.cdist(flat_s, flat_s) ** 2  # the diagonal is 0
-        d_neg = torch.cdist(flat_s, flat_w) ** 2
-        n = strong.shape[1]
-        return d_pos.sum(-1) / (n - 1) - d_neg.mean(-1)
+        m = strong.shape[1]
+        k = max(1, m // 2)
+        d_pos = torch.cdist(flat_s, flat_s).sort(-1).values[..., 1 : k + 1]  # skip itself
+        d_neg = torch.cdist(flat_s, flat_w).sort(-1).values[..., :k]
+        return d_pos.mean(-1) - d_neg.mean(-1)
