@@ -31,6 +31,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from chunkrl.algos import BC_PRESETS, train_bc
 from chunkrl.data.collect import CollectConfig, collect_demos
@@ -206,6 +207,7 @@ def plot_curves() -> None:
 
 
 def main() -> None:
+    torch.set_num_threads(1)  # the env workers use the other core; more threads oversubscribe
     ap = argparse.ArgumentParser()
     ap.add_argument(
         "--rows", nargs="*", default=[], choices=["train", "table", "static", "compute"]

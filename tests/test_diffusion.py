@@ -67,7 +67,11 @@ def test_self_guidance_weight_zero_is_vanilla_and_batched_pass_equals_two_passes
 
 
 def test_sampling_settings_are_checked():
+    from chunkrl.policies import ActorCritic
+
     policy = _dp()
+    with pytest.raises(ConfigError, match="samples its chunks by denoising"):
+        ActorCritic(policy)
     with pytest.raises(ConfigError, match="sample_steps"):
         policy.set_sampling(sample_steps=0)
     with pytest.raises(ConfigError, match="unknown sampling"):

@@ -50,6 +50,11 @@ class ActorCritic(nn.Module):
         cfg = policy.config
         if trainable not in TRAINABLE:
             raise ConfigError(f"trainable must be one of {', '.join(TRAINABLE)}; got {trainable!r}")
+        if hasattr(policy, "set_sampling"):  # its chunk is a sample, not a Gaussian's mean
+            raise ConfigError(
+                f"a {policy.family} policy samples its chunks by denoising: PPO around a "
+                "Gaussian mean does not apply to it (diffusion-policy RL is not built)"
+            )
         if trainable == "action_head" and not hasattr(policy, "action_chunk"):
             raise ConfigError(
                 f"trainable='action_head': the {policy.family} family names no action head "
