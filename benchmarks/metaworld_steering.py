@@ -3,11 +3,10 @@ perturbation (the object moved by (P, P) mm a step).
 
     .venv/bin/python benchmarks/metaworld_steering.py
 
-Policies: the SFT10 MLP (h = 4, `chunkrl train --preset mt10`, seed 0) and the chunked PPO +
-self-BC policy fine-tuned from it (`mt10-500k`, seed 0), both from the MT10 benchmark runs
-(runs/bench/). Tasks with a free object the wrapper can move: push-v3, pick-place-v3.
-Executors: open loop (the policies' own), closed loop, adaptive chunking (tau 0.97), chunk
-EMA (lambda 0.5); P = 0 and 2 mm a step; 50 held-out goals per task. Rows go to
+Policy: the chunked PPO + self-BC MLP (h = 4, `mt10-500k`, seed 0, from the MT10 benchmark
+runs in runs/bench/). Tasks with a free object the wrapper can move: push-v3, pick-place-v3.
+Executors: open loop (the policy's own), closed loop, adaptive chunking (tau 0.97), chunk
+EMA (lambda 0.5); P = 0 and 2 mm a step; 20 held-out goals per task. Rows go to
 benchmarks/results/metaworld_steering.json.
 """
 
@@ -25,10 +24,7 @@ from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results
 from chunkrl.policies import load_policy
 
-POLICIES = {
-    "SFT10": Path("runs/bench/sft_mt10_seed0/policy.safetensors"),
-    "mt10-500k": Path("runs/bench/mt10-500k_seed0/policy.safetensors"),
-}
+POLICIES = {"mt10-500k": Path("runs/bench/mt10-500k_seed0/policy.safetensors")}
 TASKS = ["push-v3", "pick-place-v3"]
 EXECUTORS = {
     "open_loop": {},
@@ -50,7 +46,7 @@ def main() -> None:
                 res = evaluate(
                     policy,
                     "metaworld/mt10",
-                    50,
+                    20,
                     tasks=TASKS,
                     executor=ex,
                     executor_kwargs=dict(kwargs),

@@ -171,14 +171,29 @@ def table() -> str:
                 sc, su = np.array([r["score"] for r in rs]), np.array([r["success"] for r in rs])
                 out.append(f"{sc.mean():.3f} ± {sc.std():.3f} ({su.mean():.2f}; {len(rs)} seeds)")
             lines.append(f"| {m} | " + " | ".join(out) + " |")
+    lines += ["\nSG+AC minus DP / minus BID, closed loop, per seed (score)", ""]
+    closed = [r for r in rows if r["setting"] == "closed" and r["batch_envs"] > 1]
+    for p in (0, 1, 2, 3):
+        cell = {(r["method"], r["seed"]): r["score"] for r in closed if r["perturb"] == p}
+        seeds = sorted({sd for (m, sd) in cell if m == "SG+AC"})
+        diffs = [
+            f"seed {sd}: {cell[('SG+AC', sd)] - cell[('DP', sd)]:+.3f} / "
+            f"{cell[('SG+AC', sd)] - cell.get(('BID', sd), float('nan')):+.3f}"
+            for sd in seeds
+            if ("DP", sd) in cell
+        ]
+        lines.append(f"- P = {p}: " + "; ".join(diffs))
     comp = [r for r in rows if r["batch_envs"] == 1]
     if comp:
         lines += ["\ncompute at batch 1 (network evaluations, policy ms per control step)", ""]
-        lines += ["| method | evaluations / step | policy ms / step |", "|---|---|---|"]
-        for r in comp:
-            lines.append(
-                f"| {r['method']} | {r['evaluations_per_step']:.1f} | {r['policy_ms_per_step']:.2f} |"
-            )
+        lines += ["| method | evaluations / step | policy ms / step | × DP | seeds |"]
+        lines += ["|---|---|---|---|---|"]
+        ms = {m: [r["policy_ms_per_step"] for r in comp if r["method"] == m] for m in METHODS}
+        for m, v in ms.items():
+            if v:
+                ev = next(r["evaluations_per_step"] for r in comp if r["method"] == m)
+                ratio = np.mean(v) / np.mean(ms["DP"])
+                lines.append(f"| {m} | {ev:.0f} | {np.mean(v):.2f} | {ratio:.2f} | {len(v)} |")
     return "\n".join(lines)
 
 

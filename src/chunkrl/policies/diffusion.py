@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -70,9 +70,6 @@ SAMPLING_FIELDS = ("sampler", "sample_steps", "eta", "sg_weight")
 class DiffusionPolicyConfig(PolicyConfig, DiffusionSettings):
     raw_obs_dim: int = 0
     """One frame's width (`obs_dim = obs_frames * raw_obs_dim`); filled at training time."""
-
-    sampling: dict = field(default_factory=dict)
-    """Unused in training; kept so a checkpoint's config round-trips (see set_sampling)."""
 
     def validate(self) -> None:
         super().validate()
