@@ -219,6 +219,15 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
     return pcfg
 
 
+def _obs_noise_scale(obs_noise: float, policy, windows) -> torch.Tensor:
+    """Per-dimension std of the training observation noise; the task one-hot stays clean."""
+    scale = obs_noise * policy.normalizer.obs_std.clone()
+    tasks = policy.config.tasks
+    if tasks and _ends_with_onehot(windows.obs, len(tasks)):
+        scale[-len(tasks) :] = 0.0
+    return scale
+
+
 def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     """Train, checkpoint, evaluate: `{"policy": path, "run_dir": ..., "report": ...}`.
     `halt_at` (tests) stops after that update's checkpoint, as if killed."""
@@ -242,9 +251,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     run.open_logs(start)
     # recorded in every policy file so `finetune` can find the same demos for its buffer
     data_info = {"dataset": str(cfg.dataset), "max_demos_per_task": cfg.max_demos_per_task}
-    noise_scale = cfg.optim.obs_noise * policy.normalizer.obs_std.clone()
-    if pcfg.tasks and _ends_with_onehot(windows.obs, len(pcfg.tasks)):
-        noise_scale[-len(pcfg.tasks) :] = 0.0
+    noise_scale = _obs_noise_scale(cfg.optim.obs_noise, policy, windows)
     log.info("BC on %d windows from %d episodes (%s)", len(windows), len(episodes), cfg.dataset)
 
     def run_eval(episodes: int, video: int = 0):

@@ -70,16 +70,7 @@ def evaluate(
     """
     tasks = list(get_suite(env_name).tasks) if tasks is None else list(tasks)
     envs_per_task = max(1, min(envs_per_task, episodes_per_task))
-    kwargs = {}
-    if max_episode_steps is not None:
-        kwargs["max_episode_steps"] = max_episode_steps
-    if perturb:
-        kwargs["perturb"] = perturb
-    frames = getattr(policy.config, "obs_frames", 1)
-    if frames != 1:
-        kwargs["obs_frames"] = frames
-    if video_episodes > 0:
-        kwargs.update(render_mode="rgb_array", width=video_size, height=video_size)
+    kwargs = _env_kwargs(policy, max_episode_steps, perturb, video_episodes, video_size)
     venv = ChunkVecEnv(
         task_env_fns(env_name, tasks, envs_per_task, **kwargs),
         num_workers=num_workers,
@@ -87,12 +78,7 @@ def evaluate(
     )
     try:
         _check_obs_size(policy, venv, env_name)
-        h, a = policy.chunk_size, policy.config.action_dim
-        ex_kwargs = dict(executor_kwargs or {})
-        if executor in NORMALISED_EXECUTORS and hasattr(policy, "normalizer"):
-            ex_kwargs.setdefault("action_mean", policy.normalizer.act_mean.numpy())
-            ex_kwargs.setdefault("action_std", policy.normalizer.act_std.numpy())
-        ex = make_executor(executor, venv.num_envs, h, a, **ex_kwargs)
+        ex = _executor(policy, executor, executor_kwargs, venv.num_envs)
         book = _Episodes(venv, ex, envs_per_task, episodes_per_task, seed_base, video_episodes)
         if hasattr(policy, "reseed"):
             policy.reseed(seed_base)
@@ -131,6 +117,31 @@ def evaluate(
     order = {t: j for j, t in enumerate(tasks)}
     results.sort(key=lambda r: (order[r.task], r.seed))
     return results
+
+
+def _env_kwargs(policy, max_episode_steps, perturb, video_episodes, video_size) -> dict:
+    """Task-env keywords: step limit, perturbation, the policy's observation history,
+    rendering for videos."""
+    kwargs = {}
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
+    if perturb:
+        kwargs["perturb"] = perturb
+    frames = getattr(policy.config, "obs_frames", 1)
+    if frames != 1:
+        kwargs["obs_frames"] = frames
+    if video_episodes > 0:
+        kwargs.update(render_mode="rgb_array", width=video_size, height=video_size)
+    return kwargs
+
+
+def _executor(policy, name: str, kwargs: dict | None, num_envs: int):
+    """The executor; those that compare actions get the policy's action statistics."""
+    kwargs = dict(kwargs or {})
+    if name in NORMALISED_EXECUTORS and hasattr(policy, "normalizer"):
+        kwargs.setdefault("action_mean", policy.normalizer.act_mean.numpy())
+        kwargs.setdefault("action_std", policy.normalizer.act_std.numpy())
+    return make_executor(name, num_envs, policy.chunk_size, policy.config.action_dim, **kwargs)
 
 
 def _check_obs_size(policy, venv: ChunkVecEnv, env_name: str) -> None:
