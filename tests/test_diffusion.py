@@ -223,6 +223,7 @@ def test_tiny_diffusion_bc_loss_falls_and_evaluates_with_every_steering(pusht_de
     res = train_bc(cfg)
     policy = load_policy(res["policy"]).eval()
     assert isinstance(policy, DiffusionPolicy) and policy.config.obs_frames == 3
+    assert (tmp_path / "dp" / "loss_curve.png").exists()
     windows = make_chunk_windows(read_episodes(out)[0], 8, frames=3)
     batch = dict(zip(("obs", "actions", "mask"), windows.sample(512, torch.Generator())))
     torch.manual_seed(0)

@@ -25,7 +25,7 @@ from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.data.episodes import Episode
 from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
-from chunkrl.eval.report import eval_point, plot_loss_curve
+from chunkrl.eval.report import eval_point
 from chunkrl.policies import FAMILIES, PolicyConfig
 from chunkrl.policies.act import ACTSettings
 from chunkrl.policies.diffusion import DiffusionSettings
@@ -307,5 +307,4 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     title = f"BC h={cfg.policy.chunk_size} on {cfg.dataset.name}, seed {cfg.run.seed}"
     meta_out = {"executor": cfg.eval.executor, "episodes_per_task": cfg.eval.episodes}
     extra = {**data_info, "step": cfg.optim.steps}
-    plot_loss_curve(curve.get("loss", []), cfg.run.run_dir / "loss_curve.png", title)
     return run.finish(policy, extra, results, title, meta_out, curve, cfg.optim.steps)

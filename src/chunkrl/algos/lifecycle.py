@@ -33,7 +33,7 @@ from chunkrl.core import (
     set_rng_state,
 )
 from chunkrl.eval import write_report
-from chunkrl.eval.report import plot_learning_curve
+from chunkrl.eval.report import plot_learning_curve, plot_loss_curve
 from chunkrl.policies import save_policy
 
 log = logging.getLogger(__name__)
@@ -128,6 +128,7 @@ class RunLifecycle:
             self.tb.add_scalar("eval/success", report["summary"]["mean"]["success"], step)
         atomic_write_json(self.dir / "learning_curve.json", curve)
         plot_learning_curve(curve, self.dir / "learning_curve.png", title)
+        plot_loss_curve(curve.get("loss", []), self.dir / "loss_curve.png", title)  # BC
         self.close()
         return {"policy": str(final), "run_dir": str(self.dir), "report": report}
 
