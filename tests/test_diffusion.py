@@ -76,6 +76,10 @@ def test_sampling_settings_are_checked():
         policy.set_sampling(sample_steps=0)
     with pytest.raises(ConfigError, match="unknown sampling"):
         policy.set_sampling(guidance=1.0)
+    with pytest.raises(ConfigError, match="obs_features"):
+        DiffusionPolicyConfig(
+            obs_dim=12, raw_obs_dim=4, obs_frames=3, action_dim=2, obs_features="x"
+        ).validate()
     with pytest.raises(ConfigError, match="obs_frames"):
         DiffusionPolicyConfig(obs_dim=8, raw_obs_dim=4, obs_frames=2, action_dim=2).validate()
 

@@ -75,6 +75,11 @@ class DiffusionPolicyConfig(PolicyConfig, DiffusionSettings):
         super().validate()
         if self.denoiser not in ("unet", "mlp"):
             raise ConfigError(f"policy.denoiser must be 'unet' or 'mlp', got {self.denoiser!r}")
+        if self.obs_features or self.task_heads:
+            raise ConfigError(
+                "policy.obs_features / policy.task_heads: the diffusion family conditions on "
+                "the stacked observation frames alone; neither is supported"
+            )
         if self.sampler not in ("ddim", "ddpm"):
             raise ConfigError(f"policy.sampler must be 'ddim' or 'ddpm', got {self.sampler!r}")
         if self.obs_history < 1 or self.obs_frames != self.obs_history + 1:
