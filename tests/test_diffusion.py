@@ -107,7 +107,7 @@ def test_adaptive_chunking_keeps_an_agreeing_queue_and_replaces_a_disagreeing_on
         ex.advance(np.array([1]))
     assert ex.remaining[0] == 0
     ex.update(np.array([0]), first)
-    assert np.allclose(ex.plan()[0][0, 0], [1, 0]) and ex.replaced == 3
+    assert np.allclose(ex.plan()[0][0, 0], [1, 0]) and ex.remaining[0] == 3
 
 
 def test_adaptive_chunking_compares_normalised_actions():

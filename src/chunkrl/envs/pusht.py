@@ -109,11 +109,6 @@ class PushTEnv(gym.Env):
         x, y = self.sim.block.position
         self.sim.block.position = (x + p, y + p)
 
-    def state(self) -> np.ndarray:
-        """`[agent x, agent y, block x, block y, block angle]` (gym-pusht's state)."""
-        s = self.sim
-        return np.array([*s.agent.position, *s.block.position, s.block.angle], np.float64)
-
     def render(self):
         return self.sim.render()
 

@@ -123,8 +123,6 @@ class _QueryEveryStep(Executor):
         super().__init__(num_envs, chunk_size, action_dim)
         self.queue = np.zeros((num_envs, chunk_size, action_dim), np.float32)
         self.remaining = np.zeros(num_envs, np.int64)
-        self.replaced = 0
-        """How many offered chunks replaced the queue (adaptive chunking's statistic)."""
 
     def reset(self, env_ids) -> None:
         self.remaining[env_ids] = 0
@@ -143,7 +141,6 @@ class _QueryEveryStep(Executor):
         for i, chunk in zip(env_ids, chunks):
             if self.remaining[i] == 0:
                 self.queue[i], self.remaining[i] = chunk, self.chunk_size
-                self.replaced += 1
             else:
                 self.merge(int(i), chunk)
 
@@ -181,7 +178,6 @@ class AdaptiveChunking(_QueryEveryStep):
     def merge(self, i, chunk) -> None:
         if self.similarity(self.queue[i, 0], chunk[0]) < self.tau:
             self.queue[i], self.remaining[i] = chunk, self.chunk_size
-            self.replaced += 1
 
 
 class Replan(_QueryEveryStep):
