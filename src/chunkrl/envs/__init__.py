@@ -8,13 +8,17 @@ from chunkrl.envs.chunked import ChunkedEnv, ChunkStep, discounted_sum
 from chunkrl.envs.registry import (
     Suite,
     get_suite,
+    gym_id,
     make_env,
+    register_gym_ids,
     register_suite,
     task_env_fns,
     valid_env_names,
 )
 from chunkrl.envs.vector import ChunkVecEnv, ResetSpec, VecChunkStep
 from chunkrl.envs.wrappers import RewardShaping, TaskEnvWrapper
+
+register_gym_ids()  # `gymnasium.make("chunkrl/metaworld-push-v3")` after `import chunkrl`
 
 __all__ = [
     "ChunkStep",
@@ -27,6 +31,7 @@ __all__ = [
     "VecChunkStep",
     "discounted_sum",
     "get_suite",
+    "gym_id",
     "make_env",
     "register_suite",
     "task_env_fns",

@@ -160,6 +160,28 @@ def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env
     return ObsHistory(env, frames) if frames != 1 else env
 
 
+GYM_NAMESPACE = "chunkrl"
+
+
+def gym_id(name: str) -> str:
+    """The gymnasium id of a suite: `metaworld/push-v3` -> `chunkrl/metaworld-push-v3`
+    (gymnasium ids hold one `/`, after the namespace)."""
+    return f"{GYM_NAMESPACE}/{name.replace('/', '-')}"
+
+
+def register_gym_ids() -> None:
+    """Make every suite reachable through `gymnasium.make(gym_id(name), **make_env_kwargs)`.
+    No TimeLimit from gymnasium: each suite enforces its own episode limit."""
+    for name in valid_env_names():
+        if gym_id(name) not in gym.registry:
+            gym.register(
+                gym_id(name),
+                entry_point="chunkrl.envs.registry:make_env",
+                kwargs={"name": name},
+                disable_env_checker=False,
+            )
+
+
 def _task_index(suite: Suite, task: str) -> int:
     if task not in suite.tasks:
         raise EnvError(f"task {task!r} not in {suite.name}; valid: {', '.join(suite.tasks)}")
