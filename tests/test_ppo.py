@@ -332,6 +332,22 @@ def test_learning_curve_has_training_success_and_evaluation_points(weak_bc, tmp_
     assert len(curve["train"]) >= 2  # per iteration, from the training episodes
     assert (tmp_path / "c/learning_curve.png").stat().st_size > 1000
     assert r["report"]["summary"]["mean"]["episodes"] == 1
+    # where the wall-clock went: every phase of the run, adding up to the whole
+    timing = json.loads((tmp_path / "c/timing.json").read_text())
+    assert timing == r["timing"]
+    phases = ("probe", "rollout", "update", "eval", "checkpoint")
+    assert all(timing[p] > 0 for p in phases)
+    assert sum(timing[p] for p in (*phases, "other")) == pytest.approx(timing["total"])
+    tags = _tb_tags(tmp_path / "c/tb")
+    assert {"time/rollout_share", "time/update_s", "time/eval_s"} <= tags
+
+
+def _tb_tags(tb_dir) -> set[str]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tb_dir))
+    acc.Reload()
+    return set(acc.Tags()["scalars"])
 
 
 def test_a_killed_env_worker_ends_the_run_with_one_line_and_it_resumes(

@@ -255,42 +255,24 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     log.info("BC on %d windows from %d episodes (%s)", len(windows), len(episodes), cfg.dataset)
 
     def run_eval(episodes: int, video: int = 0):
-        res = evaluate(
-            policy,
-            meta["env"],
-            episodes,
-            executor=cfg.eval.executor,
-            num_workers=cfg.run.num_workers,
-            video_episodes=video,
-            progress=False,
-        )
-        policy.train()
-        return res
+        with run.clock.phase("eval"):
+            return _evaluate_bc(policy, cfg, meta["env"], episodes, video)
 
     t0, loss_acc = time.perf_counter(), 0.0
     policy.train()
     for step in range(start, cfg.optim.steps):
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg.optim)
-        obs, actions, mask = windows.sample(cfg.optim.batch_size, gens["batches"])
-        if cfg.optim.obs_noise > 0:
-            obs = obs + torch.randn(obs.shape, generator=gens["batches"]) * noise_scale
-        loss = policy.loss({"obs": obs, "actions": actions, "mask": mask})
-        run.check_finite(
-            {"bc/loss": loss.item()}, f"update {step + 1}"
-        )  # before the step: weights stay good
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
-        opt.step()
-        policy.after_update()
-        loss_acc += loss.item()
+        with run.clock.phase("update"):
+            loss = _bc_update(policy, opt, windows, cfg, gens["batches"], noise_scale, run, step)
+        loss_acc += loss
         done = step + 1
         run.bar.update()
         if done % cfg.log_every == 0:
             sps = cfg.log_every / (time.perf_counter() - t0)
             scalars = {"bc/loss": loss_acc / cfg.log_every, "perf/updates_per_s": sps}
             run.log({**scalars, "bc/lr": opt.param_groups[0]["lr"]}, done)
+            run.log_time(done)
             run.bar.set_postfix(loss=f"{loss_acc / cfg.log_every:.4f}")
             curve.setdefault("loss", []).append([done, loss_acc / cfg.log_every])
             t0, loss_acc = time.perf_counter(), 0.0
@@ -308,3 +290,33 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     meta_out = {"executor": cfg.eval.executor, "episodes_per_task": cfg.eval.episodes}
     extra = {**data_info, "step": cfg.optim.steps}
     return run.finish(policy, extra, results, title, meta_out, curve, cfg.optim.steps)
+
+
+def _bc_update(policy, opt, windows, cfg: BCConfig, gen, noise_scale, run, step: int) -> float:
+    """One BC gradient step on a fresh batch; a non-finite loss stops the run before the
+    step, so the weights on disk stay good."""
+    obs, actions, mask = windows.sample(cfg.optim.batch_size, gen)
+    if cfg.optim.obs_noise > 0:
+        obs = obs + torch.randn(obs.shape, generator=gen) * noise_scale
+    loss = policy.loss({"obs": obs, "actions": actions, "mask": mask})
+    run.check_finite({"bc/loss": loss.item()}, f"update {step + 1}")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
+    opt.step()
+    policy.after_update()
+    return loss.item()
+
+
+def _evaluate_bc(policy, cfg: BCConfig, env: str, episodes: int, video: int):
+    res = evaluate(
+        policy,
+        env,
+        episodes,
+        executor=cfg.eval.executor,
+        num_workers=cfg.run.num_workers,
+        video_episodes=video,
+        progress=False,
+    )
+    policy.train()
+    return res

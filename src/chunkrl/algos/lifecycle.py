@@ -24,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from chunkrl.algos.run_dir import start_run
+from chunkrl.algos.timing import PhaseClock
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
     TrainingError,
@@ -46,6 +47,9 @@ class RunLifecycle:
         self.total, self.desc, self.unit, self.halt_at = total, desc, unit, halt_at
         self.tb = None
         self.bar = None
+        self.clock = PhaseClock()
+        """Where the wall-clock goes (`with run.clock.phase("update"): ...`); the split is
+        logged with every `log_time` and written to timing.json at the end."""
 
     @property
     def state_path(self) -> Path:
@@ -82,6 +86,9 @@ class RunLifecycle:
         for name, value in scalars.items():
             self.tb.add_scalar(name, value, step)
 
+    def log_time(self, step: int) -> None:
+        self.log(self.clock.scalars(), step)
+
     def check_finite(self, losses: dict[str, float], where: str) -> None:
         """Stop the run on a NaN/inf loss (`where`: e.g. "iteration 3"); the last checkpoint
         stays the last good one."""
@@ -98,6 +105,10 @@ class RunLifecycle:
         return i % self.rc.checkpoint_every == 0
 
     def save(self, modules, optimizers, generators, meta, extra, policy, policy_extra) -> None:
+        with self.clock.phase("checkpoint"):
+            self._save(modules, optimizers, generators, meta, extra, policy, policy_extra)
+
+    def _save(self, modules, optimizers, generators, meta, extra, policy, policy_extra) -> None:
         meta = {**meta, "global_rng": rng_state()}
         save_training_state(self.state_path, modules, optimizers, generators, meta, extra)
         save_policy(policy, self.dir / "checkpoints" / "last.safetensors", extra=policy_extra)
@@ -129,8 +140,12 @@ class RunLifecycle:
         atomic_write_json(self.dir / "learning_curve.json", curve)
         plot_learning_curve(curve, self.dir / "learning_curve.png", title)
         plot_loss_curve(curve.get("loss", []), self.dir / "loss_curve.png", title)  # BC
+        split = self.clock.split()
+        atomic_write_json(self.dir / "timing.json", split)
+        self.log_time(step)
+        log.info("wall-clock: %s", PhaseClock.describe(split))
         self.close()
-        return {"policy": str(final), "run_dir": str(self.dir), "report": report}
+        return {"policy": str(final), "run_dir": str(self.dir), "report": report, "timing": split}
 
     def close(self) -> None:
         if self.bar is not None:

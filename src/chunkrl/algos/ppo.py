@@ -57,7 +57,8 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
             if not p.scheduler.boundary(progress.iteration):
                 progress.restore = meta["collector"]
         run.open_logs(progress.env_steps)
-        progress.raw_sps = throughput_probe(p.venv, p.ac, k)
+        with run.clock.phase("probe"):
+            progress.raw_sps = throughput_probe(p.venv, p.ac, k)
         halted = _train(cfg, run, p, inputs, progress)
     except BaseException:
         run.close()  # logs flushed; the last checkpoint on disk is the last good state
@@ -87,16 +88,19 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) ->
     checkpoint. Returns the halt result when `halt_at` stops it."""
     curve, every = s.curve, cfg.eval.every
     if not curve["eval"] and every:
-        curve["eval"].append(eval_point(_evaluate(cfg, p, inputs, cfg.eval.episodes), 0))
+        with run.clock.phase("eval"):
+            curve["eval"].append(eval_point(_evaluate(cfg, p, inputs, cfg.eval.episodes), 0))
     next_eval = (s.env_steps // every + 1) * every if every else None
     first = True
     while s.env_steps < cfg.ppo.steps:
-        _start_episodes(run, p, inputs, s.iteration, s.env_steps, s.restore, first)
+        with run.clock.phase("rollout"):  # (re)starting episodes is env time too
+            _start_episodes(run, p, inputs, s.iteration, s.env_steps, s.restore, first)
         first = False
         if cfg.ppo.anneal_lr:
             for group, lr in zip(p.opt.param_groups, (cfg.ppo.actor_lr, cfg.ppo.critic_lr)):
                 group["lr"] = linear(lr, 0.0, s.env_steps, cfg.ppo.steps)
-        rollout, ends = p.collector.collect(p.ac, cfg.ppo.rollout_chunks)
+        with run.clock.phase("rollout"):
+            rollout, ends = p.collector.collect(p.ac, cfg.ppo.rollout_chunks)
         for e in ends:
             if not e.start.from_demo:  # a demo start only teaches its curriculum
                 p.scheduler.record(e.task, e.success)
@@ -105,15 +109,9 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) ->
         s.env_steps += rollout.env_steps
         s.iteration += 1
 
-        batch = rollout_batch(p.ac, rollout, cfg.ppo.gamma, cfg.ppo.gae_lambda)
         beta = ppo_weight(s.env_steps, cfg.ppo.warmup_steps)
-        p.kl.set_iteration(s.iteration - 1)
-        if p.kl.beta > 0:
-            batch["prior_mean"] = p.kl.prior_means(batch["obs"])
-        stats = ppo_update(p.ac, p.opt, batch, cfg.ppo, beta, p.aux, p.gens["minibatch"])
-        if p.self_bc is not None and cfg.bc.extra_steps:
-            losses = p.self_bc.extra_steps(p.ac, p.opt, cfg.bc.extra_steps, cfg.ppo.max_grad_norm)
-            stats["loss/bc_extra"] = float(np.mean(losses))
+        with run.clock.phase("update"):
+            batch, stats = _update(cfg, p, rollout, beta, s.iteration)
         run.check_finite(stats, f"iteration {s.iteration}")
 
         s.sim_ratios.append(rollout.sim_wall / rollout.wall)
@@ -122,10 +120,12 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) ->
             curve["train"].append([s.env_steps, float(np.mean([e.success for e in train]))])
         scalars = ppo_scalars(stats, batch, rollout, train, p, s.raw_sps, inputs.task_names)
         run.log({**scalars, "schedule/beta_ppo": beta, "schedule/beta_kl": p.kl.beta}, s.env_steps)
+        run.log_time(s.env_steps)
         run.bar.set_postfix(succ=f"{scalars.get('train/success', float('nan')):.2f}")
         run.bar.update(rollout.env_steps)
         if next_eval is not None and next_eval <= s.env_steps < cfg.ppo.steps:
-            point = eval_point(_evaluate(cfg, p, inputs, cfg.eval.episodes), s.env_steps)
+            with run.clock.phase("eval"):
+                point = eval_point(_evaluate(cfg, p, inputs, cfg.eval.episodes), s.env_steps)
             curve["eval"].append(point)
             run.log({"eval/success": point["success"]}, s.env_steps)
             next_eval += every
@@ -137,6 +137,19 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) ->
             if run.halted(s.iteration):
                 return run.halt(s.iteration)
     return None
+
+
+def _update(cfg: PPOConfig, p: PPOParts, rollout, beta: float, iteration: int):
+    """Chunk GAE, then the PPO epochs with the auxiliary losses (and any BC-only steps)."""
+    batch = rollout_batch(p.ac, rollout, cfg.ppo.gamma, cfg.ppo.gae_lambda)
+    p.kl.set_iteration(iteration - 1)
+    if p.kl.beta > 0:
+        batch["prior_mean"] = p.kl.prior_means(batch["obs"])
+    stats = ppo_update(p.ac, p.opt, batch, cfg.ppo, beta, p.aux, p.gens["minibatch"])
+    if p.self_bc is not None and cfg.bc.extra_steps:
+        losses = p.self_bc.extra_steps(p.ac, p.opt, cfg.bc.extra_steps, cfg.ppo.max_grad_norm)
+        stats["loss/bc_extra"] = float(np.mean(losses))
+    return batch, stats
 
 
 def _start_episodes(run, p: PPOParts, inputs, iteration, env_steps, restore, first) -> None:
@@ -169,7 +182,8 @@ def _evaluate(cfg: PPOConfig, p: PPOParts, inputs: PPOInputs, episodes: int):
 def _finish(cfg, run, p: PPOParts, inputs: PPOInputs, k: int, env_steps: int, curve) -> dict:
     results = None
     if cfg.eval.final_episodes:
-        results = _evaluate(cfg, p, inputs, cfg.eval.final_episodes)
+        with run.clock.phase("eval"):
+            results = _evaluate(cfg, p, inputs, cfg.eval.final_episodes)
         curve["eval"].append(eval_point(results, env_steps))
     title = f"PPO k={k}{' + self-BC' if cfg.bc.enabled else ''} on {inputs.env_name}"
     out = run.finish(
