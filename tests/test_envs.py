@@ -378,13 +378,13 @@ def test_a_killed_worker_raises_one_clear_error():
     venv = ChunkVecEnv([CountingEnv] * 4, num_workers=2)
     venv.reset()
     venv.step(np.zeros((4, 2, 2)))
-    pid = venv._procs[1].pid
+    pid = venv.worker_pid(1)
     os.kill(pid, signal.SIGKILL)
     with pytest.raises(EnvError, match=rf"worker 1 \(pid {pid}\) died \(SIGKILL\)"):
         venv.step(np.zeros((4, 2, 2)))
     t0 = time.perf_counter()
     venv.close()
-    assert time.perf_counter() - t0 < 3 and not any(p.is_alive() for p in venv._procs)
+    assert time.perf_counter() - t0 < 3 and not any(p.is_alive() for p in venv._groups._procs)
 
 
 def test_render_envs_draw_fast_frames_and_the_same_physics():

@@ -365,7 +365,7 @@ def test_a_killed_env_worker_ends_the_run_with_one_line_and_it_resumes(
     def collect(self, *args, **kw):
         calls["n"] += 1
         if calls["n"] == 4:  # after the checkpoint of iteration 2
-            os.kill(self.venv._procs[1].pid, signal.SIGKILL)
+            os.kill(self.venv.worker_pid(1), signal.SIGKILL)
         return real(self, *args, **kw)
 
     monkeypatch.setattr(ChunkRolloutCollector, "collect", collect)

@@ -102,7 +102,7 @@ class BCConfig:
     """`chunkrl train`: behaviour cloning of a chunk policy (the family's own loss)."""
 
     dataset: Path = Path("runs/demos/mt10_10.h5")
-    """HDF5 demos written by `chunkrl collect`."""
+    """HDF5 demos written by `chunkrl collect`, or a LeRobot folder (`chunkrl export`)."""
     max_demos_per_task: int | None = None
     """Use only the first N demos of each task (e.g. 2 of a 10-demo file)."""
     run: RunConfig = field(
@@ -315,6 +315,8 @@ def _evaluate_bc(policy, cfg: BCConfig, env: str, episodes: int, video: int):
         episodes,
         executor=cfg.eval.executor,
         num_workers=cfg.run.num_workers,
+        backend=cfg.run.backend,
+        ray_address=cfg.run.ray_address,
         video_episodes=video,
         progress=False,
     )

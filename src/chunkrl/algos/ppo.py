@@ -172,6 +172,8 @@ def _evaluate(cfg: PPOConfig, p: PPOParts, inputs: PPOInputs, episodes: int):
         tasks=inputs.tasks,
         executor_kwargs={"n_exec": cfg.ppo.chunk or p.ac.chunk_size},
         num_workers=cfg.run.num_workers,
+        backend=cfg.run.backend,
+        ray_address=cfg.run.ray_address,
         max_episode_steps=cfg.eval.max_episode_steps,
         progress=False,
     )

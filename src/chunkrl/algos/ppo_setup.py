@@ -111,7 +111,14 @@ def build_parts(cfg: PPOConfig, inputs: PPOInputs, k: int) -> PPOParts:
     kl = KLAnchor(prior, cfg.ppo.kl_coef, cfg.ppo.kl_decay)
     aux.append(kl)
     fns = _train_env_fns(cfg, inputs.env_name, inputs.tasks)
-    venv = ChunkVecEnv(fns, cfg.run.num_workers, cfg.ppo.gamma, autoreset=True)
+    venv = ChunkVecEnv(
+        fns,
+        cfg.run.num_workers,
+        cfg.ppo.gamma,
+        autoreset=True,
+        backend=cfg.run.backend,
+        ray_address=cfg.run.ray_address,
+    )
     rng = np.random.default_rng(seed)
     starts = _starts(cfg, inputs.expert)
     return PPOParts(

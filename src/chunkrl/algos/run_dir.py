@@ -7,6 +7,7 @@ import json
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 from chunkrl.algos.training_state import latest_state
 from chunkrl.core import ConfigError, atomic_write_json, read_json
@@ -26,7 +27,14 @@ class RunConfig:
     """Also keep the policy of every checkpoint as checkpoints/policy_<step>.safetensors
     (e.g. an early one as BID's weak policy); otherwise only the last is kept."""
     num_workers: int = 2
-    """Env worker processes (rollouts and evaluation)."""
+    """Env workers (rollouts and evaluation): processes, or Ray actors with `backend` ray."""
+    backend: Literal["process", "ray"] = "process"
+    """Where the env workers run: worker processes on this machine, or Ray actors (this
+    machine, or the cluster at `ray_address`; a dead actor is replaced and the run goes on).
+    Needs `pip install -e '.[ray]'`."""
+    ray_address: str | None = None
+    """An existing Ray cluster to run the actors on ("auto", "head:6379", "ray://head:10001");
+    None starts Ray on this machine."""
     num_threads: int = 1
     """torch threads for the update (one is fastest for small MLPs)."""
     resume: bool = False
@@ -38,6 +46,10 @@ class RunConfig:
     def validate(self) -> None:
         require_at_least(self, ("checkpoint_every", "num_threads"), "run")
         require_at_least(self, ("num_workers",), "run", minimum=0)
+        if self.backend not in ("process", "ray"):
+            raise ConfigError(f"run.backend must be 'process' or 'ray', got {self.backend!r}")
+        if self.backend == "ray" and self.num_workers < 1:
+            raise ConfigError("run.backend ray needs run.num_workers >= 1 (one Ray actor each)")
 
 
 # Fields that may differ between a run and its resumption (dotted paths into config.json):
@@ -49,6 +61,8 @@ RUNTIME_FIELDS = {
         "overwrite",
         "progress",
         "num_workers",
+        "backend",
+        "ray_address",
         "num_threads",
         "checkpoint_every",
         "keep_checkpoints",

@@ -18,7 +18,7 @@ from chunkrl.envs.registry import (
 from chunkrl.envs.vector import ChunkVecEnv, ResetSpec, VecChunkStep
 from chunkrl.envs.wrappers import RewardShaping, TaskEnvWrapper
 
-register_gym_ids()  # `gymnasium.make("chunkrl/metaworld-push-v3")` after `import chunkrl`
+register_gym_ids()  # `gymnasium.make("chunkrl/metaworld-push-v3")` after `import chunkrl.envs`
 
 __all__ = [
     "ChunkStep",

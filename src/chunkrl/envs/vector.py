@@ -8,7 +8,9 @@ each of them; the policy is queried once per chunk for all envs in one batch.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
+import os
 import signal
 import time
 from collections.abc import Callable, Sequence
@@ -19,6 +21,8 @@ import gymnasium as gym
 import numpy as np
 
 from chunkrl.core.errors import EnvError, WorkerDiedError
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -90,6 +94,9 @@ class VecChunkStep:
         return VecChunkStep(**arrays, frames=frames, sim_wall=self.sim_wall)
 
 
+_EPISODE_KEYS = ("return", "length", "success", "first_success", "max_stage", "score")
+
+
 class _EnvGroup:
     """A list of envs stepped chunk by chunk; the unit a worker process owns."""
 
@@ -141,8 +148,18 @@ class _EnvGroup:
         next_reset: Sequence[ResetSpec | None] | None = None,
     ):
         n, h, _ = chunks.shape
+        out = self._empty_out(n, h)
+        for i in range(n):
+            if not active[i]:
+                out["obs"][i] = out["final_obs"][i] = self.last_obs[i]
+                continue
+            next_i = None if next_reset is None else next_reset[i]
+            self._step_env(i, chunks[i], int(lengths[i]), i in render, next_i, out)
+        return out
+
+    def _empty_out(self, n: int, h: int) -> dict:
         obs_dim = self.last_obs[0].shape[0]
-        out = {
+        return {
             "obs": np.zeros((n, obs_dim), np.float32),
             "final_obs": np.zeros((n, obs_dim), np.float32),
             "rewards": np.zeros((n, h), np.float32),
@@ -161,56 +178,63 @@ class _EnvGroup:
             "sim_seconds": np.zeros(n),
             "frames": {},
         }
+
+    def _step_env(self, i: int, chunk, length: int, render: bool, next_reset, out: dict) -> None:
+        """Run env i's chunk (its first `length` actions) and write row i of `out`."""
+        env, h = self.envs[i], chunk.shape[0]
         discount = self.gamma ** np.arange(h)
-        for i, env in enumerate(self.envs):
-            if not active[i]:
-                out["obs"][i] = out["final_obs"][i] = self.last_obs[i]
-                continue
-            frames = [] if i in render else None
-            t0, render_s = time.perf_counter(), 0.0
-            obs, term, trunc, k = self.last_obs[i], False, False, 0
-            for k in range(int(lengths[i])):
-                out["step_obs"][i, k] = obs
-                obs, r, term, trunc, info = env.step(chunks[i, k])
-                out["rewards"][i, k] = r
-                self.ep_max_stage[i] = max(self.ep_max_stage[i], info.get("stage", 0))
-                score = info.get("score", float(info.get("success", False)))
-                self.ep_score[i] = max(self.ep_score[i], score)
-                if info.get("success", False):
-                    out["success"][i] = True
-                    if not self.ep_first_success[i]:
-                        self.ep_first_success[i] = self.ep_length[i] + k + 1
-                if frames is not None:
-                    t_render = time.perf_counter()
-                    frames.append(env.render())
-                    render_s += time.perf_counter() - t_render
-                if term or trunc:
-                    break
-            steps = k + 1
-            out["steps"][i] = steps
-            # elementwise then np.sum (as envs/chunked.py's discounted_sum): one fixed
-            # summation order whatever numpy's dot dispatches to
-            out["reward_sum"][i] = float(np.sum(out["rewards"][i, :steps] * discount[:steps]))
-            self.ep_return[i] += out["rewards"][i, :steps].sum()
-            self.ep_length[i] += steps
-            self.ep_success[i] |= out["success"][i]
-            out["final_obs"][i] = obs
-            out["terminated"][i], out["truncated"][i] = term, trunc
+        frames = [] if render else None
+        t0, render_s = time.perf_counter(), 0.0
+        obs, term, trunc, k = self.last_obs[i], False, False, 0
+        for k in range(length):
+            out["step_obs"][i, k] = obs
+            obs, r, term, trunc, info = env.step(chunk[k])
+            out["rewards"][i, k] = r
+            self.ep_max_stage[i] = max(self.ep_max_stage[i], info.get("stage", 0))
+            score = info.get("score", float(info.get("success", False)))
+            self.ep_score[i] = max(self.ep_score[i], score)
+            if info.get("success", False):
+                out["success"][i] = True
+                if not self.ep_first_success[i]:
+                    self.ep_first_success[i] = self.ep_length[i] + k + 1
             if frames is not None:
-                out["frames"][i] = frames
+                t_render = time.perf_counter()
+                frames.append(env.render())
+                render_s += time.perf_counter() - t_render
             if term or trunc:
-                out["episode_return"][i] = self.ep_return[i]
-                out["episode_length"][i] = self.ep_length[i]
-                out["episode_success"][i] = self.ep_success[i]
-                out["episode_first_success"][i] = self.ep_first_success[i]
-                out["episode_max_stage"][i] = self.ep_max_stage[i]
-                out["episode_score"][i] = self.ep_score[i]
-                if self.autoreset:
-                    obs = self.reset([i], [None if next_reset is None else next_reset[i]])[0]
-            out["sim_seconds"][i] = time.perf_counter() - t0 - render_s
-            self.last_obs[i] = obs
-            out["obs"][i] = obs
-        return out
+                break
+        steps = k + 1
+        out["steps"][i] = steps
+        # elementwise then np.sum (as envs/chunked.py's discounted_sum): one fixed
+        # summation order whatever numpy's dot dispatches to
+        out["reward_sum"][i] = float(np.sum(out["rewards"][i, :steps] * discount[:steps]))
+        self.ep_return[i] += out["rewards"][i, :steps].sum()
+        self.ep_length[i] += steps
+        self.ep_success[i] |= out["success"][i]
+        out["final_obs"][i] = obs
+        out["terminated"][i], out["truncated"][i] = term, trunc
+        if frames is not None:
+            out["frames"][i] = frames
+        if term or trunc:
+            for key in _EPISODE_KEYS:
+                out[f"episode_{key}"][i] = getattr(self, f"ep_{key}")[i]
+            if self.autoreset:
+                obs = self.reset([i], [next_reset])[0]
+        out["sim_seconds"][i] = time.perf_counter() - t0 - render_s
+        self.last_obs[i] = obs
+        out["obs"][i] = obs
+
+    def replay(self, specs: Sequence[ResetSpec | None], chunks: Sequence[list[np.ndarray]]):
+        """Bring fresh envs to where lost ones were: env i restarts its episode from
+        `specs[i]` and steps the chunks it had run since (None: never started). The same
+        seed and actions give the same state, episode statistics included."""
+        for i, (spec, done_chunks) in enumerate(zip(specs, chunks)):
+            if spec is None:
+                continue
+            self.reset([i], [spec])
+            for chunk in done_chunks:
+                scratch = self._empty_out(len(self.envs), len(chunk))
+                self._step_env(i, chunk, len(chunk), False, None, scratch)
 
     def close(self):
         for env in self.envs:
@@ -236,71 +260,58 @@ def _worker(conn, env_fns, gamma, autoreset):
             conn.send(("error", f"{type(e).__name__}: {e}"))
 
 
-class ChunkVecEnv:
-    """`num_envs` envs split over `num_workers` processes (0 = in-process).
+class _LocalGroups:
+    """One env group in this process (`num_workers=0`): deterministic, easiest to debug."""
 
-    `step(chunks, lengths)` takes `(N, h, action_dim)` chunks and, optionally, how many of
-    each chunk's actions to run (`lengths`, default all `h`) and which envs take part
-    (`active`, default all). With `autoreset` a finished env is reset at once as
-    `next_reset[i]` says (a `ResetSpec`: goal seed and demo actions to replay; None, or no
-    `next_reset`, lets the env draw its next goal from its own generator); otherwise the
-    caller resets it with `reset_envs`. A worker process that dies raises one `EnvError`.
-    """
+    restartable = False
 
-    def __init__(
-        self,
-        env_fns: Sequence[Callable[[], gym.Env]],
-        num_workers: int = 0,
-        gamma: float = 0.99,
-        autoreset: bool = True,
-        context: str = "fork",
-    ):
-        if not env_fns:
-            raise EnvError("ChunkVecEnv needs at least one env")
-        self.num_envs = len(env_fns)
-        num_workers = min(num_workers, self.num_envs)
-        self.num_workers = num_workers
-        self.gamma = gamma
-        self._closed, self._broken = False, False
-        self._local, self._conns, self._procs = None, [], []
-        if num_workers == 0:
-            self._local = _EnvGroup(env_fns, gamma, autoreset)
-            self._slices = [slice(0, self.num_envs)]
-            spaces = [self._local.spaces()]
-        else:
-            bounds = np.linspace(0, self.num_envs, num_workers + 1).round().astype(int)
-            self._slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-            ctx = mp.get_context(context)
-            for sl in self._slices:
-                parent, child = ctx.Pipe()
-                p = ctx.Process(
-                    target=_worker,
-                    args=(child, list(env_fns[sl]), gamma, autoreset),
-                    daemon=True,
-                )
-                p.start()
-                child.close()
-                self._conns.append(parent)
-                self._procs.append(p)
-            try:
-                for g in range(num_workers):
-                    self._recv(g)
-                spaces = self._call_all("spaces", [() for _ in self._slices])
-            except BaseException:
-                self.close()
-                raise
-        self.single_observation_space, self.single_action_space = spaces[0][0], spaces[0][1]
-        attrs = [a for s in spaces for a in s[2]]
-        self.tasks = [a["task"] for a in attrs]
-        self.task_indices = np.array([a["task_index"] for a in attrs])
+    def __init__(self, fn_groups, gamma: float, autoreset: bool):
+        self.groups = [_EnvGroup(fns, gamma, autoreset) for fns in fn_groups]
+        self._results: dict[int, Any] = {}
 
-    def _send(self, g: int, message: tuple) -> None:
+    def submit(self, g: int, cmd: str, args: tuple) -> None:
+        self._results[g] = getattr(self.groups[g], cmd)(*args)
+
+    def result(self, g: int):
+        return self._results.pop(g)
+
+    def pid(self, g: int) -> int:
+        return os.getpid()
+
+    def close(self) -> None:
+        for group in self.groups:
+            group.close()
+
+
+class _ProcessGroups:
+    """One worker process per env group, talking over a pipe (the default backend)."""
+
+    restartable = False
+
+    def __init__(self, fn_groups, gamma: float, autoreset: bool, context: str):
+        ctx = mp.get_context(context)
+        self._conns, self._procs, self._broken = [], [], False
+        for fns in fn_groups:
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker, args=(child, list(fns), gamma, autoreset), daemon=True)
+            p.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(p)
         try:
-            self._conns[g].send(message)
+            for g in range(len(fn_groups)):
+                self.result(g)  # construction errors surface here
+        except BaseException:
+            self.close()
+            raise
+
+    def submit(self, g: int, cmd: str, args: tuple) -> None:
+        try:
+            self._conns[g].send((cmd, args))
         except OSError:  # BrokenPipeError / ConnectionResetError: the worker is gone
             raise self._died(g) from None
 
-    def _recv(self, g: int):
+    def result(self, g: int):
         try:
             status, payload = self._conns[g].recv()
         except (EOFError, OSError):
@@ -308,6 +319,9 @@ class ChunkVecEnv:
         if status == "error":
             raise EnvError(f"vector env worker failed: {payload}")
         return payload
+
+    def pid(self, g: int) -> int:
+        return self._procs[g].pid
 
     def _died(self, g: int) -> EnvError:
         """The one-line error for a worker that vanished (killed, out of memory, crashed)."""
@@ -326,12 +340,126 @@ class ChunkVecEnv:
             how = f"exit code {code}"
         return WorkerDiedError(f"vector env worker {g} (pid {p.pid}) died ({how})")
 
-    def _call_all(self, cmd: str, args_per_group: list[tuple]) -> list[Any]:
-        if self._local is not None:
-            return [getattr(self._local, cmd)(*args_per_group[0])]
-        for g, args in enumerate(args_per_group):
-            self._send(g, (cmd, args))
-        return [self._recv(g) for g in range(len(self._conns))]
+    def close(self) -> None:
+        for conn, p in zip(self._conns, self._procs):
+            if self._broken:
+                # after a worker died the others may be blocked sending replies no one reads
+                p.terminate()
+                continue
+            try:
+                conn.send(("close", ()))
+            except OSError:
+                pass
+        for conn, p in zip(self._conns, self._procs):
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=5)
+            conn.close()
+
+
+class ChunkVecEnv:
+    """`num_envs` envs split over `num_workers` workers (0 = in-process).
+
+    `step(chunks, lengths)` takes `(N, h, action_dim)` chunks and, optionally, how many of
+    each chunk's actions to run (`lengths`, default all `h`) and which envs take part
+    (`active`, default all). With `autoreset` a finished env is reset at once as
+    `next_reset[i]` says (a `ResetSpec`: goal seed and demo actions to replay; None, or no
+    `next_reset`, lets the env draw its next goal from its own generator); otherwise the
+    caller resets it with `reset_envs`.
+
+    `backend`: "process" (worker processes on this machine; one that dies raises one
+    `EnvError`) or "ray" (Ray actors, on this machine or on the cluster at `ray_address`;
+    one that dies is replaced and its envs' episodes are re-run from their start specs and
+    the chunks they had run, so the run goes on with the same trajectories). Both backends
+    run the same env-group code: same seeds, same trajectories.
+    """
+
+    def __init__(
+        self,
+        env_fns: Sequence[Callable[[], gym.Env]],
+        num_workers: int = 0,
+        gamma: float = 0.99,
+        autoreset: bool = True,
+        context: str = "fork",
+        backend: str = "process",
+        ray_address: str | None = None,
+    ):
+        if not env_fns:
+            raise EnvError("ChunkVecEnv needs at least one env")
+        if backend not in ("process", "ray"):
+            raise EnvError(f"backend must be 'process' or 'ray', got {backend!r}")
+        self.num_envs = len(env_fns)
+        num_workers = min(num_workers, self.num_envs)
+        self.num_workers, self.gamma, self.autoreset = num_workers, gamma, autoreset
+        self._closed = False
+        self.restarts = 0
+        """Workers replaced after they died (Ray backend)."""
+        bounds = np.linspace(0, self.num_envs, max(num_workers, 1) + 1).round().astype(int)
+        self._slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+        fn_groups = [list(env_fns[sl]) for sl in self._slices]
+        if backend == "ray":
+            from chunkrl.envs.ray_backend import RayGroups
+
+            self._groups = RayGroups(fn_groups, gamma, autoreset, ray_address)
+        elif num_workers == 0:
+            self._groups = _LocalGroups(fn_groups, gamma, autoreset)
+        else:
+            self._groups = _ProcessGroups(fn_groups, gamma, autoreset, context)
+        # what a replacement worker needs to rebuild its envs' episodes
+        self._episode_start: list[ResetSpec | None] = [None] * self.num_envs
+        self._episode_chunks: list[list[np.ndarray]] = [[] for _ in range(self.num_envs)]
+        try:
+            spaces = self._call({g: ("spaces", ()) for g in range(len(self._slices))})
+        except BaseException:
+            self.close()
+            raise
+        spaces = [spaces[g] for g in range(len(self._slices))]
+        self.single_observation_space, self.single_action_space = spaces[0][0], spaces[0][1]
+        attrs = [a for s in spaces for a in s[2]]
+        self.tasks = [a["task"] for a in attrs]
+        self.task_indices = np.array([a["task_index"] for a in attrs])
+
+    def _call(self, calls: dict[int, tuple[str, tuple]]) -> dict[int, Any]:
+        """Send each group its call, then gather the replies (the groups run side by side)."""
+        for g, (cmd, args) in calls.items():
+            self._groups.submit(g, cmd, args)
+        return {g: self._result(g, cmd, args) for g, (cmd, args) in calls.items()}
+
+    def _result(self, g: int, cmd: str, args: tuple):
+        try:
+            return self._groups.result(g)
+        except WorkerDiedError as e:
+            if not self._groups.restartable or self._closed:
+                raise
+            log.warning("%s: replacing it and re-running its envs' episodes from their seeds", e)
+            self._restart(g)
+            return self._call({g: (cmd, args)})[g]
+
+    def _restart(self, g: int) -> None:
+        self._groups.restart(g)
+        self.restarts += 1
+        sl = self._slices[g]
+        starts = self._episode_start[sl]
+        for i, spec in zip(range(sl.start, sl.stop), starts):
+            if spec is not None and spec.seed is None:
+                log.warning("env %d had no goal seed: its episode restarts on a fresh goal", i)
+        self._groups.submit(g, "replay", (starts, self._episode_chunks[sl]))
+        self._groups.result(g)
+        log.warning("worker %d replaced (%d restart(s) so far); the run goes on", g, self.restarts)
+
+    def _track_resets(self, ids: Sequence[int], specs: Sequence[ResetSpec | None]) -> None:
+        for i, spec in zip(ids, specs):
+            self._episode_start[i] = spec or ResetSpec()
+            self._episode_chunks[i] = []
+
+    def _track_step(self, chunks, out: VecChunkStep, active, next_reset) -> None:
+        for i in np.nonzero(active)[0]:
+            if out.done[i] and self.autoreset:
+                spec = None if next_reset is None else next_reset[i]
+                self._track_resets([i], [spec])
+            else:
+                self._episode_chunks[i].append(chunks[i, : out.steps[i]].copy())
 
     def reset(self, seeds: Sequence[int | None] | None = None) -> np.ndarray:
         """Reset every env; `seeds[i]` fixes env i's goal. Returns `(N, obs_dim)`."""
@@ -350,18 +478,19 @@ class ChunkVecEnv:
             by_group[g][0].append(i - self._slices[g].start)
             by_group[g][1].append(_as_spec(spec))
             where.append((g, len(by_group[g][0]) - 1))
-        groups = [g for g, (ids_g, _) in enumerate(by_group) if ids_g]
-        if self._local is not None:
-            results = {0: self._local.reset(*by_group[0])} if groups else {}
-        else:
-            for g in groups:
-                self._send(g, ("reset", by_group[g]))
-            results = {g: self._recv(g) for g in groups}
+        calls = {g: ("reset", by_group[g]) for g, (ids_g, _) in enumerate(by_group) if ids_g}
+        results = self._call(calls)
+        if self._groups.restartable:
+            self._track_resets(ids, [_as_spec(spec) for spec in specs])
         return np.stack([results[g][j] for g, j in where]) if where else np.zeros((0,))
 
     def worker_of(self, i: int) -> int:
-        """Which worker process (slice of envs) steps env `i` (0 when in-process)."""
+        """Which worker (slice of envs) steps env `i` (0 when in-process)."""
         return self._group_of(i)
+
+    def worker_pid(self, g: int) -> int:
+        """The process id of worker g (tests kill it)."""
+        return self._groups.pid(g)
 
     def _group_of(self, i: int) -> int:
         for g, sl in enumerate(self._slices):
@@ -404,7 +533,8 @@ class ChunkVecEnv:
             )
             for sl in self._slices
         ]
-        parts = self._call_all("step", args)
+        replies = self._call({g: ("step", a) for g, a in enumerate(args)})
+        parts = [replies[g] for g in range(len(args))]
         merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "frames"}
         frames = {}
         for sl, p in zip(self._slices, parts):
@@ -412,29 +542,18 @@ class ChunkVecEnv:
                 frames[sl.start + i] = f
         # a worker steps its envs one after another, the workers side by side
         sim_wall = max(float(p["sim_seconds"].sum()) for p in parts)
-        return VecChunkStep(**merged, frames=frames, sim_wall=sim_wall)
+        out = VecChunkStep(**merged, frames=frames, sim_wall=sim_wall)
+        if self._groups.restartable:
+            self._track_step(chunks, out, active, next_reset)
+        return out
 
     def close(self):
         if self._closed:
             return
         self._closed = True
-        if self._local is not None:
-            self._local.close()
-        for conn, p in zip(self._conns, self._procs):
-            if self._broken:
-                # after a worker died the others may be blocked sending replies no one reads
-                p.terminate()
-                continue
-            try:
-                conn.send(("close", ()))
-            except OSError:
-                pass
-        for conn, p in zip(self._conns, self._procs):
-            p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
-                p.join(timeout=5)
-            conn.close()
+        groups = getattr(self, "_groups", None)  # None if the constructor failed early
+        if groups is not None:
+            groups.close()
 
     def __enter__(self):
         return self

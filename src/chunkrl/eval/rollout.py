@@ -60,6 +60,8 @@ def evaluate(
     progress: bool = True,
     perturb: float = 0.0,
     chunk_source=None,
+    backend: str = "process",
+    ray_address: str | None = None,
 ) -> list[EpisodeResult]:
     """Roll out `policy` and return one result per episode (ordered by task, then seed).
 
@@ -67,6 +69,7 @@ def evaluate(
     pushes each env's object every step (envs/wrappers.py `Perturbation`). `chunk_source`
     replaces `policy.predict` as the source of chunks: `chunk_source(obs, env_ids,
     executor)` (BID, steering/bid.py). A policy with `reseed` is reseeded with `seed_base`.
+    `backend`, `ray_address`: where the env workers run (`ChunkVecEnv`).
     """
     tasks = list(get_suite(env_name).tasks) if tasks is None else list(tasks)
     envs_per_task = max(1, min(envs_per_task, episodes_per_task))
@@ -75,6 +78,8 @@ def evaluate(
         task_env_fns(env_name, tasks, envs_per_task, **kwargs),
         num_workers=num_workers,
         autoreset=False,
+        backend=backend,
+        ray_address=ray_address,
     )
     try:
         _check_obs_size(policy, venv, env_name)

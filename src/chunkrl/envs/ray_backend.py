@@ -1,0 +1,112 @@
+"""The Ray backend of ChunkVecEnv: each Ray actor owns one env group and runs whole chunks,
+exactly as a worker process does, on this machine or anywhere in a Ray cluster.
+
+Ray is an optional extra (`pip install -e '.[ray]'`); nothing imports it until a vector env
+asks for `backend="ray"`. Without an address Ray starts on this machine with as many CPUs
+as there are actors (oversubscribed like the process pool); with one (`"auto"`,
+`"ray://head:10001"`, `"head:6379"`) it joins that cluster, where every actor asks for one
+CPU so Ray spreads them over the nodes.
+"""
+
+from __future__ import annotations
+
+import os
+
+from chunkrl.core.errors import EnvError, WorkerDiedError
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError:
+        raise EnvError(
+            "backend 'ray' needs Ray: pip install -e '.[ray]' (or pip install ray)"
+        ) from None
+    return ray
+
+
+def ensure_ray(address: str | None, num_actors: int) -> None:
+    """Connect to (or start) Ray once per process."""
+    ray = _ray()
+    if ray.is_initialized():
+        return
+    kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    if address:
+        ray.init(address=address, **kwargs)
+    else:
+        cpus = max(os.cpu_count() or 1, num_actors)
+        # the object store is for chunk replies (kilobytes): keep it small on a laptop
+        ray.init(num_cpus=cpus, object_store_memory=256 * 2**20, **kwargs)
+
+
+class _EnvGroupActor:
+    """The Ray actor around one `_EnvGroup` (the same code a worker process runs)."""
+
+    def __init__(self, env_fns, gamma: float, autoreset: bool):
+        from chunkrl.envs.vector import _EnvGroup
+
+        self.group = _EnvGroup(env_fns, gamma, autoreset)
+
+    def call(self, cmd: str, args: tuple):
+        return getattr(self.group, cmd)(*args)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+class RayGroups:
+    """Env groups on Ray actors; `restart(g)` replaces a dead actor with a fresh one."""
+
+    restartable = True
+
+    def __init__(self, fn_groups, gamma: float, autoreset: bool, address: str | None):
+        ensure_ray(address, len(fn_groups))
+        ray = _ray()
+        self._actor_cls = ray.remote(num_cpus=1, max_restarts=0)(_EnvGroupActor)
+        self._fn_groups, self._gamma, self._autoreset = fn_groups, gamma, autoreset
+        self._actors = [self._spawn(g) for g in range(len(fn_groups))]
+        self._refs: dict[int, object] = {}
+        for g in range(len(fn_groups)):
+            self._ready(g)
+
+    def _spawn(self, g: int):
+        return self._actor_cls.remote(self._fn_groups[g], self._gamma, self._autoreset)
+
+    def _ready(self, g: int) -> None:
+        """Wait until actor g has built its envs; a construction error surfaces here."""
+        self.submit(g, "spaces", ())
+        self.result(g)
+
+    def submit(self, g: int, cmd: str, args: tuple) -> None:
+        self._refs[g] = self._actors[g].call.remote(cmd, args)
+
+    def result(self, g: int):
+        ray = _ray()
+        try:
+            return ray.get(self._refs.pop(g))
+        except ray.exceptions.RayActorError as e:
+            reason = str(e).strip().splitlines()[0][:200]
+            raise WorkerDiedError(f"vector env worker {g} (Ray actor) died ({reason})") from None
+        except ray.exceptions.RayTaskError as e:
+            cause = e.cause if e.cause is not None else e
+            raise EnvError(f"vector env worker failed: {type(cause).__name__}: {cause}") from None
+
+    def restart(self, g: int) -> None:
+        ray = _ray()
+        try:
+            ray.kill(self._actors[g], no_restart=True)
+        except Exception:  # already gone
+            pass
+        self._actors[g] = self._spawn(g)
+        self._ready(g)
+
+    def pid(self, g: int) -> int:
+        return _ray().get(self._actors[g].pid.remote())
+
+    def close(self) -> None:
+        ray = _ray()
+        for actor in self._actors:
+            try:
+                ray.kill(actor, no_restart=True)
+            except Exception:
+                pass

@@ -1,0 +1,91 @@
+"""The Ray backend: the same trajectories as the process pool, and a run that survives a
+killed actor (local Ray, started once for this module)."""
+
+import logging
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+import ray  # in the test extra
+import torch
+from test_ppo import _ppo, weak_bc  # noqa: F401  (weak_bc: the fixture)
+
+from chunkrl.algos import finetune
+from chunkrl.envs import ChunkVecEnv, ResetSpec, task_env_fns
+from chunkrl.policies import load_tensors
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray():
+    yield
+    ray.shutdown()
+
+
+def _trajectory(venv, kill_at=None, kill=None) -> list[np.ndarray]:
+    """Observations and rewards of 24 seeded chunk steps with auto-resets on fresh seeds."""
+    rng = np.random.default_rng(0)
+    n = venv.num_envs
+    out = [venv.reset_envs(list(range(n)), [ResetSpec(s) for s in range(1, n + 1)])]
+    for t in range(24):
+        if t == kill_at:
+            kill(venv)
+        step = venv.step(
+            rng.uniform(-1, 1, (n, 4, 4)).astype(np.float32),
+            next_reset=[ResetSpec(100 + 10 * t + i) for i in range(n)],
+        )
+        out += [step.obs, step.rewards, step.done]
+    return out
+
+
+def _sigkill(g):
+    def kill(venv):
+        os.kill(venv.worker_pid(g), signal.SIGKILL)
+
+    return kill
+
+
+def test_ray_actors_give_the_process_pools_trajectories_even_when_one_is_killed(caplog):
+    fns = task_env_fns("metaworld/mt10", ["reach-v3", "push-v3"], 2, max_episode_steps=30)
+    with ChunkVecEnv(fns, num_workers=2) as pool:
+        expected = _trajectory(pool)
+    with ChunkVecEnv(fns, num_workers=2, backend="ray") as actors:
+        assert all(np.array_equal(a, b) for a, b in zip(_trajectory(actors), expected))
+        with caplog.at_level(logging.WARNING, logger="chunkrl.envs.vector"):
+            got = _trajectory(actors, kill_at=9, kill=_sigkill(1))  # episodes in flight
+        assert actors.restarts == 1
+    assert all(np.array_equal(a, b) for a, b in zip(got, expected))
+    assert any("worker 1" in r.message and "replacing it" in r.message for r in caplog.records)
+
+
+def test_a_finetune_run_on_ray_survives_a_killed_actor(
+    weak_bc,  # noqa: F811
+    tmp_path,
+    monkeypatch,
+    caplog,
+):
+    """Killed during a chunk call mid-rollout, the actor is replaced and its envs' episodes
+    re-run: the run ends with the same env steps and the same weights as the process pool's."""
+    groups = {"env": {"envs_per_task": 4}, "ppo": {"steps": 800}}
+    pool = finetune(_ppo(weak_bc, tmp_path / "pool", run={"num_workers": 2}, **groups))
+    calls = {"n": 0}
+    real_step = ChunkVecEnv.step
+
+    def step(self, *args, **kw):
+        calls["n"] += 1
+        if calls["n"] == 30:  # in the second iteration's rollout, while the actor works
+            pid = self.worker_pid(0)
+            threading.Timer(0.002, os.kill, (pid, signal.SIGKILL)).start()
+        return real_step(self, *args, **kw)
+
+    monkeypatch.setattr(ChunkVecEnv, "step", step)
+    run = {"num_workers": 2, "backend": "ray"}
+    with caplog.at_level(logging.WARNING, logger="chunkrl.envs.vector"):
+        got = finetune(_ppo(weak_bc, tmp_path / "ray", run=run, **groups))
+    restarts = [r.message for r in caplog.records if "replaced" in r.message]
+    assert restarts and "worker 0" in restarts[0], [r.message for r in caplog.records]
+    assert got["env_steps"] == pool["env_steps"]
+    a, b = load_tensors(pool["policy"])[0], load_tensors(got["policy"])[0]
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
