@@ -81,7 +81,12 @@ def _open(path: str | os.PathLike):
 
 
 def read_meta(path: str | os.PathLike) -> dict[str, Any]:
-    """The dataset's `env_args` plus counts, without loading the arrays."""
+    """The dataset's `env_args` plus counts, without loading the arrays. A folder is read as
+    a LeRobot dataset (data/lerobot.py)."""
+    if Path(path).is_dir():
+        from chunkrl.data.lerobot import read_lerobot_meta  # it imports this module
+
+        return read_lerobot_meta(path)
     with _open(path) as f:
         try:
             meta = json.loads(f["data"].attrs["env_args"])
@@ -92,7 +97,12 @@ def read_meta(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def read_episodes(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any]]:
-    """All episodes (in `demo_<i>` order) and the dataset's env_args."""
+    """All episodes (in `demo_<i>` order) and the dataset's env_args. A folder is read as a
+    LeRobot dataset (data/lerobot.py), so every command that takes --dataset takes either."""
+    if Path(path).is_dir():
+        from chunkrl.data.lerobot import read_lerobot  # it imports this module
+
+        return read_lerobot(path)
     meta = read_meta(path)
     episodes = []
     with _open(path) as f:

@@ -1,0 +1,507 @@
+"""LeRobot datasets in the on-disk format LeRobot 0.4.4 reads (codebase v3.0), state only.
+
+DIR/meta/info.json      codebase_version, fps, features (dtype, shape, names); `chunkrl`: the
+                        env_args and format version of the HDF5 dataset, so it converts back
+                        exactly
+DIR/meta/stats.json     min, max, mean, std, count, q01 ... q99 of each feature over all frames
+DIR/meta/tasks.parquet  one row per task: its name (the pandas index) and task_index
+DIR/meta/episodes/chunk-000/file-000.parquet
+                        one row per episode: episode_index, tasks, length, where its frames are
+                        (data/chunk_index, data/file_index, dataset_from_index,
+                        dataset_to_index), its stats (stats/<feature>/<stat>), and chunkrl's
+                        episode attrs: chunkrl/task_index (the suite's), chunkrl/seed,
+                        chunkrl/success, chunkrl/executed_actions (whether the episode's
+                        executed_action column is its own or a copy of action)
+DIR/data/chunk-000/file-000.parquet  (a new file past 100 MB)
+                        one row per frame: observation.state (obs), action (actions),
+                        next.reward (rewards), next.done (dones), executed_action (only when a
+                        demo has them), timestamp, frame_index, episode_index, index, task_index
+
+Frame t holds the observation action t was taken in, that action, and the reward and done
+that followed it: LeRobot's `next.*` convention and chunkrl's `Episode`. `chunkrl export`
+converts either way; `read_episodes` reads such a folder as it reads an .h5 file.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from chunkrl.core.errors import ConfigError, DatasetError
+from chunkrl.data.episodes import Episode
+from chunkrl.data.hdf5 import FORMAT_VERSION, _check_finite, read_episodes, write_episodes
+
+log = logging.getLogger(__name__)
+
+CODEBASE_VERSION = "v3.0"
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+# LeRobot's defaults: files per chunk folder, and the sizes past which it starts a new file
+CHUNKS_SIZE = 1000
+DATA_FILE_MB = 100
+VIDEO_FILE_MB = 200
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+# control rate per suite family (envs/*.py: MetaWorld 5 substeps of 2.5 ms, ALOHA DT = 0.02 s,
+# Push-T 10 Hz) and the robot LeRobot's robot_type names
+SUITE_FPS = {"metaworld": 80, "aloha": 50, "pusht": 10}
+ROBOT_TYPES = {"metaworld": "sawyer", "aloha": "aloha"}
+# an env no suite family claims: LeRobot needs an integer rate; only timestamps depend on it
+DEFAULT_FPS = 10
+
+STATE, ACTION, EXECUTED = "observation.state", "action", "executed_action"
+REWARD, DONE = "next.reward", "next.done"
+FRAME_COLUMNS = (STATE, ACTION, REWARD, DONE, "index", "episode_index", "task_index")
+EPISODE_COLUMNS = (
+    "episode_index",
+    "data/chunk_index",
+    "data/file_index",
+    "dataset_from_index",
+    "dataset_to_index",
+    "chunkrl/task_index",
+    "chunkrl/seed",
+    "chunkrl/success",
+    "chunkrl/executed_actions",
+)
+KNOWN_FEATURES = {*FRAME_COLUMNS, EXECUTED, "timestamp", "frame_index"}
+
+
+# --- writing ---------------------------------------------------------------------------------
+def write_lerobot(
+    path: str | os.PathLike,
+    episodes: list[Episode],
+    env_args: dict[str, Any],
+    fps: int | None = None,
+) -> Path:
+    """Write `episodes` as a LeRobot dataset folder, atomically: a temp folder beside `path`,
+    then renamed over it. `fps` (default: the suite's control rate) sets the timestamps."""
+    path = Path(path)
+    if not episodes:
+        raise DatasetError(f"no episodes to write to {path}")
+    family = str(env_args.get("env", "")).partition("/")[0]
+    fps = fps or SUITE_FPS.get(family, DEFAULT_FPS)
+    tasks = sorted({(e.task_index, e.task) for e in episodes})
+    task_ids = np.array([tasks.index((e.task_index, e.task)) for e in episodes], np.int64)
+    cols = _frame_columns(episodes, task_ids, fps)
+    features = {k: _feature(v) for k, v in cols.items()}
+    lengths = [e.length for e in episodes]
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    file_numbers = _file_numbers(lengths, sum(v[0].nbytes for v in cols.values()))
+    tmp = path.with_name(f".{path.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        _write_data_files(tmp, cols, features, offsets, file_numbers)
+        episodes_table = _episodes_table(episodes, cols, offsets, file_numbers)
+        _write_parquet(tmp / EPISODES_PATH.format(chunk_index=0, file_index=0), episodes_table)
+        _write_parquet(tmp / TASKS_PATH, _tasks_table([name for _, name in tasks]))
+        stats = {k: {s: v.tolist() for s, v in _stats(x).items()} for k, x in cols.items()}
+        _write_json(tmp / STATS_PATH, stats)
+        info = _info(features, lengths, len(tasks), fps, ROBOT_TYPES.get(family))
+        info["chunkrl"] = {"format_version": FORMAT_VERSION, "env_args": env_args}
+        _write_json(tmp / INFO_PATH, info)
+        _replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
+def _frame_columns(episodes: list[Episode], task_ids: np.ndarray, fps: int) -> dict:
+    """Every frame's columns, in LeRobot's order: `(N, D)` vectors and `(N,)` scalars."""
+    lengths = [e.length for e in episodes]
+    frame_index = np.concatenate([np.arange(n, dtype=np.int64) for n in lengths])
+    cols = {
+        STATE: np.concatenate([e.obs for e in episodes]).astype(np.float32),
+        ACTION: np.concatenate([e.actions for e in episodes]).astype(np.float32),
+        REWARD: np.concatenate([e.rewards for e in episodes]).astype(np.float32),
+        DONE: np.concatenate([e.dones for e in episodes]).astype(bool),
+    }
+    if any(e.executed_actions is not None for e in episodes):
+        # a column exists for every frame or none: episodes without their own repeat `action`
+        ran = [e.actions if e.executed_actions is None else e.executed_actions for e in episodes]
+        cols[EXECUTED] = np.concatenate(ran).astype(np.float32)
+    cols["timestamp"] = (frame_index / fps).astype(np.float32)
+    cols["frame_index"] = frame_index
+    cols["episode_index"] = np.repeat(np.arange(len(episodes), dtype=np.int64), lengths)
+    cols["index"] = np.arange(sum(lengths), dtype=np.int64)
+    cols["task_index"] = np.repeat(task_ids, lengths)
+    return cols
+
+
+def _feature(x: np.ndarray) -> dict:
+    """LeRobot's feature entry: a scalar column has shape (1,), a vector (D,)."""
+    return {"dtype": str(x.dtype), "shape": [x.shape[1] if x.ndim == 2 else 1], "names": None}
+
+
+def _file_numbers(lengths: list[int], frame_bytes: int) -> list[int]:
+    """The data file of each episode: whole episodes, a new file past LeRobot's file size."""
+    limit, numbers, size, n = DATA_FILE_MB * 1024**2, [], 0, 0
+    for length in lengths:
+        if size and size + length * frame_bytes > limit:
+            n, size = n + 1, 0
+        numbers.append(n)
+        size += length * frame_bytes
+    return numbers
+
+
+def _write_data_files(root: Path, cols: dict, features: dict, offsets, file_numbers) -> None:
+    # the `datasets` schema LeRobot's own writer stores: vectors read back as fixed-length lists
+    hf = {
+        k: {"dtype": ft["dtype"], "_type": "Value"}
+        if ft["shape"] == [1]
+        else {"feature": {"dtype": ft["dtype"], "_type": "Value"}, "length": ft["shape"][0]}
+        | {"_type": "List"}
+        for k, ft in features.items()
+    }
+    schema_meta = {"huggingface": json.dumps({"info": {"features": hf}})}
+    numbers = np.array(file_numbers)
+    for n in np.unique(numbers):
+        eps = np.flatnonzero(numbers == n)
+        lo, hi = offsets[eps[0]], offsets[eps[-1] + 1]
+        table = pa.table({k: _arrow_column(v[lo:hi]) for k, v in cols.items()})
+        chunk, file = divmod(int(n), CHUNKS_SIZE)
+        path = root / DATA_PATH.format(chunk_index=chunk, file_index=file)
+        _write_parquet(path, table.replace_schema_metadata(schema_meta))
+
+
+def _arrow_column(x: np.ndarray) -> pa.Array:
+    if x.ndim == 2:
+        return pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1])
+    return pa.array(x)
+
+
+def _stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """LeRobot's statistics of a feature over `(N,)` or `(N, D)` frames: each `(1,)` or `(D,)`
+    (min and max keep the feature's dtype; quantiles exact, not LeRobot's histogram estimate)."""
+    x = x.reshape(len(x), -1)
+    f = x.astype(np.float64)
+    out = {
+        "min": x.min(axis=0),
+        "max": x.max(axis=0),
+        "mean": f.mean(axis=0),
+        "std": f.std(axis=0),
+        "count": np.array([len(x)]),
+    }
+    out.update(zip(QUANTILES, np.quantile(f, list(QUANTILES.values()), axis=0)))
+    return out
+
+
+def _episodes_table(episodes: list[Episode], cols: dict, offsets, file_numbers) -> pa.Table:
+    """One row per episode, LeRobot's columns then chunkrl's episode attrs."""
+    n = len(episodes)
+    rows: dict[str, list] = {
+        "episode_index": list(range(n)),
+        "tasks": [[e.task] for e in episodes],
+        "length": [e.length for e in episodes],
+        "data/chunk_index": [f // CHUNKS_SIZE for f in file_numbers],
+        "data/file_index": [f % CHUNKS_SIZE for f in file_numbers],
+        "dataset_from_index": offsets[:-1].tolist(),
+        "dataset_to_index": offsets[1:].tolist(),
+    }
+    for i in range(n):
+        for key, x in cols.items():
+            for stat, v in _stats(x[offsets[i] : offsets[i + 1]]).items():
+                rows.setdefault(f"stats/{key}/{stat}", []).append(v.tolist())
+    rows["meta/episodes/chunk_index"] = [0] * n
+    rows["meta/episodes/file_index"] = [0] * n
+    rows["chunkrl/task_index"] = [int(e.task_index) for e in episodes]
+    rows["chunkrl/seed"] = [int(e.seed) for e in episodes]
+    rows["chunkrl/success"] = [bool(e.success) for e in episodes]
+    rows["chunkrl/executed_actions"] = [e.executed_actions is not None for e in episodes]
+    return pa.table(rows)
+
+
+def _tasks_table(names: list[str]) -> pa.Table:
+    """LeRobot reads tasks with pandas, the task name as the index: store pandas' metadata."""
+    index = "__index_level_0__"
+    pandas_meta = {
+        "index_columns": [index],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64"}
+            | {"numpy_type": "int64", "metadata": None},
+            {"name": None, "field_name": index, "pandas_type": "unicode"}
+            | {"numpy_type": "object", "metadata": None},
+        ],
+        "attributes": {},
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.3.3",  # what LeRobot 0.4.4's loader was checked with
+    }
+    table = pa.table(
+        {"task_index": pa.array(range(len(names)), pa.int64()), index: pa.array(names, pa.string())}
+    )
+    return table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
+
+
+def _info(features: dict, lengths: list[int], tasks: int, fps: int, robot: str | None) -> dict:
+    episodes = len(lengths)
+    return {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": robot,
+        "total_episodes": episodes,
+        "total_frames": sum(lengths),
+        "total_tasks": tasks,
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": DATA_FILE_MB,
+        "video_files_size_in_mb": VIDEO_FILE_MB,
+        "fps": fps,
+        "splits": {"train": f"0:{episodes}"},
+        "data_path": DATA_PATH,
+        "video_path": None,
+        "features": features,
+    }
+
+
+def _write_parquet(path: Path, table: pa.Table) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path, compression="snappy")
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=4, ensure_ascii=False) + "\n")
+
+
+def _replace(tmp: Path, path: Path) -> None:
+    """Move the finished folder `tmp` to `path`, replacing what is there."""
+    if path.is_dir():
+        old = path.with_name(f".{path.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old)
+        return
+    if path.exists():
+        path.unlink()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(tmp, path)
+
+
+# --- reading ---------------------------------------------------------------------------------
+def read_lerobot_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """The dataset's chunkrl `env_args` plus `num_episodes`, from meta/info.json alone."""
+    info = _load_info(Path(path))
+    return {**info["chunkrl"]["env_args"], "num_episodes": int(info.get("total_episodes", 0))}
+
+
+def read_lerobot(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any]]:
+    """All episodes (in episode_index order) and the env_args of a LeRobot dataset folder."""
+    root = Path(path)
+    info = _load_info(root)
+    eps = _read_episodes_meta(root)
+    names = _read_task_names(root)
+    columns = [*FRAME_COLUMNS, *([EXECUTED] if EXECUTED in info["features"] else [])]
+    frames = _read_frames(root, info, eps, columns)
+    episodes = []
+    for i, ep in enumerate(eps):
+        rows = _episode_rows(root, frames, ep)
+        task_ids = np.unique(frames["task_index"][rows])
+        if len(task_ids) != 1 or int(task_ids[0]) not in names:
+            raise DatasetError(
+                f"LeRobot dataset {root}: episode {ep['episode_index']} has task_index "
+                f"{task_ids.tolist()}; chunkrl needs one task per episode, listed in {TASKS_PATH}"
+            )
+        own = bool(ep["chunkrl/executed_actions"]) and EXECUTED in frames
+        episode = Episode(
+            obs=frames[STATE][rows].astype(np.float32, copy=False),
+            actions=frames[ACTION][rows].astype(np.float32, copy=False),
+            rewards=frames[REWARD][rows].astype(np.float32, copy=False),
+            dones=frames[DONE][rows].astype(bool, copy=False),
+            task=names[int(task_ids[0])],
+            task_index=int(ep["chunkrl/task_index"]),
+            seed=int(ep["chunkrl/seed"]),
+            success=bool(ep["chunkrl/success"]),
+            executed_actions=frames[EXECUTED][rows].astype(np.float32, copy=False) if own else None,
+        )
+        _check_finite(root, f"episode {i}", episode)
+        episodes.append(episode)
+    env_args = info["chunkrl"]["env_args"]
+    return episodes, {**env_args, "num_episodes": len(episodes)}
+
+
+def _load_info(root: Path) -> dict:
+    """meta/info.json, checked: v3.0, state features only, written by `chunkrl export`."""
+    file = root / INFO_PATH
+    if not file.is_file():
+        raise DatasetError(
+            f"LeRobot dataset file {file} is missing — is {root} a LeRobot dataset folder "
+            "(`chunkrl export --format lerobot` writes one)?"
+        )
+    try:
+        info = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DatasetError(f"LeRobot dataset file {file} is not valid JSON ({e})") from None
+    if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
+        raise DatasetError(f"LeRobot dataset file {file} has no features")
+    version = info.get("codebase_version")
+    if version != CODEBASE_VERSION:
+        raise DatasetError(
+            f"LeRobot dataset file {file}: codebase_version {version!r}; chunkrl reads "
+            f"{CODEBASE_VERSION} (LeRobot's convert_dataset_v21_to_v30 converts older ones)"
+        )
+    for key, ft in info["features"].items():
+        if isinstance(ft, dict) and ft.get("dtype") in ("image", "video"):
+            raise DatasetError(
+                f"LeRobot dataset {root}: feature {key!r} holds {ft['dtype']} frames; "
+                f"image observations are not supported yet (chunkrl reads {STATE})"
+            )
+    missing = [k for k in FRAME_COLUMNS if k not in info["features"]]
+    if missing:
+        raise DatasetError(f"LeRobot dataset file {file} has no feature {', '.join(missing)}")
+    ignored = sorted(set(info["features"]) - KNOWN_FEATURES)
+    if ignored:
+        log.warning("LeRobot dataset %s: ignoring features %s", root, ", ".join(ignored))
+    chunkrl = info.get("chunkrl")
+    env_args = chunkrl.get("env_args") if isinstance(chunkrl, dict) else None
+    if not isinstance(env_args, dict) or "env" not in env_args:
+        raise DatasetError(
+            f"LeRobot dataset file {file} names no chunkrl env (no chunkrl.env_args): chunkrl "
+            "reads LeRobot datasets written by `chunkrl export --format lerobot`"
+        )
+    return info
+
+
+def _read_parquet(file: Path, columns: list[str] | None = None) -> pa.Table:
+    if not file.is_file():
+        raise DatasetError(f"LeRobot dataset file {file} is missing")
+    try:
+        table = pq.read_table(file, columns=columns)
+    except (OSError, pa.ArrowException) as e:
+        raise DatasetError(
+            f"LeRobot dataset file {file} is not a readable parquet file ({e})"
+        ) from None
+    missing = [c for c in columns or [] if c not in table.column_names]
+    if missing:
+        raise DatasetError(f"LeRobot dataset file {file} has no column {', '.join(missing)}")
+    return table
+
+
+def _read_episodes_meta(root: Path) -> list[dict]:
+    """The episode rows of meta/episodes/*/*.parquet (chunkrl's columns included)."""
+    files = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
+    if not files:
+        first = root / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        raise DatasetError(f"LeRobot dataset file {first} is missing")
+    tables = [_read_parquet(f, list(EPISODE_COLUMNS)) for f in files]
+    rows = pa.concat_tables(tables).to_pylist()
+    if not rows:
+        raise DatasetError(f"LeRobot dataset {root} holds no episodes ({files[0]} is empty)")
+    return sorted(rows, key=lambda r: r["episode_index"])
+
+
+def _read_task_names(root: Path) -> dict[int, str]:
+    """task_index -> task name; the name is the pandas index LeRobot stores."""
+    file = root / TASKS_PATH
+    table = _read_parquet(file)
+    pandas_meta = json.loads((table.schema.metadata or {}).get(b"pandas", b"{}"))
+    index = (pandas_meta.get("index_columns") or ["task"])[0]
+    if not isinstance(index, str) or {index, "task_index"} - set(table.column_names):
+        raise DatasetError(f"LeRobot dataset file {file} has no task names and task_index")
+    d = table.to_pydict()
+    return {int(i): str(name) for i, name in zip(d["task_index"], d[index])}
+
+
+def _read_frames(root: Path, info: dict, eps: list[dict], columns: list[str]) -> dict:
+    """`columns` of every data file the episodes name, as numpy, sorted by frame `index`."""
+    pattern = info.get("data_path") or DATA_PATH
+    files = dict.fromkeys((int(e["data/chunk_index"]), int(e["data/file_index"])) for e in eps)
+    tables = []
+    for chunk, file in files:
+        path = root / pattern.format(chunk_index=chunk, file_index=file)
+        tables.append((path, _read_parquet(path, columns)))
+    frames = {c: np.concatenate([_numpy_column(p, t, c) for p, t in tables]) for c in columns}
+    order = np.argsort(frames["index"], kind="stable")
+    return {c: v[order] for c, v in frames.items()}
+
+
+def _numpy_column(file: Path, table: pa.Table, name: str) -> np.ndarray:
+    """A column as `(N,)` or, for list columns, `(N, D)`; ragged or null values are refused."""
+    col = table.column(name).combine_chunks()
+    if col.null_count:
+        raise DatasetError(f"LeRobot dataset file {file}: column {name} has null values")
+    if not (pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type)):
+        return col.to_numpy(zero_copy_only=False)
+    flat = col.flatten()
+    if len(col) and (flat.null_count or len(flat) % len(col)):
+        raise DatasetError(f"LeRobot dataset file {file}: column {name} is ragged or has nulls")
+    values = flat.to_numpy(zero_copy_only=False).reshape(len(col), -1)
+    if not pa.types.is_fixed_size_list(col.type) and len(set(col.value_lengths().to_pylist())) > 1:
+        raise DatasetError(f"LeRobot dataset file {file}: column {name} is ragged")
+    return values
+
+
+def _episode_rows(root: Path, frames: dict, ep: dict) -> slice:
+    """Where an episode's frames sit in the sorted frames (its dataset_from/to_index)."""
+    lo, hi = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
+    start, stop = np.searchsorted(frames["index"], [lo, hi])
+    ok = (
+        stop - start == hi - lo > 0
+        and (frames["episode_index"][start:stop] == ep["episode_index"]).all()
+    )
+    if not ok:
+        raise DatasetError(
+            f"LeRobot dataset {root}: episode {ep['episode_index']}'s frames {lo}..{hi} are "
+            "not all in its data file (truncated or corrupt data/)"
+        )
+    return slice(int(start), int(stop))
+
+
+# --- `chunkrl export` -------------------------------------------------------------------------
+@dataclass
+class ExportConfig:
+    """`chunkrl export`: convert a dataset between chunkrl's HDF5 and LeRobot's format."""
+
+    dataset: Path
+    """The dataset to read: an .h5 file (`chunkrl collect`) or a LeRobot dataset folder."""
+    out: Path
+    """Where to write: a folder (--format lerobot) or an .h5 file (--format hdf5)."""
+    format: Literal["lerobot", "hdf5"] = "lerobot"
+    """lerobot: a LeRobot v3.0 folder (LeRobot 0.4.4's `LeRobotDataset(repo_id, root=OUT)`
+    loads it); hdf5: chunkrl's robomimic layout, exactly the file it was exported from."""
+    fps: int | None = None
+    """--format lerobot: frames per second (default: the suite's control rate, MetaWorld 80,
+    ALOHA 50, Push-T 10)."""
+    overwrite: bool = False
+    """Replace `out` if it exists."""
+
+    def validate(self) -> None:
+        if self.fps is not None and self.fps < 1:
+            raise ConfigError(f"fps must be >= 1, got {self.fps}")
+        if self.out.resolve() == self.dataset.resolve():
+            raise ConfigError(f"out {self.out} is the dataset being read; write elsewhere")
+        if self.out.exists() and not self.overwrite:
+            raise ConfigError(f"out {self.out} exists; pass --overwrite to replace it")
+        if self.format == "hdf5" and self.out.is_dir():
+            raise ConfigError(f"out {self.out} is a folder; --format hdf5 writes a file")
+
+
+def export_dataset(cfg: ExportConfig) -> dict[str, Any]:
+    """Read `cfg.dataset` (either format) and write it to `cfg.out` in `cfg.format`."""
+    cfg.validate()
+    episodes, meta = read_episodes(cfg.dataset)
+    # read_meta adds the episode count; it is not part of the env_args the dataset was made with
+    env_args = {k: v for k, v in meta.items() if k != "num_episodes"}
+    if cfg.format == "lerobot":
+        write_lerobot(cfg.out, episodes, env_args, cfg.fps)
+    else:
+        write_episodes(cfg.out, episodes, env_args)
+    frames = sum(e.length for e in episodes)
+    return {"out": cfg.out, "format": cfg.format, "episodes": len(episodes), "frames": frames}

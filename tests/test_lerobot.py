@@ -1,0 +1,314 @@
+"""LeRobot datasets: HDF5 -> LeRobot -> HDF5 is exact, LeRobot 0.4.4's own loader reads the
+export, and image features, missing and corrupt files are refused in one line.
+
+LeRobot pins torch<2.11, so `make` installs it beside the venv (`pip install --target
+.venv/lerobot`, the Makefile's install step); this file puts that folder on sys.path and
+stubs the modules its dataset loader imports but never calls for state-only data."""
+
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import json
+import shutil
+import sys
+import types
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from chunkrl.cli import main
+from chunkrl.core import DatasetError
+from chunkrl.data import Episode, read_episodes, read_meta, write_episodes
+from chunkrl.data.lerobot import read_lerobot, write_lerobot
+
+DEMOS = Path(__file__).parent / "data" / "mt10_2.h5"  # 2 scripted demos per MT10 task
+LEROBOT_DIR = Path(sys.prefix) / "lerobot"
+STUBBED = ("torchvision", "av", "accelerate")  # imported at module level, unused for state
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("lerobot") / "mt10_2"
+    assert main(["export", "--dataset", str(DEMOS), "--format", "lerobot", "--out", str(out)]) == 0
+    return out
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _one_line_error(capsys, rc) -> str:
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    return err
+
+
+def _assert_same_hdf5(a: h5py.Group, b: h5py.Group) -> None:
+    """Same groups, datasets (dtype, shape, bytes) and attrs (value and type), recursively."""
+    assert set(a.attrs) == set(b.attrs), a.name
+    for k in a.attrs:
+        x, y = a.attrs[k], b.attrs[k]
+        assert type(x) is type(y) and np.array_equal(x, y), (a.name, k, x, y)
+    assert set(a) == set(b), a.name
+    for k in a:
+        if isinstance(a[k], h5py.Group):
+            _assert_same_hdf5(a[k], b[k])
+        else:
+            assert (a[k].dtype, a[k].shape) == (b[k].dtype, b[k].shape), a[k].name
+            assert a[k][()].tobytes() == b[k][()].tobytes(), a[k].name
+
+
+def _noisy_demos(path: Path) -> Path:
+    """Two tasks, one demo with executed_actions (noisy collection) and one without."""
+    rng = np.random.default_rng(0)
+    eps = []
+    for i, (task, ran) in enumerate([("b", True), ("a", False)]):
+        T = 6 + i
+        actions = rng.standard_normal((T, 2)).astype(np.float32)
+        eps.append(
+            Episode(
+                obs=rng.standard_normal((T, 3)).astype(np.float32),
+                actions=actions,
+                rewards=rng.standard_normal(T).astype(np.float32),
+                dones=np.eye(T)[-1].astype(bool),
+                task=task,
+                task_index=1 - i,
+                seed=7 + i,
+                success=bool(i),
+                executed_actions=actions + np.float32(0.1) if ran else None,
+            )
+        )
+    write_episodes(path, eps, {"env": "metaworld/mt10", "tasks": ["a", "b"], "noise": 0.1})
+    return path
+
+
+@pytest.mark.parametrize("source", ["mt10_2", "noisy"])
+def test_hdf5_lerobot_hdf5_round_trip_is_exact(source, tmp_path):
+    src = DEMOS if source == "mt10_2" else _noisy_demos(tmp_path / "noisy.h5")
+    folder, back = tmp_path / "lr", tmp_path / "back.h5"
+    assert main(["export", "--dataset", str(src), "--out", str(folder)]) == 0
+    assert main(["export", "--dataset", str(folder), "--format", "hdf5", "--out", str(back)]) == 0
+    with h5py.File(src) as a, h5py.File(back) as b:
+        _assert_same_hdf5(a, b)
+    episodes, meta = read_episodes(folder)
+    assert meta["num_episodes"] == len(episodes)
+    if source == "noisy":
+        assert episodes[0].executed_actions is not None and episodes[1].executed_actions is None
+
+
+def test_layout_is_lerobot_v30(exported):
+    info = json.loads((exported / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 80  # MetaWorld's control rate
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (20, 1473, 10)
+    for f in [
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+    ]:
+        assert (exported / f).is_file(), f
+    assert info["features"]["observation.state"] == {
+        "dtype": "float32",
+        "shape": [49],
+        "names": None,
+    }
+    assert info["features"]["next.done"]["dtype"] == "bool"
+    meta = read_meta(exported)  # from info.json alone, as for an .h5 file
+    assert meta["env"] == "metaworld/mt10" and meta["num_episodes"] == 20
+
+
+@pytest.fixture(scope="module")
+def lerobot_dataset_cls(tmp_path_factory):
+    """LeRobot 0.4.4's LeRobotDataset, imported offline from the folder `make` installs."""
+    if not (LEROBOT_DIR / "lerobot").is_dir():
+        pytest.fail(f"LeRobot 0.4.4 is not in {LEROBOT_DIR}: run `make test` (its install step)")
+    finder = _StubFinder({name for name in STUBBED if importlib.util.find_spec(name) is None})
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HF_HUB_OFFLINE", "1")
+        mp.setenv("HF_DATASETS_OFFLINE", "1")
+        mp.setenv("HF_HOME", str(tmp_path_factory.mktemp("hf_home")))  # caches stay in tmp
+        mp.syspath_prepend(str(LEROBOT_DIR))
+        mp.setattr(sys, "meta_path", [finder, *sys.meta_path])
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        yield LeRobotDataset
+    # the stubs must not stand in for the real modules in later tests
+    for name in [n for n, m in sys.modules.items() if isinstance(m, _StubModule)]:
+        del sys.modules[name]
+
+
+def test_lerobots_loader_reads_the_export(lerobot_dataset_cls, exported):
+    h = 4
+    ds = lerobot_dataset_cls(
+        repo_id="chunkrl/mt10_2",
+        root=exported,
+        delta_timestamps={"action": [k / 80 for k in range(h)]},  # action chunks of h
+    )
+    episodes, _ = read_episodes(DEMOS)
+    assert (len(ds), ds.num_episodes, ds.fps) == (1473, 20, 80)
+    frames = ds.hf_dataset.with_format("numpy")
+    for key, field in [
+        ("observation.state", "obs"),
+        ("action", "actions"),
+        ("next.reward", "rewards"),
+    ]:
+        want = np.concatenate([getattr(e, field) for e in episodes])
+        np.testing.assert_array_equal(np.stack(frames[key]).reshape(want.shape), want)
+    for ep_idx in (0, 7, 19):
+        e = episodes[ep_idx]
+        start = sum(x.length for x in episodes[:ep_idx])
+        for t in (0, e.length - 2):
+            item = ds[start + t]
+            assert item["task"] == e.task and int(item["episode_index"]) == ep_idx
+            np.testing.assert_array_equal(item["observation.state"].numpy(), e.obs[t])
+            chunk, pad = item["action"].numpy(), item["action_is_pad"].numpy()
+            n = min(h, e.length - t)  # past the episode's end: padded with its last action
+            np.testing.assert_array_equal(chunk[:n], e.actions[t : t + n])
+            assert pad.tolist() == [False] * n + [True] * (h - n)
+    all_actions = np.concatenate([e.actions for e in episodes])
+    np.testing.assert_allclose(ds.meta.stats["action"]["mean"], all_actions.mean(0), atol=1e-6)
+    assert list(ds.meta.episodes["length"]) == [e.length for e in episodes]
+
+
+def test_big_datasets_split_into_several_data_files(lerobot_dataset_cls, tmp_path, monkeypatch):
+    """Past LeRobot's data file size (100 MB; here 20 kB) whole episodes go to the next file."""
+    import chunkrl.data.lerobot as lerobot_format
+
+    monkeypatch.setattr(lerobot_format, "DATA_FILE_MB", 0.02)
+    folder = tmp_path / "split"
+    episodes, meta = read_episodes(DEMOS)
+    write_lerobot(folder, episodes, {k: v for k, v in meta.items() if k != "num_episodes"})
+    assert len(list((folder / "data/chunk-000").glob("file-*.parquet"))) > 5
+    back, _ = read_lerobot(folder)
+    for a, b in zip(episodes, back):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.actions, b.actions)
+    ds = lerobot_dataset_cls(repo_id="chunkrl/split", root=folder)
+    assert len(ds) == 1473
+    np.testing.assert_array_equal(ds[1472]["action"].numpy(), episodes[-1].actions[-1])
+
+
+def test_train_takes_a_lerobot_folder(exported, tmp_path):
+    rc = main(
+        [
+            "train",
+            "--dataset",
+            str(exported),
+            "--run.run-dir",
+            str(tmp_path / "r"),
+            "--optim.steps",
+            "5",
+            "--eval.episodes",
+            "0",
+            "--run.no-progress",
+        ]
+    )
+    assert rc == 0 and (tmp_path / "r" / "policy.safetensors").exists()
+
+
+@pytest.mark.parametrize("dtype", ["image", "video"])
+def test_image_features_are_refused(exported, tmp_path, capsys, dtype):
+    folder = _copy(exported, tmp_path / "img")
+    info = json.loads((folder / "meta/info.json").read_text())
+    shape = {"dtype": dtype, "shape": [96, 96, 3], "names": ["height", "width", "channels"]}
+    info["features"]["observation.images.top"] = shape
+    (folder / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match="'observation.images.top'.*image observations are not"):
+        read_episodes(folder)
+    rc = main(["train", "--dataset", str(folder), "--run.run-dir", str(tmp_path / "r")])
+    assert "image observations are not supported yet" in _one_line_error(capsys, rc)
+    assert not (tmp_path / "r").exists()
+
+
+def _remove(path: Path) -> None:
+    path.unlink()
+
+
+def _garble(path: Path) -> None:
+    path.write_bytes(b"not what it should be")
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _drop_chunkrl_entry(path: Path) -> None:
+    info = json.loads(path.read_text())
+    del info["chunkrl"]
+    path.write_text(json.dumps(info))
+
+
+@pytest.mark.parametrize(
+    "file, damage, message",
+    [
+        ("meta/info.json", _remove, "is missing"),
+        ("meta/info.json", _garble, "is not valid JSON"),
+        ("meta/info.json", _drop_chunkrl_entry, "names no chunkrl env"),
+        ("meta/tasks.parquet", _remove, "is missing"),
+        ("meta/episodes/chunk-000/file-000.parquet", _truncate, "not a readable parquet"),
+        ("data/chunk-000/file-000.parquet", _remove, "is missing"),
+        ("data/chunk-000/file-000.parquet", _garble, "not a readable parquet"),
+    ],
+)
+def test_missing_or_corrupt_files_are_refused(exported, tmp_path, capsys, file, damage, message):
+    folder = _copy(exported, tmp_path / "bad")
+    damage(folder / file)
+    with pytest.raises(DatasetError, match=message) as err:
+        read_lerobot(folder)
+    assert str(folder / file) in str(err.value)
+    rc = main(
+        ["export", "--dataset", str(folder), "--format", "hdf5", "--out", str(tmp_path / "x.h5")]
+    )
+    assert str(folder / file) in _one_line_error(capsys, rc)
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_export_refuses_to_overwrite_and_replaces_with_overwrite(exported, tmp_path, capsys):
+    folder = _copy(exported, tmp_path / "lr")
+    rc = main(["export", "--dataset", str(DEMOS), "--out", str(folder)])
+    assert "exists; pass --overwrite" in _one_line_error(capsys, rc)
+    eps = read_episodes(DEMOS)[0][:2]
+    write_lerobot(folder, eps, {"env": "pusht/pusht", "tasks": ["x"]})
+    assert json.loads((folder / "meta/info.json").read_text())["fps"] == 10  # Push-T's rate
+    back, meta = read_lerobot(folder)
+    assert len(back) == 2 and meta["env"] == "pusht/pusht"
+    assert not list(tmp_path.glob(".lr.*"))  # no temp folder left behind
+
+
+# --- importing LeRobot's dataset loader without the modules it imports but never calls ----------
+class _StubMeta(type):
+    def __getattr__(cls, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return _StubMeta(name, (), {})
+
+    def __or__(cls, other):  # `av.VideoFrame | None` in annotations evaluated at import
+        return cls
+
+    __ror__ = __or__
+
+
+class _StubModule(types.ModuleType):
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return _StubMeta(name, (), {})
+
+
+class _StubFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    def __init__(self, roots: set[str]):
+        self.roots = roots
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname.split(".")[0] in self.roots:
+            return importlib.machinery.ModuleSpec(fullname, self, is_package=True)
+        return None
+
+    def create_module(self, spec):
+        return _StubModule(spec.name)
+
+    def exec_module(self, module):
+        module.__path__ = []
