@@ -1,4 +1,4 @@
-"""`chunkrl collect | train | finetune | eval | envs` — typed configs turned into a CLI by tyro.
+"""`chunkrl collect | train | finetune | eval | envs | report` — typed configs made a CLI by tyro.
 
 Every user-facing error is a `ChunkRLError`: printed as one line, exit status 2.
 """
@@ -10,7 +10,7 @@ import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
@@ -147,6 +147,16 @@ class EnvsConfig:
     """`chunkrl envs`: list env names."""
 
 
+@dataclass
+class ReportConfig:
+    """`chunkrl report`: one self-contained HTML page (tables, plots, videos, config) of a run."""
+
+    run_dir: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="RUN_DIR")]]
+    """A run folder (runs/ppo) or an evaluation folder (runs/ppo/eval_open_loop)."""
+    out: Path | None = None
+    """The HTML file to write (default RUN_DIR/report.html)."""
+
+
 def _cmd_collect(cfg):
     from chunkrl.data.collect import collect_demos
 
@@ -202,6 +212,19 @@ def _cmd_envs(cfg):
     print("\n".join(valid_env_names()))
 
 
+def _cmd_report(cfg):
+    from chunkrl.eval.html_report import write_html_report
+
+    print(f"report: {write_html_report(cfg.run_dir, cfg.out)}")
+
+
+def _cmd_export(cfg):
+    from chunkrl.data.lerobot import export_dataset
+
+    r = export_dataset(cfg)
+    print(f"wrote {r['episodes']} episodes ({r['frames']} frames) as {r['format']} to {r['out']}")
+
+
 def _print_report(report):
     if not report:
         return
@@ -214,6 +237,7 @@ def _print_report(report):
 def _commands():
     from chunkrl.algos import BC_PRESETS, PPO_PRESETS, BCConfig, PPOConfig
     from chunkrl.data.collect import CollectConfig
+    from chunkrl.data.lerobot import ExportConfig
 
     # name -> (config class, function, presets)
     return {
@@ -222,6 +246,8 @@ def _commands():
         "finetune": (PPOConfig, _cmd_finetune, PPO_PRESETS),
         "eval": (EvalConfig, _cmd_eval, {}),
         "envs": (EnvsConfig, _cmd_envs, {}),
+        "export": (ExportConfig, _cmd_export, {}),
+        "report": (ReportConfig, _cmd_report, {}),
     }
 
 
@@ -254,7 +280,7 @@ def _parse(name: str, cls, presets: dict, args: list[str]):
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    for noisy in ("OpenGL", "matplotlib", "absl"):
+    for noisy in ("OpenGL", "matplotlib", "absl", "tensorboard"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     commands = _commands()
     argv = sys.argv[1:] if argv is None else argv
