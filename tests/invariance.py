@@ -1,6 +1,6 @@
 """Refactor-invariance fixture: a short fixed-seed MT10 `finetune` with goal replay and demo
 starts on. `record(run_dir)` runs it and returns what must not change when the code is
-reshaped: the losses and buffer scalars per iteration, every goal the envs were reset on, and
+reshaped: the losses and buffer scalars per iteration, every goal the envs were reset on (the throughput probe's aside), and
 a hash of the final weights. `python tests/invariance.py` re-records tests/data/."""
 
 from __future__ import annotations
@@ -47,21 +47,30 @@ def tb_scalars(run_dir: Path) -> dict:
 def record(run_dir: Path, finetune_kwargs) -> dict:
     """Run the fixture's finetune (built by `finetune_kwargs(init, demos, run_dir)`) with
     every MetaWorld reset recorded."""
+    from chunkrl.algos import ppo
     from chunkrl.envs import metaworld
 
-    goals = []
-    original = metaworld.MetaWorldEnv.reset
+    goals, probing = [], [False]
+    original, original_probe = metaworld.MetaWorldEnv.reset, ppo.throughput_probe
 
     def reset(self, *, seed=None, options=None):
         prefix = (options or {}).get("replay_actions")
-        goals.append([self.task, seed, 0 if prefix is None else len(prefix)])
+        if not probing[0]:  # the throughput probe's resets are no training goals
+            goals.append([self.task, seed, 0 if prefix is None else len(prefix)])
         return original(self, seed=seed, options=options)
 
-    metaworld.MetaWorldEnv.reset = reset
+    def probe(*args, **kwargs):
+        probing[0] = True
+        try:
+            return original_probe(*args, **kwargs)
+        finally:
+            probing[0] = False
+
+    metaworld.MetaWorldEnv.reset, ppo.throughput_probe = reset, probe
     try:
         out = finetune_kwargs(BC, DEMOS, run_dir)
     finally:
-        metaworld.MetaWorldEnv.reset = original
+        metaworld.MetaWorldEnv.reset, ppo.throughput_probe = original, original_probe
     return {
         "env_steps": out["env_steps"],
         "scalars": tb_scalars(run_dir),

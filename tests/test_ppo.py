@@ -400,3 +400,11 @@ def test_a_killed_env_worker_ends_the_run_with_one_line_and_it_resumes(
     monkeypatch.setattr(ChunkRolloutCollector, "collect", real)
     assert main([*args, "--run.resume"]) == 0
     assert (tmp_path / "k/policy.safetensors").exists()
+
+
+def test_the_update_thread_count_changes_no_result(weak_bc, tmp_path):
+    """Updates run on every core while the workers wait; the weights are the same bits."""
+    one = finetune(_ppo(weak_bc, tmp_path / "one", run={"num_threads": 1}))
+    two = finetune(_ppo(weak_bc, tmp_path / "two", run={"num_threads": 2}))
+    _same_weights(one["policy"], two["policy"])
+    assert torch.get_num_threads() == 1  # back to one thread for the policy calls

@@ -263,7 +263,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     for step in range(start, cfg.optim.steps):
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg.optim)
-        with run.clock.phase("update"):
+        with run.updating():
             loss = _bc_update(policy, opt, windows, cfg, gens["batches"], noise_scale, run, step)
         loss_acc += loss
         done = step + 1

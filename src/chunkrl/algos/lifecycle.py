@@ -18,6 +18,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -58,7 +61,7 @@ class RunLifecycle:
     def start(self) -> None:
         """Create (or check, on resume) the run folder and seed every generator."""
         start_run(self.cfg)
-        torch.set_num_threads(self.rc.num_threads)
+        torch.set_num_threads(1)  # policy calls beside the env workers; updates: `updating`
         seed_everything(self.rc.seed)
 
     def resume(self, modules: dict, optimizers: dict, generators: dict) -> tuple[dict, dict] | None:
@@ -85,6 +88,18 @@ class RunLifecycle:
     def log(self, scalars: dict[str, float], step: int) -> None:
         for name, value in scalars.items():
             self.tb.add_scalar(name, value, step)
+
+    @contextmanager
+    def updating(self) -> Iterator[None]:
+        """The "update" phase, on `run.num_threads` torch threads (0: every core); one
+        thread again afterwards. The thread count changes no result here (tested)."""
+        threads = self.rc.num_threads or os.cpu_count() or 1
+        with self.clock.phase("update"):
+            torch.set_num_threads(threads)
+            try:
+                yield
+            finally:
+                torch.set_num_threads(1)
 
     def log_time(self, step: int) -> None:
         self.log(self.clock.scalars(), step)

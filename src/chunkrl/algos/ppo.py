@@ -69,7 +69,15 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
         return halted
     out = _finish(cfg, run, p, inputs, k, progress.env_steps, progress.curve)
     ratio = float(np.median(progress.sim_ratios)) if progress.sim_ratios else None
-    return {**out, "raw_sps": progress.raw_sps, "rollout_over_sim_time": ratio}
+    return {
+        **out,
+        "raw_sps": progress.raw_sps,
+        "rollout_over_sim_time": ratio,
+        # the busiest worker's simulator time over all rollouts (resets included): what the
+        # training env steps would take with nothing but the simulator running
+        "rollout_sim_seconds": progress.sim_seconds,
+        "iterations": progress.iteration,
+    }
 
 
 @dataclass
@@ -81,6 +89,7 @@ class _Progress:
     """A resumed run's interrupted episodes (when it resumes between two re-divisions)."""
     raw_sps: float = 0.0
     sim_ratios: list = field(default_factory=list)
+    sim_seconds: float = 0.0
 
 
 def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) -> dict | None:
@@ -110,11 +119,12 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) ->
         s.iteration += 1
 
         beta = ppo_weight(s.env_steps, cfg.ppo.warmup_steps)
-        with run.clock.phase("update"):
+        with run.updating():
             batch, stats = _update(cfg, p, rollout, beta, s.iteration)
         run.check_finite(stats, f"iteration {s.iteration}")
 
         s.sim_ratios.append(rollout.sim_wall / rollout.wall)
+        s.sim_seconds += rollout.sim_wall
         train = [e for e in ends if not e.start.from_demo]
         if train:
             curve["train"].append([s.env_steps, float(np.mean([e.success for e in train]))])

@@ -35,8 +35,10 @@ class RunConfig:
     ray_address: str | None = None
     """An existing Ray cluster to run the actors on ("auto", "head:6379", "ray://head:10001");
     None starts Ray on this machine."""
-    num_threads: int = 1
-    """torch threads for the update (one is fastest for small MLPs)."""
+    num_threads: int = 0
+    """torch threads for the gradient updates (0: every core — the env workers are idle
+    then). The policy calls inside rollouts and evaluations run on one thread, beside the
+    workers that use the cores."""
     resume: bool = False
     """Continue from run_dir/checkpoints/last_state.safetensors."""
     overwrite: bool = False
@@ -44,7 +46,8 @@ class RunConfig:
     progress: bool = True
 
     def validate(self) -> None:
-        require_at_least(self, ("checkpoint_every", "num_threads"), "run")
+        require_at_least(self, ("checkpoint_every",), "run")
+        require_at_least(self, ("num_threads",), "run", minimum=0)
         require_at_least(self, ("num_workers",), "run", minimum=0)
         if self.backend not in ("process", "ray"):
             raise ConfigError(f"run.backend must be 'process' or 'ray', got {self.backend!r}")

@@ -56,13 +56,15 @@ def ppo_scalars(stats, batch, rollout, train_ends, parts, raw_sps, names) -> dic
     return out
 
 
-def throughput_probe(venv, ac, k: int, chunks: int = 40) -> float:
+def throughput_probe(venv, ac, k: int, steps: int = 2_000) -> float:
     """Raw simulator env steps/s on these envs, measured against the same run's policy loop.
 
-    Runs `chunks` decisions with the policy sampling (its own generator, so the training RNG
-    stream is untouched and resume stays exact), then resets to the same goals and replays
-    the very same chunks without the policy. Runs before the first training reset; logs both.
+    Runs about `steps` env steps of decisions with the policy sampling (its own generator,
+    so the training RNG stream is untouched and resume stays exact), then resets to the same
+    goals and replays the very same chunks without the policy. Runs before the first
+    training reset; logs both. (A fixed step budget: 80 MT10 envs x 40 chunks took 13 s.)
     """
+    chunks = max(4, -(-steps // (venv.num_envs * k)))
     gen = torch.Generator().manual_seed(0)
     seeds = list(range(venv.num_envs))
     obs = venv.reset(seeds)
