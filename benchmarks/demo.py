@@ -22,6 +22,8 @@ STEPS = [
     "--ppo.steps 60000 --env.envs-per-task 2 --env.max-envs-per-task 4 --ppo.rollout-chunks 32 "
     "--ppo.minibatch-size 256 --eval.every 15000 --eval.episodes 5 --eval.final-episodes 20 "
     "--run.overwrite",
+    "report runs/demo/bc",
+    "report runs/demo/ppo",
 ]
 
 
@@ -36,7 +38,7 @@ def run() -> int:
         print(f"[{time.time() - t:.0f} s]", flush=True)
     print(
         f"\ndemo finished in {time.time() - t0:.0f} s. Run folders: runs/demo/bc, runs/demo/ppo "
-        "(eval/results.md, eval/success.png, bc/eval/videos/*.mp4, ppo/learning_curve.png; "
+        "(report.html: open it in a browser; eval/results.md, bc/eval/videos/*.mp4; "
         "TensorBoard: .venv/bin/tensorboard --logdir runs/demo)"
     )
     return 0

@@ -2,8 +2,8 @@
 exactly as a worker process does, on this machine or anywhere in a Ray cluster.
 
 Ray is an optional extra (`pip install -e '.[ray]'`); nothing imports it until a vector env
-asks for `backend="ray"`. Without an address Ray starts on this machine with as many CPUs
-as there are actors (oversubscribed like the process pool); with one (`"auto"`,
+asks for `backend="ray"`. Without an address Ray starts on this machine and the actors
+reserve no CPU (they share the cores like the process pool's workers); with one (`"auto"`,
 `"ray://head:10001"`, `"head:6379"`) it joins that cluster, where every actor asks for one
 CPU so Ray spreads them over the nodes.
 """
@@ -25,7 +25,11 @@ def _ray():
     return ray
 
 
-def ensure_ray(address: str | None, num_actors: int) -> None:
+READY_TIMEOUT_S = 300.0
+"""How long an actor may take to be placed and build its envs before the run gives up."""
+
+
+def ensure_ray(address: str | None) -> None:
     """Connect to (or start) Ray once per process."""
     ray = _ray()
     if ray.is_initialized():
@@ -34,9 +38,8 @@ def ensure_ray(address: str | None, num_actors: int) -> None:
     if address:
         ray.init(address=address, **kwargs)
     else:
-        cpus = max(os.cpu_count() or 1, num_actors)
         # the object store is for chunk replies (kilobytes): keep it small on a laptop
-        ray.init(num_cpus=cpus, object_store_memory=256 * 2**20, **kwargs)
+        ray.init(object_store_memory=256 * 2**20, **kwargs)
 
 
 class _EnvGroupActor:
@@ -60,21 +63,32 @@ class RayGroups:
     restartable = True
 
     def __init__(self, fn_groups, gamma: float, autoreset: bool, address: str | None):
-        ensure_ray(address, len(fn_groups))
+        ensure_ray(address)
         ray = _ray()
-        self._actor_cls = ray.remote(num_cpus=1, max_restarts=0)(_EnvGroupActor)
+        self._cpus = 1 if address else 0
+        self._actor_cls = ray.remote(max_restarts=0)(_EnvGroupActor)
         self._fn_groups, self._gamma, self._autoreset = fn_groups, gamma, autoreset
-        self._actors = [self._spawn(g) for g in range(len(fn_groups))]
         self._refs: dict[int, object] = {}
+        self._actors = [self._spawn(g) for g in range(len(fn_groups))]
         for g in range(len(fn_groups)):
             self._ready(g)
 
     def _spawn(self, g: int):
-        return self._actor_cls.remote(self._fn_groups[g], self._gamma, self._autoreset)
+        actor = self._actor_cls.options(num_cpus=self._cpus)
+        return actor.remote(self._fn_groups[g], self._gamma, self._autoreset)
 
     def _ready(self, g: int) -> None:
-        """Wait until actor g has built its envs; a construction error surfaces here."""
-        self.submit(g, "spaces", ())
+        """Wait until actor g has built its envs; a construction error surfaces here, and
+        an actor the cluster cannot place ends the run instead of hanging it."""
+        ray = _ray()
+        ref = self._actors[g].call.remote("spaces", ())
+        ready, _ = ray.wait([ref], timeout=READY_TIMEOUT_S)
+        if not ready:
+            raise EnvError(
+                f"Ray actor {g} not ready after {READY_TIMEOUT_S:.0f} s: the cluster has no "
+                f"room for it (each actor asks for {self._cpus} CPU); check `ray status`"
+            )
+        self._refs[g] = ref
         self.result(g)
 
     def submit(self, g: int, cmd: str, args: tuple) -> None:
