@@ -1,6 +1,7 @@
 """The Ray backend: the same trajectories as the process pool, and a run that survives a
 killed actor (local Ray, started once for this module)."""
 
+import json
 import logging
 import os
 import signal
@@ -89,3 +90,18 @@ def test_a_finetune_run_on_ray_survives_a_killed_actor(
     a, b = load_tensors(pool["policy"])[0], load_tensors(got["policy"])[0]
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+
+
+def test_cli_eval_and_finetune_take_the_ray_backend(weak_bc, tmp_path):  # noqa: F811
+    from chunkrl.cli import main
+
+    common = ["--run.num-workers", "2", "--run.backend", "ray", "--run.no-progress"]
+    args = ["finetune", "--init", str(weak_bc), "--run.run-dir", str(tmp_path / "f"), *common]
+    args += ["--env.tasks", "reach-v3", "--env.envs-per-task", "2", "--ppo.steps", "200"]
+    args += ["--eval.every", "0", "--eval.final-episodes", "1", "--env.task-sampling", "uniform"]
+    assert main(args) == 0
+    assert json.loads((tmp_path / "f/config.json").read_text())["run"]["backend"] == "ray"
+    args = ["eval", "--checkpoint", str(weak_bc), "--episodes", "2", "--tasks", "reach-v3"]
+    args += ["--backend", "ray", "--out", str(tmp_path / "e"), "--no-progress"]
+    assert main(args) == 0
+    assert json.loads((tmp_path / "e/results.json").read_text())["summary"]["mean"]["episodes"] == 2

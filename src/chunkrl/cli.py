@@ -44,6 +44,10 @@ class EvalConfig(SteeringConfig):
     """Temporal ensembling weight decay m."""
     envs_per_task: int = 2
     num_workers: int = 2
+    backend: Literal["process", "ray"] = "process"
+    """Env workers: processes on this machine, or Ray actors (docs/ray.md)."""
+    ray_address: str | None = None
+    """With --backend ray: an existing cluster ("auto", "head:6379"); None starts Ray here."""
     max_episode_steps: int | None = None
     perturb: float = 0.0
     """Push the env's object by (P, P) a step (Push-T: pixels; BID's stochastic setting)."""
@@ -114,6 +118,8 @@ def run_eval(cfg: EvalConfig) -> dict:
         chunk_source=source,
         envs_per_task=cfg.envs_per_task,
         num_workers=cfg.num_workers,
+        backend=cfg.backend,
+        ray_address=cfg.ray_address,
         max_episode_steps=cfg.max_episode_steps,
         video_episodes=cfg.video,
         progress=cfg.progress,
