@@ -36,6 +36,21 @@ from chunkrl.envs import get_suite, make_env
 PRESET = "mt10-500k"
 
 
+def eval_env_steps(run_dir: Path, max_steps: int, episodes_per_eval: int) -> int:
+    """Env steps the run's evaluations simulated, from its own records: the final one's
+    per-episode lengths, and for each periodic one its success s and mean length over
+    successes L (an evaluation episode ends at its first success or at `max_steps`):
+    episodes x (s L + (1 - s) max_steps)."""
+    final = json.loads((run_dir / "eval" / "results.json").read_text())["episodes"]
+    curve = json.loads((run_dir / "learning_curve.json").read_text())["eval"][:-1]
+    periodic = sum(
+        episodes_per_eval
+        * (p["success"] * (p["length_success"] or 0) + (1 - p["success"]) * max_steps)
+        for p in curve
+    )
+    return int(round(sum(e["length"] for e in final) + periodic))
+
+
 def chunkrl_run(args) -> dict:
     cfg = copy.deepcopy(PPO_PRESETS[PRESET])
     cfg = replace(cfg, init=Path(args.init))
@@ -62,7 +77,12 @@ def chunkrl_run(args) -> dict:
     sps = r["env_steps"] / wall
     sim_sps = r["env_steps"] / r["rollout_sim_seconds"]
     split = r["timing"]
+    episodes = cfg.eval.episodes * len(r["report"]["summary"]["tasks"])
+    evals = eval_env_steps(args.run_dir, cfg.eval.max_episode_steps, episodes)
     return {
+        "eval_env_steps": evals,
+        # training and evaluation steps over the wall-clock: the run's simulator work rate
+        "all_steps_over_sim_time": (r["env_steps"] + evals) / wall / sim_sps,
         "env_steps": r["env_steps"],
         "wall_s": wall,
         "env_steps_per_s": sps,
