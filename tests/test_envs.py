@@ -342,6 +342,11 @@ def test_suite_registry_takes_a_new_family(monkeypatch):
         get_suite("counting/b")
     with pytest.raises(EnvError, match="registered twice"):
         env_registry.register_suite("counting", make=make, names=lambda: [])(resolve)
+    # and it has a gymnasium id
+    env = gym.make("chunkrl/counting-a", trunc_at=3)
+    assert env.reset()[0].shape == (1,)
+    env.close()
+    del gym.registry["chunkrl/counting-a"]
 
 
 def test_metaworld_suite_declares_its_observation_layout():

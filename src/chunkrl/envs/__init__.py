@@ -10,15 +10,12 @@ from chunkrl.envs.registry import (
     get_suite,
     gym_id,
     make_env,
-    register_gym_ids,
     register_suite,
     task_env_fns,
     valid_env_names,
 )
 from chunkrl.envs.vector import ChunkVecEnv, ResetSpec, VecChunkStep
 from chunkrl.envs.wrappers import RewardShaping, TaskEnvWrapper
-
-register_gym_ids()  # `gymnasium.make("chunkrl/metaworld-push-v3")` after `import chunkrl.envs`
 
 __all__ = [
     "ChunkStep",

@@ -80,6 +80,7 @@ def register_suite(
         if prefix in _FAMILIES:
             raise EnvError(f"suite family {prefix!r} is registered twice")
         _FAMILIES[prefix] = SuiteFamily(prefix, resolve, make, names)
+        register_gym_ids(names())
         return resolve
 
     return register
@@ -169,10 +170,11 @@ def gym_id(name: str) -> str:
     return f"{GYM_NAMESPACE}/{name.replace('/', '-')}"
 
 
-def register_gym_ids() -> None:
-    """Make every suite reachable through `gymnasium.make(gym_id(name), **make_env_kwargs)`.
-    No TimeLimit from gymnasium: each suite enforces its own episode limit."""
-    for name in valid_env_names():
+def register_gym_ids(names: list[str]) -> None:
+    """Make suites reachable through `gymnasium.make(gym_id(name), **make_env_kwargs)`
+    (`register_suite` calls it for each family). No TimeLimit from gymnasium: each suite
+    enforces its own episode limit."""
+    for name in names:
         if gym_id(name) not in gym.registry:
             gym.register(
                 gym_id(name),
