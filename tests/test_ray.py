@@ -5,8 +5,10 @@ import json
 import logging
 import os
 import signal
+import sys
 import threading
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import ray  # in the test extra
@@ -14,6 +16,7 @@ import torch
 from test_ppo import _ppo, weak_bc  # noqa: F401  (weak_bc: the fixture)
 
 from chunkrl.algos import finetune
+from chunkrl.core import EnvError, WorkerDiedError
 from chunkrl.envs import ChunkVecEnv, ResetSpec, task_env_fns
 from chunkrl.policies import load_tensors
 
@@ -105,3 +108,39 @@ def test_cli_eval_and_finetune_take_the_ray_backend(weak_bc, tmp_path):  # noqa:
     args += ["--backend", "ray", "--out", str(tmp_path / "e"), "--no-progress"]
     assert main(args) == 0
     assert json.loads((tmp_path / "e/results.json").read_text())["summary"]["mean"]["episodes"] == 2
+
+
+class _CrashingEnv(gym.Env):
+    """Kills its own process at the 3rd step of every episode: a fault a restart cannot cure."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        if self.t == 3:
+            os._exit(1)
+        return np.zeros(1, np.float32), 0.0, False, False, {}
+
+
+def test_an_actor_that_dies_on_every_try_stops_the_run():
+    module = sys.modules[__name__]
+    ray.cloudpickle.register_pickle_by_value(module)  # the Ray workers lack tests/
+    try:
+        with ChunkVecEnv([_CrashingEnv] * 2, num_workers=1, backend="ray") as venv:
+            venv.reset_envs([0, 1], [ResetSpec(0), ResetSpec(1)])
+            venv.step(np.zeros((2, 2, 1), np.float32))
+            with pytest.raises(WorkerDiedError, match="the same call 4 times in a row"):
+                venv.step(np.zeros((2, 2, 1), np.float32))
+            assert venv.restarts == 3
+    finally:
+        ray.cloudpickle.unregister_pickle_by_value(module)
+
+
+def test_an_actor_that_cannot_start_says_why_in_one_line():
+    with pytest.raises(EnvError, match="could not start: .*No module named 'test_ray'"):
+        ChunkVecEnv([_CrashingEnv], num_workers=1, backend="ray")  # pickled by reference

@@ -99,8 +99,14 @@ class RayGroups:
         try:
             return ray.get(self._refs.pop(g))
         except ray.exceptions.RayActorError as e:
-            reason = str(e).strip().splitlines()[0][:200]
-            raise WorkerDiedError(f"vector env worker {g} (Ray actor) died ({reason})") from None
+            lines = [x.strip() for x in str(e).strip().splitlines() if x.strip()]
+            if getattr(e, "actor_init_failed", False):  # e.g. chunkrl missing on a node
+                raise EnvError(
+                    f"vector env worker {g} (Ray actor) could not start: {lines[-1][:300]}"
+                ) from None
+            raise WorkerDiedError(
+                f"vector env worker {g} (Ray actor) died ({lines[0][:200]})"
+            ) from None
         except ray.exceptions.RayTaskError as e:
             cause = e.cause if e.cause is not None else e
             raise EnvError(f"vector env worker failed: {type(cause).__name__}: {cause}") from None

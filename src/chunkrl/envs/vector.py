@@ -24,6 +24,9 @@ from chunkrl.core.errors import EnvError, WorkerDiedError
 
 log = logging.getLogger(__name__)
 
+MAX_TRIES_PER_CALL = 3
+"""Replacement workers one call may use up before the run stops (Ray backend)."""
+
 
 @dataclass(frozen=True)
 class ResetSpec:
@@ -426,25 +429,31 @@ class ChunkVecEnv:
             self._groups.submit(g, cmd, args)
         return {g: self._result(g, cmd, args) for g, (cmd, args) in calls.items()}
 
-    def _result(self, g: int, cmd: str, args: tuple):
+    def _result(self, g: int, cmd: str, args: tuple, tries: int = 0):
         try:
             return self._groups.result(g)
         except WorkerDiedError as e:
             if not self._groups.restartable or self._closed:
                 raise
+            if tries >= MAX_TRIES_PER_CALL:  # it dies where it stands: a fault, not bad luck
+                raise WorkerDiedError(f"{e}, the same call {tries + 1} times in a row") from None
             log.warning("%s: replacing it and re-running its envs' episodes from their seeds", e)
             self._restart(g)
-            return self._call({g: (cmd, args)})[g]
+            self._groups.submit(g, cmd, args)
+            return self._result(g, cmd, args, tries + 1)
 
     def _restart(self, g: int) -> None:
         self._groups.restart(g)
         self.restarts += 1
         sl = self._slices[g]
-        starts = self._episode_start[sl]
-        for i, spec in zip(range(sl.start, sl.stop), starts):
+        starts, chunks = self._episode_start[sl], list(self._episode_chunks[sl])
+        for j, spec in enumerate(starts):
             if spec is not None and spec.seed is None:
-                log.warning("env %d had no goal seed: its episode restarts on a fresh goal", i)
-        self._groups.submit(g, "replay", (starts, self._episode_chunks[sl]))
+                log.warning(
+                    "env %d: no goal seed, its episode restarts on a fresh goal", sl.start + j
+                )
+                chunks[j] = []
+        self._groups.submit(g, "replay", (starts, chunks))
         self._groups.result(g)
         log.warning("worker %d replaced (%d restart(s) so far); the run goes on", g, self.restarts)
 
