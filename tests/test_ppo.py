@@ -402,8 +402,9 @@ def test_a_killed_env_worker_ends_the_run_with_one_line_and_it_resumes(
     assert (tmp_path / "k/policy.safetensors").exists()
 
 
-def test_the_update_thread_count_changes_no_result(weak_bc, tmp_path):
-    """Updates run on every core while the workers wait; the weights are the same bits."""
+def test_the_update_thread_count_changes_no_bits_at_small_minibatches(weak_bc, tmp_path):
+    """Updates run on every core while the workers wait; at this minibatch (32) the weights
+    are the same bits (at 256 they are not: BENCHMARKS.md, wall-clock)."""
     one = finetune(_ppo(weak_bc, tmp_path / "one", run={"num_threads": 1}))
     two = finetune(_ppo(weak_bc, tmp_path / "two", run={"num_threads": 2}))
     _same_weights(one["policy"], two["policy"])

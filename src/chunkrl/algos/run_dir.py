@@ -39,7 +39,8 @@ class RunConfig:
     """torch threads for the gradient updates (0: every core — the env workers are idle
     then). The policy calls inside rollouts and evaluations run on one thread, beside the
     workers that use the cores. Several runs sharing a machine: give each 1 (threads of two
-    runs on the same cores slow both several times over)."""
+    runs on the same cores slow both several times over). Batches above 128 give other bits
+    on another thread count: 1 reproduces a number measured on one thread."""
     resume: bool = False
     """Continue from run_dir/checkpoints/last_state.safetensors."""
     overwrite: bool = False
