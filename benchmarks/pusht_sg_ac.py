@@ -10,9 +10,9 @@ Demos: 500 scripted episodes (`chunkrl collect --env pusht/pusht`). Policy: `chu
 Rows (Push-T score = max over the episode of min(coverage / 0.95, 1), and success, over
 `--episodes` held-out starts per cell; the perturbation moves the block (P, P) px a step):
   table:    closed loop (a new chunk every step), P = 0..3, methods vanilla DP, EMA
-            (lambda 0.5), BID (N = 15 and 15 weak samples), SG (w 0.25), AC (tau 0.97),
-            SG+AC — So et al.'s stochastic setting
-  static:   open loop, 8 of the 16 actions per chunk, P = 0: DP vs SG+AC (w 0.25, tau 0.99)
+            (lambda 0.5), BID (N = 15 and 15 weak samples), SG (w 0.1), AC (tau 0.99),
+            SG+AC — So et al.'s stochastic setting; every method samples with DDPM-30
+  static:   open loop, 8 of the 16 actions per chunk, P = 0: DP vs SG+AC (w 0.1, tau 0.99)
   compute:  network evaluations and policy latency per control step at batch 1
 Each cell appends to benchmarks/results/pusht_sg_ac.json; `--table` prints mean ± std over
 seeds.
@@ -45,16 +45,22 @@ DEMOS = ROOT / "pusht_500.h5"
 RESULTS = Path("benchmarks/results/pusht_sg_ac.json")
 CURVES = Path("benchmarks/results/pusht_sg_ac_loss.png")
 WEAK_STEP = 2000
-SG_WEIGHT = 0.25
-"""Chosen on seeds 0 and 1 at P = 0 from 0.1, 0.25, 0.5, 1, 2.23 (the paper's 2.23 halves the
-score of these policies: benchmarks/results/pusht_sg_tuning.json)."""
+SAMPLING = {"sampler": "ddpm", "sample_steps": 30}
+"""Every method samples with DDPM-30 (the `pusht-dp` preset's sampler; the checkpoints trained
+before it carry DDIM-10, the sampler of benchmarks/results/pusht_sg_ac_ddim10.json)."""
+SG_WEIGHT = 0.1
+AC_TAU = 0.99
+"""Chosen under DDPM-30 on seeds 0 and 1 at P = 0 (benchmarks/pusht_sampler_screen.py
+--screen steering): SG w 0.1 beats 0.25; AC tau 0.97, the DDIM-10 table's choice, costs
+0.03-0.05 under DDPM where 0.99 does not. (DDIM-10: w 0.25 from 0.1, 0.25, 0.5, 1, 2.23 and
+tau 0.97 from 0.95, 0.97, 0.99: benchmarks/results/pusht_sg_tuning.json.)"""
 METHODS = {  # name -> (executor, executor kwargs, self-guidance weight, BID)
     "DP": ("closed_loop", {}, 0.0, False),
     "EMA": ("ema", {"lam": 0.5}, 0.0, False),
     "BID": ("replan", {}, 0.0, True),
     "SG": ("closed_loop", {}, SG_WEIGHT, False),
-    "AC": ("adaptive", {"tau": 0.97}, 0.0, False),
-    "SG+AC": ("adaptive", {"tau": 0.97}, SG_WEIGHT, False),
+    "AC": ("adaptive", {"tau": AC_TAU}, 0.0, False),
+    "SG+AC": ("adaptive", {"tau": AC_TAU}, SG_WEIGHT, False),
 }
 STATIC = {
     "DP": ("open_loop", {"n_exec": 8}, 0.0, False),
@@ -92,10 +98,11 @@ def run_cell(seed, method, spec, perturb, episodes, envs, video=0, setting="clos
     run_dir = train(seed)
     policy = load_policy(run_dir / "policy.safetensors").eval()
     executor, kwargs, w, bid = spec
-    policy.set_sampling(sg_weight=w)
+    policy.set_sampling(sg_weight=w, **SAMPLING)
     source = None
     if bid:
         weak = load_policy(run_dir / "checkpoints" / f"policy_{WEAK_STEP:07d}.safetensors").eval()
+        weak.set_sampling(**SAMPLING)
         source = BIDSource(policy, weak, samples=15)
     t0 = time.perf_counter()
     results = evaluate(
@@ -233,13 +240,24 @@ def main() -> None:
     ap.add_argument("--perturb", nargs="*", type=float, default=[0, 1, 2, 3])
     ap.add_argument("--methods", nargs="*", default=list(METHODS))
     ap.add_argument("--table", action="store_true")
+    ap.add_argument("--redo", action="store_true", help="rerun cells already stored")
     args = ap.parse_args()
+    stored = (
+        set()
+        if args.redo or not RESULTS.exists()
+        else {
+            (r["setting"], r["method"], r["perturb"], r["seed"], r["batch_envs"])
+            for r in json.loads(RESULTS.read_text())
+        }
+    )
     for seed in args.seeds:
         if "train" in args.rows:
             train(seed)
         if "table" in args.rows:
             for p in args.perturb:
                 for m in args.methods:
+                    if ("closed", m, p, seed, 50) in stored:
+                        continue
                     n = args.bid_episodes if m == "BID" else args.episodes
                     video = 1 if seed == 0 else 0
                     store(run_cell(seed, m, METHODS[m], p, n, 50, video=video))

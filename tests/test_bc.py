@@ -132,6 +132,26 @@ def test_scripted_expert_through_evaluate():
     assert all(r.queries == r.length for r in res)  # closed loop, one action per query
 
 
+def test_evaluation_envs_kept_between_evaluations_give_the_same_episodes():
+    """A trainer's evaluations reuse one set of envs: the episodes (goal seed -> length,
+    return) must be those of fresh envs, whatever the number of envs per task."""
+    from chunkrl.eval import ScriptedPolicy, eval_venv
+
+    expert, tasks = ScriptedPolicy("metaworld/mt10"), ["drawer-close-v3", "window-open-v3"]
+    fresh = evaluate(expert, "metaworld/mt10", 3, tasks=tasks, num_workers=0, progress=False)
+    venv = eval_venv(expert, "metaworld/mt10", tasks, envs_per_task=2, num_workers=0)
+    try:
+        for _ in range(2):  # the second call starts from the envs the first one left
+            kept = evaluate(expert, "metaworld/mt10", 3, tasks=tasks, progress=False, venv=venv)
+            assert [(r.task, r.seed, r.length, r.ret) for r in kept] == [
+                (r.task, r.seed, r.length, r.ret) for r in fresh
+            ]
+        with pytest.raises(EnvError, match="another layout"):
+            evaluate(expert, "metaworld/mt10", 3, tasks=tasks[::-1], progress=False, venv=venv)
+    finally:
+        venv.close()
+
+
 def test_resume_refuses_a_changed_config(mt10_demos, tmp_path):
     train_bc(_cfg(mt10_demos, tmp_path / "a"), halt_at=100)
     with pytest.raises(ConfigError, match="differs from .* in: optim.lr"):

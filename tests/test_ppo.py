@@ -284,6 +284,31 @@ def test_a_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(
     assert not (tmp_path / "n/policy.safetensors").exists()
 
 
+def test_a_loss_that_blows_up_mid_update_takes_no_step_and_stops_the_run(
+    weak_bc, tmp_path, monkeypatch
+):
+    """An exploding likelihood ratio makes one minibatch's loss infinite: that minibatch takes
+    no optimiser step (stepping would turn every weight into NaN and the next minibatch would
+    fail deep in torch.distributions), and the run stops in one line."""
+    import chunkrl.algos.ppo_update as upd
+
+    calls = {"n": 0}
+    real = upd.ppo_losses
+
+    def exploding(*args, **kw):
+        calls["n"] += 1
+        out = real(*args, **kw)
+        return {**out, "policy": out["policy"] * float("inf")} if calls["n"] == 5 else out
+
+    monkeypatch.setattr(upd, "ppo_losses", exploding)
+    with pytest.raises(TrainingError, match=r"non-finite loss/total at iteration \d .*last good"):
+        finetune(_ppo(weak_bc, tmp_path / "x", run={"checkpoint_every": 1}))
+    tensors, meta = load_tensors(tmp_path / "x/checkpoints/last_state.safetensors")
+    weights = [v for k, v in tensors.items() if k.startswith("module.policy.")]
+    assert weights and all(torch.isfinite(w).all() for w in weights)
+    assert meta["iteration"] >= 1 and not (tmp_path / "x/policy.safetensors").exists()
+
+
 def _changed(preset) -> dict:
     from dataclasses import asdict
 

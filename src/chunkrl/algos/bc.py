@@ -148,11 +148,14 @@ BC_PRESETS: dict[str, BCConfig] = {
     ),
     # diffusion policy on Push-T demos (h 16, history 2, DDIM-10 from EMA weights) with the
     # MLP denoiser: what the benchmark's 3 seeds x 24 evaluations fit on 2 cores
-    # (BENCHMARKS.md); 60 000 updates (40 000 scored lower on 2 seeds)
+    # (BENCHMARKS.md); 60 000 updates (40 000 scored lower on 2 seeds); DDPM-30 sampling
+    # (DDIM-10 scored 0.63 closed loop where DDPM-30 scores 0.88 / 0.83 on 2 seeds)
     "pusht-dp": BCConfig(
         dataset=Path("runs/demos/pusht_500.h5"),
         policy=BCPolicyConfig(
-            family="diffusion", chunk_size=16, diffusion=DiffusionSettings(denoiser="mlp")
+            family="diffusion",
+            chunk_size=16,
+            diffusion=DiffusionSettings(denoiser="mlp", sampler="ddpm", sample_steps=30),
         ),
         optim=BCOptimConfig(steps=60_000, batch_size=256, lr=1e-3),
         eval=BCEvalConfig(episodes=50, executor="closed_loop"),

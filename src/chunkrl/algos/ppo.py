@@ -32,7 +32,7 @@ from chunkrl.algos.ppo_setup import PPOInputs, PPOParts, build_parts, load_input
 from chunkrl.algos.ppo_update import ppo_update
 from chunkrl.algos.schedules import linear, ppo_weight
 from chunkrl.algos.train_logging import ppo_scalars, throughput_probe
-from chunkrl.eval import evaluate
+from chunkrl.eval import eval_venv, evaluate
 from chunkrl.eval.report import eval_point
 
 log = logging.getLogger(__name__)
@@ -46,6 +46,7 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
     run = RunLifecycle(cfg, cfg.ppo.steps, f"ppo k={k}", halt_at=halt_at)
     run.start()
     p = build_parts(cfg, inputs, k)
+    evals = _Evaluations(cfg, inputs)
     try:
         progress = _Progress()
         resumed = run.resume({"policy": p.ac}, {"opt": p.opt}, p.gens)
@@ -59,15 +60,17 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
         run.open_logs(progress.env_steps)
         with run.clock.phase("probe"):
             progress.raw_sps = throughput_probe(p.venv, p.ac, k)
-        halted = _train(cfg, run, p, inputs, progress)
+        halted = _train(cfg, run, p, inputs, evals, progress)
+        if halted is not None:
+            return halted
+        p.venv.close()  # the final evaluation has the cores to itself
+        out = _finish(cfg, run, p, inputs, evals, k, progress.env_steps, progress.curve)
     except BaseException:
         run.close()  # logs flushed; the last checkpoint on disk is the last good state
         raise
     finally:
         p.venv.close()
-    if halted is not None:
-        return halted
-    out = _finish(cfg, run, p, inputs, k, progress.env_steps, progress.curve)
+        evals.close()
     ratio = float(np.median(progress.sim_ratios)) if progress.sim_ratios else None
     return {
         **out,
@@ -92,13 +95,13 @@ class _Progress:
     sim_seconds: float = 0.0
 
 
-def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) -> dict | None:
+def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progress):
     """The iterations: collect, admit to the buffer, advantages, update, log, evaluate,
     checkpoint. Returns the halt result when `halt_at` stops it."""
     curve, every = s.curve, cfg.eval.every
     if not curve["eval"] and every:
         with run.clock.phase("eval"):
-            curve["eval"].append(eval_point(_evaluate(cfg, p, inputs, cfg.eval.episodes), 0))
+            curve["eval"].append(eval_point(evals(p.ac, cfg.eval.episodes), 0))
     next_eval = (s.env_steps // every + 1) * every if every else None
     first = True
     while s.env_steps < cfg.ppo.steps:
@@ -135,7 +138,7 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, s: _Progress) ->
         run.bar.update(rollout.env_steps)
         if next_eval is not None and next_eval <= s.env_steps < cfg.ppo.steps:
             with run.clock.phase("eval"):
-                point = eval_point(_evaluate(cfg, p, inputs, cfg.eval.episodes), s.env_steps)
+                point = eval_point(evals(p.ac, cfg.eval.episodes), s.env_steps)
             curve["eval"].append(point)
             run.log({"eval/success": point["success"]}, s.env_steps)
             next_eval += every
@@ -173,29 +176,49 @@ def _start_episodes(run, p: PPOParts, inputs, iteration, env_steps, restore, fir
         run.log({f"task_envs/{names[t]}": c for t, c in p.scheduler.counts().items()}, env_steps)
 
 
-def _evaluate(cfg: PPOConfig, p: PPOParts, inputs: PPOInputs, episodes: int):
-    """The deterministic policy on held-out goals, executing k actions per chunk."""
-    results = evaluate(
-        p.ac,
-        inputs.env_name,
-        episodes,
-        tasks=inputs.tasks,
-        executor_kwargs={"n_exec": cfg.ppo.chunk or p.ac.chunk_size},
-        num_workers=cfg.run.num_workers,
-        backend=cfg.run.backend,
-        ray_address=cfg.run.ray_address,
-        max_episode_steps=cfg.eval.max_episode_steps,
-        progress=False,
-    )
-    p.ac.train()
-    return results
+class _Evaluations:
+    """The deterministic policy on held-out goals, executing k actions per chunk, on envs
+    built at the first evaluation and kept for the run's later ones."""
+
+    def __init__(self, cfg: PPOConfig, inputs: PPOInputs):
+        self.cfg, self.inputs, self.venv = cfg, inputs, None
+
+    def __call__(self, ac, episodes: int):
+        cfg, inputs = self.cfg, self.inputs
+        if self.venv is None:  # one env per task: more change the batch, and the bits
+            self.venv = eval_venv(
+                ac,
+                inputs.env_name,
+                inputs.tasks,
+                1,
+                cfg.run.num_workers,
+                cfg.eval.max_episode_steps,
+                backend=cfg.run.backend,
+                ray_address=cfg.run.ray_address,
+            )
+        results = evaluate(
+            ac,
+            inputs.env_name,
+            episodes,
+            tasks=inputs.tasks,
+            executor_kwargs={"n_exec": cfg.ppo.chunk or ac.chunk_size},
+            progress=False,
+            venv=self.venv,
+        )
+        ac.train()
+        return results
+
+    def close(self) -> None:
+        if self.venv is not None:
+            self.venv.close()
+            self.venv = None
 
 
-def _finish(cfg, run, p: PPOParts, inputs: PPOInputs, k: int, env_steps: int, curve) -> dict:
+def _finish(cfg, run, p: PPOParts, inputs: PPOInputs, evals, k: int, env_steps: int, curve):
     results = None
     if cfg.eval.final_episodes:
         with run.clock.phase("eval"):
-            results = _evaluate(cfg, p, inputs, cfg.eval.final_episodes)
+            results = evals(p.ac, cfg.eval.final_episodes)
         curve["eval"].append(eval_point(results, env_steps))
     title = f"PPO k={k}{' + self-BC' if cfg.bc.enabled else ''} on {inputs.env_name}"
     out = run.finish(

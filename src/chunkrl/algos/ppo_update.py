@@ -139,10 +139,10 @@ def ppo_update(ac, opt, batch: dict, cfg, beta: float, aux: list, gen: torch.Gen
                 if got is not None:
                     loss = loss + got[0]
                     stats.setdefault(term.name, []).append(got[1])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(ac.parameters(), cfg.max_grad_norm)
-            opt.step()
+            bad = _step(ac, opt, loss, cfg.max_grad_norm)
+            if bad is not None:  # the caller stops the run on it
+                stats.setdefault(bad[0], []).append(bad[1])
+                return _means(stats)
             for name in ("policy", "value", "entropy"):
                 stats.setdefault(f"loss/{name}", []).append(out[name].item())
             for name in ("approx_kl", "clipfrac"):
@@ -150,6 +150,20 @@ def ppo_update(ac, opt, batch: dict, cfg, beta: float, aux: list, gen: torch.Gen
             if cfg.target_kl is not None and out["approx_kl"] > cfg.target_kl:
                 return _means(stats)
     return _means(stats)
+
+
+def _step(ac, opt, loss: torch.Tensor, max_norm: float) -> tuple[str, float] | None:
+    """One clipped optimiser step; none, and (stat, value) back, when the loss or its
+    gradient is non-finite, so the weights stay those of the last good step."""
+    opt.zero_grad(set_to_none=True)
+    if not torch.isfinite(loss):
+        return "loss/total", loss.item()
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(ac.parameters(), max_norm)
+    if not torch.isfinite(norm):
+        return "grad_norm", norm.item()
+    opt.step()
+    return None
 
 
 def _means(stats: dict[str, list[float]]) -> dict[str, float]:

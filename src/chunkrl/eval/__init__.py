@@ -2,13 +2,14 @@
 
 from chunkrl.eval.metrics import bootstrap_ci, shortest_fraction_mean, summarize
 from chunkrl.eval.report import markdown_table, summarize_results, write_report
-from chunkrl.eval.rollout import EpisodeResult, evaluate
+from chunkrl.eval.rollout import EpisodeResult, eval_venv, evaluate
 from chunkrl.experts import ScriptedPolicy
 
 __all__ = [
     "EpisodeResult",
     "ScriptedPolicy",
     "bootstrap_ci",
+    "eval_venv",
     "evaluate",
     "markdown_table",
     "shortest_fraction_mean",

@@ -62,6 +62,7 @@ def evaluate(
     chunk_source=None,
     backend: str = "process",
     ray_address: str | None = None,
+    venv: ChunkVecEnv | None = None,
 ) -> list[EpisodeResult]:
     """Roll out `policy` and return one result per episode (ordered by task, then seed).
 
@@ -69,18 +70,29 @@ def evaluate(
     pushes each env's object every step (envs/wrappers.py `Perturbation`). `chunk_source`
     replaces `policy.predict` as the source of chunks: `chunk_source(obs, env_ids,
     executor)` (BID, steering/bid.py). A policy with `reseed` is reseeded with `seed_base`.
-    `backend`, `ray_address`: where the env workers run (`ChunkVecEnv`).
+    `backend`, `ray_address`: where the env workers run (`ChunkVecEnv`). `venv`: envs made
+    by `eval_venv` for the same tasks, kept open for the next evaluation (a trainer that
+    evaluates often saves building them each time); it decides `envs_per_task`.
     """
     tasks = list(get_suite(env_name).tasks) if tasks is None else list(tasks)
-    envs_per_task = max(1, min(envs_per_task, episodes_per_task))
-    kwargs = _env_kwargs(policy, max_episode_steps, perturb, video_episodes, video_size)
-    venv = ChunkVecEnv(
-        task_env_fns(env_name, tasks, envs_per_task, **kwargs),
-        num_workers=num_workers,
-        autoreset=False,
-        backend=backend,
-        ray_address=ray_address,
-    )
+    owned = venv is None
+    if owned:
+        envs_per_task = max(1, min(envs_per_task, episodes_per_task))
+        venv = eval_venv(
+            policy,
+            env_name,
+            tasks,
+            envs_per_task,
+            num_workers,
+            max_episode_steps,
+            perturb,
+            video_episodes,
+            video_size,
+            backend,
+            ray_address,
+        )
+    else:
+        envs_per_task = _envs_per_task(venv, tasks)
     try:
         _check_obs_size(policy, venv, env_name)
         ex = _executor(policy, executor, executor_kwargs, venv.num_envs)
@@ -100,28 +112,72 @@ def evaluate(
             disable=not progress,
         )
         policy.eval()
-        results: list[EpisodeResult] = []
-        while book.active.any():
-            ask = book.active & ex.needs_query()
-            if ask.any():
-                ids = np.nonzero(ask)[0]
-                before, t0 = getattr(counter, "evaluations", 0), time.perf_counter()
-                ex.update(ids, chunk_source(book.obs[ids], ids, ex))
-                spent = getattr(counter, "evaluations", 0) - before
-                book.charge(ids, time.perf_counter() - t0, spent)
-            plan, lengths = ex.plan()
-            render = np.nonzero(book.active & book.recording)[0].tolist()
-            out = venv.step(plan, lengths=lengths, active=book.active, render=render)
-            finished = book.advance(out)
-            results += [book.result(i, out) for i in finished]
-            bar.update(len(finished))
-            book.start(finished)
-        bar.close()
+        results = _run_episodes(venv, ex, book, chunk_source, counter, bar)
     finally:
-        venv.close()
+        if owned:
+            venv.close()
     order = {t: j for j, t in enumerate(tasks)}
     results.sort(key=lambda r: (order[r.task], r.seed))
     return results
+
+
+def _run_episodes(venv, ex, book, chunk_source, counter, bar) -> list[EpisodeResult]:
+    """Query chunks for the envs that need one (one batched call), step every active env,
+    start each finished env's next episode, until every env has retired."""
+    results: list[EpisodeResult] = []
+    while book.active.any():
+        ask = book.active & ex.needs_query()
+        if ask.any():
+            ids = np.nonzero(ask)[0]
+            before, t0 = getattr(counter, "evaluations", 0), time.perf_counter()
+            ex.update(ids, chunk_source(book.obs[ids], ids, ex))
+            spent = getattr(counter, "evaluations", 0) - before
+            book.charge(ids, time.perf_counter() - t0, spent)
+        plan, lengths = ex.plan()
+        render = np.nonzero(book.active & book.recording)[0].tolist()
+        out = venv.step(plan, lengths=lengths, active=book.active, render=render)
+        finished = book.advance(out)
+        results += [book.result(i, out) for i in finished]
+        bar.update(len(finished))
+        book.start(finished)
+    bar.close()
+    return results
+
+
+def eval_venv(
+    policy,
+    env_name: str,
+    tasks: list[str],
+    envs_per_task: int = 1,
+    num_workers: int = 2,
+    max_episode_steps: int | None = None,
+    perturb: float = 0.0,
+    video_episodes: int = 0,
+    video_size: int = 224,
+    backend: str = "process",
+    ray_address: str | None = None,
+) -> ChunkVecEnv:
+    """The envs `evaluate` runs `policy` on: `envs_per_task` per task, grouped by task, reset
+    by the evaluation itself (no autoreset)."""
+    kwargs = _env_kwargs(policy, max_episode_steps, perturb, video_episodes, video_size)
+    return ChunkVecEnv(
+        task_env_fns(env_name, tasks, envs_per_task, **kwargs),
+        num_workers=num_workers,
+        autoreset=False,
+        backend=backend,
+        ray_address=ray_address,
+    )
+
+
+def _envs_per_task(venv: ChunkVecEnv, tasks: list[str]) -> int:
+    """A caller's eval envs must be `eval_venv`'s layout for `tasks`."""
+    per = venv.num_envs // max(len(tasks), 1)
+    if per < 1 or list(venv.tasks) != [t for t in tasks for _ in range(per)]:
+        raise EnvError(
+            f"evaluation envs run tasks {sorted(set(venv.tasks))} in another layout than "
+            f"eval_venv gives for {tasks}"
+        )
+    return per
 
 
 def _env_kwargs(policy, max_episode_steps, perturb, video_episodes, video_size) -> dict:

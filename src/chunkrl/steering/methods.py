@@ -17,14 +17,16 @@ _EXECUTOR_OF = {"ac": "adaptive", "ema": "ema", "bid": "replan"}
 
 @dataclass
 class SteeringConfig:
-    """Inference-time steering (`chunkrl eval --steer sg+ac --sg-weight 2.2 --ac-tau 0.97`)."""
+    """Inference-time steering (`chunkrl eval --steer sg+ac --sg-weight 0.1 --ac-tau 0.99`)."""
 
     steer: str = ""
     """Methods joined by "+": sg, ac, ema, bid ("" : none, the executor alone)."""
-    sg_weight: float = 2.2
-    """Self-guidance weight w (the paper's stochastic Push-T value)."""
-    ac_tau: float = 0.97
-    """Adaptive chunking's cosine-similarity threshold (0.97 closed loop, 0.99 open loop)."""
+    sg_weight: float = 0.1
+    """Self-guidance weight w (best measured on Push-T with DDPM-30, BENCHMARKS.md; the
+    paper's stochastic Push-T value 2.2 costs these policies more than half their score)."""
+    ac_tau: float = 0.99
+    """Adaptive chunking's cosine-similarity threshold (best measured on Push-T with DDPM-30;
+    the paper's: 0.97 closed loop, 0.99 open loop)."""
     ema_lambda: float = 0.5
     bid_samples: int = 15
     """BID: chunks sampled from the policy (and as many from the weak one) per step."""

@@ -1,0 +1,95 @@
+"""Which sampler, and which steering settings under it: evaluation-only screens on the
+`pusht-dp` policies that benchmarks/pusht_sg_ac.py trained (runs/bench/pusht/dp_seed*).
+
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sampler --seeds 0 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen steering --seeds 0 1
+
+sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
+          loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
+steering: under DDPM-30, closed loop, P = 0: AC alone, SG alone and both, at the
+          settings listed in STEERING
+100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
+are skipped. Rows: benchmarks/results/pusht_sampler_screen.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from chunkrl.eval import evaluate
+from chunkrl.eval.report import summarize_results
+from chunkrl.policies import load_policy
+
+OUT = Path("benchmarks/results/pusht_sampler_screen.json")
+METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
+    "DP": (0.0, "closed_loop", {}),
+    "SG 0.25+AC 0.97": (0.25, "adaptive", {"tau": 0.97}),
+    "AC 0.97": (0.0, "adaptive", {"tau": 0.97}),
+    "SG 0.1": (0.1, "closed_loop", {}),
+    "SG 0.1+AC 0.97": (0.1, "adaptive", {"tau": 0.97}),
+    "SG 0.1+AC 0.99": (0.1, "adaptive", {"tau": 0.99}),
+}
+SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
+STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
+
+
+def cells(screen: str, seeds: list[int]) -> list[tuple]:
+    if screen == "sampler":
+        return [
+            (s, m, sampler, n)
+            for s in seeds
+            for m in ("DP", "SG 0.25+AC 0.97")
+            for sampler, n in SAMPLERS
+        ]
+    return [(s, m, "ddpm", 30) for s in seeds for m in STEERING]
+
+
+def run_cell(seed: int, method: str, sampler: str, steps: int) -> dict:
+    w, executor, kwargs = METHODS[method]
+    policy = load_policy(Path(f"runs/bench/pusht/dp_seed{seed}/policy.safetensors")).eval()
+    policy.set_sampling(sg_weight=w, sampler=sampler, sample_steps=steps)
+    t0 = time.perf_counter()
+    results = evaluate(
+        policy,
+        "pusht/pusht",
+        100,
+        executor=executor,
+        executor_kwargs=dict(kwargs),
+        envs_per_task=50,
+        progress=False,
+    )
+    m = summarize_results(results)["mean"]
+    return {
+        "seed": seed,
+        "method": method,
+        "sampler": sampler,
+        "steps": steps,
+        "score": m["score"],
+        "success": m["success"],
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--screen", choices=["sampler", "steering"], required=True)
+    ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
+    args = ap.parse_args()
+    rows = json.loads(OUT.read_text()) if OUT.exists() else []
+    done = {(r["seed"], r["method"], r["sampler"], r["steps"]) for r in rows}
+    for cell in cells(args.screen, args.seeds):
+        if cell in done:
+            continue
+        rows.append(run_cell(*cell))
+        print(json.dumps(rows[-1]), flush=True)
+        OUT.write_text(json.dumps(rows, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
