@@ -3,11 +3,15 @@
 
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sampler --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen steering --seeds 0 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen updates --seeds 0 1
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
 steering: under DDPM-30, closed loop, P = 0: AC alone, SG alone and both, at the
           settings listed in STEERING
+updates:  DP and SG+AC (w 0.1, tau 0.99) at P = 0 and 1 under DDPM-30, on policies trained
+          twice as long (`chunkrl train --preset pusht-dp --optim.steps 120000`, in
+          runs/bench/pusht/dp120k_seed*), against the same cells of the 60 000-update table
 100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
 are skipped. Rows: benchmarks/results/pusht_sampler_screen.json.
 """
@@ -36,6 +40,7 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
 }
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
+LONGER = "dp120k"
 
 
 def cells(screen: str, seeds: list[int]) -> list[tuple]:
@@ -46,12 +51,19 @@ def cells(screen: str, seeds: list[int]) -> list[tuple]:
             for m in ("DP", "SG 0.25+AC 0.97")
             for sampler, n in SAMPLERS
         ]
-    return [(s, m, "ddpm", 30) for s in seeds for m in STEERING]
+    if screen == "steering":
+        return [(s, m, "ddpm", 30) for s in seeds for m in STEERING]
+    return [
+        (s, m, "ddpm", 30, LONGER, p)
+        for s in seeds
+        for p in (0.0, 1.0)
+        for m in ("DP", "SG 0.1+AC 0.99")
+    ]
 
 
-def run_cell(seed: int, method: str, sampler: str, steps: int) -> dict:
+def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0) -> dict:
     w, executor, kwargs = METHODS[method]
-    policy = load_policy(Path(f"runs/bench/pusht/dp_seed{seed}/policy.safetensors")).eval()
+    policy = load_policy(Path(f"runs/bench/pusht/{run}_seed{seed}/policy.safetensors")).eval()
     policy.set_sampling(sg_weight=w, sampler=sampler, sample_steps=steps)
     t0 = time.perf_counter()
     results = evaluate(
@@ -61,10 +73,13 @@ def run_cell(seed: int, method: str, sampler: str, steps: int) -> dict:
         executor=executor,
         executor_kwargs=dict(kwargs),
         envs_per_task=50,
+        perturb=perturb,
         progress=False,
     )
     m = summarize_results(results)["mean"]
+    extra = {} if run == "dp" else {"policy": run, "perturb": perturb}
     return {
+        **extra,
         "seed": seed,
         "method": method,
         "sampler": sampler,
@@ -75,16 +90,30 @@ def run_cell(seed: int, method: str, sampler: str, steps: int) -> dict:
     }
 
 
+def _key(seed, method, sampler, steps, run="dp", perturb=0.0) -> tuple:
+    return seed, method, sampler, steps, run, float(perturb)
+
+
 def main() -> None:
     torch.set_num_threads(1)
     ap = argparse.ArgumentParser()
-    ap.add_argument("--screen", choices=["sampler", "steering"], required=True)
+    ap.add_argument("--screen", choices=["sampler", "steering", "updates"], required=True)
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
     args = ap.parse_args()
     rows = json.loads(OUT.read_text()) if OUT.exists() else []
-    done = {(r["seed"], r["method"], r["sampler"], r["steps"]) for r in rows}
+    done = {
+        _key(
+            r["seed"],
+            r["method"],
+            r["sampler"],
+            r["steps"],
+            r.get("policy", "dp"),
+            r.get("perturb", 0.0),
+        )
+        for r in rows
+    }
     for cell in cells(args.screen, args.seeds):
-        if cell in done:
+        if _key(*cell) in done:
             continue
         rows.append(run_cell(*cell))
         print(json.dumps(rows[-1]), flush=True)
