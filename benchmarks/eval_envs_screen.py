@@ -18,30 +18,28 @@ torch.set_num_threads(1)
 pol = load_policy(Path("runs/bench/mt10-500k_seed0/policy.safetensors")).eval()
 tasks = list(get_suite("metaworld/mt10").tasks)
 ref, rows = None, []
-for per in (1, 2, 5):
+
+
+def timed_eval(episodes: int, venv) -> tuple[list, float]:
     t0 = time.perf_counter()
-    venv = eval_venv(pol, "metaworld/mt10", tasks, per, 2)
-    t1 = time.perf_counter()
     res = evaluate(
         pol,
         "metaworld/mt10",
-        50,
+        episodes,
         tasks=tasks,
         executor_kwargs={"n_exec": 4},
         progress=False,
         venv=venv,
     )
-    t2 = time.perf_counter()
-    res2 = evaluate(
-        pol,
-        "metaworld/mt10",
-        10,
-        tasks=tasks,
-        executor_kwargs={"n_exec": 4},
-        progress=False,
-        venv=venv,
-    )
-    t3 = time.perf_counter()
+    return res, time.perf_counter() - t0
+
+
+for per in (1, 2, 5):
+    t0 = time.perf_counter()
+    venv = eval_venv(pol, "metaworld/mt10", tasks, per, 2)
+    build_s = time.perf_counter() - t0
+    res, eval50_s = timed_eval(50, venv)
+    _, eval10_s = timed_eval(10, venv)
     venv.close()
     key = [(r.task, r.seed, r.length, r.success) for r in res]
     ref = ref or key
@@ -49,11 +47,11 @@ for per in (1, 2, 5):
     rows.append(
         dict(
             envs_per_task=per,
-            build_s=t1 - t0,
-            eval50_s=t2 - t1,
-            eval10_s=t3 - t2,
+            build_s=build_s,
+            eval50_s=eval50_s,
+            eval10_s=eval10_s,
             steps=steps,
-            sps=steps / (t2 - t1),
+            sps=steps / eval50_s,
             same_as_1=key == ref,
             success=sum(r.success for r in res) / len(res),
         )

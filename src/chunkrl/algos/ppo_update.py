@@ -153,8 +153,8 @@ def ppo_update(ac, opt, batch: dict, cfg, beta: float, aux: list, gen: torch.Gen
 
 
 def _step(ac, opt, loss: torch.Tensor, max_norm: float) -> tuple[str, float] | None:
-    """One clipped optimiser step; none, and (stat, value) back, when the loss or its
-    gradient is non-finite, so the weights stay those of the last good step."""
+    """One clipped optimiser step. A non-finite loss or gradient norm takes no step and comes
+    back as (stat name, value): the caller stops the run with the last good step's weights."""
     opt.zero_grad(set_to_none=True)
     if not torch.isfinite(loss):
         return "loss/total", loss.item()

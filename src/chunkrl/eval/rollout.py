@@ -71,8 +71,9 @@ def evaluate(
     replaces `policy.predict` as the source of chunks: `chunk_source(obs, env_ids,
     executor)` (BID, steering/bid.py). A policy with `reseed` is reseeded with `seed_base`.
     `backend`, `ray_address`: where the env workers run (`ChunkVecEnv`). `venv`: envs made
-    by `eval_venv` for the same tasks, kept open for the next evaluation (a trainer that
-    evaluates often saves building them each time); it decides `envs_per_task`.
+    by `eval_venv` for the same tasks, left open for the next evaluation (a trainer that
+    evaluates often saves building them each time); then the envs, not the arguments, decide
+    envs per task, step limit, perturbation, rendering and workers.
     """
     tasks = list(get_suite(env_name).tasks) if tasks is None else list(tasks)
     owned = venv is None
