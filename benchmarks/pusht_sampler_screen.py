@@ -10,8 +10,9 @@ sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings),
 steering: under DDPM-30, closed loop, P = 0: AC alone, SG alone and both, at the
           settings listed in STEERING
 updates:  DP and SG+AC (w 0.1, tau 0.99) at P = 0 and 1 under DDPM-30, on policies trained
-          twice as long (`chunkrl train --preset pusht-dp --optim.steps 120000`, in
+          twice as long (`chunkrl train --preset pusht-dp --optim.steps 120000`, into
           runs/bench/pusht/dp120k_seed*), against the same cells of the 60 000-update table
+Policies missing under runs/bench/pusht/ are trained first (pusht_sg_ac.py's `train`).
 100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
 are skipped. Rows: benchmarks/results/pusht_sampler_screen.json.
 """
@@ -24,6 +25,7 @@ import time
 from pathlib import Path
 
 import torch
+from pusht_sg_ac import train  # the same policies as the table (benchmarks/ is on the path)
 
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results
@@ -40,7 +42,7 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
 }
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
-LONGER = "dp120k"
+LONGER = ("dp120k", 120_000)
 
 
 def cells(screen: str, seeds: list[int]) -> list[tuple]:
@@ -54,7 +56,7 @@ def cells(screen: str, seeds: list[int]) -> list[tuple]:
     if screen == "steering":
         return [(s, m, "ddpm", 30) for s in seeds for m in STEERING]
     return [
-        (s, m, "ddpm", 30, LONGER, p)
+        (s, m, "ddpm", 30, LONGER[0], p)
         for s in seeds
         for p in (0.0, 1.0)
         for m in ("DP", "SG 0.1+AC 0.99")
@@ -63,7 +65,8 @@ def cells(screen: str, seeds: list[int]) -> list[tuple]:
 
 def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0) -> dict:
     w, executor, kwargs = METHODS[method]
-    policy = load_policy(Path(f"runs/bench/pusht/{run}_seed{seed}/policy.safetensors")).eval()
+    run_dir = train(seed, run, LONGER[1] if run == LONGER[0] else None)
+    policy = load_policy(run_dir / "policy.safetensors").eval()
     policy.set_sampling(sg_weight=w, sampler=sampler, sample_steps=steps)
     t0 = time.perf_counter()
     results = evaluate(

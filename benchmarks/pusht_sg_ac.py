@@ -74,11 +74,15 @@ def demos() -> Path:
     return DEMOS
 
 
-def train(seed: int) -> Path:
-    run_dir = ROOT / f"dp_seed{seed}"
+def train(seed: int, name: str = "dp", updates: int | None = None) -> Path:
+    """`chunkrl train --preset pusht-dp` for `seed` (`updates`: --optim.steps), into
+    runs/bench/pusht/<name>_seed<seed>; reused if it exists."""
+    run_dir = ROOT / f"{name}_seed{seed}"
     if not (run_dir / "policy.safetensors").exists():
         cfg = copy.deepcopy(BC_PRESETS["pusht-dp"])
         cfg.dataset = demos()
+        if updates is not None:
+            cfg.optim = replace(cfg.optim, steps=updates)
         cfg.run = replace(
             cfg.run,
             run_dir=run_dir,

@@ -146,10 +146,10 @@ BC_PRESETS: dict[str, BCConfig] = {
         optim=BCOptimConfig(steps=6000, batch_size=64, lr=3e-4),
         eval=BCEvalConfig(episodes=50),
     ),
-    # diffusion policy on Push-T demos (h 16, history 2, DDIM-10 from EMA weights) with the
+    # diffusion policy on Push-T demos (h 16, history 2, DDPM-30 from EMA weights) with the
     # MLP denoiser: what the benchmark's 3 seeds x 24 evaluations fit on 2 cores
-    # (BENCHMARKS.md); 60 000 updates (40 000 scored lower on 2 seeds); DDPM-30 sampling
-    # (DDIM-10 scored 0.63 closed loop where DDPM-30 scores 0.88 / 0.83 on 2 seeds)
+    # (BENCHMARKS.md); 60 000 updates (40 000 scored lower on 2 seeds); DDPM-30 because
+    # DDIM-10 scored 0.63 closed loop where DDPM-30 scores 0.88 / 0.83 (2 seeds)
     "pusht-dp": BCConfig(
         dataset=Path("runs/demos/pusht_500.h5"),
         policy=BCPolicyConfig(
