@@ -140,6 +140,23 @@ def test_ppo_losses_normalise_advantages_per_minibatch():
     assert out["policy"].item() == pytest.approx(0.0, abs=1e-6)  # ratio 1, mean-0 advantages
 
 
+def test_an_overflowing_likelihood_ratio_gives_a_finite_loss_and_gradient():
+    """A chunk whose log-ratio is far past exp's range (old log-prob 1000 nats lower) with a
+    negative advantage: the loss and every gradient stay finite, and that sample passes none."""
+    p = _ac(h=2)
+    obs, chunks = torch.randn(4, 6), torch.randn(4, 2, 2)
+    with torch.no_grad():
+        logp = GaussianChunkHead.log_prob(p.distribution(obs, 2), chunks)
+        values = p.value(obs)
+    logp[0] -= 1000.0
+    adv = torch.tensor([-1.0, 0.5, 0.2, 0.3])
+    out = ppo_losses(p, obs, chunks, logp, values, adv, adv, 0.2, None)
+    assert torch.isfinite(out["policy"]) and math.isfinite(out["approx_kl"])
+    out["policy"].backward()
+    grads = [q.grad for q in p.parameters() if q.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
 def test_chunk_log_prob_uses_only_executed_horizon():
     p = _ac(h=4)
     obs = torch.randn(5, 6)

@@ -148,8 +148,8 @@ BC_PRESETS: dict[str, BCConfig] = {
     ),
     # diffusion policy on Push-T demos (h 16, history 2, DDPM-30 from EMA weights) with the
     # MLP denoiser: what the benchmark's 3 seeds x 24 evaluations fit on 2 cores
-    # (BENCHMARKS.md); 60 000 updates (40 000 scored lower on 2 seeds); DDPM-30 because
-    # DDIM-10 scored 0.63 closed loop where DDPM-30 scores 0.88 / 0.83 (2 seeds)
+    # (BENCHMARKS.md); 120 000 updates (60 000 scored 0.88 / 0.83 at P = 0, 0.47 / 0.41 at
+    # P = 1 on 2 seeds; 40 000 lower still); DDPM-30 because DDIM-10 scored 0.63 closed loop
     "pusht-dp": BCConfig(
         dataset=Path("runs/demos/pusht_500.h5"),
         policy=BCPolicyConfig(
@@ -157,7 +157,7 @@ BC_PRESETS: dict[str, BCConfig] = {
             chunk_size=16,
             diffusion=DiffusionSettings(denoiser="mlp", sampler="ddpm", sample_steps=30),
         ),
-        optim=BCOptimConfig(steps=60_000, batch_size=256, lr=1e-3),
+        optim=BCOptimConfig(steps=120_000, batch_size=256, lr=1e-3),
         eval=BCEvalConfig(episodes=50, executor="closed_loop"),
     ),
 }

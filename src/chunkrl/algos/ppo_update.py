@@ -15,6 +15,8 @@ import torch
 from chunkrl.algos.demo_buffer import DemoBuffer
 from chunkrl.policies import GaussianChunkHead
 
+MAX_LOG_RATIO = 20.0
+
 
 def ppo_losses(
     ac, obs, chunks, old_logp, old_values, adv, returns, clip, value_clip, cache=None
@@ -27,7 +29,11 @@ def ppo_losses(
     k = chunks.shape[1]
     dist = ac.distribution(obs, k, cache)
     log_ratio = GaussianChunkHead.log_prob(dist, chunks) - old_logp
-    ratio = log_ratio.exp()
+    # A sharp Gaussian over k*A dims (ALOHA: 280) can move a chunk's log-ratio past 88 in a few
+    # minibatches, where exp overflows and the step turns every weight into NaN. Past e^20 the
+    # clip has long stopped the gradient of a positive advantage; the cap stops it for a
+    # negative one too (the clamp passes no gradient) and keeps the loss finite.
+    ratio = log_ratio.clamp(max=MAX_LOG_RATIO).exp()
     a = adv
     if len(adv) > 1:
         a = (adv - adv.mean()) / (adv.std() + 1e-8)
