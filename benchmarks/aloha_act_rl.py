@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/aloha_act_rl.py --rows bc --seeds 0
     .venv/bin/python benchmarks/aloha_act_rl.py --rows cross in-task --trainable residual --seeds 0
+    .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --trainable residual \
+        --actor-lr 1e-4 --chunk 20 --seeds 0 1
     .venv/bin/python benchmarks/aloha_act_rl.py --table
 
 Rows (strict and gym-aloha success, mean max stage and return over 50 evaluation episodes,
@@ -120,9 +122,10 @@ def bc_rows(seed: int) -> None:
 
 
 def ppo(
-    init: Path, preset: str, trainable: str, seed: int, steps: int, name: str, actor_lr=None
+    init: Path, preset: str, trainable: str, seed: int, steps: int, name: str, actor_lr, chunk
 ) -> dict:
-    """`chunkrl finetune --preset <preset> --env.name aloha/insertion` from `init`."""
+    """`chunkrl finetune --preset <preset> --env.name aloha/insertion` from `init`; `chunk`
+    (k, chunk-PPO only) keeps the preset's ~2048 env steps an iteration."""
     cfg = copy.deepcopy(PPO_PRESETS[preset])
     run_dir = ROOT / f"{name}_seed{seed}"
     cfg = replace(cfg, init=init)
@@ -130,6 +133,9 @@ def ppo(
     cfg.ppo = replace(cfg.ppo, trainable=trainable, steps=steps)
     if actor_lr is not None:
         cfg.ppo = replace(cfg.ppo, actor_lr=actor_lr)
+    if chunk is not None and cfg.ppo.chunk != 1:
+        per_iter = cfg.ppo.chunk * cfg.ppo.rollout_chunks
+        cfg.ppo = replace(cfg.ppo, chunk=chunk, rollout_chunks=round(per_iter / chunk))
     cfg.eval = replace(cfg.eval, final_episodes=0)  # eval_row runs the 50 episodes
     cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
     t0 = time.time()
@@ -146,7 +152,7 @@ def ppo(
     }
 
 
-def rl_rows(which: str, seed: int, trainable: str, steps: int, actor_lr=None) -> None:
+def rl_rows(which: str, seed: int, trainable: str, steps: int, actor_lr, chunk) -> None:
     runs = []
     if which == "cross":
         cube = act("transfer_cube", seed)
@@ -159,8 +165,10 @@ def rl_rows(which: str, seed: int, trainable: str, steps: int, actor_lr=None) ->
     for label, preset, init, cross in runs:
         src = "cube" if cross else "insertion"
         mode = trainable + (f", lr {actor_lr:g}" if actor_lr is not None else "")
+        if chunk is not None and label == "chunk-PPO":
+            mode += f", k={chunk}"
         name = f"{label} [{mode}] from ACT ({src})"
-        r = ppo(init, preset, trainable, seed, steps, _slug(name), actor_lr)
+        r = ppo(init, preset, trainable, seed, steps, _slug(name), actor_lr, chunk)
         info = {k: v for k, v in r.items() if k != "policy"}
         eval_row(
             f"ACT ({src}) + {label} [{mode}] on insertion",
@@ -276,6 +284,9 @@ def main() -> None:
     ap.add_argument(
         "--actor-lr", type=float, help="PPO actor learning rate (default: the preset's)"
     )
+    ap.add_argument(
+        "--chunk", type=int, help="k of chunk-PPO (default: the preset's 8; same steps/iter)"
+    )
     ap.add_argument("--table", action="store_true", help="print the stored rows, plot curves")
     args = ap.parse_args()
     if args.table:
@@ -287,7 +298,7 @@ def main() -> None:
             if which == "bc":
                 bc_rows(seed)
             else:
-                rl_rows(which, seed, args.trainable, args.steps, args.actor_lr)
+                rl_rows(which, seed, args.trainable, args.steps, args.actor_lr, args.chunk)
 
 
 if __name__ == "__main__":
