@@ -152,17 +152,13 @@ def ppo(
     }
 
 
-def rl_rows(which: str, seed: int, trainable: str, steps: int, actor_lr, chunk) -> None:
-    runs = []
-    if which == "cross":
-        cube = act("transfer_cube", seed)
-        runs = [
-            ("chunk-PPO", "aloha-chunk", cube, True),
-            ("action-PPO", "aloha-action", cube, True),
-        ]
-    else:
-        runs = [("chunk-PPO", "aloha-chunk", act("insertion", seed), False)]
-    for label, preset, init, cross in runs:
+LEVELS = {"chunk": ("chunk-PPO", "aloha-chunk"), "action": ("action-PPO", "aloha-action")}
+
+
+def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels=("chunk", "action")) -> None:
+    cross = which == "cross"
+    init = act("transfer_cube" if cross else "insertion", seed)
+    for label, preset in (LEVELS[level] for level in levels):
         src = "cube" if cross else "insertion"
         mode = trainable + (f", lr {actor_lr:g}" if actor_lr is not None else "")
         if chunk is not None and label == "chunk-PPO":
@@ -287,6 +283,9 @@ def main() -> None:
     ap.add_argument(
         "--chunk", type=int, help="k of chunk-PPO (default: the preset's 8; same steps/iter)"
     )
+    ap.add_argument(
+        "--levels", nargs="+", choices=list(LEVELS), help="default: cross both, in-task chunk"
+    )
     ap.add_argument("--table", action="store_true", help="print the stored rows, plot curves")
     args = ap.parse_args()
     if args.table:
@@ -298,7 +297,8 @@ def main() -> None:
             if which == "bc":
                 bc_rows(seed)
             else:
-                rl_rows(which, seed, args.trainable, args.steps, args.actor_lr, args.chunk)
+                levels = args.levels or (("chunk", "action") if which == "cross" else ("chunk",))
+                rl_rows(which, seed, args.trainable, args.steps, args.actor_lr, args.chunk, levels)
 
 
 if __name__ == "__main__":
