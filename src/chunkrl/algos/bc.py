@@ -148,8 +148,9 @@ BC_PRESETS: dict[str, BCConfig] = {
     ),
     # diffusion policy on Push-T demos (h 16, history 2, DDPM-30 from EMA weights) with the
     # MLP denoiser: what the benchmark's 3 seeds x 24 evaluations fit on 2 cores
-    # (BENCHMARKS.md); 120 000 updates (60 000 scored 0.88 / 0.83 at P = 0, 0.47 / 0.41 at
-    # P = 1 on 2 seeds; 40 000 lower still); DDPM-30 because DDIM-10 scored 0.63 closed loop
+    # (BENCHMARKS.md); 120 000 updates (2 seeds: DP 0.92 / 0.91 at P = 0 where 60 000 gave
+    # 0.88 / 0.83; SG+AC 0.65 / 0.64 at P = 1 where 60 000 gave 0.55 / 0.55; 40 000 lower
+    # still); DDPM-30 because DDIM-10 scored 0.63 closed loop
     "pusht-dp": BCConfig(
         dataset=Path("runs/demos/pusht_500.h5"),
         policy=BCPolicyConfig(
