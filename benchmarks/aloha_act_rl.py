@@ -4,6 +4,8 @@
     .venv/bin/python benchmarks/aloha_act_rl.py --rows cross in-task --trainable residual --seeds 0
     .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --trainable residual \
         --actor-lr 1e-4 --chunk 20 --seeds 0 1
+    .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --levels action \
+        --trainable residual --actor-lr 1e-4 --seeds 0
     .venv/bin/python benchmarks/aloha_act_rl.py --table
 
 Rows (strict and gym-aloha success, mean max stage and return over 50 evaluation episodes,
@@ -155,7 +157,7 @@ def ppo(
 LEVELS = {"chunk": ("chunk-PPO", "aloha-chunk"), "action": ("action-PPO", "aloha-action")}
 
 
-def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels=("chunk", "action")) -> None:
+def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels) -> None:
     cross = which == "cross"
     init = act("transfer_cube" if cross else "insertion", seed)
     for label, preset in (LEVELS[level] for level in levels):
