@@ -97,8 +97,8 @@ def run_part(part: str) -> list[dict]:
     rows = []
     for perturb in perturbs:
         for name, (executor, kwargs, w) in executors.items():
-            if w or part == "dp":
-                policy.set_sampling(sg_weight=w, sampler="ddpm", sample_steps=30)
+            if part == "dp":  # DDPM-30 is the checkpoint's own sampler (the preset's)
+                policy.set_sampling(sg_weight=w)
             t0 = time.perf_counter()
             res = evaluate(
                 policy,
