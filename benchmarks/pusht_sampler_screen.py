@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sampler --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen steering --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen updates --seeds 0 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen retune --seeds 0 1
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
@@ -12,9 +13,11 @@ steering: under DDPM-30, closed loop, P = 0: AC alone, SG alone and both, at the
 updates:  DP and SG+AC (w 0.1, tau 0.99) at P = 0 and 1 under DDPM-30, on policies trained
           twice as long (`chunkrl train --preset pusht-dp --optim.steps 120000`, into
           runs/bench/pusht/dp120k_seed*), against the same cells of the 60 000-update table
+retune:   under DDPM-30, closed loop, P = 0, on the 120 000-update `pusht-dp` policies: SG+AC
+          around the table's w 0.1 / tau 0.99 (RETUNE), into pusht_retune_120k.json
 Policies missing under runs/bench/pusht/ are trained first (pusht_sg_ac.py's `train`).
 100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
-are skipped. Rows: benchmarks/results/pusht_sampler_screen.json.
+are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune: its own file).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from chunkrl.eval.report import summarize_results
 from chunkrl.policies import load_policy
 
 OUT = Path("benchmarks/results/pusht_sampler_screen.json")
+RETUNE_OUT = Path("benchmarks/results/pusht_retune_120k.json")
 METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     "DP": (0.0, "closed_loop", {}),
     "SG 0.25+AC 0.97": (0.25, "adaptive", {"tau": 0.97}),
@@ -39,9 +43,13 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     "SG 0.1": (0.1, "closed_loop", {}),
     "SG 0.1+AC 0.97": (0.1, "adaptive", {"tau": 0.97}),
     "SG 0.1+AC 0.99": (0.1, "adaptive", {"tau": 0.99}),
+    "SG 0.1+AC 0.995": (0.1, "adaptive", {"tau": 0.995}),
+    "SG 0.1+AC 0.98": (0.1, "adaptive", {"tau": 0.98}),
+    "SG 0.05+AC 0.99": (0.05, "adaptive", {"tau": 0.99}),
 }
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
+RETUNE = ["SG 0.1+AC 0.995", "SG 0.1+AC 0.98", "SG 0.05+AC 0.99"]
 LONGER = ("dp120k", 120_000)
 
 
@@ -53,8 +61,9 @@ def cells(screen: str, seeds: list[int]) -> list[tuple]:
             for m in ("DP", "SG 0.25+AC 0.97")
             for sampler, n in SAMPLERS
         ]
-    if screen == "steering":
-        return [(s, m, "ddpm", 30) for s in seeds for m in STEERING]
+    if screen in ("steering", "retune"):
+        methods = STEERING if screen == "steering" else RETUNE
+        return [(s, m, "ddpm", 30) for m in methods for s in seeds]
     return [
         (s, m, "ddpm", 30, LONGER[0], p)
         for s in seeds
@@ -100,10 +109,11 @@ def _key(seed, method, sampler, steps, run="dp", perturb=0.0) -> tuple:
 def main() -> None:
     torch.set_num_threads(1)
     ap = argparse.ArgumentParser()
-    ap.add_argument("--screen", choices=["sampler", "steering", "updates"], required=True)
+    ap.add_argument("--screen", choices=["sampler", "steering", "updates", "retune"], required=True)
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
     args = ap.parse_args()
-    rows = json.loads(OUT.read_text()) if OUT.exists() else []
+    out = RETUNE_OUT if args.screen == "retune" else OUT
+    rows = json.loads(out.read_text()) if out.exists() else []
     done = {
         _key(
             r["seed"],
@@ -120,7 +130,7 @@ def main() -> None:
             continue
         rows.append(run_cell(*cell))
         print(json.dumps(rows[-1]), flush=True)
-        OUT.write_text(json.dumps(rows, indent=1) + "\n")
+        out.write_text(json.dumps(rows, indent=1) + "\n")
 
 
 if __name__ == "__main__":
