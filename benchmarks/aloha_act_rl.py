@@ -46,6 +46,8 @@ RESULTS = Path("benchmarks/results/aloha_act_rl.json")
 CURVES = Path("benchmarks/results/aloha_act_rl_curves.png")
 TASKS = ("transfer_cube", "insertion")
 EPISODES = 50
+DEFAULT_STEPS = 1_000_000
+"""PPO env steps of a run; rows run for another budget name theirs."""
 BC_K = (20, 8)
 """The ACT rows run each 20-action chunk whole (k = 20, open loop) and, as the RL rows do,
 its first 8 actions (k = 8)."""
@@ -165,6 +167,8 @@ def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels) -> None:
         mode = trainable + (f", lr {actor_lr:g}" if actor_lr is not None else "")
         if chunk is not None and label == "chunk-PPO":
             mode += f", k={chunk}"
+        if steps != DEFAULT_STEPS:
+            mode += f", {steps // 1000} k steps"
         name = f"{label} [{mode}] from ACT ({src})"
         r = ppo(init, preset, trainable, seed, steps, _slug(name), actor_lr, chunk)
         info = {k: v for k, v in r.items() if k != "policy"}
@@ -278,7 +282,7 @@ def main() -> None:
     ap.add_argument(
         "--trainable", default="heads", choices=("heads", "action_head", "residual", "all")
     )
-    ap.add_argument("--steps", type=int, default=1_000_000, help="PPO env steps per run")
+    ap.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="PPO env steps per run")
     ap.add_argument(
         "--actor-lr", type=float, help="PPO actor learning rate (default: the preset's)"
     )

@@ -98,7 +98,10 @@ class AlohaSim:
     def __init__(self, task: str, end_effector: bool = False, weld_fix: bool = True):
         offscreen_gl_defaults()  # before dm_control loads: it picks its GL backend on import
         from dm_control import mujoco
+        from dm_control.rl.control import PhysicsError
         from gym_aloha.constants import ASSETS_DIR
+
+        self._physics_error = PhysicsError
 
         if task not in TASKS:
             raise EnvError(f"unknown ALOHA task {task!r}; valid: {', '.join(TASKS)}")
@@ -126,12 +129,17 @@ class AlohaSim:
                 p.data.ctrl[:] = START_ARM_POSE
             p.data.qpos[16:] = object_pose
 
-    def step_joints(self, action: np.ndarray) -> None:
-        """14-d joint-position action (grippers normalised) -> one 50 Hz step."""
+    def step_joints(self, action: np.ndarray) -> bool:
+        """14-d joint-position action (grippers normalised) -> one 50 Hz step; False when the
+        integrator diverged (dm_control's PhysicsError: the state is invalid until a reset)."""
         lg, rg = unnormalize_gripper(action[6]), unnormalize_gripper(action[13])
         ctrl = np.concatenate([action[:6], [lg, -lg], action[7:13], [rg, -rg]])
         self.physics.set_control(ctrl)
-        self.physics.step(self.n_sub_steps)
+        try:
+            self.physics.step(self.n_sub_steps)
+        except self._physics_error:
+            return False
+        return True
 
     def step_mocap(self, left: np.ndarray, right: np.ndarray) -> None:
         """Per arm `[xyz, quat, gripper]` (8-d) for the mocap scene -> one 50 Hz step."""
@@ -265,10 +273,12 @@ class AlohaEnv(gym.Env):
         self.sim.reset(sample_object_pose(self.task, goal_seed))
         prefix = options.get("replay_actions")
         for a in np.zeros((0, JOINT_DIM)) if prefix is None else np.asarray(prefix):
-            self.sim.step_joints(self._clip(a))
+            if not self.sim.step_joints(self._clip(a)):
+                raise EnvError(f"replaying the start's actions diverged on seed {goal_seed}")
         self._steps = 0
         info = {"task": self.task, "task_index": self.task_index, "goal_seed": goal_seed}
-        return self._obs(), info
+        self._last_obs = self._obs()
+        return self._last_obs, info
 
     def _clip(self, action) -> np.ndarray:
         a = np.asarray(action, dtype=np.float64)
@@ -277,7 +287,8 @@ class AlohaEnv(gym.Env):
         return np.clip(a, self.action_space.low, self.action_space.high)
 
     def step(self, action):
-        self.sim.step_joints(self._clip(action))
+        if not self.sim.step_joints(self._clip(action)):
+            return self._diverged()
         self._steps += 1
         stage, strict = stage_and_strict(self.task, self.sim.contacts())
         reward = 4.0 if strict else float(min(stage, 3))
@@ -289,7 +300,17 @@ class AlohaEnv(gym.Env):
             "task": self.task,
             "task_index": self.task_index,
         }
-        return self._obs(), reward, terminated, truncated, info
+        self._last_obs = self._obs()
+        return self._last_obs, reward, terminated, truncated, info
+
+    def _diverged(self):
+        """A step whose physics diverged (mjWARN_BADQACC: an RL policy's joint targets can
+        drive the contacts there): the episode is cut off (truncated, reward 0, the last valid
+        observation, `info["physics_error"]`) and the next reset restores a valid state,
+        so one bad episode does not end a run."""
+        self._steps += 1
+        info = {"success": False, "stage": 0, "task": self.task, "task_index": self.task_index}
+        return self._last_obs, 0.0, False, True, {**info, "physics_error": True}
 
     def perturb(self, p: float) -> None:
         """Move the first object (the cube; the peg) by `(p, p)` millimetres in x, y
