@@ -4,6 +4,8 @@
     .venv/bin/python benchmarks/aloha_act_rl.py --rows cross in-task --trainable residual --seeds 0
     .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --trainable residual \
         --actor-lr 1e-4 --chunk 20 --seeds 0 1
+    .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --trainable residual \
+        --actor-lr 1e-4 --chunk 20 --steps 2000000 --seeds 0 1 2
     .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --levels action \
         --trainable residual --actor-lr 1e-4 --seeds 0
     .venv/bin/python benchmarks/aloha_act_rl.py --table
@@ -13,6 +15,7 @@ held-out seeds; one MP4 each):
   bc:       ACT (cube) on cube; ACT (cube) zero-shot on insertion; ACT (insertion) on insertion
   cross:    ACT (cube) + chunk-PPO / action-PPO on insertion, each back on cube (retention)
   in-task:  ACT (insertion) + chunk-PPO on insertion
+The RL rows first train and evaluate the ACT they start from when its rows are not stored.
 Demos: 50 scripted episodes per task (`chunkrl collect`, into runs/bench/aloha/). ACT:
 `chunkrl train --preset aloha-act` per task and seed. PPO: `chunkrl finetune --preset
 aloha-chunk | aloha-action --ppo.trainable <mode>` with the run's seed. Each row appends to
@@ -113,16 +116,20 @@ def eval_row(row: str, seed: int, policy_path: Path, task: str, extra: dict) -> 
     return result
 
 
-def bc_rows(seed: int) -> None:
-    cube, ins = act("transfer_cube", seed), act("insertion", seed)
-    for path, task, row in [
-        (cube, "transfer_cube", "ACT (cube) on cube"),
-        (cube, "insertion", "ACT (cube) zero-shot on insertion"),
-        (ins, "insertion", "ACT (insertion) on insertion"),
-    ]:
+def bc_rows(seed: int, which=("cube", "cube zero-shot", "insertion"), missing_only=False) -> None:
+    """The ACT rows of `seed` (`missing_only`: those not stored yet)."""
+    rows = {
+        "cube": ("transfer_cube", "transfer_cube", "ACT (cube) on cube"),
+        "cube zero-shot": ("transfer_cube", "insertion", "ACT (cube) zero-shot on insertion"),
+        "insertion": ("insertion", "insertion", "ACT (insertion) on insertion"),
+    }
+    done = {(r["row"], r["seed"]) for r in stored_runs()} if missing_only else set()
+    for trained_on, task, row in (rows[w] for w in which):
+        path = act(trained_on, seed)
         secs = float((path.parent / "train_seconds.txt").read_text())
         for k in BC_K:
-            eval_row(f"{row}, k={k}", seed, path, task, {"train_seconds": secs, "k": k})
+            if (f"{row}, k={k}", seed) not in done:
+                eval_row(f"{row}, k={k}", seed, path, task, {"train_seconds": secs, "k": k})
 
 
 def ppo(
@@ -161,6 +168,7 @@ LEVELS = {"chunk": ("chunk-PPO", "aloha-chunk"), "action": ("action-PPO", "aloha
 
 def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels) -> None:
     cross = which == "cross"
+    bc_rows(seed, ("cube", "cube zero-shot") if cross else ("insertion",), missing_only=True)
     init = act("transfer_cube" if cross else "insertion", seed)
     for label, preset in (LEVELS[level] for level in levels):
         src = "cube" if cross else "insertion"
@@ -192,6 +200,10 @@ def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels) -> None:
 def _slug(name: str) -> str:
     """A folder name for a row: letters, digits, `.-_` only."""
     return "".join(c if c.isalnum() or c in ".-_" else "_" for c in name).strip("_")
+
+
+def stored_runs() -> list[dict]:
+    return json.loads(RESULTS.read_text())["runs"] if RESULTS.exists() else []
 
 
 def store(result: dict) -> None:
