@@ -265,12 +265,13 @@ def test_reset_replays_a_demo_prefix():
     assert env.reset(seed=3, options={"replay_actions": None})[0][:14].tolist() != obs[:14].tolist()
 
 
-def test_a_diverged_physics_step_ends_the_episode_not_the_run():
+def test_a_diverged_physics_step_ends_the_episode_not_the_run(caplog):
     env = make_env("aloha/insertion").unwrapped
     obs, _ = env.reset(seed=0)
     env.sim.physics.data.qvel[:] = 1e20  # what an RL policy's targets did once (mjWARN_BADQACC)
     after, reward, terminated, truncated, info = env.step(obs[:14])
     assert info["physics_error"] and truncated and not terminated and reward == 0.0
+    assert "aloha/insertion seed 0: the physics diverged at step 1" in caplog.text
     np.testing.assert_array_equal(after, obs)  # the last valid observation, finite
     again, _ = env.reset(seed=0)
     np.testing.assert_array_equal(again, obs)

@@ -25,6 +25,7 @@ The suite family "aloha" (`aloha/transfer_cube`, `aloha/insertion`) registers at
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import gymnasium as gym
@@ -33,6 +34,8 @@ import numpy as np
 from chunkrl.core.errors import EnvError
 from chunkrl.core.seeding import episode_seed
 from chunkrl.envs.registry import Suite, offscreen_gl_defaults, register_suite, unknown_env
+
+log = logging.getLogger(__name__)
 
 TASKS = ("transfer_cube", "insertion")
 MAX_EPISODE_STEPS = 400
@@ -309,6 +312,12 @@ class AlohaEnv(gym.Env):
         observation, `info["physics_error"]`) and the next reset restores a valid state,
         so one bad episode does not end a run."""
         self._steps += 1
+        log.warning(
+            "aloha/%s seed %s: the physics diverged at step %d; the episode is cut off",
+            self.task,
+            self.goal_seed,
+            self._steps,
+        )
         info = {"success": False, "stage": 0, "task": self.task, "task_index": self.task_index}
         return self._last_obs, 0.0, False, True, {**info, "physics_error": True}
 
