@@ -40,7 +40,7 @@ import numpy as np
 from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
 from chunkrl.data.collect import CollectConfig, collect_demos
 from chunkrl.eval import evaluate
-from chunkrl.eval.metrics import bootstrap_ci
+from chunkrl.eval.metrics import success_ci
 from chunkrl.eval.report import write_report
 from chunkrl.policies import load_policy
 
@@ -99,6 +99,7 @@ def eval_row(row: str, seed: int, policy_path: Path, task: str, extra: dict) -> 
         "policy": str(policy_path),
         "eval_dir": str(out_dir / "eval"),
         "eval_seconds": time.time() - t0,
+        "episodes": EPISODES,
         "strict_success": m["success"],
         "gym_success": m.get("stage4", 0.0),
         "max_stage": m.get("max_stage", 0.0),
@@ -226,6 +227,14 @@ def converged_at(curve: list[dict], final: float) -> int | None:
     return None
 
 
+def pooled_ci(rows: list[dict]) -> tuple[float, float]:
+    """Bootstrap 95 % interval of the strict success over the rows' episodes pooled, from the
+    stored rates and episode counts (the repo's JSON is enough to print it)."""
+    n = [r.get("episodes", EPISODES) for r in rows]
+    k = [round(r["strict_success"] * e) for r, e in zip(rows, n)]
+    return success_ci(sum(k), sum(n))
+
+
 def table() -> str:
     runs = json.loads(RESULTS.read_text())["runs"]
     lines = [
@@ -236,15 +245,7 @@ def table() -> str:
     for row in dict.fromkeys(r["row"] for r in runs):
         rs = sorted((r for r in runs if r["row"] == row), key=lambda r: r["seed"])
         s = np.array([r["strict_success"] for r in rs])
-        eps = []
-        for r in rs:
-            p = Path(r["eval_dir"]) / "results.json"
-            eps += (
-                [float(e["success"]) for e in json.loads(p.read_text())["episodes"]]
-                if p.exists()
-                else []
-            )
-        lo, hi = bootstrap_ci(eps) if eps else (float("nan"), float("nan"))
+        lo, hi = pooled_ci(rs)
         steps = [r.get("env_steps") for r in rs if r.get("env_steps")]
         conv = [
             converged_at(r["curve"], r["strict_success"])

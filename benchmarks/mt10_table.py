@@ -30,7 +30,7 @@ import numpy as np
 
 from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
 from chunkrl.data.collect import CollectConfig, collect_demos
-from chunkrl.eval.metrics import bootstrap_ci
+from chunkrl.eval.metrics import success_ci
 
 ROOT = Path("runs/bench")
 DEMOS = ROOT / "demos_mt10_10.h5"
@@ -106,12 +106,11 @@ def store(result: dict) -> None:
 
 
 def _pooled_ci(runs: list[dict]) -> tuple[float, float]:
-    """Bootstrap 95 % interval of the success rate over every evaluation episode of the runs."""
-    succ = []
-    for r in runs:
-        eps = json.loads((Path(r["run_dir"]) / "eval/results.json").read_text())["episodes"]
-        succ += [float(e["success"]) for e in eps]
-    return bootstrap_ci(succ)
+    """Bootstrap 95 % interval of the success rate over every evaluation episode of the runs
+    pooled, from each run's stored rate and episode count."""
+    n = [r["mean"]["episodes"] for r in runs]
+    k = [round(r["mean"]["success"] * e) for r, e in zip(runs, n)]
+    return success_ci(sum(k), sum(n))
 
 
 def table() -> str:
@@ -126,8 +125,8 @@ def table() -> str:
         s = np.array([r["mean"]["success"] for r in rs])
         lengths = [r["mean"]["length_success"] for r in rs]
         short = [r["mean"]["length_shortest10_mean"] for r in rs]
-        lo, hi = _pooled_ci(rs) if all(Path(r["run_dir"]).exists() for r in rs) else (None, None)
-        ci = f"[{lo:.3f}, {hi:.3f}]" if lo is not None else "—"
+        lo, hi = _pooled_ci(rs)
+        ci = f"[{lo:.3f}, {hi:.3f}]"
         lines.append(
             f"| {row} | {', '.join(str(r['seed']) for r in rs)} "
             f"| {np.mean([r['sft_success'] for r in rs]):.3f} | {s.mean():.3f} ± {s.std():.3f} "

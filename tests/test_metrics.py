@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from chunkrl.eval import bootstrap_ci, shortest_fraction_mean, summarize
+from chunkrl.eval import bootstrap_ci, shortest_fraction_mean, success_ci, summarize
 
 
 def test_summarize_hand_computed():
@@ -29,6 +29,18 @@ def test_bootstrap_ci_brackets_mean():
     assert lo < 0.75 < hi
     assert 0.55 < lo and hi < 0.9
     assert bootstrap_ci(np.ones(10)) == (1.0, 1.0)
+
+
+def test_success_ci_is_the_bootstrap_of_the_counts_without_its_sampling_noise():
+    # Binomial(50, 0.9): P(X <= 40) = 0.0245 < 0.025 <= P(X <= 41); P(X <= 48) = 0.966 < 0.975
+    assert success_ci(45, 50) == (0.82, 0.98)
+    x = np.random.default_rng(0).permutation([1.0] * 134 + [0.0] * 16)
+    mc = bootstrap_ci(x, n_boot=40_000)
+    assert np.allclose(success_ci(134, 150), mc, atol=1 / 150 + 1e-9)
+    assert success_ci(0, 50) == (0.0, 0.0) and success_ci(50, 50) == (1.0, 1.0)
+    assert all(math.isnan(v) for v in success_ci(0, 0))
+    with pytest.raises(ValueError, match="successes=51"):
+        success_ci(51, 50)
 
 
 def test_no_successes():

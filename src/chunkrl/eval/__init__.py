@@ -1,6 +1,6 @@
 """Rollouts over fixed seeds, metrics, tables, plots and videos."""
 
-from chunkrl.eval.metrics import bootstrap_ci, shortest_fraction_mean, summarize
+from chunkrl.eval.metrics import bootstrap_ci, shortest_fraction_mean, success_ci, summarize
 from chunkrl.eval.report import markdown_table, summarize_results, write_report
 from chunkrl.eval.rollout import EpisodeResult, eval_venv, evaluate
 from chunkrl.experts import ScriptedPolicy
@@ -9,6 +9,7 @@ __all__ = [
     "EpisodeResult",
     "ScriptedPolicy",
     "bootstrap_ci",
+    "success_ci",
     "eval_venv",
     "evaluate",
     "markdown_table",

@@ -19,6 +19,32 @@ def bootstrap_ci(values, n_boot: int = 10_000, level: float = 0.95, seed: int = 
     return (float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha)))
 
 
+def success_ci(successes: int, episodes: int, level: float = 0.95) -> tuple[float, float]:
+    """The percentile bootstrap CI of a success rate from its counts alone, exactly.
+
+    Resampling n episodes of which k succeeded gives Binomial(n, k/n) successes, so the
+    bootstrap's quantiles are that distribution's: no sampling noise, and a stored count is
+    enough to reproduce the interval (no per-episode file needed)."""
+    if episodes <= 0:
+        return (math.nan, math.nan)
+    if not 0 <= successes <= episodes:
+        raise ValueError(f"successes={successes} is not within 0..episodes={episodes}")
+    p, n = successes / episodes, episodes
+    j = np.arange(n + 1)
+    if p in (0.0, 1.0):
+        return (p, p)
+    log_pmf = (
+        np.array([math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) for i in j])
+        + j * math.log(p)
+        + (n - j) * math.log1p(-p)
+    )
+    cdf = np.cumsum(np.exp(log_pmf))
+    alpha = (1 - level) / 2
+    lo = int(np.searchsorted(cdf, alpha))
+    hi = int(np.searchsorted(cdf, 1 - alpha))
+    return (lo / n, min(hi, n) / n)
+
+
 def shortest_fraction_mean(lengths, fraction: float = 0.1) -> float:
     """Mean of the shortest `fraction` of lengths (at least one)."""
     x = np.sort(np.asarray(lengths, dtype=np.float64))
