@@ -279,6 +279,20 @@ def test_a_diverged_physics_step_ends_the_episode_not_the_run(caplog):
     assert "physics_error" not in info
 
 
+def test_the_vector_env_reports_which_episode_a_physics_error_cut_off(caplog):
+    venv = ChunkVecEnv(task_env_fns("aloha/insertion", envs_per_task=2), num_workers=0)
+    try:
+        obs = venv.reset_envs([0, 1], [ResetSpec(seed=0), ResetSpec(seed=1)])
+        venv._groups.groups[0].envs[1].unwrapped.sim.physics.data.qvel[:] = 1e20
+        out = venv.step(np.repeat(obs[:, None, :14], 3, axis=1))
+        assert out.truncated.tolist() == [False, True] and out.steps.tolist() == [3, 1]
+        assert out.episode_physics_error.tolist() == [False, True]
+        out = venv.step(np.repeat(out.obs[:, None, :14], 3, axis=1))  # env 1 auto-reset
+        assert not out.episode_physics_error.any() and not out.done.any()
+    finally:
+        venv.close()
+
+
 def test_diffusion_trains_and_evaluates_on_aloha(cube_demos, tmp_path):
     cfg = BCConfig(
         dataset=cube_demos,

@@ -176,3 +176,13 @@ def test_cli_report_of_a_non_run_folder_is_one_line(tmp_path, capsys):
     with pytest.raises(ConfigError, match="not valid JSON"):
         (tmp_path / "config.json").write_text("{")
         build_html_report(tmp_path)
+
+
+def test_evaluation_summary_counts_episodes_a_physics_error_cut_off(tmp_path, caplog):
+    results = _episodes({"insertion": [True, False, False]})
+    results[2].physics_error = True
+    summary = write_report(results, tmp_path / "eval", {"title": "t"})["summary"]
+    assert summary["mean"]["physics_errors"] == 1
+    episodes = json.loads((tmp_path / "eval" / "results.json").read_text())["episodes"]
+    assert [e["physics_error"] for e in episodes] == [False, False, True]
+    assert "1 evaluation episodes were cut off by a physics error" in caplog.text

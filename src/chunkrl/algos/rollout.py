@@ -54,6 +54,8 @@ class EpisodeEnd:
     """`(length, obs_dim)`: the observation each step was taken in."""
     actions: np.ndarray
     """`(length, action_dim)`: the actions the env executed (clipped to its action space)."""
+    physics_error: bool = False
+    """The simulator diverged and the env cut the episode off there (ALOHA)."""
 
 
 class ChunkRolloutCollector:
@@ -165,6 +167,7 @@ class ChunkRolloutCollector:
             self.next[i] = self.starts.next(task, self.rng)
             self.next_reset[self.active[i]] = self.next[i].reset_spec()
             obs, actions = (np.concatenate(x)[:length] for x in self.traj[i])
-            ends.append(EpisodeEnd(task, start, success, length, obs, actions))
+            diverged = bool(out.episode_physics_error[i])
+            ends.append(EpisodeEnd(task, start, success, length, obs, actions, diverged))
             self.traj[i] = ([], [])
         return ends

@@ -16,10 +16,12 @@ from chunkrl.algos.goal_replay import FailedGoalReplay
 log = logging.getLogger(__name__)
 
 
-def ppo_scalars(stats, batch, rollout, train_ends, parts, raw_sps, names) -> dict:
+def ppo_scalars(stats, batch, rollout, ends, parts, raw_sps, names) -> dict:
     """TensorBoard scalars of one iteration: losses, schedules, buffer, episode starts,
-    throughput, training success (`train_ends`: episodes that count as training episodes)."""
+    throughput, training success (over `ends` not started from a demo), and the episodes
+    the simulator cut off by diverging."""
     ac, opt, buffer, starts = parts.ac, parts.opt, parts.buffer, parts.starts
+    train_ends = [e for e in ends if not e.start.from_demo]
     sps = rollout.env_steps / rollout.wall
     out = {
         **stats,
@@ -36,6 +38,7 @@ def ppo_scalars(stats, batch, rollout, train_ends, parts, raw_sps, names) -> dic
         "perf/rollout_over_raw_sim": sps / raw_sps,
         # against this rollout's own simulator time, so other load hits both sides alike
         "perf/rollout_over_sim_time": rollout.sim_wall / rollout.wall,
+        "env/physics_errors": sum(e.physics_error for e in ends),
     }
     replay = starts.find(FailedGoalReplay)
     if replay is not None:

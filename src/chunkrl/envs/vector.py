@@ -59,7 +59,8 @@ class VecChunkStep:
     length when it terminates on success; `episode_max_stage` the highest `info["stage"]` of
     the episode (suites with staged rewards, e.g. ALOHA's 0-4; 0 elsewhere);
     `episode_score` the highest `info["score"]` (Push-T: coverage / 0.95, capped at 1;
-    suites without a score: 1 if the episode succeeded, else 0).
+    suites without a score: 1 if the episode succeeded, else 0); `episode_physics_error`
+    whether the simulator diverged and cut the episode off (`info["physics_error"]`, ALOHA).
     `sim_seconds` is the time each env spent simulating its part of the call (its steps and
     an auto-reset; not rendering) and `sim_wall` the busiest worker's total: what the call
     would have taken with nothing but the simulator running.
@@ -80,6 +81,7 @@ class VecChunkStep:
     episode_first_success: np.ndarray
     episode_max_stage: np.ndarray
     episode_score: np.ndarray
+    episode_physics_error: np.ndarray
     sim_seconds: np.ndarray
     frames: dict[int, list[np.ndarray]]
     sim_wall: float = 0.0
@@ -97,7 +99,15 @@ class VecChunkStep:
         return VecChunkStep(**arrays, frames=frames, sim_wall=self.sim_wall)
 
 
-_EPISODE_KEYS = ("return", "length", "success", "first_success", "max_stage", "score")
+_EPISODE_KEYS = (
+    "return",
+    "length",
+    "success",
+    "first_success",
+    "max_stage",
+    "score",
+    "physics_error",
+)
 
 
 class _EnvGroup:
@@ -114,6 +124,7 @@ class _EnvGroup:
         self.ep_first_success = np.zeros(n, np.int64)
         self.ep_max_stage = np.zeros(n, np.int64)
         self.ep_score = np.zeros(n)
+        self.ep_physics_error = np.zeros(n, bool)
         self.last_obs = [None] * n
 
     def spaces(self):
@@ -138,6 +149,7 @@ class _EnvGroup:
             self.ep_first_success[i] = 0
             self.ep_max_stage[i] = 0
             self.ep_score[i] = 0.0
+            self.ep_physics_error[i] = False
             self.last_obs[i] = o
             obs.append(o)
         return np.stack(obs)
@@ -178,6 +190,7 @@ class _EnvGroup:
             "episode_first_success": np.zeros(n, np.int64),
             "episode_max_stage": np.zeros(n, np.int64),
             "episode_score": np.zeros(n),
+            "episode_physics_error": np.zeros(n, bool),
             "sim_seconds": np.zeros(n),
             "frames": {},
         }
@@ -196,6 +209,7 @@ class _EnvGroup:
             self.ep_max_stage[i] = max(self.ep_max_stage[i], info.get("stage", 0))
             score = info.get("score", float(info.get("success", False)))
             self.ep_score[i] = max(self.ep_score[i], score)
+            self.ep_physics_error[i] |= bool(info.get("physics_error", False))
             if info.get("success", False):
                 out["success"][i] = True
                 if not self.ep_first_success[i]:

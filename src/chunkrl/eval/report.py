@@ -26,6 +26,11 @@ def summarize_results(results: list[EpisodeResult]) -> dict:
     pooled["success"] = float(np.mean([m["success"] for m in per_task.values()]))
     if all("stage4" in m for m in per_task.values()):  # staged suites: tasks weigh equally
         pooled["stage4"] = float(np.mean([m["stage4"] for m in per_task.values()]))
+    pooled["physics_errors"] = sum(r.physics_error for r in results)
+    if pooled["physics_errors"]:
+        log.warning(
+            "%d evaluation episodes were cut off by a physics error", pooled["physics_errors"]
+        )
     return {"tasks": per_task, "mean": pooled}
 
 
@@ -83,6 +88,7 @@ def write_report(
             "score": r.score,
             "evaluations": r.evaluations,
             "policy_seconds": r.policy_seconds,
+            "physics_error": r.physics_error,
         }
         for r in results
     ]

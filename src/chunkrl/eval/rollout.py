@@ -40,6 +40,8 @@ class EpisodeResult:
     diffusion: x denoising steps, x2 with self-guidance), where the policy counts them."""
     policy_seconds: float = 0.0
     """Wall-clock of the policy calls, this env's share of each batched call."""
+    physics_error: bool = False
+    """The simulator diverged and the env cut the episode off (ALOHA): a failure, flagged."""
     frames: list = field(default_factory=list, repr=False)
 
 
@@ -288,5 +290,6 @@ class _Episodes:
             score=float(out.episode_score[i]),
             evaluations=float(self.evaluations[i]),
             policy_seconds=float(self.policy_seconds[i]),
+            physics_error=bool(out.episode_physics_error[i]),
             frames=self.frames[i] if self.recording[i] else [],
         )
