@@ -79,6 +79,7 @@ def run(preset: str, ablation: str | None, seed: int) -> dict:
         "env_steps": r["env_steps"],
         "rollout_over_sim_time_median": r["rollout_over_sim_time"],
         "sft_success": sft_summary["mean"]["success"],
+        "sft_mean": sft_summary["mean"],
         "mean": m["mean"],
         "tasks": {t: v["success"] for t, v in m["tasks"].items()},
         "history": r["history"],
@@ -138,26 +139,43 @@ def table() -> str:
 
 
 def sft_table() -> str:
-    """The SFT starts of the stored preset runs (their final evaluations, 50 goals per task)."""
+    """The SFT starts of the stored preset runs (their final evaluations, 50 goals per task),
+    from each row's `sft_mean` (older rows: the SFT run's results.json where it is on disk,
+    else its success alone)."""
     runs = json.loads(RESULTS.read_text())["runs"]
     lines = [
         "| SFT preset | seeds | MT10 success | per seed | mean length (succ.) | shortest-10 % |",
         "|---|---|---|---|---|---|",
     ]
     for name in dict.fromkeys(SFT_OF.values()):
-        seeds = sorted({r["seed"] for r in runs if SFT_OF.get(r["row"].split(":")[0]) == name})
-        paths = [ROOT / f"sft_{name}_seed{s}" / "eval/results.json" for s in seeds]
-        summ = [json.loads(p.read_text())["summary"]["mean"] for p in paths if p.exists()]
-        if not summ:
+        # the plain preset rows (an ablation row may start from another SFT checkpoint)
+        by_seed = {r["seed"]: r for r in runs if SFT_OF.get(r["row"]) == name}
+        if not by_seed:
             continue
+        summ = [_sft_mean(name, s, r) for s, r in sorted(by_seed.items())]
         succ = np.array([m["success"] for m in summ])
         lines.append(
-            f"| {name} | {', '.join(map(str, seeds))} | {succ.mean():.3f} ± {succ.std():.3f} "
-            f"| {' / '.join(f'{x:.3f}' for x in succ)} "
-            f"| {np.mean([m['length_success'] for m in summ]):.1f} "
-            f"| {np.mean([m['length_shortest10_mean'] for m in summ]):.1f} |"
+            f"| {name} | {', '.join(map(str, sorted(by_seed)))} "
+            f"| {succ.mean():.3f} ± {succ.std():.3f} | {' / '.join(f'{x:.3f}' for x in succ)} "
+            f"| {_mean_of(summ, 'length_success')} | {_mean_of(summ, 'length_shortest10_mean')} |"
         )
     return "\n".join(lines)
+
+
+def _sft_mean(name: str, seed: int, row: dict) -> dict:
+    if "sft_mean" in row:
+        return row["sft_mean"]
+    path = ROOT / f"sft_{name}_seed{seed}" / "eval/results.json"
+    if path.exists():
+        return json.loads(path.read_text())["summary"]["mean"]
+    return {"success": row["sft_success"]}
+
+
+def _mean_of(summaries: list[dict], key: str) -> str:
+    """The mean over seeds, or — where a stored row lacks the metric."""
+    if any(key not in m for m in summaries):
+        return "—"
+    return f"{np.mean([m[key] for m in summaries]):.1f}"
 
 
 def main() -> None:
