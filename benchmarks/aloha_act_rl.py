@@ -164,6 +164,18 @@ def ppo(
     }
 
 
+def start_success(policy_path: Path, task: str) -> float:
+    """Strict success of an RL row's starting ACT on `task` (k = 20, the rows' 50 episodes)."""
+    results = evaluate(
+        load_policy(policy_path),
+        f"aloha/{task}",
+        EPISODES,
+        executor_kwargs={"n_exec": BC_K[0]},
+        progress=False,
+    )
+    return float(np.mean([r.success for r in results]))
+
+
 LEVELS = {"chunk": ("chunk-PPO", "aloha-chunk"), "action": ("action-PPO", "aloha-action")}
 
 
@@ -171,6 +183,9 @@ def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels) -> None:
     cross = which == "cross"
     bc_rows(seed, ("cube", "cube zero-shot") if cross else ("insertion",), missing_only=True)
     init = act("transfer_cube" if cross else "insertion", seed)
+    # the start as it is now: an ACT retrained by later code or on another CPU can differ
+    # from the one the stored ACT rows measured
+    start = start_success(init, "insertion")
     for label, preset in (LEVELS[level] for level in levels):
         src = "cube" if cross else "insertion"
         mode = trainable + (f", lr {actor_lr:g}" if actor_lr is not None else "")
@@ -180,7 +195,7 @@ def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels) -> None:
             mode += f", {steps // 1000} k steps"
         name = f"{label} [{mode}] from ACT ({src})"
         r = ppo(init, preset, trainable, seed, steps, _slug(name), actor_lr, chunk)
-        info = {k: v for k, v in r.items() if k != "policy"}
+        info = {k: v for k, v in r.items() if k != "policy"} | {"init_strict_success": start}
         eval_row(
             f"ACT ({src}) + {label} [{mode}] on insertion",
             seed,
@@ -235,12 +250,22 @@ def pooled_ci(rows: list[dict]) -> tuple[float, float]:
     return success_ci(sum(k), sum(n))
 
 
+def _starts(rows: list[dict]) -> str:
+    """The RL rows' starting ACTs as measured with them (— where a row did not measure it)."""
+    got = [r.get("init_strict_success") for r in rows]
+    return "—" if all(g is None for g in got) else " / ".join(_f2(g) for g in got)
+
+
+def _f2(x) -> str:
+    return "—" if x is None else f"{x:.2f}"
+
+
 def table() -> str:
     runs = json.loads(RESULTS.read_text())["runs"]
     lines = [
-        "| row | seeds | strict success | per seed | pooled 95 % CI | gym-aloha success "
-        "| max stage | return | env steps | converged at | minutes |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| row | seeds | strict success | per seed | starting ACT, per seed | pooled 95 % CI "
+        "| gym-aloha success | max stage | return | env steps | converged at | minutes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in dict.fromkeys(r["row"] for r in runs):
         rs = sorted((r for r in runs if r["row"] == row), key=lambda r: r["seed"])
@@ -255,7 +280,7 @@ def table() -> str:
         secs = [x for x in (r.get("seconds") or r.get("train_seconds") for r in rs) if x]
         lines.append(
             f"| {row} | {', '.join(str(r['seed']) for r in rs)} | {s.mean():.2f} ± {s.std():.2f} "
-            f"| {' / '.join(f'{x:.2f}' for x in s)} | [{lo:.2f}, {hi:.2f}] "
+            f"| {' / '.join(f'{x:.2f}' for x in s)} | {_starts(rs)} | [{lo:.2f}, {hi:.2f}] "
             f"| {np.mean([r['gym_success'] for r in rs]):.2f} "
             f"| {np.mean([r['max_stage'] for r in rs]):.2f} "
             f"| {np.mean([r['return'] for r in rs]):.1f} "

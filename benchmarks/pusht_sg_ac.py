@@ -215,8 +215,12 @@ def plot_curves() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    runs = sorted(ROOT.glob("dp_seed*"))
+    if not runs:  # a fresh clone: keep the stored PNG rather than overwrite it with axes
+        print(f"no training runs under {ROOT}: {CURVES} left as it is")
+        return
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
-    for run in sorted(ROOT.glob("dp_seed*")):
+    for run in runs:
         curve = json.loads((run / "learning_curve.json").read_text()).get("loss", [])
         if curve:
             x, y = zip(*curve)
