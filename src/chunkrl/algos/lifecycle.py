@@ -92,9 +92,10 @@ class RunLifecycle:
     @contextmanager
     def updating(self) -> Iterator[None]:
         """The "update" phase, on `run.num_threads` torch threads (0: every core); one
-        thread again afterwards. At minibatches up to 128 the thread count gives the same bits
-        (tested; the mt10-500k preset reproduces exactly); larger batches split their reductions
-        over threads and differ in the last bits (a different, equally good run)."""
+        thread again afterwards. For the MLP at minibatches up to 128 the thread count gives the
+        same bits (tested; the mt10-500k preset reproduces exactly); larger batches, and the ACT
+        transformer at any batch, split their reductions over threads and differ in the last
+        bits (a different run of the same seed; `num_threads=1` reproduces one-thread runs)."""
         threads = self.rc.num_threads or os.cpu_count() or 1
         with self.clock.phase("update"):
             torch.set_num_threads(threads)
