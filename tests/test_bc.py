@@ -132,6 +132,35 @@ def test_scripted_expert_through_evaluate():
     assert all(r.queries == r.length for r in res)  # closed loop, one action per query
 
 
+def test_evaluation_queries_the_policy_on_one_thread_whatever_the_caller_set():
+    import torch
+
+    from chunkrl.eval import ScriptedPolicy
+
+    expert, seen = ScriptedPolicy("metaworld/mt10"), set()
+
+    def source(obs, ids, ex):
+        seen.add(torch.get_num_threads())
+        return expert.predict(obs)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        evaluate(
+            expert,
+            "metaworld/mt10",
+            1,
+            tasks=["reach-v3"],
+            num_workers=0,
+            max_episode_steps=5,
+            progress=False,
+            chunk_source=source,
+        )
+        assert seen == {1} and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_evaluation_envs_kept_between_evaluations_give_the_same_episodes():
     """A trainer's evaluations reuse one set of envs: the episodes (goal seed -> length,
     return) must be those of fresh envs, whatever the number of envs per task."""

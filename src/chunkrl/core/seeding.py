@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import base64
 import random
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -22,6 +24,19 @@ def episode_seed(seed: int | None, options: dict, np_random: np.random.Generator
     if seed is not None:
         return int(seed)
     return int(np_random.integers(EVAL_SEED_BASE))
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block on `n` torch threads, then restore the caller's count. The count is
+    part of a result: parallel reductions add in another order, and a closed-loop rollout
+    turns the last-bit difference into another trajectory."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def seed_everything(seed: int) -> np.random.Generator:

@@ -14,6 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from chunkrl.core.errors import EnvError
+from chunkrl.core.seeding import torch_threads
 from chunkrl.data.episodes import EVAL_SEED_BASE
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
 from chunkrl.experts import ScriptedPolicy
@@ -115,7 +116,10 @@ def evaluate(
             disable=not progress,
         )
         policy.eval()
-        results = _run_episodes(venv, ex, book, chunk_source, counter, bar)
+        # one thread, as inside a training run: the same episodes whoever calls (an ACT
+        # evaluated on two threads moves about one episode in 50)
+        with torch_threads(1):
+            results = _run_episodes(venv, ex, book, chunk_source, counter, bar)
     finally:
         if owned:
             venv.close()
