@@ -8,11 +8,15 @@
         --actor-lr 1e-4 --chunk 20 --steps 2000000 --seeds 0 1 2
     .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --levels action \
         --trainable residual --actor-lr 1e-4 --seeds 0
+    .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --levels chunk action \
+        --trainable residual --actor-lr 1e-4 --chunk 20 --seeds 1 2
+    .venv/bin/python benchmarks/aloha_act_rl.py --rows bc-insertion --seeds 1 0
     .venv/bin/python benchmarks/aloha_act_rl.py --table
 
 Rows (strict and gym-aloha success, mean max stage and return over 50 evaluation episodes,
 held-out seeds; one MP4 each):
   bc:       ACT (cube) on cube; ACT (cube) zero-shot on insertion; ACT (insertion) on insertion
+  bc-insertion: the last of those only
   cross:    ACT (cube) + chunk-PPO / action-PPO on insertion, each back on cube (retention)
   in-task:  ACT (insertion) + chunk-PPO on insertion
 The RL rows first train and evaluate the ACT they start from when its rows are not stored.
@@ -315,7 +319,9 @@ def plot_curves() -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rows", nargs="+", choices=("bc", "cross", "in-task"), default=["bc"])
+    ap.add_argument(
+        "--rows", nargs="+", choices=("bc", "bc-insertion", "cross", "in-task"), default=["bc"]
+    )
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument(
         "--trainable", default="heads", choices=("heads", "action_head", "residual", "all")
@@ -340,6 +346,8 @@ def main() -> None:
         for which in args.rows:
             if which == "bc":
                 bc_rows(seed)
+            elif which == "bc-insertion":
+                bc_rows(seed, ("insertion",))
             else:
                 levels = args.levels or (("chunk", "action") if which == "cross" else ("chunk",))
                 rl_rows(which, seed, args.trainable, args.steps, args.actor_lr, args.chunk, levels)
