@@ -304,7 +304,7 @@ def plot_curves() -> None:
     runs = [r for r in json.loads(RESULTS.read_text())["runs"] if r.get("curve")]
     if not runs:
         return
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4 + 0.13 * len(runs)))
     for r in runs:
         x = [p["env_steps"] for p in r["curve"]]
         label = f"{r['row'].replace(' on insertion', '')} s{r['seed']}"
@@ -312,8 +312,9 @@ def plot_curves() -> None:
         a2.plot(x, [p.get("max_stage", 0) for p in r["curve"]], marker="o", label=label)
     a1.set(xlabel="env steps", ylabel="strict success (insertion, 10 ep.)", ylim=(-0.02, 1.02))
     a2.set(xlabel="env steps", ylabel="mean max stage (0-4)", ylim=(0, 4.1))
-    a1.legend(fontsize=7)
-    fig.tight_layout()
+    handles, labels = a1.get_legend_handles_labels()
+    fig.tight_layout(rect=(0, 0.065 * len(runs) / 4, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
     fig.savefig(CURVES, dpi=120)
 
 
