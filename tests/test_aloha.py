@@ -279,7 +279,7 @@ def test_a_diverged_physics_step_ends_the_episode_not_the_run(caplog):
     assert "physics_error" not in info
 
 
-def test_the_vector_env_reports_which_episode_a_physics_error_cut_off(caplog):
+def test_the_vector_env_reports_which_episode_a_physics_error_cut_off():
     venv = ChunkVecEnv(task_env_fns("aloha/insertion", envs_per_task=2), num_workers=0)
     try:
         obs = venv.reset_envs([0, 1], [ResetSpec(seed=0), ResetSpec(seed=1)])
