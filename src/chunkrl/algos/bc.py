@@ -136,7 +136,7 @@ BC_PRESETS: dict[str, BCConfig] = {
     ),
     # ACT on 50 ALOHA demos (pass --dataset for Insertion): sizes that train here at
     # ~20 updates/s (BENCHMARKS.md); one update thread, as fast as two here (290 vs 295 s)
-    # and the bits of the stored ACT rows (two threads sum LayerNorm grads in another order)
+    # and the bits of the stored ACT rows (two threads give another ACT: BENCHMARKS.md)
     "aloha-act": BCConfig(
         run=RunConfig(run_dir=Path("runs/bc"), checkpoint_every=5_000, num_threads=1),
         dataset=Path("runs/demos/aloha_transfer_cube_50.h5"),
