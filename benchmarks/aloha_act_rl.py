@@ -11,6 +11,9 @@
     .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --levels chunk action \
         --trainable residual --actor-lr 1e-4 --chunk 20 --seeds 1 2
     .venv/bin/python benchmarks/aloha_act_rl.py --rows bc-insertion --seeds 1 0
+    .venv/bin/python benchmarks/aloha_act_rl.py --rows bc-insertion --demos 200 --seeds 0 1
+    .venv/bin/python benchmarks/aloha_act_rl.py --rows in-task --trainable residual \
+        --actor-lr 1e-4 --chunk 20 --steps 2000000 --act-preset aloha-act-18k --seeds 0 1 2
     .venv/bin/python benchmarks/aloha_act_rl.py --table
 
 Rows (strict and gym-aloha success, mean max stage and return over 50 evaluation episodes,
@@ -20,8 +23,9 @@ held-out seeds; one MP4 each):
   cross:    ACT (cube) + chunk-PPO / action-PPO on insertion, each back on cube (retention)
   in-task:  ACT (insertion) + chunk-PPO on insertion
 The RL rows first train and evaluate the ACT they start from when its rows are not stored.
-Demos: 50 scripted episodes per task (`chunkrl collect`, into runs/bench/aloha/). ACT:
-`chunkrl train --preset aloha-act` per task and seed. PPO: `chunkrl finetune --preset
+Demos: 50 scripted episodes per task (`chunkrl collect`, into runs/bench/aloha/; `--demos`
+for more). ACT: `chunkrl train --preset aloha-act` (`--act-preset aloha-act-18k`: 3x the
+updates) per task and seed. PPO: `chunkrl finetune --preset
 aloha-chunk | aloha-action --ppo.trainable <mode>` with the run's seed. Each row appends to
 benchmarks/results/aloha_act_rl.json; `--table` prints the stored rows (mean ± std over
 seeds, a bootstrap 95 % interval over the pooled episodes) and plots the learning curves.
@@ -35,7 +39,7 @@ import fcntl
 import json
 import platform
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from datetime import date
 from pathlib import Path
 
@@ -53,6 +57,8 @@ RESULTS = Path("benchmarks/results/aloha_act_rl.json")
 CURVES = Path("benchmarks/results/aloha_act_rl_curves.png")
 TASKS = ("transfer_cube", "insertion")
 EPISODES = 50
+DEMOS = 50
+"""Scripted demos per task an ACT learns from; rows from another count name theirs."""
 DEFAULT_STEPS = 1_000_000
 """PPO env steps of a run; rows run for another budget name theirs."""
 BC_K = (20, 8)
@@ -60,19 +66,42 @@ BC_K = (20, 8)
 its first 8 actions (k = 8)."""
 
 
-def demos(task: str) -> Path:
-    path = ROOT / f"demos_{task}_50.h5"
+def demos(task: str, n: int = DEMOS) -> Path:
+    """`chunkrl collect --env aloha/<task> --episodes-per-task n` (seeds 0, 1, ...: a larger
+    set contains the 50-demo set)."""
+    path = ROOT / f"demos_{task}_{n}.h5"
     if not path.exists():
-        collect_demos(CollectConfig(env=f"aloha/{task}", out=path, episodes_per_task=50))
+        collect_demos(CollectConfig(env=f"aloha/{task}", out=path, episodes_per_task=n))
     return path
 
 
-def act(task: str, seed: int) -> Path:
-    """`chunkrl train --preset aloha-act --dataset <task demos>` (reused if it exists)."""
-    run_dir = ROOT / f"act_{task}_seed{seed}"
+@dataclass(frozen=True)
+class ActRecipe:
+    """How an ACT is trained: BC preset `preset` on `demos` scripted demos per task. Rows
+    from another recipe than `aloha-act` on 50 demos say which in their names."""
+
+    demos: int = DEMOS
+    preset: str = "aloha-act"
+
+    def label(self, src: str) -> str:
+        """The ACT's name in a row: ACT (insertion), ACT (insertion, 200 demos), ..."""
+        tags = [f"{self.demos} demos"] if self.demos != DEMOS else []
+        if self.preset != "aloha-act":
+            tags.append(f"{BC_PRESETS[self.preset].optim.steps // 1000} k updates")
+        return f"ACT ({', '.join([src, *tags])})"
+
+    def run_dir(self, task: str, seed: int) -> Path:
+        tags = f"_{self.demos}demos" if self.demos != DEMOS else ""
+        tags += f"_{self.preset}" if self.preset != "aloha-act" else ""
+        return ROOT / f"act_{task}{tags}_seed{seed}"
+
+
+def act(task: str, seed: int, recipe: ActRecipe = ActRecipe()) -> Path:
+    """`chunkrl train --preset <recipe's> --dataset <task demos>` (reused if it exists)."""
+    run_dir = recipe.run_dir(task, seed)
     if not (run_dir / "policy.safetensors").exists():
-        cfg = copy.deepcopy(BC_PRESETS["aloha-act"])
-        cfg = replace(cfg, dataset=demos(task))
+        cfg = copy.deepcopy(BC_PRESETS[recipe.preset])
+        cfg = replace(cfg, dataset=demos(task, recipe.demos))
         cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
         cfg.eval = replace(cfg.eval, episodes=0)  # the rows below evaluate it
         t0 = time.time()
@@ -121,20 +150,34 @@ def eval_row(row: str, seed: int, policy_path: Path, task: str, extra: dict) -> 
     return result
 
 
-def bc_rows(seed: int, which=("cube", "cube zero-shot", "insertion"), missing_only=False) -> None:
+def recipe_info(recipe: ActRecipe) -> dict:
+    """What a row stores of its ACT's recipe."""
+    return {"act_demos": recipe.demos, "act_preset": recipe.preset}
+
+
+def bc_rows(
+    seed: int, which=("cube", "cube zero-shot", "insertion"), missing_only=False, recipe=ActRecipe()
+) -> None:
     """The ACT rows of `seed` (`missing_only`: those not stored yet)."""
     rows = {
-        "cube": ("transfer_cube", "transfer_cube", "ACT (cube) on cube"),
-        "cube zero-shot": ("transfer_cube", "insertion", "ACT (cube) zero-shot on insertion"),
-        "insertion": ("insertion", "insertion", "ACT (insertion) on insertion"),
+        "cube": ("transfer_cube", "transfer_cube", "cube", "on cube"),
+        "cube zero-shot": ("transfer_cube", "insertion", "cube", "zero-shot on insertion"),
+        "insertion": ("insertion", "insertion", "insertion", "on insertion"),
     }
     done = {(r["row"], r["seed"]) for r in stored_runs()} if missing_only else set()
-    for trained_on, task, row in (rows[w] for w in which):
-        path = act(trained_on, seed)
+    for trained_on, task, src, where in (rows[w] for w in which):
+        row = f"{recipe.label(src)} {where}"
+        path = act(trained_on, seed, recipe)
         secs = float((path.parent / "train_seconds.txt").read_text())
         for k in BC_K:
             if (f"{row}, k={k}", seed) not in done:
-                eval_row(f"{row}, k={k}", seed, path, task, {"train_seconds": secs, "k": k})
+                eval_row(
+                    f"{row}, k={k}",
+                    seed,
+                    path,
+                    task,
+                    {"train_seconds": secs, "k": k, **recipe_info(recipe)},
+                )
 
 
 def ppo(
@@ -183,25 +226,27 @@ def start_success(policy_path: Path, task: str) -> float:
 LEVELS = {"chunk": ("chunk-PPO", "aloha-chunk"), "action": ("action-PPO", "aloha-action")}
 
 
-def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels) -> None:
+def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels, recipe=ActRecipe()) -> None:
     cross = which == "cross"
-    bc_rows(seed, ("cube", "cube zero-shot") if cross else ("insertion",), missing_only=True)
-    init = act("transfer_cube" if cross else "insertion", seed)
+    which_bc = ("cube", "cube zero-shot") if cross else ("insertion",)
+    bc_rows(seed, which_bc, missing_only=True, recipe=recipe)
+    init = act("transfer_cube" if cross else "insertion", seed, recipe)
     # the start as it is now: an ACT retrained by later code or on another CPU can differ
     # from the one the stored ACT rows measured
     start = start_success(init, "insertion")
     for label, preset in (LEVELS[level] for level in levels):
-        src = "cube" if cross else "insertion"
+        src = recipe.label("cube" if cross else "insertion")
         mode = trainable + (f", lr {actor_lr:g}" if actor_lr is not None else "")
         if chunk is not None and label == "chunk-PPO":
             mode += f", k={chunk}"
         if steps != DEFAULT_STEPS:
             mode += f", {steps // 1000} k steps"
-        name = f"{label} [{mode}] from ACT ({src})"
+        name = f"{label} [{mode}] from {src}"
         r = ppo(init, preset, trainable, seed, steps, _slug(name), actor_lr, chunk)
-        info = {k: v for k, v in r.items() if k != "policy"} | {"init_strict_success": start}
+        info = {k: v for k, v in r.items() if k != "policy"}
+        info |= {"init_strict_success": start, **recipe_info(recipe)}
         eval_row(
-            f"ACT ({src}) + {label} [{mode}] on insertion",
+            f"{src} + {label} [{mode}] on insertion",
             seed,
             r["policy"],
             "insertion",
@@ -209,7 +254,7 @@ def rl_rows(which, seed, trainable, steps, actor_lr, chunk, levels) -> None:
         )
         if cross:
             eval_row(
-                f"ACT ({src}) + {label} [{mode}] back on cube",
+                f"{src} + {label} [{mode}] back on cube",
                 seed,
                 r["policy"],
                 "transfer_cube",
@@ -337,21 +382,37 @@ def main() -> None:
     ap.add_argument(
         "--levels", nargs="+", choices=list(LEVELS), help="default: cross both, in-task chunk"
     )
+    ap.add_argument(
+        "--demos", type=int, default=DEMOS, help="scripted demos per task the ACTs learn from"
+    )
+    ap.add_argument(
+        "--act-preset", default="aloha-act", choices=[p for p in BC_PRESETS if "act" in p]
+    )
     ap.add_argument("--table", action="store_true", help="print the stored rows, plot curves")
     args = ap.parse_args()
     if args.table:
         print(table())
         plot_curves()
         return
+    recipe = ActRecipe(args.demos, args.act_preset)
     for seed in args.seeds:
         for which in args.rows:
             if which == "bc":
-                bc_rows(seed)
+                bc_rows(seed, recipe=recipe)
             elif which == "bc-insertion":
-                bc_rows(seed, ("insertion",))
+                bc_rows(seed, ("insertion",), recipe=recipe)
             else:
                 levels = args.levels or (("chunk", "action") if which == "cross" else ("chunk",))
-                rl_rows(which, seed, args.trainable, args.steps, args.actor_lr, args.chunk, levels)
+                rl_rows(
+                    which,
+                    seed,
+                    args.trainable,
+                    args.steps,
+                    args.actor_lr,
+                    args.chunk,
+                    levels,
+                    recipe,
+                )
 
 
 if __name__ == "__main__":

@@ -232,3 +232,15 @@ def test_obs_noise_perturbs_the_state_but_not_the_task_one_hot(mt10_demos, tmp_p
     assert 0.3 < ratio < 0.5, ratio
     with pytest.raises(ConfigError, match="obs_noise must be >= 0"):
         train_bc(_cfg(mt10_demos, tmp_path / "bad", obs_noise=-1.0))
+
+
+def test_bc_presets_validate_and_the_long_act_differs_only_in_its_updates():
+    from dataclasses import asdict, replace
+
+    from chunkrl.algos import BC_PRESETS
+
+    for preset in BC_PRESETS.values():
+        preset.validate()
+    act, long_act = BC_PRESETS["aloha-act"], BC_PRESETS["aloha-act-18k"]
+    assert long_act.optim.steps == 3 * act.optim.steps == 18_000
+    assert asdict(replace(long_act, optim=act.optim)) == asdict(act)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -164,6 +164,11 @@ BC_PRESETS: dict[str, BCConfig] = {
         eval=BCEvalConfig(episodes=50, executor="closed_loop"),
     ),
 }
+# the same ACT trained 3x longer (~15 min here): 6 000 updates leave it under-fitted
+# (Insertion, 50 demos, strict success k = 20: 0.40 / 0.38 -> 0.70 / ... on seeds 0 / 1)
+BC_PRESETS["aloha-act-18k"] = replace(
+    BC_PRESETS["aloha-act"], optim=replace(BC_PRESETS["aloha-act"].optim, steps=18_000)
+)
 
 
 def subsample_demos(episodes: list[Episode], per_task: int | None) -> list[Episode]:
