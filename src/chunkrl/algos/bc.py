@@ -165,7 +165,8 @@ BC_PRESETS: dict[str, BCConfig] = {
     ),
 }
 # the same ACT trained 3x longer (~15 min here): 6 000 updates leave it under-fitted
-# (Insertion, 50 demos, strict success k = 20: 0.40 / 0.38 -> 0.70 / ... on seeds 0 / 1)
+# (Insertion, 50 demos, strict success k = 20, seeds 0 / 1 / 2: 0.40 / 0.38 / 0.48 -> 0.70 /
+# 0.60 / 0.64; BENCHMARKS.md)
 BC_PRESETS["aloha-act-18k"] = replace(
     BC_PRESETS["aloha-act"], optim=replace(BC_PRESETS["aloha-act"].optim, steps=18_000)
 )
