@@ -341,6 +341,7 @@ def table() -> str:
 
 
 def plot_curves() -> None:
+    """One colour per row, one line style per seed (the legend names each row once)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -349,16 +350,22 @@ def plot_curves() -> None:
     runs = [r for r in json.loads(RESULTS.read_text())["runs"] if r.get("curve")]
     if not runs:
         return
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4 + 0.13 * len(runs)))
+    rows = list(dict.fromkeys(r["row"] for r in runs))
+    colours = plt.get_cmap("tab20")
+    styles = ("-", "--", ":", "-.")
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5 + 0.15 * len(rows)))
     for r in runs:
         x = [p["env_steps"] for p in r["curve"]]
-        label = f"{r['row'].replace(' on insertion', '')} s{r['seed']}"
-        a1.plot(x, [p["success"] for p in r["curve"]], marker="o", label=label)
-        a2.plot(x, [p.get("max_stage", 0) for p in r["curve"]], marker="o", label=label)
+        i = rows.index(r["row"])
+        style = {"color": colours(i % 20), "ls": styles[r["seed"] % 4], "marker": "o", "ms": 3}
+        a1.plot(x, [p["success"] for p in r["curve"]], **style)
+        a2.plot(x, [p.get("max_stage", 0) for p in r["curve"]], **style)
     a1.set(xlabel="env steps", ylabel="strict success (insertion, 10 ep.)", ylim=(-0.02, 1.02))
     a2.set(xlabel="env steps", ylabel="mean max stage (0-4)", ylim=(0, 4.1))
-    handles, labels = a1.get_legend_handles_labels()
-    fig.tight_layout(rect=(0, 0.065 * len(runs) / 4, 1, 1))
+    handles = [plt.Line2D([], [], color=colours(i % 20), lw=3) for i in range(len(rows))]
+    handles += [plt.Line2D([], [], color="k", ls=ls) for ls in styles[:3]]
+    labels = [row.replace(" on insertion", "") for row in rows] + ["seed 0", "seed 1", "seed 2"]
+    fig.tight_layout(rect=(0, 0.09 * (len(rows) + 3) / 4, 1, 1))
     fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
     fig.savefig(CURVES, dpi=120)
 
