@@ -253,7 +253,7 @@ PRESETS["aloha-action"] = replace(
 # what moved the Insertion ACT (0.40 / 0.38 / 0.48 -> 0.90 / 0.82 / 0.94 in 2 M steps; seeds
 # 0 / 1 gave 0.78 / 0.72 in 1 M): a residual MLP on the frozen ACT's chunk at 1e-4 (3e-5 did not move in 200 k
 # steps, 3e-4 collapsed), over the ACT's whole 20-action chunk (at k = 8, 1 M: 0.54 / 0.70);
-# ~2 080 steps an iteration
+# ~2 080 steps an iteration; from the aloha-act-18k ACTs (0.70 / 0.60 / 0.64) it ends at 0.90 / 0.94 / 0.86
 PRESETS["aloha-residual"] = replace(
     PRESETS["aloha-chunk"],
     ppo=replace(
