@@ -440,3 +440,27 @@ def test_schedulers_say_which_envs_run_and_when_they_change():
     other = AdaptiveTasks(tasks, workers, num_active=4, floor=0.05, every=3)
     other.load_state(adaptive.state())
     assert other.active_envs().tolist() == active.tolist()
+
+
+def test_the_trainers_adamw_takes_the_same_steps_as_torchs_default():
+    """The trainers' multi-tensor AdamW must not move a stored result: its weights after 30
+    steps (two learning rates, weight decay, clipped gradients) equal the default's bit for bit."""
+    from chunkrl.algos.training_state import adamw
+
+    def train(make_opt) -> torch.Tensor:
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(9, 32), torch.nn.Tanh(), torch.nn.Linear(32, 5))
+        first, second = list(net.parameters())[:2], list(net.parameters())[2:]
+        opt = make_opt([{"params": first, "lr": 1e-3}, {"params": second, "lr": 3e-4}])
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(30):
+            opt.zero_grad()
+            (net(torch.randn(64, 9, generator=gen)) ** 2).mean().backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 0.5)
+            opt.step()
+        return torch.cat([p.detach().flatten() for p in net.parameters()])
+
+    ours = train(lambda groups: adamw(groups, weight_decay=1e-4))
+    default = train(lambda groups: torch.optim.AdamW(groups, weight_decay=1e-4))
+    assert adamw([torch.zeros(1, requires_grad=True)]).defaults["foreach"] is True
+    assert torch.equal(ours, default)

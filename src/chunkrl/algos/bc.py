@@ -19,6 +19,7 @@ import torch
 
 from chunkrl.algos.lifecycle import RunLifecycle
 from chunkrl.algos.run_dir import RunConfig
+from chunkrl.algos.training_state import adamw
 from chunkrl.core import ConfigError
 from chunkrl.core.validation import require_at_least, require_positive
 from chunkrl.data import make_chunk_windows, read_episodes
@@ -252,9 +253,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     run.start()
     policy = FAMILIES[cfg.policy.family](pcfg)  # after seeding: weights follow the seed
     policy.normalizer.fit(windows.obs, windows.actions[windows.mask])
-    opt = torch.optim.AdamW(
-        policy.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay
-    )
+    opt = adamw(policy.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     gens = {"batches": torch.Generator().manual_seed(cfg.run.seed)}
     start, curve = 0, {"train": [], "eval": [], "loss": []}
     resumed = run.resume({"policy": policy}, {"opt": opt}, gens)

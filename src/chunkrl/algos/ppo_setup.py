@@ -21,6 +21,7 @@ from chunkrl.algos.ppo_config import PPOConfig
 from chunkrl.algos.ppo_update import KLAnchor, SelfBC
 from chunkrl.algos.rollout import ChunkRolloutCollector
 from chunkrl.algos.starts import Chain, FreshGoals
+from chunkrl.algos.training_state import adamw
 from chunkrl.core import ConfigError
 from chunkrl.data import read_episodes
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
@@ -89,7 +90,7 @@ def build_parts(cfg: PPOConfig, inputs: PPOInputs, k: int) -> PPOParts:
     """After the run folder is set up and seeded (the order of construction is the order of
     random draws)."""
     ac = inputs.ac.train()
-    opt = torch.optim.AdamW(
+    opt = adamw(
         [
             {"params": ac.actor_parameters(), "lr": cfg.ppo.actor_lr},
             {"params": ac.critic_parameters(), "lr": cfg.ppo.critic_lr},

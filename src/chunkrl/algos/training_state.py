@@ -14,6 +14,14 @@ from chunkrl.core.errors import CheckpointError
 from chunkrl.core.io import load_tensors, save_tensors
 
 
+def adamw(params, **kwargs) -> torch.optim.AdamW:
+    """AdamW with its multi-tensor (foreach) kernels. On CPU torch defaults to one tensor at
+    a time; foreach gives the same bits (checked over 50 steps with weight decay and two
+    learning rates) in fewer, larger kernels. The fused kernel is faster still but rounds
+    differently, so it would move every stored result."""
+    return torch.optim.AdamW(params, foreach=True, **kwargs)
+
+
 def save_training_state(
     path: str | os.PathLike,
     modules: dict[str, nn.Module],
