@@ -1,0 +1,122 @@
+"""One lever on top of `aloha-residual` (in-task: the Insertion ACT, fine-tuned on Insertion)
+against the preset itself, on the same ACTs, seeds and machine.
+
+    .venv/bin/python benchmarks/aloha_lever_screen.py --name preset --seeds 0 1
+    .venv/bin/python benchmarks/aloha_lever_screen.py --name envs8 --env '{"envs_per_task": 8}' --seeds 0 1
+
+Each run is `chunkrl finetune --preset aloha-residual --env.name aloha/insertion
+--ppo.steps <steps>` with the lever's fields replaced (JSON per config group: `--env`,
+`--ppo`, `--bc`), from benchmarks/aloha_act_rl.py's Insertion ACT of the seed (trained first
+when missing), then the strict success of 50 held-out episodes executing whole chunks (the
+ACT-RL table's evaluation). A row per run is appended to
+benchmarks/results/aloha_pilots.json; run folders in runs/bench/aloha/screen/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import replace
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+import aloha_act_rl as act_rl  # noqa: E402
+
+from chunkrl.algos import PPO_PRESETS, finetune  # noqa: E402
+from chunkrl.eval import evaluate  # noqa: E402
+from chunkrl.policies import load_policy  # noqa: E402
+
+PILOTS = Path("benchmarks/results/aloha_pilots.json")
+PRESET = "aloha-residual"
+
+
+def lever_config(init: Path, seed: int, steps: int, name: str, groups: dict):
+    """The preset with `groups` ({"env": {...}, "ppo": {...}, "bc": {...}}) replaced."""
+    cfg = copy.deepcopy(PPO_PRESETS[PRESET])
+    for group, fields in groups.items():
+        setattr(cfg, group, replace(getattr(cfg, group), **fields))
+    cfg = replace(cfg, init=init)
+    cfg.env = replace(cfg.env, name="aloha/insertion")
+    cfg.ppo = replace(cfg.ppo, steps=steps)
+    cfg.eval = replace(cfg.eval, final_episodes=0)  # the 50 episodes below
+    run_dir = act_rl.ROOT / "screen" / f"{name}_seed{seed}"
+    cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
+    return cfg
+
+
+def command(seed: int, steps: int, groups: dict) -> str:
+    flags = "".join(
+        f" --{g}.{k.replace('_', '-')} {v}"
+        for g, fields in groups.items()
+        for k, v in fields.items()
+    )
+    return (
+        f"chunkrl finetune --preset {PRESET} --init runs/bench/aloha/act_insertion_seed{seed}/"
+        f"policy.safetensors --env.name aloha/insertion --ppo.steps {steps}{flags} "
+        f"--run.seed {seed}; 50 episodes at k = 20 (benchmarks/aloha_lever_screen.py)"
+    )
+
+
+def screen_seed(name: str, seed: int, steps: int, groups: dict) -> dict:
+    init = act_rl.act("insertion", seed)
+    start = act_rl.start_success(init, "insertion")
+    t0 = time.time()
+    cfg = lever_config(init, seed, steps, name, groups)
+    r = finetune(cfg)
+    seconds = time.time() - t0
+    results = evaluate(
+        load_policy(cfg.run.run_dir / "policy.safetensors"),
+        "aloha/insertion",
+        act_rl.EPISODES,
+        executor_kwargs={"n_exec": cfg.ppo.chunk},
+        progress=False,
+    )
+    return {
+        "run": f"screen_{name}",
+        "lever": groups,
+        "init": str(init),
+        "init_strict_success": start,
+        "preset": PRESET,
+        "seed": seed,
+        "steps": steps,
+        "eval_curve_10ep": [[p["env_steps"], p["success"]] for p in r["history"]],
+        "final_episodes": act_rl.EPISODES,
+        "final_strict_success": float(np.mean([x.success for x in results])),
+        "train_seconds": round(seconds, 1),
+        "command": command(seed, steps, groups),
+        "date": date.today().isoformat(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--name", required=True, help="the lever's name in the rows")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--steps", type=int, default=1_000_000)
+    for group in ("env", "ppo", "bc"):
+        ap.add_argument(f"--{group}", type=json.loads, default={}, help="JSON fields")
+    args = ap.parse_args()
+    groups = {g: getattr(args, g) for g in ("env", "ppo", "bc") if getattr(args, g)}
+    for seed in args.seeds:
+        row = screen_seed(args.name, seed, args.steps, groups)
+        pilots = json.loads(PILOTS.read_text())
+        pilots["runs"].append(row)
+        PILOTS.write_text(json.dumps(pilots, indent=1) + "\n")
+        print(
+            f"{args.name} seed {seed}: strict {row['final_strict_success']:.2f} from "
+            f"{row['init_strict_success']:.2f}, {row['train_seconds'] / 60:.1f} min",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
