@@ -1,7 +1,8 @@
 """Refactor-invariance fixture: a short fixed-seed MT10 `finetune` with goal replay and demo
 starts on. `record(run_dir)` runs it and returns what must not change when the code is
 reshaped: the losses and buffer scalars per iteration, every goal the envs were reset on (the throughput probe's aside), and
-a hash of the final weights. `python tests/invariance.py` re-records tests/data/."""
+the final weights (a hash and per-tensor sums), with the CPU it was recorded on: float
+results are bit-exact only on one CPU kind. `python tests/invariance.py` re-records tests/data/."""
 
 from __future__ import annotations
 
@@ -34,6 +35,33 @@ def weights_hash(path: Path) -> str:
         hashlib.sha256(t.contiguous().numpy().tobytes()).hexdigest() for t in tensors.values()
     )
     return hashlib.sha256("".join(digests).encode()).hexdigest()
+
+
+def weights_sums(path: Path) -> list[list[float]]:
+    """Per tensor (size, sum, sum of squares), sorted: comparable within a tolerance on a CPU
+    whose float kernels round otherwise than the recording one's."""
+    from chunkrl.policies import load_tensors
+
+    tensors, _ = load_tensors(path)
+    rows = [
+        [t.numel(), t.double().sum().item(), t.double().square().sum().item()]
+        for t in tensors.values()
+    ]
+    return sorted(rows)
+
+
+def cpu_kind() -> str:
+    """What the float bits depend on: the ISA torch dispatches to and the CPU model."""
+    import platform
+
+    import torch
+
+    model = platform.processor()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        names = [line for line in cpuinfo.read_text().splitlines() if line.startswith("model name")]
+        model = names[0].split(":", 1)[1].strip() if names else model
+    return f"{platform.machine()} {torch.backends.cpu.get_cpu_capability()} {model}"
 
 
 def tb_scalars(run_dir: Path) -> dict:
@@ -76,6 +104,8 @@ def record(run_dir: Path, finetune_kwargs) -> dict:
         "scalars": tb_scalars(run_dir),
         "goals": goals,
         "weights": weights_hash(Path(out["policy"])),
+        "weights_sums": weights_sums(Path(out["policy"])),
+        "cpu": cpu_kind(),
     }
 
 

@@ -1,9 +1,12 @@
-"""The reshaped PPO code reproduces a run recorded before it was reshaped, bit for bit
-(tests/invariance.py records it; re-record only for an intended change of behaviour)."""
+"""The reshaped PPO code reproduces a run recorded before it was reshaped: bit for bit on the
+CPU kind it was recorded on, and elsewhere the same env steps and goals with every loss and
+weight sum within 1e-4 (another CPU's float kernels round otherwise).
+tests/invariance.py records it; re-record only for an intended change of behaviour."""
 
 import json
+import math
 
-from invariance import EXPECTED, record
+from invariance import EXPECTED, cpu_kind, record
 
 from chunkrl.algos import PPOConfig, RunConfig, finetune
 from chunkrl.algos.ppo_config import (
@@ -38,6 +41,16 @@ def test_reshaped_ppo_reproduces_the_recorded_run(tmp_path):
     got = json.loads(json.dumps(record(tmp_path / "run", run_fixture)))
     assert got["env_steps"] == expected["env_steps"]
     assert got["goals"] == expected["goals"]
+    if got["cpu"] == expected["cpu"]:
+        for tag, points in expected["scalars"].items():
+            assert got["scalars"][tag] == points, tag
+        assert got["weights"] == expected["weights"]
+        return
+    print(f"recorded on {expected['cpu']}, running on {cpu_kind()}: comparing within 1e-4")
     for tag, points in expected["scalars"].items():
-        assert got["scalars"][tag] == points, tag
-    assert got["weights"] == expected["weights"]
+        assert [p[0] for p in got["scalars"][tag]] == [p[0] for p in points], tag
+        for (_, want), (_, value) in zip(points, got["scalars"][tag]):
+            assert math.isclose(value, want, rel_tol=1e-4, abs_tol=1e-6), (tag, value, want)
+    for want, value in zip(expected["weights_sums"], got["weights_sums"], strict=True):
+        assert value[0] == want[0]
+        assert all(math.isclose(v, w, rel_tol=1e-4, abs_tol=1e-6) for v, w in zip(value, want))
