@@ -233,12 +233,13 @@ class SlowEnv(CountingEnv):
 
 def test_vector_env_reports_the_busiest_workers_simulator_time():
     """`sim_wall` is the busiest worker's simulation time in the call: the envs of one
-    worker add up, the workers run side by side."""
-    fns = [lambda: SlowEnv(0.004)] * 2 + [lambda: SlowEnv(0.001)] * 2
+    worker add up, the workers run side by side. The fast envs' 5 ms leave 45 ms for a
+    loaded machine's late wake-ups (20 ms of slack failed beside a training run)."""
+    fns = [lambda: SlowEnv(0.01)] * 2 + [lambda: SlowEnv(0.001)] * 2
     with ChunkVecEnv(fns, num_workers=2) as venv:
         venv.reset()
         s = venv.step(np.zeros((4, 5, 2)))
-    assert s.sim_seconds[:2].min() >= 0.02 and s.sim_seconds[2:].max() < 0.02
+    assert s.sim_seconds[:2].min() >= 0.05 and s.sim_seconds[2:].max() < 0.05
     assert s.sim_wall == pytest.approx(s.sim_seconds[:2].sum())
     assert s.select(np.array([2, 3])).sim_wall == s.sim_wall
 
