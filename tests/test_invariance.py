@@ -52,5 +52,8 @@ def test_reshaped_ppo_reproduces_the_recorded_run(tmp_path):
         for (_, want), (_, value) in zip(points, got["scalars"][tag]):
             assert math.isclose(value, want, rel_tol=1e-4, abs_tol=1e-6), (tag, value, want)
     for want, value in zip(expected["weights_sums"], got["weights_sums"], strict=True):
-        assert value[0] == want[0]
-        assert all(math.isclose(v, w, rel_tol=1e-4, abs_tol=1e-6) for v, w in zip(value, want))
+        size, total, squares = want
+        assert value[0] == size
+        # a sum can cancel to near 0: its tolerance scales with the tensor's size, not the sum
+        assert math.isclose(value[1], total, abs_tol=1e-4 * math.sqrt(size * squares) + 1e-6)
+        assert math.isclose(value[2], squares, rel_tol=1e-4, abs_tol=1e-6)

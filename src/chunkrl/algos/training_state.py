@@ -16,8 +16,8 @@ from chunkrl.core.io import load_tensors, save_tensors
 
 def adamw(params, **kwargs) -> torch.optim.AdamW:
     """AdamW with its multi-tensor (foreach) kernels. On CPU torch defaults to one tensor at
-    a time; foreach gives the same bits (checked over 50 steps with weight decay and two
-    learning rates) in fewer, larger kernels. The fused kernel is faster still but rounds
+    a time; foreach gives the same bits (tests/test_rl_parts.py: weight decay, two learning
+    rates, clipped gradients) in fewer, larger kernels. The fused kernel is faster still but rounds
     differently, so it would move every stored result."""
     return torch.optim.AdamW(params, foreach=True, **kwargs)
 
