@@ -18,7 +18,10 @@ def run_cli(*args, cwd=None):
     )
 
 
-def test_cli_end_to_end(tmp_path):
+def test_cli_end_to_end(tmp_path, capsys):
+    """collect -> train -> eval -> finetune; the first through `python -m chunkrl.cli` in a
+    subprocess (the entry point), the rest through `main` here (a subprocess costs ~4 s of
+    imports each)."""
     demos = tmp_path / "d.h5"
     r = run_cli(
         "collect", "--env", "metaworld/mt10", "--episodes-per-task", "2", "--out", str(demos)
@@ -26,23 +29,11 @@ def test_cli_end_to_end(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "expert success" in r.stdout and demos.exists()
     run = tmp_path / "run"
-    r = run_cli(
-        "train",
-        "--dataset",
-        str(demos),
-        "--run.run-dir",
-        str(run),
-        "--optim.steps",
-        "200",
-        "--policy.hidden",
-        "64",
-        "64",
-        "--eval.episodes",
-        "1",
-        "--run.no-progress",
+    rc = main(
+        ["train", "--dataset", str(demos), "--run.run-dir", str(run), "--optim.steps", "200"]
+        + ["--policy.hidden", "64", "64", "--eval.episodes", "1", "--run.no-progress"]
     )
-    assert r.returncode == 0, r.stderr
-    assert "| **mean** | 10 |" in r.stdout
+    assert rc == 0 and "| **mean** | 10 |" in capsys.readouterr().out
     for f in [
         "config.json",
         "policy.safetensors",
@@ -54,49 +45,22 @@ def test_cli_end_to_end(tmp_path):
     ]:
         assert (run / f).exists(), f
     assert list((run / "tb").glob("events.*"))
-    r = run_cli(
-        "eval",
-        "--checkpoint",
-        str(run / "policy.safetensors"),
-        "--episodes",
-        "1",
-        "--tasks",
-        "reach-v3",
-        "--executor",
-        "temporal_ensemble",
-        "--video",
-        "1",
-        "--no-progress",
+    rc = main(
+        ["eval", "--checkpoint", str(run / "policy.safetensors"), "--episodes", "1"]
+        + ["--tasks", "reach-v3", "--executor", "temporal_ensemble", "--video", "1"]
+        + ["--no-progress"]
     )
-    assert r.returncode == 0, r.stderr
+    assert rc == 0
     assert list((run / "eval_temporal_ensemble" / "videos").glob("reach-v3_seed*.mp4"))
     ppo = tmp_path / "ppo"
-    r = run_cli(
-        "finetune",
-        "--preset",
-        "mt10-500k",
-        "--init",
-        str(run / "policy.safetensors"),
-        "--run.run-dir",
-        str(ppo),
-        "--run.num-workers",
-        "0",
-        "--env.tasks",
-        "reach-v3",
-        "--env.envs-per-task",
-        "1",
-        "--env.max-envs-per-task",
-        "1",
-        "--ppo.steps",
-        "300",
-        "--eval.every",
-        "0",
-        "--eval.final-episodes",
-        "1",
-        "--run.no-progress",
+    rc = main(
+        ["finetune", "--preset", "mt10-500k", "--init", str(run / "policy.safetensors")]
+        + ["--run.run-dir", str(ppo), "--run.num-workers", "0", "--env.tasks", "reach-v3"]
+        + ["--env.envs-per-task", "1", "--env.max-envs-per-task", "1", "--ppo.steps", "300"]
+        + ["--eval.every", "0", "--eval.final-episodes", "1", "--run.no-progress"]
     )
-    assert r.returncode == 0, r.stderr
-    assert "rollout throughput" in r.stdout and (ppo / "learning_curve.png").exists()
+    assert rc == 0 and "rollout throughput" in capsys.readouterr().out
+    assert (ppo / "learning_curve.png").exists()
 
 
 def _one_line_error(capsys, rc):
