@@ -37,17 +37,16 @@ def weights_hash(path: Path) -> str:
     return hashlib.sha256("".join(digests).encode()).hexdigest()
 
 
-def weights_sums(path: Path) -> list[list[float]]:
-    """Per tensor (size, sum, sum of squares), sorted: comparable within a tolerance on a CPU
+def weights_sums(path: Path) -> dict[str, list[float]]:
+    """Per tensor name (size, sum, sum of squares): comparable within a tolerance on a CPU
     whose float kernels round otherwise than the recording one's."""
     from chunkrl.policies import load_tensors
 
     tensors, _ = load_tensors(path)
-    rows = [
-        [t.numel(), t.double().sum().item(), t.double().square().sum().item()]
-        for t in tensors.values()
-    ]
-    return sorted(rows)
+    return {
+        name: [t.numel(), t.double().sum().item(), t.double().square().sum().item()]
+        for name, t in sorted(tensors.items())
+    }
 
 
 def cpu_kind() -> str:

@@ -51,9 +51,10 @@ def test_reshaped_ppo_reproduces_the_recorded_run(tmp_path):
         assert [p[0] for p in got["scalars"][tag]] == [p[0] for p in points], tag
         for (_, want), (_, value) in zip(points, got["scalars"][tag]):
             assert math.isclose(value, want, rel_tol=1e-4, abs_tol=1e-6), (tag, value, want)
-    for want, value in zip(expected["weights_sums"], got["weights_sums"], strict=True):
-        size, total, squares = want
-        assert value[0] == size
+    assert got["weights_sums"].keys() == expected["weights_sums"].keys()
+    for name, (size, total, squares) in expected["weights_sums"].items():
+        value = got["weights_sums"][name]
+        assert value[0] == size, name
         # a sum can cancel to near 0: its tolerance scales with the tensor's size, not the sum
-        assert math.isclose(value[1], total, abs_tol=1e-4 * math.sqrt(size * squares) + 1e-6)
-        assert math.isclose(value[2], squares, rel_tol=1e-4, abs_tol=1e-6)
+        assert math.isclose(value[1], total, abs_tol=1e-4 * math.sqrt(size * squares) + 1e-6), name
+        assert math.isclose(value[2], squares, rel_tol=1e-4, abs_tol=1e-6), name
