@@ -6,7 +6,7 @@ against the preset itself, on the same ACTs, seeds and machine.
 
 Each run is `chunkrl finetune --preset aloha-residual --env.name aloha/insertion
 --ppo.steps <steps>` with the lever's fields replaced (JSON per config group: `--env`,
-`--ppo`, `--bc`), from benchmarks/aloha_act_rl.py's Insertion ACT of the seed (trained first
+`--ppo`, `--bc`, `--starts`), from benchmarks/aloha_act_rl.py's Insertion ACT of the seed (trained first
 when missing), then the strict success of 50 held-out episodes executing whole chunks (the
 ACT-RL table's evaluation). A row per run is appended to
 benchmarks/results/aloha_pilots.json; run folders in runs/bench/aloha/screen/.
@@ -39,7 +39,7 @@ PRESET = "aloha-residual"
 
 
 def lever_config(init: Path, seed: int, steps: int, name: str, groups: dict):
-    """The preset with `groups` ({"env": {...}, "ppo": {...}, "bc": {...}}) replaced."""
+    """The preset with `groups` ({"env": {...}, "ppo": {...}, ...}) replaced."""
     cfg = copy.deepcopy(PPO_PRESETS[PRESET])
     for group, fields in groups.items():
         setattr(cfg, group, replace(getattr(cfg, group), **fields))
@@ -97,16 +97,59 @@ def screen_seed(name: str, seed: int, steps: int, groups: dict) -> dict:
     }
 
 
+def reeval_seed(name: str, seed: int, episodes: int) -> dict:
+    """The strict success of run `name`'s final policy of `seed` on more held-out episodes (the
+    first 50 are the screen's own; the same starts for every run: paired comparisons)."""
+    run_dir = act_rl.ROOT / "screen" / f"{name}_seed{seed}"
+    cfg = json.loads((run_dir / "config.json").read_text())
+    t0 = time.time()
+    results = evaluate(
+        load_policy(run_dir / "policy.safetensors"),
+        "aloha/insertion",
+        episodes,
+        executor_kwargs={"n_exec": cfg["ppo"]["chunk"]},
+        progress=False,
+    )
+    success = [bool(x.success) for x in results]
+    return {
+        "run": f"screen_{name}",
+        "reeval_of_seed": seed,
+        "final_episodes": episodes,
+        "final_strict_success": float(np.mean(success)),
+        "first_50_strict_success": float(np.mean(success[:50])),
+        "episode_success": "".join("1" if x else "0" for x in success),  # seed order
+        "eval_seconds": round(time.time() - t0, 1),
+        "command": f"benchmarks/aloha_lever_screen.py --name {name} --seeds {seed} "
+        f"--reeval {episodes}",
+        "date": date.today().isoformat(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--name", required=True, help="the lever's name in the rows")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--steps", type=int, default=1_000_000)
-    for group in ("env", "ppo", "bc"):
+    for group in ("env", "ppo", "bc", "starts"):
         ap.add_argument(f"--{group}", type=json.loads, default={}, help="JSON fields")
+    ap.add_argument(
+        "--reeval", type=int, metavar="N", help="re-evaluate the runs of --name on N episodes"
+    )
     args = ap.parse_args()
-    groups = {g: getattr(args, g) for g in ("env", "ppo", "bc") if getattr(args, g)}
+    groups = {g: getattr(args, g) for g in ("env", "ppo", "bc", "starts") if getattr(args, g)}
     for seed in args.seeds:
+        if args.reeval:
+            row = reeval_seed(args.name, seed, args.reeval)
+            pilots = json.loads(PILOTS.read_text())
+            pilots["runs"].append(row)
+            PILOTS.write_text(json.dumps(pilots, indent=1) + "\n")
+            print(
+                f"{args.name} seed {seed}: strict {row['final_strict_success']:.3f} on "
+                f"{args.reeval} (first 50: {row['first_50_strict_success']:.2f})",
+                flush=True,
+            )
+            continue
         row = screen_seed(args.name, seed, args.steps, groups)
         pilots = json.loads(PILOTS.read_text())
         pilots["runs"].append(row)
