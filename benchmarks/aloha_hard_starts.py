@@ -8,7 +8,7 @@ benchmarks/results/aloha_pilots.json (every run's policy on the same held-out st
 per start how many policies fail it, relates that to where the objects lie (a start is an
 "edge" start when the peg's or the socket's y is within `--margin` of the end of its sampling
 range, 0.4-0.6 m), and runs the scripted expert on the starts every policy fails. Writes
-benchmarks/results/aloha_hard_starts.json.
+benchmarks/results/aloha_hard_starts.json (`--out`).
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", nargs="+", required=True, help="lever names of the screen")
     ap.add_argument("--margin", type=float, default=0.02, help="edge band in metres")
+    ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     labels, success = stored_successes(args.runs)
     episodes = success.shape[1]
@@ -74,6 +75,10 @@ def main() -> None:
         "edge_fraction": float(edge.mean()),
         "success_edge": float(success[:, edge].mean()),
         "success_inner": float(success[:, ~edge].mean()),
+        "per_policy_edge_inner": {
+            label: [float(row[edge].mean()), float(row[~edge].mean())]
+            for label, row in zip(labels, success)
+        },
         "starts_by_policies_failing": np.bincount(failed_by, minlength=len(labels) + 1).tolist(),
         "edge_fraction_by_policies_failing": [
             float(edge[failed_by == k].mean()) if (failed_by == k).any() else None
@@ -81,10 +86,10 @@ def main() -> None:
         ],
         "failed_by_all": all_fail.tolist(),
         "expert_on_failed_by_all": [expert_success(EVAL_SEED_BASE + int(j)) for j in all_fail],
-        "command": "benchmarks/aloha_hard_starts.py --runs " + " ".join(args.runs),
+        "command": f"benchmarks/aloha_hard_starts.py --runs {' '.join(args.runs)} --out {args.out}",
         "date": date.today().isoformat(),
     }
-    OUT.write_text(json.dumps(out, indent=1) + "\n")
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
     print(json.dumps({k: v for k, v in out.items() if k != "policies"}, indent=1))
 
 

@@ -99,15 +99,20 @@ def screen_seed(name: str, seed: int, steps: int, groups: dict) -> dict:
 
 def reeval_seed(name: str, seed: int, episodes: int) -> dict:
     """The strict success of run `name`'s final policy of `seed` on more held-out episodes (the
-    first 50 are the screen's own; the same starts for every run: paired comparisons)."""
-    run_dir = act_rl.ROOT / "screen" / f"{name}_seed{seed}"
-    cfg = json.loads((run_dir / "config.json").read_text())
+    first 50 are the screen's own; the same starts for every run: paired comparisons).
+    `name` "act": the Insertion ACT the seed's runs start from, whole chunks."""
+    if name == "act":
+        policy_path, k = act_rl.act("insertion", seed), act_rl.BC_K[0]
+    else:
+        run_dir = act_rl.ROOT / "screen" / f"{name}_seed{seed}"
+        policy_path = run_dir / "policy.safetensors"
+        k = json.loads((run_dir / "config.json").read_text())["ppo"]["chunk"]
     t0 = time.time()
     results = evaluate(
-        load_policy(run_dir / "policy.safetensors"),
+        load_policy(policy_path),
         "aloha/insertion",
         episodes,
-        executor_kwargs={"n_exec": cfg["ppo"]["chunk"]},
+        executor_kwargs={"n_exec": k},
         progress=False,
     )
     success = [bool(x.success) for x in results]
