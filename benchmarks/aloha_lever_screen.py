@@ -146,24 +146,14 @@ def main() -> None:
     for seed in args.seeds:
         if args.reeval:
             row = reeval_seed(args.name, seed, args.reeval)
-            pilots = json.loads(PILOTS.read_text())
-            pilots["runs"].append(row)
-            PILOTS.write_text(json.dumps(pilots, indent=1) + "\n")
-            print(
-                f"{args.name} seed {seed}: strict {row['final_strict_success']:.3f} on "
-                f"{args.reeval} (first 50: {row['first_50_strict_success']:.2f})",
-                flush=True,
-            )
-            continue
-        row = screen_seed(args.name, seed, args.steps, groups)
+            what = f"{args.reeval} (first 50: {row['first_50_strict_success']:.2f})"
+        else:
+            row = screen_seed(args.name, seed, args.steps, groups)
+            what = f"50 from {row['init_strict_success']:.2f}, {row['train_seconds'] / 60:.1f} min"
         pilots = json.loads(PILOTS.read_text())
         pilots["runs"].append(row)
         PILOTS.write_text(json.dumps(pilots, indent=1) + "\n")
-        print(
-            f"{args.name} seed {seed}: strict {row['final_strict_success']:.2f} from "
-            f"{row['init_strict_success']:.2f}, {row['train_seconds'] / 60:.1f} min",
-            flush=True,
-        )
+        print(f"{args.name} seed {seed}: strict {row['final_strict_success']:.3f} on {what}")
 
 
 if __name__ == "__main__":
