@@ -97,12 +97,15 @@ def screen_seed(name: str, seed: int, steps: int, groups: dict) -> dict:
     }
 
 
-def reeval_seed(name: str, seed: int, episodes: int) -> dict:
+def reeval_seed(name: str, seed: int, episodes: int, demos: int = act_rl.DEMOS) -> dict:
     """The strict success of run `name`'s final policy of `seed` on more held-out episodes (the
     first 50 are the screen's own; the same starts for every run: paired comparisons).
-    `name` "act": the Insertion ACT the seed's runs start from, whole chunks."""
+    `name` "act": the Insertion ACT the seed's runs start from (on `demos` demos; trained
+    when missing), whole chunks."""
+    cli_name = name
     if name == "act":
-        policy_path, k = act_rl.act("insertion", seed), act_rl.BC_K[0]
+        policy_path = act_rl.act("insertion", seed, act_rl.ActRecipe(demos))
+        name, k = "act" + (f"_{demos}demos" if demos != act_rl.DEMOS else ""), act_rl.BC_K[0]
     else:
         run_dir = act_rl.ROOT / "screen" / f"{name}_seed{seed}"
         policy_path = run_dir / "policy.safetensors"
@@ -124,8 +127,8 @@ def reeval_seed(name: str, seed: int, episodes: int) -> dict:
         "first_50_strict_success": float(np.mean(success[:50])),
         "episode_success": "".join("1" if x else "0" for x in success),  # seed order
         "eval_seconds": round(time.time() - t0, 1),
-        "command": f"benchmarks/aloha_lever_screen.py --name {name} --seeds {seed} "
-        f"--reeval {episodes}",
+        "command": f"benchmarks/aloha_lever_screen.py --name {cli_name} --seeds {seed} "
+        f"--reeval {episodes}" + (f" --demos {demos}" if demos != act_rl.DEMOS else ""),
         "date": date.today().isoformat(),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",
     }
@@ -141,11 +144,12 @@ def main() -> None:
     ap.add_argument(
         "--reeval", type=int, metavar="N", help="re-evaluate the runs of --name on N episodes"
     )
+    ap.add_argument("--demos", type=int, default=act_rl.DEMOS, help="--name act: its demos")
     args = ap.parse_args()
     groups = {g: getattr(args, g) for g in ("env", "ppo", "bc", "starts") if getattr(args, g)}
     for seed in args.seeds:
         if args.reeval:
-            row = reeval_seed(args.name, seed, args.reeval)
+            row = reeval_seed(args.name, seed, args.reeval, args.demos)
             what = f"{args.reeval} (first 50: {row['first_50_strict_success']:.2f})"
         else:
             row = screen_seed(args.name, seed, args.steps, groups)
