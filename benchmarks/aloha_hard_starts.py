@@ -1,13 +1,14 @@
 """Which Insertion starts the fine-tuned ACTs fail, and whether the scripted expert solves them.
 
-    .venv/bin/python benchmarks/aloha_lever_screen.py --name preset_2M --seeds 0 1 --reeval 200
+    .venv/bin/python benchmarks/aloha_lever_screen.py --name preset_2M --seeds 0 1 2 --reeval 200
     .venv/bin/python benchmarks/aloha_hard_starts.py --runs preset_2M goal_replay0.3_2M clip0.2_2M
 
 Reads the per-episode successes that `aloha_lever_screen.py --reeval` stored in
 benchmarks/results/aloha_pilots.json (every run's policy on the same held-out starts), counts
 per start how many policies fail it, relates that to where the objects lie (a start is an
 "edge" start when the peg's or the socket's y is within `--margin` of the end of its sampling
-range, 0.4-0.6 m), and runs the scripted expert on the starts every policy fails. Writes
+range, 0.4-0.6 m; the 50 Insertion demos' starts are counted the same way), and runs the
+scripted expert on the starts every policy fails. Writes
 benchmarks/results/aloha_hard_starts.json (`--out`).
 """
 
@@ -18,6 +19,7 @@ import json
 from datetime import date
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from chunkrl.core import EVAL_SEED_BASE
@@ -27,6 +29,7 @@ from chunkrl.experts.aloha import AlohaExpert
 
 PILOTS = Path("benchmarks/results/aloha_pilots.json")
 OUT = Path("benchmarks/results/aloha_hard_starts.json")
+DEMOS = Path("runs/bench/aloha/demos_insertion_50.h5")  # benchmarks/aloha_act_rl.py's
 Y_RANGE = (0.4, 0.6)  # gym-aloha's y range for both the peg and the socket
 
 
@@ -44,9 +47,20 @@ def stored_successes(runs: list[str]) -> tuple[list[str], np.ndarray]:
     return labels, np.array([[c == "1" for c in r["episode_success"][:n]] for r in rows])
 
 
-def expert_success(seed: int) -> bool:
+def is_edge(seeds, margin: float) -> np.ndarray:
+    """Whether the peg's or the socket's y of each start lies within `margin` of a range end."""
+    ys = np.stack([sample_object_pose("insertion", int(s)) for s in seeds])[:, [1, 8]]
+    return ((ys - Y_RANGE[0] <= margin) | (Y_RANGE[1] - ys <= margin)).any(1)
+
+
+def demo_seeds() -> list[int]:
+    with h5py.File(DEMOS) as f:
+        return [int(ep.attrs["seed"]) for ep in f["data"].values()]
+
+
+def expert_success(env, seed: int) -> bool:
     """The scripted expert's strict success from the held-out start `seed`."""
-    env, expert = make_env("aloha/insertion"), AlohaExpert("insertion")
+    expert = AlohaExpert("insertion")
     obs, _ = env.reset(seed=seed)
     for _ in range(400):
         obs, _, terminated, truncated, info = env.step(expert.act(obs))
@@ -63,9 +77,8 @@ def main() -> None:
     args = ap.parse_args()
     labels, success = stored_successes(args.runs)
     episodes = success.shape[1]
-    poses = np.stack([sample_object_pose("insertion", EVAL_SEED_BASE + j) for j in range(episodes)])
-    ys = poses[:, [1, 8]]  # peg y, socket y
-    edge = ((ys - Y_RANGE[0] <= args.margin) | (Y_RANGE[1] - ys <= args.margin)).any(1)
+    edge = is_edge(EVAL_SEED_BASE + np.arange(episodes), args.margin)
+    env = make_env("aloha/insertion")
     failed_by = (~success).sum(0)
     all_fail = np.flatnonzero(failed_by == len(labels))
     out = {
@@ -73,6 +86,7 @@ def main() -> None:
         "episodes": episodes,
         "margin_m": args.margin,
         "edge_fraction": float(edge.mean()),
+        "demo_edge_starts": int(is_edge(demo_seeds(), args.margin).sum()),
         "success_edge": float(success[:, edge].mean()),
         "success_inner": float(success[:, ~edge].mean()),
         "per_policy_edge_inner": {
@@ -85,7 +99,7 @@ def main() -> None:
             for k in range(len(labels) + 1)
         ],
         "failed_by_all": all_fail.tolist(),
-        "expert_on_failed_by_all": [expert_success(EVAL_SEED_BASE + int(j)) for j in all_fail],
+        "expert_on_failed_by_all": [expert_success(env, EVAL_SEED_BASE + int(j)) for j in all_fail],
         "command": f"benchmarks/aloha_hard_starts.py --runs {' '.join(args.runs)} --out {args.out}",
         "date": date.today().isoformat(),
     }

@@ -3,6 +3,7 @@ against the preset itself, on the same ACTs, seeds and machine.
 
     .venv/bin/python benchmarks/aloha_lever_screen.py --name preset --seeds 0 1
     .venv/bin/python benchmarks/aloha_lever_screen.py --name envs8 --env '{"envs_per_task": 8}' --seeds 0 1
+    .venv/bin/python benchmarks/aloha_lever_screen.py --name preset --seeds 0 1 --reeval 200
 
 Each run is `chunkrl finetune --preset aloha-residual --env.name aloha/insertion
 --ppo.steps <steps>` with the lever's fields replaced (JSON per config group: `--env`,
