@@ -9,12 +9,14 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	# --no-compile: byte-compiling every installed module (torch, ray) took ~35 of the ~60 s;
+	# Python compiles what it imports on first use instead
+	$(BIN)/pip install -q --no-compile -e '.[test]'
 	$(BIN)/pip check
 	# LeRobot's dataset loader for tests/test_lerobot.py: it pins torch<2.11, so it goes beside
 	# the venv (--target, on sys.path only in that test) and `pip check` keeps passing
 	rm -rf $(VENV)/lerobot
-	$(BIN)/pip install -q --no-deps --target $(VENV)/lerobot lerobot==0.4.4 datasets==4.8.5 \
+	$(BIN)/pip install -q --no-compile --no-deps --target $(VENV)/lerobot lerobot==0.4.4 datasets==4.8.5 \
 		huggingface-hub==0.35.3 pandas==2.3.3 pytz==2026.6 dill==0.4.0 multiprocess==0.70.18 \
 		xxhash==4.1.0 httpx==0.28.1 httpcore==1.0.9 h11==0.16.0 anyio==4.16.0
 	touch $(STAMP)

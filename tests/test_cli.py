@@ -48,7 +48,7 @@ def test_cli_end_to_end(tmp_path, capsys):
     rc = main(
         ["eval", "--checkpoint", str(run / "policy.safetensors"), "--episodes", "1"]
         + ["--tasks", "reach-v3", "--executor", "temporal_ensemble", "--video", "1"]
-        + ["--no-progress"]
+        + ["--max-episode-steps", "100", "--no-progress"]  # every step is rendered
     )
     assert rc == 0
     assert list((run / "eval_temporal_ensemble" / "videos").glob("reach-v3_seed*.mp4"))

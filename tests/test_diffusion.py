@@ -200,7 +200,7 @@ def test_obs_history_wrapper_matches_training_windows():
 def pusht_demos(tmp_path_factory):
     out = tmp_path_factory.mktemp("pusht") / "pusht.h5"
     summary = collect_demos(
-        CollectConfig(env="pusht/pusht", out=out, episodes_per_task=3, num_workers=0)
+        CollectConfig(env="pusht/pusht", out=out, episodes_per_task=3, num_workers=2)
     )
     return out, summary
 

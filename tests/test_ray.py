@@ -102,10 +102,12 @@ def test_cli_eval_and_finetune_take_the_ray_backend(weak_bc, tmp_path):  # noqa:
     args = ["finetune", "--init", str(weak_bc), "--run.run-dir", str(tmp_path / "f"), *common]
     args += ["--env.tasks", "reach-v3", "--env.envs-per-task", "2", "--ppo.steps", "200"]
     args += ["--eval.every", "0", "--eval.final-episodes", "1", "--env.task-sampling", "uniform"]
+    args += ["--eval.max-episode-steps", "100"]
     assert main(args) == 0
     assert json.loads((tmp_path / "f/config.json").read_text())["run"]["backend"] == "ray"
     args = ["eval", "--checkpoint", str(weak_bc), "--episodes", "2", "--tasks", "reach-v3"]
     args += ["--backend", "ray", "--out", str(tmp_path / "e"), "--no-progress"]
+    args += ["--max-episode-steps", "100"]
     assert main(args) == 0
     assert json.loads((tmp_path / "e/results.json").read_text())["summary"]["mean"]["episodes"] == 2
 

@@ -59,7 +59,8 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
                 progress.restore = meta["collector"]
         run.open_logs(progress.env_steps)
         with run.clock.phase("probe"):
-            progress.raw_sps = throughput_probe(p.venv, p.ac, k)
+            # ~2 000 env steps, never more than a quarter of a short run's own budget
+            progress.raw_sps = throughput_probe(p.venv, p.ac, k, min(2_000, cfg.ppo.steps // 4))
         halted = _train(cfg, run, p, inputs, evals, progress)
         if halted is not None:
             return halted
