@@ -421,8 +421,12 @@ def test_importing_policies_does_not_import_envs():
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
 
 
-def test_importing_envs_sets_no_gl_environment():
-    """MUJOCO_GL / EGL_PLATFORM are set only when an env renders."""
-    code = "import os; import chunkrl.envs; assert 'MUJOCO_GL' not in os.environ"
+def test_importing_envs_sets_no_gl_environment_and_imports_no_torch():
+    """MUJOCO_GL / EGL_PLATFORM are set only when an env renders; env workers (a Ray actor is
+    a fresh process) do not pay torch's imports."""
+    code = (
+        "import os, sys; import chunkrl.envs, chunkrl.envs.ray_backend; "
+        "assert 'MUJOCO_GL' not in os.environ; assert 'torch' not in sys.modules, 'torch imported'"
+    )
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "EGL_PLATFORM")}
     subprocess.run([sys.executable, "-c", code], check=True, env=env)

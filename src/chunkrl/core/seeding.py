@@ -1,4 +1,7 @@
-"""One seed drives numpy, torch and Python's `random`; RNG state can be saved for resume."""
+"""One seed drives numpy, torch and Python's `random`; RNG state can be saved for resume.
+
+torch is imported where it is used: env workers (Ray actors start as fresh processes) import
+this module through `chunkrl.envs` and never need torch (1.7 s of imports here)."""
 
 from __future__ import annotations
 
@@ -9,7 +12,6 @@ from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
-import torch
 
 # Goal seeds at or above this are reserved for evaluation; demos, training resets and
 # auto-resets never draw them.
@@ -31,6 +33,8 @@ def torch_threads(n: int) -> Iterator[None]:
     """Run the block on `n` torch threads, then restore the caller's count. The count is
     part of a result: parallel reductions add in another order, and a closed-loop rollout
     turns the last-bit difference into another trajectory."""
+    import torch
+
     before = torch.get_num_threads()
     torch.set_num_threads(n)
     try:
@@ -41,6 +45,8 @@ def torch_threads(n: int) -> Iterator[None]:
 
 def seed_everything(seed: int) -> np.random.Generator:
     """Seed the global RNGs and return a fresh numpy Generator for explicit use."""
+    import torch
+
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
@@ -49,6 +55,8 @@ def seed_everything(seed: int) -> np.random.Generator:
 
 def rng_state(np_rng: np.random.Generator | None = None) -> dict[str, Any]:
     """JSON-serialisable snapshot of every RNG that affects a run (for checkpoints)."""
+    import torch
+
     state = {
         "torch": base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode(),
         "numpy_global": _encode(np.random.get_state()),
@@ -60,6 +68,8 @@ def rng_state(np_rng: np.random.Generator | None = None) -> dict[str, Any]:
 
 
 def set_rng_state(state: dict[str, Any], np_rng: np.random.Generator | None = None) -> None:
+    import torch
+
     raw = np.frombuffer(base64.b64decode(state["torch"]), dtype=np.uint8).copy()
     torch.set_rng_state(torch.from_numpy(raw))
     np.random.set_state(_decode(state["numpy_global"]))
