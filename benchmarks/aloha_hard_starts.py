@@ -7,8 +7,8 @@ Reads the per-episode successes that `aloha_lever_screen.py --reeval` stored in
 benchmarks/results/aloha_pilots.json (every run's policy on the same held-out starts), counts
 per start how many policies fail it, relates that to where the objects lie (a start is an
 "edge" start when the peg's or the socket's y is within `--margin` of the end of its sampling
-range, 0.4-0.6 m; the 50 Insertion demos' starts are counted the same way), and runs the
-scripted expert on the starts every policy fails. Writes
+range, 0.4-0.6 m; the starts of the demos, `--demos`, the 50 by default, are counted the
+same way), and runs the scripted expert on the starts every policy fails. Writes
 benchmarks/results/aloha_hard_starts.json (`--out`).
 """
 
@@ -53,8 +53,8 @@ def is_edge(seeds, margin: float) -> np.ndarray:
     return ((ys - Y_RANGE[0] <= margin) | (Y_RANGE[1] - ys <= margin)).any(1)
 
 
-def demo_seeds() -> list[int]:
-    with h5py.File(DEMOS) as f:
+def demo_seeds(path: Path) -> list[int]:
+    with h5py.File(path) as f:
         return [int(ep.attrs["seed"]) for ep in f["data"].values()]
 
 
@@ -74,6 +74,7 @@ def main() -> None:
     ap.add_argument("--runs", nargs="+", required=True, help="lever names of the screen")
     ap.add_argument("--margin", type=float, default=0.02, help="edge band in metres")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--demos", type=Path, default=DEMOS, help="whose edge starts to count")
     args = ap.parse_args()
     labels, success = stored_successes(args.runs)
     episodes = success.shape[1]
@@ -86,7 +87,8 @@ def main() -> None:
         "episodes": episodes,
         "margin_m": args.margin,
         "edge_fraction": float(edge.mean()),
-        "demo_edge_starts": int(is_edge(demo_seeds(), args.margin).sum()),
+        "demos": str(args.demos),
+        "demo_edge_starts": int(is_edge(demo_seeds(args.demos), args.margin).sum()),
         "success_edge": float(success[:, edge].mean()),
         "success_inner": float(success[:, ~edge].mean()),
         "per_policy_edge_inner": {
@@ -100,7 +102,8 @@ def main() -> None:
         ],
         "failed_by_all": all_fail.tolist(),
         "expert_on_failed_by_all": [expert_success(env, EVAL_SEED_BASE + int(j)) for j in all_fail],
-        "command": f"benchmarks/aloha_hard_starts.py --runs {' '.join(args.runs)} --out {args.out}",
+        "command": f"benchmarks/aloha_hard_starts.py --runs {' '.join(args.runs)} --out {args.out}"
+        + (f" --demos {args.demos}" if args.demos != DEMOS else ""),
         "date": date.today().isoformat(),
     }
     args.out.write_text(json.dumps(out, indent=1) + "\n")

@@ -4,12 +4,13 @@ against the preset itself, on the same ACTs, seeds and machine.
     .venv/bin/python benchmarks/aloha_lever_screen.py --name preset --seeds 0 1
     .venv/bin/python benchmarks/aloha_lever_screen.py --name envs8 --env '{"envs_per_task": 8}' --seeds 0 1
     .venv/bin/python benchmarks/aloha_lever_screen.py --name preset --seeds 0 1 --reeval 200
+    .venv/bin/python benchmarks/aloha_lever_screen.py --name act200_2M --demos 200 --steps 2000000 --seeds 0
 
 Each run is `chunkrl finetune --preset aloha-residual --env.name aloha/insertion
 --ppo.steps <steps>` with the lever's fields replaced (JSON per config group: `--env`,
-`--ppo`, `--bc`, `--starts`), from benchmarks/aloha_act_rl.py's Insertion ACT of the seed (trained first
-when missing), then the strict success of 50 held-out episodes executing whole chunks (the
-ACT-RL table's evaluation). A row per run is appended to
+`--ppo`, `--bc`, `--starts`), from benchmarks/aloha_act_rl.py's Insertion ACT of the seed
+on `--demos` demos (trained first when missing), then the strict success of 50 held-out
+episodes executing whole chunks (the ACT-RL table's evaluation). A row per run is appended to
 benchmarks/results/aloha_pilots.json; run folders in runs/bench/aloha/screen/.
 """
 
@@ -53,21 +54,21 @@ def lever_config(init: Path, seed: int, steps: int, name: str, groups: dict):
     return cfg
 
 
-def command(seed: int, steps: int, groups: dict) -> str:
+def command(seed: int, steps: int, groups: dict, init: Path) -> str:
     flags = "".join(
         f" --{g}.{k.replace('_', '-')} {v}"
         for g, fields in groups.items()
         for k, v in fields.items()
     )
     return (
-        f"chunkrl finetune --preset {PRESET} --init runs/bench/aloha/act_insertion_seed{seed}/"
-        f"policy.safetensors --env.name aloha/insertion --ppo.steps {steps}{flags} "
+        f"chunkrl finetune --preset {PRESET} --init {init} --env.name aloha/insertion "
+        f"--ppo.steps {steps}{flags} "
         f"--run.seed {seed}; 50 episodes at k = 20 (benchmarks/aloha_lever_screen.py)"
     )
 
 
-def screen_seed(name: str, seed: int, steps: int, groups: dict) -> dict:
-    init = act_rl.act("insertion", seed)
+def screen_seed(name: str, seed: int, steps: int, groups: dict, demos: int) -> dict:
+    init = act_rl.act("insertion", seed, act_rl.ActRecipe(demos))
     start = act_rl.start_success(init, "insertion")
     t0 = time.time()
     cfg = lever_config(init, seed, steps, name, groups)
@@ -85,6 +86,7 @@ def screen_seed(name: str, seed: int, steps: int, groups: dict) -> dict:
         "lever": groups,
         "init": str(init),
         "init_strict_success": start,
+        "init_demos": demos,
         "preset": PRESET,
         "seed": seed,
         "steps": steps,
@@ -92,7 +94,7 @@ def screen_seed(name: str, seed: int, steps: int, groups: dict) -> dict:
         "final_episodes": act_rl.EPISODES,
         "final_strict_success": float(np.mean([x.success for x in results])),
         "train_seconds": round(seconds, 1),
-        "command": command(seed, steps, groups),
+        "command": command(seed, steps, groups, init),
         "date": date.today().isoformat(),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",
     }
@@ -127,6 +129,7 @@ def reeval_seed(name: str, seed: int, episodes: int, demos: int = act_rl.DEMOS) 
         "final_strict_success": float(np.mean(success)),
         "first_50_strict_success": float(np.mean(success[:50])),
         "episode_success": "".join("1" if x else "0" for x in success),  # seed order
+        "episode_max_stage": "".join(str(x.max_stage) for x in results),  # 0-4, the same order
         "eval_seconds": round(time.time() - t0, 1),
         "command": f"benchmarks/aloha_lever_screen.py --name {cli_name} --seeds {seed} "
         f"--reeval {episodes}" + (f" --demos {demos}" if demos != act_rl.DEMOS else ""),
@@ -145,7 +148,7 @@ def main() -> None:
     ap.add_argument(
         "--reeval", type=int, metavar="N", help="re-evaluate the runs of --name on N episodes"
     )
-    ap.add_argument("--demos", type=int, default=act_rl.DEMOS, help="--name act: its demos")
+    ap.add_argument("--demos", type=int, default=act_rl.DEMOS, help="the ACT's demos")
     args = ap.parse_args()
     groups = {g: getattr(args, g) for g in ("env", "ppo", "bc", "starts") if getattr(args, g)}
     for seed in args.seeds:
@@ -153,7 +156,7 @@ def main() -> None:
             row = reeval_seed(args.name, seed, args.reeval, args.demos)
             what = f"{args.reeval} (first 50: {row['first_50_strict_success']:.2f})"
         else:
-            row = screen_seed(args.name, seed, args.steps, groups)
+            row = screen_seed(args.name, seed, args.steps, groups, args.demos)
             what = f"50 from {row['init_strict_success']:.2f}, {row['train_seconds'] / 60:.1f} min"
         pilots = json.loads(PILOTS.read_text())
         pilots["runs"].append(row)
