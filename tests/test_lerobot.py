@@ -5,6 +5,7 @@ LeRobot pins torch<2.11, so `make` installs it beside the venv (`pip install --t
 .venv/lerobot`, the Makefile's install step); this file puts that folder on sys.path and
 stubs the modules its dataset loader imports but never calls for state-only data."""
 
+import copy
 import importlib.abc
 import importlib.machinery
 import importlib.util
@@ -12,6 +13,7 @@ import json
 import shutil
 import sys
 import types
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -19,8 +21,8 @@ import numpy as np
 import pytest
 
 from chunkrl.cli import main
-from chunkrl.core import DatasetError
-from chunkrl.data import Episode, read_episodes, read_meta, write_episodes
+from chunkrl.core import ConfigError, DatasetError
+from chunkrl.data import UNKNOWN_SEED, Episode, read_episodes, read_meta, write_episodes
 from chunkrl.data.lerobot import read_lerobot, write_lerobot
 
 DEMOS = Path(__file__).parent / "data" / "mt10_2.h5"  # 2 scripted demos per MT10 task
@@ -207,6 +209,78 @@ def test_train_takes_a_lerobot_folder(exported, tmp_path):
         ]
     )
     assert rc == 0 and (tmp_path / "r" / "policy.safetensors").exists()
+
+
+def _lerobot_written(cls, root: Path, state_dim: int, tasks: list[str]) -> list[np.ndarray]:
+    """A state-only dataset written by LeRobot's own writer, one episode per task text (no
+    reward or done features: LeRobot's scalar features do not encode under numpy 2.4)."""
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": None},
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+    }
+    ds = cls.create("elsewhere/toy", fps=10, features=features, root=root, use_videos=False)
+    rng, states = np.random.default_rng(0), []
+    for i, task in enumerate(tasks):
+        states.append(rng.standard_normal((5 + i, state_dim)).astype(np.float32))
+        for obs in states[-1]:
+            action = rng.uniform(-1, 1, 2).astype(np.float32)
+            ds.add_frame({"observation.state": obs, "action": action, "task": task})
+        ds.save_episode()
+    ds.finalize()
+    return states
+
+
+def test_a_dataset_lerobot_wrote_converts_with_the_suite_named(
+    lerobot_dataset_cls, tmp_path, capsys
+):
+    folder = tmp_path / "theirs"
+    states = _lerobot_written(lerobot_dataset_cls, folder, 22, ["Push the T", "push it", "x"])
+    capsys.readouterr()  # the writer's progress bars
+    rc = main(["train", "--dataset", str(folder), "--run.run-dir", str(tmp_path / "r")])
+    err = _one_line_error(capsys, rc)
+    assert "names no chunkrl env" in err and f"chunkrl export --dataset {folder} --env" in err
+    out = tmp_path / "ours.h5"
+    rc = main(
+        ["export", "--dataset", str(folder), "--env", "aloha/insertion"] + ["--out", str(out)]
+    )
+    err = _one_line_error(capsys, rc)
+    assert "observation.state has 22 values a frame" in err and "aloha/insertion" in err
+    args = ["export", "--dataset", str(folder), "--env", "pusht/pusht", "--format", "hdf5"]
+    assert main([*args, "--out", str(out)]) == 0
+    episodes, meta = read_episodes(out)
+    assert meta["env"] == "pusht/pusht" and meta["num_episodes"] == 3
+    for e, obs in zip(episodes, states):  # every task text is the one Push-T task
+        np.testing.assert_array_equal(e.obs, obs)
+        assert (e.task, e.task_index, e.seed, e.success) == ("pusht", 0, UNKNOWN_SEED, True)
+        assert e.rewards.tolist() == [0.0] * e.length
+        assert e.dones.tolist() == [False] * (e.length - 1) + [True]
+    assert main([*args[:-2], "--format", "lerobot", "--out", str(tmp_path / "ours")]) == 0
+    assert read_episodes(tmp_path / "ours")[1]["env"] == "pusht/pusht"  # chunkrl's now
+
+
+def test_a_multitask_suite_needs_its_task_names(lerobot_dataset_cls, tmp_path):
+    """MT10's 49-d observations with 2-d actions (MT10's are 4-d): the names map, then the
+    sizes are refused; a task text that is no MT10 task is refused by name."""
+    folder = tmp_path / "theirs"
+    _lerobot_written(lerobot_dataset_cls, folder, 49, ["push-v3", "reach-v3"])
+    with pytest.raises(DatasetError, match="action has 2 values a frame, metaworld/mt10's"):
+        read_lerobot(folder, "metaworld/mt10")
+    shutil.rmtree(folder)
+    _lerobot_written(lerobot_dataset_cls, folder, 49, ["reach-v3", "open the door"])
+    with pytest.raises(DatasetError, match="task 'open the door' is none of the suite's tasks"):
+        read_lerobot(folder, "metaworld/mt10")
+
+
+def test_demo_starts_refuse_demos_without_env_seeds():
+    from chunkrl.algos import PPO_PRESETS
+    from chunkrl.algos.ppo_setup import _starts
+
+    demo = read_episodes(DEMOS)[0][0]
+    demo.seed = UNKNOWN_SEED
+    cfg = copy.deepcopy(PPO_PRESETS["mt10-500k"])
+    cfg.starts = replace(cfg.starts, demo_starts=0.5)
+    with pytest.raises(ConfigError, match="--starts.demo-starts 0"):
+        _starts(cfg, [demo])
 
 
 @pytest.mark.parametrize("dtype", ["image", "video"])

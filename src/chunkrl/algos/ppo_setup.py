@@ -23,7 +23,7 @@ from chunkrl.algos.rollout import ChunkRolloutCollector
 from chunkrl.algos.starts import Chain, FreshGoals
 from chunkrl.algos.training_state import adamw
 from chunkrl.core import ConfigError
-from chunkrl.data import read_episodes
+from chunkrl.data import UNKNOWN_SEED, read_episodes
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
 from chunkrl.policies import ActorCritic, load_actor_critic, load_policy, load_tensors
 
@@ -249,6 +249,12 @@ def _starts(cfg: PPOConfig, expert: list) -> Chain:
     sources: list = []
     if cfg.starts.demo_starts:
         by_task: dict[int, list] = {}
+        if any(e.seed == UNKNOWN_SEED for e in expert):
+            raise ConfigError(
+                "starts.demo_starts: the demos come from a dataset without env seeds (a "
+                "LeRobot dataset from elsewhere), so their starts cannot be replayed; "
+                "pass --starts.demo-starts 0"
+            )
         for e in expert:
             ran = e.actions if e.executed_actions is None else e.executed_actions
             by_task.setdefault(e.task_index, []).append((e.seed, ran))

@@ -4,7 +4,7 @@
 it is not imported here, so `policies/` can use the normaliser without pulling in the envs.
 """
 
-from chunkrl.data.episodes import Episode
+from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 from chunkrl.data.hdf5 import read_episodes, read_meta, write_episodes
 from chunkrl.data.normalizer import Normalizer
 from chunkrl.data.windows import ChunkWindows, make_chunk_windows
@@ -13,6 +13,7 @@ __all__ = [
     "ChunkWindows",
     "Episode",
     "Normalizer",
+    "UNKNOWN_SEED",
     "make_chunk_windows",
     "read_episodes",
     "read_meta",

@@ -8,7 +8,10 @@ import numpy as np
 
 from chunkrl.core.seeding import EVAL_SEED_BASE
 
-__all__ = ["EVAL_SEED_BASE", "Episode"]
+__all__ = ["EVAL_SEED_BASE", "UNKNOWN_SEED", "Episode"]
+
+UNKNOWN_SEED = -1
+"""`Episode.seed` of an episode whose env seed is not known (a dataset from elsewhere)."""
 
 
 @dataclass
@@ -16,7 +19,8 @@ class Episode:
     """One trajectory. `obs` is `(T, obs_dim)` (the observation each action was taken in),
     `actions` `(T, action_dim)`, `rewards` and `dones` `(T,)`. `executed_actions`, when set,
     is what the env actually ran where it differs from the label in `actions` (demos
-    collected with injected noise: the label is the expert's clean action)."""
+    collected with injected noise: the label is the expert's clean action). `seed`: the env
+    seed its reset used (`UNKNOWN_SEED` when not known)."""
 
     obs: np.ndarray
     actions: np.ndarray

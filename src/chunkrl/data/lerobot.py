@@ -20,6 +20,13 @@ DIR/data/chunk-000/file-000.parquet  (a new file past 100 MB)
 Frame t holds the observation action t was taken in, that action, and the reward and done
 that followed it: LeRobot's `next.*` convention and chunkrl's `Episode`. `chunkrl export`
 converts either way; `read_episodes` reads such a folder as it reads an .h5 file.
+
+A state-only v3.0 dataset written by LeRobot itself (or anything else) names no chunkrl env:
+`chunkrl export --dataset DIR --env <suite> --format hdf5 --out demos.h5` converts it, checking
+its state and action sizes against the suite's. What it lacks is filled in: rewards 0 and done
+at each episode's last frame without next.reward / next.done; success from next.success, else
+true (demonstrations); env seeds unknown (-1: demo starts refuse them); task names mapped to
+the suite's tasks (all to the one task of a one-task suite).
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from chunkrl.core.errors import ConfigError, DatasetError
-from chunkrl.data.episodes import Episode
+from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 from chunkrl.data.hdf5 import FORMAT_VERSION, _check_finite, read_episodes, write_episodes
 
 log = logging.getLogger(__name__)
@@ -61,20 +68,23 @@ ROBOT_TYPES = {"metaworld": "sawyer", "aloha": "aloha"}
 DEFAULT_FPS = 10
 
 STATE, ACTION, EXECUTED = "observation.state", "action", "executed_action"
-REWARD, DONE = "next.reward", "next.done"
+REWARD, DONE, SUCCESS = "next.reward", "next.done", "next.success"
 FRAME_COLUMNS = (STATE, ACTION, REWARD, DONE, "index", "episode_index", "task_index")
-EPISODE_COLUMNS = (
+REQUIRED_FRAME_COLUMNS = (STATE, ACTION, "index", "episode_index", "task_index")
+LEROBOT_EPISODE_COLUMNS = (
     "episode_index",
     "data/chunk_index",
     "data/file_index",
     "dataset_from_index",
     "dataset_to_index",
+)
+CHUNKRL_EPISODE_COLUMNS = (
     "chunkrl/task_index",
     "chunkrl/seed",
     "chunkrl/success",
     "chunkrl/executed_actions",
 )
-KNOWN_FEATURES = {*FRAME_COLUMNS, EXECUTED, "timestamp", "frame_index"}
+KNOWN_FEATURES = {*FRAME_COLUMNS, EXECUTED, SUCCESS, "timestamp", "frame_index"}
 
 
 # --- writing ---------------------------------------------------------------------------------
@@ -298,18 +308,23 @@ def _replace(tmp: Path, path: Path) -> None:
 # --- reading ---------------------------------------------------------------------------------
 def read_lerobot_meta(path: str | os.PathLike) -> dict[str, Any]:
     """The dataset's chunkrl `env_args` plus `num_episodes`, from meta/info.json alone."""
-    info = _load_info(Path(path))
-    return {**info["chunkrl"]["env_args"], "num_episodes": int(info.get("total_episodes", 0))}
-
-
-def read_lerobot(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any]]:
-    """All episodes (in episode_index order) and the env_args of a LeRobot dataset folder."""
     root = Path(path)
     info = _load_info(root)
-    eps = _read_episodes_meta(root)
+    return {**_env_args(root, info, None), "num_episodes": int(info.get("total_episodes", 0))}
+
+
+def read_lerobot(
+    path: str | os.PathLike, env: str | None = None
+) -> tuple[list[Episode], dict[str, Any]]:
+    """All episodes (in episode_index order) and the env_args of a LeRobot dataset folder;
+    `env`: the suite of a dataset chunkrl did not write (the module docstring)."""
+    root = Path(path)
+    info = _load_info(root)
+    env_args = _env_args(root, info, env)
+    eps = _read_episodes_meta(root, own=_written_by_chunkrl(info))
     names = _read_task_names(root)
-    columns = [*FRAME_COLUMNS, *([EXECUTED] if EXECUTED in info["features"] else [])]
-    frames = _read_frames(root, info, eps, columns)
+    optional = [c for c in (REWARD, DONE, SUCCESS, EXECUTED) if c in info["features"]]
+    frames = _read_frames(root, info, eps, [*REQUIRED_FRAME_COLUMNS, *optional])
     episodes = []
     for i, ep in enumerate(eps):
         rows = _episode_rows(root, frames, ep)
@@ -319,26 +334,101 @@ def read_lerobot(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any]
                 f"LeRobot dataset {root}: episode {ep['episode_index']} has task_index "
                 f"{task_ids.tolist()}; chunkrl needs one task per episode, listed in {TASKS_PATH}"
             )
-        own = bool(ep["chunkrl/executed_actions"]) and EXECUTED in frames
-        episode = Episode(
-            obs=frames[STATE][rows].astype(np.float32, copy=False),
-            actions=frames[ACTION][rows].astype(np.float32, copy=False),
-            rewards=frames[REWARD][rows].astype(np.float32, copy=False),
-            dones=frames[DONE][rows].astype(bool, copy=False),
-            task=names[int(task_ids[0])],
-            task_index=int(ep["chunkrl/task_index"]),
-            seed=int(ep["chunkrl/seed"]),
-            success=bool(ep["chunkrl/success"]),
-            executed_actions=frames[EXECUTED][rows].astype(np.float32, copy=False) if own else None,
-        )
+        task = names[int(task_ids[0])]
+        if "chunkrl/task_index" not in ep:
+            ep = {**ep, **_foreign_episode_attrs(root, env_args["tasks"], task, frames, rows)}
+            task = env_args["tasks"][ep["chunkrl/task_index"]]
+        episode = _episode(frames, rows, ep, task)
         _check_finite(root, f"episode {i}", episode)
         episodes.append(episode)
-    env_args = info["chunkrl"]["env_args"]
+    if not _written_by_chunkrl(info):
+        _check_sizes(root, env_args["env"], episodes[0])
     return episodes, {**env_args, "num_episodes": len(episodes)}
 
 
+def _episode(frames: dict, rows: slice, ep: dict, task: str) -> Episode:
+    """One episode's frames and attrs; missing reward / done columns: 0 / the last frame."""
+    n = rows.stop - rows.start
+    own = bool(ep["chunkrl/executed_actions"]) and EXECUTED in frames
+    rewards = frames[REWARD][rows] if REWARD in frames else np.zeros(n)
+    dones = frames[DONE][rows] if DONE in frames else np.arange(n) == n - 1
+    return Episode(
+        obs=frames[STATE][rows].astype(np.float32, copy=False),
+        actions=frames[ACTION][rows].astype(np.float32, copy=False),
+        rewards=rewards.astype(np.float32, copy=False),
+        dones=dones.astype(bool, copy=False),
+        task=task,
+        task_index=int(ep["chunkrl/task_index"]),
+        seed=int(ep["chunkrl/seed"]),
+        success=bool(ep["chunkrl/success"]),
+        executed_actions=frames[EXECUTED][rows].astype(np.float32, copy=False) if own else None,
+    )
+
+
+def _written_by_chunkrl(info: dict) -> bool:
+    return isinstance(info.get("chunkrl"), dict)
+
+
+def _env_args(root: Path, info: dict, env: str | None) -> dict[str, Any]:
+    """chunkrl's env_args in meta/info.json, or for a dataset chunkrl did not write those of
+    suite `env` (required then)."""
+    file = root / INFO_PATH
+    if _written_by_chunkrl(info):
+        env_args = info["chunkrl"].get("env_args")
+        if not isinstance(env_args, dict) or "env" not in env_args:
+            raise DatasetError(f"LeRobot dataset file {file}: chunkrl.env_args names no env")
+        if env is not None and env != env_args["env"]:
+            raise ConfigError(f"env {env!r}: dataset {root} was collected on {env_args['env']}")
+        return env_args
+    if env is None:
+        raise DatasetError(
+            f"LeRobot dataset file {file} names no chunkrl env (chunkrl did not write it): convert "
+            f"it with `chunkrl export --dataset {root} --env <suite> --format hdf5 --out FILE.h5`"
+        )
+    from chunkrl.envs import get_suite  # the suite registry, for a dataset from elsewhere
+
+    suite = get_suite(env)
+    return {"env": env, "tasks": list(suite.tasks), "source": f"LeRobot dataset {root.name}"}
+
+
+def _foreign_episode_attrs(root: Path, tasks: list[str], name: str, frames, rows) -> dict:
+    """chunkrl's episode attrs for an episode of a dataset chunkrl did not write."""
+    if len(tasks) == 1:
+        index = 0  # a one-task suite: the dataset's task text describes that task
+    elif name in tasks:
+        index = tasks.index(name)
+    else:
+        raise DatasetError(
+            f"LeRobot dataset {root}: task {name!r} is none of the suite's tasks "
+            f"({', '.join(tasks)}); rename it in {TASKS_PATH}"
+        )
+    success = bool(frames[SUCCESS][rows].any()) if SUCCESS in frames else True
+    return {
+        "chunkrl/task_index": index,
+        "chunkrl/seed": UNKNOWN_SEED,
+        "chunkrl/success": success,
+        "chunkrl/executed_actions": False,
+    }
+
+
+def _check_sizes(root: Path, env: str, episode: Episode) -> None:
+    """A dataset from elsewhere must hold the suite's observation and action sizes."""
+    from chunkrl.envs import make_env
+
+    e = make_env(env)
+    want = {STATE: e.observation_space.shape[0], ACTION: e.action_space.shape[0]}
+    e.close()
+    got = {STATE: episode.obs.shape[1], ACTION: episode.actions.shape[1]}
+    for key in (STATE, ACTION):
+        if got[key] != want[key]:
+            raise DatasetError(
+                f"LeRobot dataset {root}: {key} has {got[key]} values a frame, {env}'s "
+                f"{'observations' if key == STATE else 'actions'} have {want[key]}"
+            )
+
+
 def _load_info(root: Path) -> dict:
-    """meta/info.json, checked: v3.0, state features only, written by `chunkrl export`."""
+    """meta/info.json, checked: v3.0, state features only."""
     file = root / INFO_PATH
     if not file.is_file():
         raise DatasetError(
@@ -363,19 +453,14 @@ def _load_info(root: Path) -> dict:
                 f"LeRobot dataset {root}: feature {key!r} holds {ft['dtype']} frames; "
                 f"image observations are not supported yet (chunkrl reads {STATE})"
             )
-    missing = [k for k in FRAME_COLUMNS if k not in info["features"]]
+    # a dataset from elsewhere may lack rewards and dones; chunkrl's own always has them
+    needed = FRAME_COLUMNS if _written_by_chunkrl(info) else REQUIRED_FRAME_COLUMNS
+    missing = [k for k in needed if k not in info["features"]]
     if missing:
         raise DatasetError(f"LeRobot dataset file {file} has no feature {', '.join(missing)}")
     ignored = sorted(set(info["features"]) - KNOWN_FEATURES)
     if ignored:
         log.warning("LeRobot dataset %s: ignoring features %s", root, ", ".join(ignored))
-    chunkrl = info.get("chunkrl")
-    env_args = chunkrl.get("env_args") if isinstance(chunkrl, dict) else None
-    if not isinstance(env_args, dict) or "env" not in env_args:
-        raise DatasetError(
-            f"LeRobot dataset file {file} names no chunkrl env (no chunkrl.env_args): chunkrl "
-            "reads LeRobot datasets written by `chunkrl export --format lerobot`"
-        )
     return info
 
 
@@ -394,13 +479,14 @@ def _read_parquet(file: Path, columns: list[str] | None = None) -> pa.Table:
     return table
 
 
-def _read_episodes_meta(root: Path) -> list[dict]:
-    """The episode rows of meta/episodes/*/*.parquet (chunkrl's columns included)."""
+def _read_episodes_meta(root: Path, own: bool) -> list[dict]:
+    """The episode rows of meta/episodes/*/*.parquet (`own`: chunkrl's columns too)."""
     files = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
     if not files:
         first = root / EPISODES_PATH.format(chunk_index=0, file_index=0)
         raise DatasetError(f"LeRobot dataset file {first} is missing")
-    tables = [_read_parquet(f, list(EPISODE_COLUMNS)) for f in files]
+    columns = [*LEROBOT_EPISODE_COLUMNS, *(CHUNKRL_EPISODE_COLUMNS if own else ())]
+    tables = [_read_parquet(f, columns) for f in files]
     rows = pa.concat_tables(tables).to_pylist()
     if not rows:
         raise DatasetError(f"LeRobot dataset {root} holds no episodes ({files[0]} is empty)")
@@ -476,6 +562,9 @@ class ExportConfig:
     format: Literal["lerobot", "hdf5"] = "lerobot"
     """lerobot: a LeRobot v3.0 folder (LeRobot 0.4.4's `LeRobotDataset(repo_id, root=OUT)`
     loads it); hdf5: chunkrl's robomimic layout, exactly the file it was exported from."""
+    env: str | None = None
+    """A LeRobot dataset chunkrl did not write: the suite its episodes come from (e.g.
+    pusht/pusht); its observation.state and action must have that suite's sizes."""
     fps: int | None = None
     """--format lerobot: frames per second (default: the suite's control rate, MetaWorld 80,
     ALOHA 50, Push-T 10)."""
@@ -496,7 +585,14 @@ class ExportConfig:
 def export_dataset(cfg: ExportConfig) -> dict[str, Any]:
     """Read `cfg.dataset` (either format) and write it to `cfg.out` in `cfg.format`."""
     cfg.validate()
-    episodes, meta = read_episodes(cfg.dataset)
+    if cfg.dataset.is_dir():
+        episodes, meta = read_lerobot(cfg.dataset, cfg.env)
+    else:
+        episodes, meta = read_episodes(cfg.dataset)
+        if cfg.env is not None and cfg.env != meta.get("env"):
+            raise ConfigError(
+                f"env {cfg.env!r}: dataset {cfg.dataset} was collected on {meta.get('env')}"
+            )
     # read_meta adds the episode count; it is not part of the env_args the dataset was made with
     env_args = {k: v for k, v in meta.items() if k != "num_episodes"}
     if cfg.format == "lerobot":
