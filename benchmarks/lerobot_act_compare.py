@@ -10,7 +10,7 @@ it beside the venv without touching its pins:
         mergedeep pyyaml pyyaml-include toml typing-inspect mypy-extensions "termcolor<4"
 
 Its heavy imports that a state-only ACT never calls (datasets, pandas, pyarrow, torchvision,
-diffusers, av) are replaced by inert stub modules when they are not installed (`_stub_missing`).
+diffusers, av) are replaced by inert stub modules when they are not installed (`_stub_missing`, chunkrl.data.lerobot_import).
 
 All are state-only ACT with a CVAE: d_model 128, 4 heads, 2 encoder layers (and 2 CVAE
 encoder layers), 1 decoder layer, ff 512, latent 32, dropout 0.1, kl_weight 10, chunk 20, trained
@@ -28,9 +28,6 @@ machine (other torch processes oversubscribe the 2 cores and distort every numbe
 from __future__ import annotations
 
 import argparse
-import importlib.abc
-import importlib.machinery
-import importlib.util
 import json
 import platform
 import sys
@@ -44,6 +41,7 @@ import torch
 
 from chunkrl.algos import BC_PRESETS
 from chunkrl.data import make_chunk_windows, read_episodes
+from chunkrl.data.lerobot_import import missing_stub_finder
 from chunkrl.envs import get_suite
 from chunkrl.policies.act import ACTPolicy, ACTPolicyConfig
 
@@ -58,61 +56,12 @@ TOKENS = {k: list(v) for k, v in get_suite("aloha/transfer_cube").obs_groups.ite
 N_STATE = 28  # LeRobot: observation.state = joints (qpos, qvel); the rest is environment_state
 
 
-# --- importing LeRobot without its heavy, unused dependencies -------------------------------
-class _StubMeta(type):
-    def __getattr__(cls, name):
-        if name.startswith("__"):
-            raise AttributeError(name)
-        return _StubMeta(name, (_Stub,), {})
-
-    def __or__(cls, other):  # `av.X | None` in annotations evaluated at import
-        return cls
-
-    __ror__ = __or__
-
-
-class _Stub(metaclass=_StubMeta):
-    """Any attribute, call or subclass of a stubbed module: inert, never used by state-only ACT."""
-
-    def __init__(self, *args, **kwargs):
-        pass
-
-    def __call__(self, *args, **kwargs):
-        return _Stub()
-
-    def __getattr__(self, name):
-        return _Stub()
-
-
-class _StubModule(types.ModuleType):
-    def __getattr__(self, name):
-        if name.startswith("__"):
-            raise AttributeError(name)
-        return _StubMeta(name, (_Stub,), {})
-
-
-class _StubFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    def __init__(self, roots: set[str]):
-        self.roots = roots
-
-    def find_spec(self, fullname, path, target=None):
-        if fullname.split(".")[0] in self.roots:
-            return importlib.machinery.ModuleSpec(fullname, self, is_package=True)
-        return None
-
-    def create_module(self, spec):
-        return _StubModule(spec.name)
-
-    def exec_module(self, module):
-        module.__path__ = []
-
-
 def _stub_missing() -> list[str]:
     """Stub the heavy packages LeRobot imports at module level but ACT never calls."""
-    missing = {name for name in HEAVY if importlib.util.find_spec(name) is None}
-    if missing:
-        sys.meta_path.insert(0, _StubFinder(missing))
-    return sorted(missing)
+    finder = missing_stub_finder(HEAVY)
+    if finder.roots:
+        sys.meta_path.insert(0, finder)
+    return sorted(finder.roots)
 
 
 def import_lerobot():

@@ -3,16 +3,13 @@ export, and image features, missing and corrupt files are refused in one line.
 
 LeRobot pins torch<2.11, so `make` installs it beside the venv (`pip install --target
 .venv/lerobot`, the Makefile's install step); this file puts that folder on sys.path and
-stubs the modules its dataset loader imports but never calls for state-only data."""
+stubs the modules its dataset loader imports but never calls for state-only data
+(chunkrl.data.lerobot_import)."""
 
 import copy
-import importlib.abc
-import importlib.machinery
-import importlib.util
 import json
 import shutil
 import sys
-import types
 from dataclasses import replace
 from pathlib import Path
 
@@ -24,6 +21,7 @@ from chunkrl.cli import main
 from chunkrl.core import ConfigError, DatasetError
 from chunkrl.data import UNKNOWN_SEED, Episode, read_episodes, read_meta, write_episodes
 from chunkrl.data.lerobot import read_lerobot, write_lerobot
+from chunkrl.data.lerobot_import import drop_stub_modules, missing_stub_finder
 
 DEMOS = Path(__file__).parent / "data" / "mt10_2.h5"  # 2 scripted demos per MT10 task
 LEROBOT_DIR = Path(sys.prefix) / "lerobot"
@@ -127,7 +125,7 @@ def lerobot_dataset_cls(tmp_path_factory):
     """LeRobot 0.4.4's LeRobotDataset, imported offline from the folder `make` installs."""
     if not (LEROBOT_DIR / "lerobot").is_dir():
         pytest.fail(f"LeRobot 0.4.4 is not in {LEROBOT_DIR}: run `make test` (its install step)")
-    finder = _StubFinder({name for name in STUBBED if importlib.util.find_spec(name) is None})
+    finder = missing_stub_finder(STUBBED)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("HF_HUB_OFFLINE", "1")
         mp.setenv("HF_DATASETS_OFFLINE", "1")
@@ -137,9 +135,7 @@ def lerobot_dataset_cls(tmp_path_factory):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         yield LeRobotDataset
-    # the stubs must not stand in for the real modules in later tests
-    for name in [n for n, m in sys.modules.items() if isinstance(m, _StubModule)]:
-        del sys.modules[name]
+    drop_stub_modules()  # the stubs must not stand in for real modules in later tests
 
 
 def test_lerobots_loader_reads_the_export(lerobot_dataset_cls, exported):
@@ -350,39 +346,3 @@ def test_export_refuses_to_overwrite_and_replaces_with_overwrite(exported, tmp_p
     back, meta = read_lerobot(folder)
     assert len(back) == 2 and meta["env"] == "pusht/pusht"
     assert not list(tmp_path.glob(".lr.*"))  # no temp folder left behind
-
-
-# --- importing LeRobot's dataset loader without the modules it imports but never calls ----------
-class _StubMeta(type):
-    def __getattr__(cls, name):
-        if name.startswith("__"):
-            raise AttributeError(name)
-        return _StubMeta(name, (), {})
-
-    def __or__(cls, other):  # `av.VideoFrame | None` in annotations evaluated at import
-        return cls
-
-    __ror__ = __or__
-
-
-class _StubModule(types.ModuleType):
-    def __getattr__(self, name):
-        if name.startswith("__"):
-            raise AttributeError(name)
-        return _StubMeta(name, (), {})
-
-
-class _StubFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    def __init__(self, roots: set[str]):
-        self.roots = roots
-
-    def find_spec(self, fullname, path, target=None):
-        if fullname.split(".")[0] in self.roots:
-            return importlib.machinery.ModuleSpec(fullname, self, is_package=True)
-        return None
-
-    def create_module(self, spec):
-        return _StubModule(spec.name)
-
-    def exec_module(self, module):
-        module.__path__ = []
