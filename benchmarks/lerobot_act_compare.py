@@ -53,7 +53,8 @@ BATCH, CHUNK, LR, WD, CLIP = 64, 20, 3e-4, 1e-4, 1.0
 PRESET = BC_PRESETS["aloha-act"].policy.act  # chunkrl's ACT as `train --preset aloha-act`
 SIZES = {k: getattr(PRESET, k) for k in ("d_model", "heads", "enc_layers", "dec_layers", "ff_dim")}
 TOKENS = {k: list(v) for k, v in get_suite("aloha/transfer_cube").obs_groups.items()}
-N_STATE = 28  # LeRobot: observation.state = joints (qpos, qvel); the rest is environment_state
+# LeRobot's inputs: observation.state = joints (qpos, qvel); the rest is environment_state
+TIMING_SPLIT = {"observation.state": (0, 28), "observation.environment_state": (28, None)}
 
 
 def _stub_missing() -> list[str]:
@@ -123,14 +124,18 @@ def make_chunkrl(windows, action_patch: int) -> tuple[torch.nn.Module, Callable]
     return policy, step
 
 
-def _lerobot_config(api, obs_dim: int, action_dim: int):
-    feat = api.PolicyFeature
+def _dims(split: dict, obs_dim: int) -> dict[str, int]:
+    return {k: len(range(obs_dim)[slice(lo, hi)]) for k, (lo, hi) in split.items()}
+
+
+def _lerobot_config(api, obs_dim: int, action_dim: int, split: dict):
+    """LeRobot's ACT of chunkrl's size; `split`: its input features' `[lo, hi)` in chunkrl's
+    observation (observation.state, observation.environment_state)."""
+    feat, dims = api.PolicyFeature, _dims(split, obs_dim)
+    kinds = {"observation.state": api.FeatureType.STATE}
     return api.ACTConfig(
         input_features={
-            "observation.state": feat(type=api.FeatureType.STATE, shape=(N_STATE,)),
-            "observation.environment_state": feat(
-                type=api.FeatureType.ENV, shape=(obs_dim - N_STATE,)
-            ),
+            k: feat(type=kinds.get(k, api.FeatureType.ENV), shape=(n,)) for k, n in dims.items()
         },
         output_features={"action": feat(type=api.FeatureType.ACTION, shape=(action_dim,))},
         # ACT's default mapping leaves ENV features raw; chunkrl z-scores all 51 dims
@@ -156,47 +161,57 @@ def _lerobot_config(api, obs_dim: int, action_dim: int):
     )
 
 
-def _lerobot_stats(ref: ACTPolicy) -> dict[str, dict[str, torch.Tensor]]:
+def _lerobot_stats(ref: ACTPolicy, split: dict) -> dict[str, dict[str, torch.Tensor]]:
     """The same mean/std as chunkrl's fitted normaliser (constant dims get std 1)."""
     n = ref.normalizer
-    return {
-        "observation.state": {"mean": n.obs_mean[:N_STATE], "std": n.obs_std[:N_STATE]},
-        "observation.environment_state": {
-            "mean": n.obs_mean[N_STATE:],
-            "std": n.obs_std[N_STATE:],
-        },
-        "action": {"mean": n.act_mean, "std": n.act_std},
+    stats = {
+        k: {"mean": n.obs_mean[lo:hi], "std": n.obs_std[lo:hi]} for k, (lo, hi) in split.items()
     }
+    return stats | {"action": {"mean": n.act_mean, "std": n.act_std}}
 
 
-def make_lerobot(api, windows, ref: ACTPolicy) -> tuple[torch.nn.Module, Callable]:
-    torch.manual_seed(0)
-    cfg = _lerobot_config(api, windows.obs.shape[1], windows.actions.shape[2])
+def make_lerobot(
+    api,
+    windows,
+    ref: ACTPolicy,
+    split: dict = TIMING_SPLIT,
+    lr_at: Callable | None = None,
+    seed: int = 0,
+) -> tuple[torch.nn.Module, Callable, tuple]:
+    """LeRobot's ACT (weights from `seed`), its update step (`lr_at(step)`: a learning-rate
+    schedule) and its pre- and postprocessor."""
+    torch.manual_seed(seed)
+    cfg = _lerobot_config(api, windows.obs.shape[1], windows.actions.shape[2], split)
     policy = api.ACTPolicy(cfg)
-    preprocess, _ = api.make_processors(cfg, dataset_stats=_lerobot_stats(ref))
+    processors = api.make_processors(cfg, dataset_stats=_lerobot_stats(ref, split))
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=LR, weight_decay=WD)
     params = [p for p in policy.parameters() if p.requires_grad]
     policy.train()
+    updates = 0
 
     def step(batch: dict[str, torch.Tensor]) -> float:
-        loss, _ = policy.forward(preprocess(batch))
+        nonlocal updates
+        if lr_at is not None:
+            for g in opt.param_groups:
+                g["lr"] = lr_at(updates)
+        loss, _ = policy.forward(processors[0](batch))
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, CLIP)
         opt.step()
         opt.zero_grad()
+        updates += 1
         return loss.item()
 
-    return policy, step
+    return policy, step, processors
+
+
+def lerobot_obs(obs: torch.Tensor, split: dict = TIMING_SPLIT) -> dict[str, torch.Tensor]:
+    return {k: obs[:, lo:hi] for k, (lo, hi) in split.items()}
 
 
 def to_lerobot_batch(batch: tuple[torch.Tensor, ...]) -> dict[str, torch.Tensor]:
     obs, actions, mask = batch
-    return {
-        "observation.state": obs[:, :N_STATE],
-        "observation.environment_state": obs[:, N_STATE:],
-        "action": actions,
-        "action_is_pad": ~mask,
-    }
+    return lerobot_obs(obs) | {"action": actions, "action_is_pad": ~mask}
 
 
 # --- timing -----------------------------------------------------------------------------------
@@ -257,7 +272,7 @@ def main() -> None:
         results["chunkrl"].append(time_updates(ours_step, batches, args.warmup))
         plain, plain_step = make_chunkrl(windows, 1)
         results["chunkrl_patch1"].append(time_updates(plain_step, batches, args.warmup))
-        theirs, theirs_step = make_lerobot(api, windows, ours)
+        theirs, theirs_step, _ = make_lerobot(api, windows, ours)
         results["lerobot"].append(time_updates(theirs_step, le_batches, args.warmup))
         print(
             f"round {r}: "

@@ -1,0 +1,133 @@
+"""Success of LeRobot 0.4.4's ACT against chunkrl's `aloha-act`, same demos, size and training.
+
+    .venv/bin/python benchmarks/lerobot_act_success.py --task insertion --seeds 0 1
+
+LeRobot installed as in benchmarks/lerobot_act_compare.py (its docstring). Trains LeRobot's
+`ACTPolicy` of chunkrl's preset size (d 128, 4 heads, 2 encoder + 2 CVAE-encoder layers, 1
+decoder layer, ff 512, latent 32, h 20, dropout 0.1, KL weight 10) with `aloha-act`'s
+optimisation: 6 000 updates of 64 windows drawn from the same 50 scripted demos
+(benchmarks/aloha_act_rl.py's `demos_<task>_50.h5`) by the run's seed, AdamW 3e-4 with a
+cosine decay, weight decay 1e-4, clip 1.0, one torch thread. Its inputs are what chunkrl's
+tokens read: observation.state = the joint positions, observation.environment_state = the
+scene (object poses, task one-hot), z-scored with the statistics chunkrl's normaliser fits.
+Then the ACT-RL table's evaluation: 50 held-out episodes, each 20-action chunk run whole
+(k = 20), strict success, through chunkrl's `evaluate` (LeRobot's preprocessor,
+`predict_action_chunk`, its postprocessor). Rows go to benchmarks/results/lerobot_act_success.json
+beside chunkrl's own ACT row of the task and seed (benchmarks/results/aloha_act_rl.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import time
+import types
+from datetime import date
+from pathlib import Path
+
+import aloha_act_rl as act_rl
+import lerobot_act_compare as cmp
+import numpy as np
+import torch
+
+from chunkrl.algos import BC_PRESETS
+from chunkrl.data import make_chunk_windows, read_episodes
+from chunkrl.envs import get_suite
+from chunkrl.eval import evaluate
+
+OUT = Path("benchmarks/results/lerobot_act_success.json")
+OPTIM = BC_PRESETS["aloha-act"].optim
+
+
+class LeRobotChunks:
+    """LeRobot's ACT behind what chunkrl's `evaluate` uses of a chunk policy."""
+
+    def __init__(self, policy, processors, split: dict, obs_dim: int, action_dim: int, env: str):
+        self.policy, (self.pre, self.post), self.split = policy, processors, split
+        self.chunk_size = cmp.CHUNK
+        self.config = types.SimpleNamespace(
+            obs_dim=obs_dim, action_dim=action_dim, env=env, chunk_size=cmp.CHUNK, obs_frames=1
+        )
+
+    def eval(self):
+        self.policy.eval()
+        return self
+
+    @torch.no_grad()
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        batch = cmp.lerobot_obs(torch.as_tensor(obs, dtype=torch.float32), self.split)
+        return self.post(self.policy.predict_action_chunk(self.pre(batch))).numpy()
+
+
+def cosine_lr(step: int) -> float:
+    """chunkrl's BC schedule (`aloha-act`: cosine from 3e-4 over its 6 000 updates)."""
+    return OPTIM.lr * 0.5 * (1 + math.cos(math.pi * min(step, OPTIM.steps) / OPTIM.steps))
+
+
+def train_and_evaluate(api, task: str, seed: int, updates: int = OPTIM.steps) -> dict:
+    env = f"aloha/{task}"
+    groups = get_suite(env).obs_groups
+    split = {
+        "observation.state": groups["joints"],
+        "observation.environment_state": groups["scene"],
+    }
+    episodes, _ = read_episodes(act_rl.demos(task))
+    windows = make_chunk_windows(episodes, cmp.CHUNK)
+    ref, _ = cmp.make_chunkrl(windows, cmp.PRESET.action_patch)  # its fitted normaliser
+    policy, step, processors = cmp.make_lerobot(api, windows, ref, split, cosine_lr, seed)
+    gen = torch.Generator().manual_seed(seed)
+    t0 = time.time()
+    for _ in range(updates):
+        obs, actions, mask = windows.sample(OPTIM.batch_size, gen)
+        loss = step(cmp.lerobot_obs(obs, split) | {"action": actions, "action_is_pad": ~mask})
+    train_s = time.time() - t0
+    dims = windows.obs.shape[1], windows.actions.shape[2]
+    wrapped = LeRobotChunks(policy, processors, split, *dims, env)
+    results = evaluate(wrapped, env, act_rl.EPISODES, executor_kwargs={"n_exec": cmp.CHUNK})
+    ours = [
+        r
+        for r in act_rl.stored_runs()
+        if r["row"] == f"ACT ({task}) on {task}, k=20" and r["seed"] == seed
+    ]
+    return {
+        "task": task,
+        "seed": seed,
+        "lerobot_strict_success": float(np.mean([r.success for r in results])),
+        "lerobot_max_stage": float(np.mean([r.max_stage for r in results])),
+        "lerobot_train_seconds": round(train_s, 1),
+        "lerobot_last_loss": loss,
+        "chunkrl_strict_success": ours[0]["strict_success"] if ours else None,
+        "chunkrl_train_seconds": ours[0].get("train_seconds") if ours else None,
+        "episodes": act_rl.EPISODES,
+        "k": cmp.CHUNK,
+        "updates": updates,
+        "command": f"benchmarks/lerobot_act_success.py --task {task} --seeds {seed}",
+        "date": date.today().isoformat(),
+        "machine": platform.node(),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="insertion", choices=act_rl.TASKS)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--updates", type=int, default=OPTIM.steps, help="a quick check: fewer")
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args()
+    api, _ = cmp.import_lerobot()
+    torch.set_num_threads(1)  # as `aloha-act` trains
+    for seed in args.seeds:
+        row = train_and_evaluate(api, args.task, seed, args.updates)
+        rows = json.loads(args.out.read_text())["runs"] if args.out.exists() else []
+        rows = [r for r in rows if (r["task"], r["seed"]) != (args.task, seed)] + [row]
+        args.out.write_text(json.dumps({"runs": rows}, indent=1) + "\n")
+        print(
+            f"{args.task} seed {seed}: LeRobot ACT strict {row['lerobot_strict_success']:.2f} "
+            f"({row['lerobot_train_seconds']:.0f} s), chunkrl {row['chunkrl_strict_success']}"
+        )
+
+
+if __name__ == "__main__":
+    main()
