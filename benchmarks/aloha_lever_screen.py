@@ -5,13 +5,16 @@ against the preset itself, on the same ACTs, seeds and machine.
     .venv/bin/python benchmarks/aloha_lever_screen.py --name envs8 --env '{"envs_per_task": 8}' --seeds 0 1
     .venv/bin/python benchmarks/aloha_lever_screen.py --name preset --seeds 0 1 --reeval 200
     .venv/bin/python benchmarks/aloha_lever_screen.py --name act200_2M --demos 200 --steps 2000000 --seeds 0
+    .venv/bin/python benchmarks/aloha_lever_screen.py --seeds 0 1 2 --reeval 200 \
+        --name chunk-PPO__residual__lr_0.0001__k_20__2000_k_steps__from_ACT__insertion__500_demos
 
 Each run is `chunkrl finetune --preset aloha-residual --env.name aloha/insertion
 --ppo.steps <steps>` with the lever's fields replaced (JSON per config group: `--env`,
 `--ppo`, `--bc`, `--starts`), from benchmarks/aloha_act_rl.py's Insertion ACT of the seed
 on `--demos` demos (trained first when missing), then the strict success of 50 held-out
 episodes executing whole chunks (the ACT-RL table's evaluation). A row per run is appended to
-benchmarks/results/aloha_pilots.json; run folders in runs/bench/aloha/screen/.
+benchmarks/results/aloha_pilots.json; run folders in runs/bench/aloha/screen/. `--reeval`
+also takes an ACT-RL table run (its folder's name under runs/bench/aloha/, less `_seed<N>`).
 """
 
 from __future__ import annotations
@@ -100,17 +103,28 @@ def screen_seed(name: str, seed: int, steps: int, groups: dict, demos: int) -> d
     }
 
 
+def run_folder(name: str, seed: int) -> Path:
+    """Screen run `name`'s folder of `seed`, or else an ACT-RL table run's (`name`: its folder
+    under runs/bench/aloha/ without `_seed<N>`)."""
+    for parent in (act_rl.ROOT / "screen", act_rl.ROOT):
+        if (parent / f"{name}_seed{seed}" / "policy.safetensors").exists():
+            return parent / f"{name}_seed{seed}"
+    raise SystemExit(f"no finished run {name!r} of seed {seed} in {act_rl.ROOT}[/screen]")
+
+
 def reeval_seed(name: str, seed: int, episodes: int, demos: int = act_rl.DEMOS) -> dict:
-    """The strict success of run `name`'s final policy of `seed` on more held-out episodes (the
-    first 50 are the screen's own; the same starts for every run: paired comparisons).
+    """The strict success of run `name`'s final policy of `seed` (a screen's or a table run's:
+    `run_folder`) on more held-out episodes (the first 50 are the screen's own; the same starts
+    for every run: paired comparisons).
     `name` "act": the Insertion ACT the seed's runs start from (on `demos` demos; trained
     when missing), whole chunks."""
-    cli_name = name
+    cli_name, run = name, f"screen_{name}"
     if name == "act":
         policy_path = act_rl.act("insertion", seed, act_rl.ActRecipe(demos))
-        name, k = "act" + (f"_{demos}demos" if demos != act_rl.DEMOS else ""), act_rl.BC_K[0]
+        run, k = "screen_act" + (f"_{demos}demos" if demos != act_rl.DEMOS else ""), act_rl.BC_K[0]
     else:
-        run_dir = act_rl.ROOT / "screen" / f"{name}_seed{seed}"
+        run_dir = run_folder(name, seed)
+        run = run if run_dir.parent.name == "screen" else name
         policy_path = run_dir / "policy.safetensors"
         k = json.loads((run_dir / "config.json").read_text())["ppo"]["chunk"]
     t0 = time.time()
@@ -123,7 +137,7 @@ def reeval_seed(name: str, seed: int, episodes: int, demos: int = act_rl.DEMOS) 
     )
     success = [bool(x.success) for x in results]
     return {
-        "run": f"screen_{name}",
+        "run": run,
         "reeval_of_seed": seed,
         "final_episodes": episodes,
         "final_strict_success": float(np.mean(success)),
