@@ -12,8 +12,10 @@ tokens read: observation.state = the joint positions, observation.environment_st
 scene (object poses, task one-hot), z-scored with the statistics chunkrl's normaliser fits.
 Then the ACT-RL table's evaluation: 50 held-out episodes, each 20-action chunk run whole
 (k = 20), strict success, through chunkrl's `evaluate` (LeRobot's preprocessor,
-`predict_action_chunk`, its postprocessor). Rows go to benchmarks/results/lerobot_act_success.json
-beside chunkrl's own ACT row of the task and seed (benchmarks/results/aloha_act_rl.json).
+`predict_action_chunk`, its postprocessor). Beside it, on the same machine and episodes,
+chunkrl's `aloha-act` ACT of the task and seed (benchmarks/aloha_act_rl.py's, trained when
+missing). Rows go to benchmarks/results/lerobot_act_success.json; a stored LeRobot side of the
+same task, seed and updates is reused (only chunkrl's side is measured again).
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def cosine_lr(step: int) -> float:
     return OPTIM.lr * 0.5 * (1 + math.cos(math.pi * min(step, OPTIM.steps) / OPTIM.steps))
 
 
-def train_and_evaluate(api, task: str, seed: int, updates: int = OPTIM.steps) -> dict:
+def lerobot_side(api, task: str, seed: int, updates: int = OPTIM.steps) -> dict:
     env = f"aloha/{task}"
     groups = get_suite(env).obs_groups
     split = {
@@ -86,26 +88,25 @@ def train_and_evaluate(api, task: str, seed: int, updates: int = OPTIM.steps) ->
     dims = windows.obs.shape[1], windows.actions.shape[2]
     wrapped = LeRobotChunks(policy, processors, split, *dims, env)
     results = evaluate(wrapped, env, act_rl.EPISODES, executor_kwargs={"n_exec": cmp.CHUNK})
-    ours = [
-        r
-        for r in act_rl.stored_runs()
-        if r["row"] == f"ACT ({task}) on {task}, k=20" and r["seed"] == seed
-    ]
     return {
         "task": task,
         "seed": seed,
+        "updates": updates,
         "lerobot_strict_success": float(np.mean([r.success for r in results])),
         "lerobot_max_stage": float(np.mean([r.max_stage for r in results])),
         "lerobot_train_seconds": round(train_s, 1),
         "lerobot_last_loss": loss,
-        "chunkrl_strict_success": ours[0]["strict_success"] if ours else None,
-        "chunkrl_train_seconds": ours[0].get("train_seconds") if ours else None,
-        "episodes": act_rl.EPISODES,
-        "k": cmp.CHUNK,
-        "updates": updates,
-        "command": f"benchmarks/lerobot_act_success.py --task {task} --seeds {seed}",
-        "date": date.today().isoformat(),
-        "machine": platform.node(),
+        "lerobot_date": date.today().isoformat(),
+    }
+
+
+def chunkrl_side(task: str, seed: int) -> dict:
+    """chunkrl's `aloha-act` ACT of the seed on the same 50 episodes, k = 20, measured now."""
+    path = act_rl.act(task, seed)
+    return {
+        "chunkrl_policy": str(path),
+        "chunkrl_strict_success": act_rl.start_success(path, task),
+        "chunkrl_train_seconds": float((path.parent / "train_seconds.txt").read_text()),
     }
 
 
@@ -119,8 +120,21 @@ def main() -> None:
     api, _ = cmp.import_lerobot()
     torch.set_num_threads(1)  # as `aloha-act` trains
     for seed in args.seeds:
-        row = train_and_evaluate(api, args.task, seed, args.updates)
         rows = json.loads(args.out.read_text())["runs"] if args.out.exists() else []
+        key = (args.task, seed, args.updates)
+        stored = [r for r in rows if (r["task"], r["seed"], r["updates"]) == key]
+        row = stored[0] if stored else lerobot_side(api, args.task, seed, args.updates)
+        row = (
+            row
+            | chunkrl_side(args.task, seed)
+            | {
+                "episodes": act_rl.EPISODES,
+                "k": cmp.CHUNK,
+                "command": f"benchmarks/lerobot_act_success.py --task {args.task} --seeds {seed}",
+                "date": date.today().isoformat(),
+                "machine": platform.node(),
+            }
+        )
         rows = [r for r in rows if (r["task"], r["seed"]) != (args.task, seed)] + [row]
         args.out.write_text(json.dumps({"runs": rows}, indent=1) + "\n")
         print(
