@@ -207,7 +207,7 @@ def test_train_takes_a_lerobot_folder(exported, tmp_path):
     assert rc == 0 and (tmp_path / "r" / "policy.safetensors").exists()
 
 
-def _lerobot_written(cls, root: Path, state_dim: int, tasks: list[str]) -> list[np.ndarray]:
+def _lerobot_written(cls, root: Path, state_dim: int, tasks: list[str]) -> list[tuple]:
     """A state-only dataset written by LeRobot's own writer, one episode per task text (no
     reward or done features: LeRobot's scalar features do not encode under numpy 2.4)."""
     features = {
@@ -215,38 +215,38 @@ def _lerobot_written(cls, root: Path, state_dim: int, tasks: list[str]) -> list[
         "action": {"dtype": "float32", "shape": (2,), "names": None},
     }
     ds = cls.create("elsewhere/toy", fps=10, features=features, root=root, use_videos=False)
-    rng, states = np.random.default_rng(0), []
+    rng, written = np.random.default_rng(0), []
     for i, task in enumerate(tasks):
-        states.append(rng.standard_normal((5 + i, state_dim)).astype(np.float32))
-        for obs in states[-1]:
-            action = rng.uniform(-1, 1, 2).astype(np.float32)
-            ds.add_frame({"observation.state": obs, "action": action, "task": task})
+        obs = rng.standard_normal((5 + i, state_dim)).astype(np.float32)
+        actions = rng.uniform(-1, 1, (5 + i, 2)).astype(np.float32)
+        for o, a in zip(obs, actions):
+            ds.add_frame({"observation.state": o, "action": a, "task": task})
         ds.save_episode()
+        written.append((obs, actions))
     ds.finalize()
-    return states
+    return written  # (observations, actions) per episode
 
 
 def test_a_dataset_lerobot_wrote_converts_with_the_suite_named(
     lerobot_dataset_cls, tmp_path, capsys
 ):
     folder = tmp_path / "theirs"
-    states = _lerobot_written(lerobot_dataset_cls, folder, 22, ["Push the T", "push it", "x"])
+    written = _lerobot_written(lerobot_dataset_cls, folder, 22, ["Push the T", "push it", "x"])
     capsys.readouterr()  # the writer's progress bars
     rc = main(["train", "--dataset", str(folder), "--run.run-dir", str(tmp_path / "r")])
     err = _one_line_error(capsys, rc)
     assert "names no chunkrl env" in err and f"chunkrl export --dataset {folder} --env" in err
     out = tmp_path / "ours.h5"
-    rc = main(
-        ["export", "--dataset", str(folder), "--env", "aloha/insertion"] + ["--out", str(out)]
-    )
+    rc = main(["export", "--dataset", str(folder), "--env", "aloha/insertion", "--out", str(out)])
     err = _one_line_error(capsys, rc)
     assert "observation.state has 22 values a frame" in err and "aloha/insertion" in err
     args = ["export", "--dataset", str(folder), "--env", "pusht/pusht", "--format", "hdf5"]
     assert main([*args, "--out", str(out)]) == 0
     episodes, meta = read_episodes(out)
     assert meta["env"] == "pusht/pusht" and meta["num_episodes"] == 3
-    for e, obs in zip(episodes, states):  # every task text is the one Push-T task
+    for e, (obs, actions) in zip(episodes, written):  # each task text is Push-T's one task
         np.testing.assert_array_equal(e.obs, obs)
+        np.testing.assert_array_equal(e.actions, actions)
         assert (e.task, e.task_index, e.seed, e.success) == ("pusht", 0, UNKNOWN_SEED, True)
         assert e.rewards.tolist() == [0.0] * e.length
         assert e.dones.tolist() == [False] * (e.length - 1) + [True]

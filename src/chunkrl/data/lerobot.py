@@ -320,8 +320,8 @@ def read_lerobot(
     `env`: the suite of a dataset chunkrl did not write (the module docstring)."""
     root = Path(path)
     info = _load_info(root)
-    env_args = _env_args(root, info, env)
-    eps = _read_episodes_meta(root, own=_written_by_chunkrl(info))
+    env_args, own = _env_args(root, info, env), _written_by_chunkrl(info)
+    eps = _read_episodes_meta(root, own)
     names = _read_task_names(root)
     optional = [c for c in (REWARD, DONE, SUCCESS, EXECUTED) if c in info["features"]]
     frames = _read_frames(root, info, eps, [*REQUIRED_FRAME_COLUMNS, *optional])
@@ -335,13 +335,13 @@ def read_lerobot(
                 f"{task_ids.tolist()}; chunkrl needs one task per episode, listed in {TASKS_PATH}"
             )
         task = names[int(task_ids[0])]
-        if "chunkrl/task_index" not in ep:
+        if not own:
             ep = {**ep, **_foreign_episode_attrs(root, env_args["tasks"], task, frames, rows)}
             task = env_args["tasks"][ep["chunkrl/task_index"]]
         episode = _episode(frames, rows, ep, task)
         _check_finite(root, f"episode {i}", episode)
         episodes.append(episode)
-    if not _written_by_chunkrl(info):
+    if not own:
         _check_sizes(root, env_args["env"], episodes[0])
     return episodes, {**env_args, "num_episodes": len(episodes)}
 
