@@ -10,7 +10,8 @@ it beside the venv without touching its pins:
         mergedeep pyyaml pyyaml-include toml typing-inspect mypy-extensions "termcolor<4"
 
 Its heavy imports that a state-only ACT never calls (datasets, pandas, pyarrow, torchvision,
-diffusers, av) are replaced by inert stub modules when they are not installed (`_stub_missing`, chunkrl.data.lerobot_import).
+diffusers, av) are replaced by inert stub modules when they are not installed (`_stub_missing`,
+chunkrl.data.lerobot_import).
 
 All are state-only ACT with a CVAE: d_model 128, 4 heads, 2 encoder layers (and 2 CVAE
 encoder layers), 1 decoder layer, ff 512, latent 32, dropout 0.1, kl_weight 10, chunk 20, trained

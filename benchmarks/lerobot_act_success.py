@@ -1,6 +1,6 @@
 """Success of LeRobot 0.4.4's ACT against chunkrl's `aloha-act`, same demos, size and training.
 
-    .venv/bin/python benchmarks/lerobot_act_success.py --task insertion --seeds 0 1
+    .venv/bin/python benchmarks/lerobot_act_success.py --task insertion --seeds 0 1 2
 
 LeRobot installed as in benchmarks/lerobot_act_compare.py (its docstring). Trains LeRobot's
 `ACTPolicy` of chunkrl's preset size (d 128, 4 heads, 2 encoder + 2 CVAE-encoder layers, 1
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 import time
 import types
@@ -35,6 +34,7 @@ import numpy as np
 import torch
 
 from chunkrl.algos import BC_PRESETS
+from chunkrl.algos.bc import lr_at  # chunkrl's BC schedule: the same for both sides
 from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
@@ -63,11 +63,6 @@ class LeRobotChunks:
         return self.post(self.policy.predict_action_chunk(self.pre(batch))).numpy()
 
 
-def cosine_lr(step: int) -> float:
-    """chunkrl's BC schedule (`aloha-act`: cosine from 3e-4 over its 6 000 updates)."""
-    return OPTIM.lr * 0.5 * (1 + math.cos(math.pi * min(step, OPTIM.steps) / OPTIM.steps))
-
-
 def lerobot_side(api, task: str, seed: int, updates: int = OPTIM.steps) -> dict:
     env = f"aloha/{task}"
     groups = get_suite(env).obs_groups
@@ -78,7 +73,9 @@ def lerobot_side(api, task: str, seed: int, updates: int = OPTIM.steps) -> dict:
     episodes, _ = read_episodes(act_rl.demos(task))
     windows = make_chunk_windows(episodes, cmp.CHUNK)
     ref, _ = cmp.make_chunkrl(windows, cmp.PRESET.action_patch)  # its fitted normaliser
-    policy, step, processors = cmp.make_lerobot(api, windows, ref, split, cosine_lr, seed)
+    policy, step, processors = cmp.make_lerobot(
+        api, windows, ref, split, lambda step: lr_at(step, OPTIM), seed
+    )
     gen = torch.Generator().manual_seed(seed)
     t0 = time.time()
     for _ in range(updates):
