@@ -6,6 +6,20 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
+# Under pytest-xdist (`make test` runs one worker per core) each worker and every process it
+# starts (env workers, Ray) is pinned to its own core: without it the workers' torch threads
+# and env processes contend for both cores and the suite takes longer than on one worker.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
+if _WORKER.startswith("gw"):
+    _cores = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {_cores[int(_WORKER[2:]) % len(_cores)]})
+
+
+def pytest_collection_modifyitems(items):
+    """The `slow` tests first (a stable sort): with one xdist worker per core, a long test
+    started last would run alone while the other core idles."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
 
 @pytest.fixture(scope="session")
 def mt10_demos(tmp_path_factory) -> Path:

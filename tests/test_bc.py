@@ -87,6 +87,7 @@ def test_eval_rejects_mismatched_env(mt10_demos, tmp_path):
         evaluate(policy, "metaworld/push-v3", 1)
 
 
+@pytest.mark.slow
 def test_bc_policy_solves_easy_tasks(mt10_demos, tmp_path):
     """3 demos per task, 1500 updates: a real (small) policy must already solve the
     simplest MT10 tasks — a broken data pipeline or executor would score ~0."""

@@ -18,6 +18,7 @@ def run_cli(*args, cwd=None):
     )
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path, capsys):
     """collect -> train -> eval -> finetune; the first through `python -m chunkrl.cli` in a
     subprocess (the entry point), the rest through `main` here (a subprocess costs ~4 s of

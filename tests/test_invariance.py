@@ -6,6 +6,7 @@ tests/invariance.py records it; re-record only for an intended change of behavio
 import json
 import math
 
+import pytest
 from invariance import EXPECTED, cpu_kind, record
 
 from chunkrl.algos import PPOConfig, RunConfig, finetune
@@ -36,6 +37,7 @@ def run_fixture(init, demos, run_dir):
     return finetune(cfg)
 
 
+@pytest.mark.slow
 def test_reshaped_ppo_reproduces_the_recorded_run(tmp_path):
     expected = json.loads(EXPECTED.read_text())
     got = json.loads(json.dumps(record(tmp_path / "run", run_fixture)))

@@ -65,6 +65,7 @@ def _same_weights(a, b) -> None:
         torch.testing.assert_close(ta[key], tb[key], rtol=0, atol=0)
 
 
+@pytest.mark.slow
 def test_resumed_run_is_bit_identical_when_halted_at_a_re_division(weak_bc, tmp_path):
     """Adaptive sampling re-divides the envs every 2 iterations, the checkpoint falls there;
     goal replay and demo starts go through the pool's auto-resets."""
@@ -138,6 +139,7 @@ def test_resume_between_re_divisions_restarts_the_interrupted_episodes(
     assert b["env_steps"] >= 1_000
 
 
+@pytest.mark.slow
 def test_ppo_with_self_bc_improves_weak_policy(weak_bc, tmp_path):
     """reach-v3 (the task BC finds hardest) from a 150-update BC policy: deterministic
     success on 20 held-out goals must rise within 40 k env steps (measured: 0.15 -> 0.40).

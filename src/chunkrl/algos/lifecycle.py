@@ -91,12 +91,13 @@ class RunLifecycle:
 
     @contextmanager
     def updating(self) -> Iterator[None]:
-        """The "update" phase, on `run.num_threads` torch threads (0: every core); one
+        """The "update" phase, on `run.num_threads` torch threads (0: every usable core); one
         thread again afterwards. For the MLP at minibatches up to 128 the thread count gives the
         same bits (tested; the mt10-500k preset reproduces exactly); larger batches, and the ACT
         transformer at any batch, split their reductions over threads and differ in the last
         bits (a different run of the same seed; `num_threads=1` reproduces one-thread runs)."""
-        threads = self.rc.num_threads or os.cpu_count() or 1
+        # the cores this process may run on, not the machine's (a cpuset or a pinned worker)
+        threads = self.rc.num_threads or len(os.sched_getaffinity(0))
         with self.clock.phase("update"):
             torch.set_num_threads(threads)
             try:
