@@ -2,6 +2,10 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
+# Python that writes bytecode caches even where PYTHONDONTWRITEBYTECODE is set (as on the
+# development machine): without caches every process (pytest workers, env workers, Ray
+# actors) compiled torch and ray again, ~5 s each, and the suite took ~75 s longer
+PY := env -u PYTHONDONTWRITEBYTECODE $(BIN)/python
 STAMP := $(VENV)/.installed
 
 .PHONY: demo test lint bench clean
@@ -10,7 +14,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	# --no-compile: byte-compiling every installed module (torch, ray) took ~35 of the ~60 s;
-	# Python compiles what it imports on first use instead
+	# $(PY) compiles what it imports on first use instead
 	$(BIN)/pip install -q --no-compile -e '.[test]'
 	$(BIN)/pip check
 	# LeRobot's dataset loader for tests/test_lerobot.py: it pins torch<2.11, so it goes beside
@@ -22,12 +26,12 @@ $(STAMP): pyproject.toml Makefile
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python benchmarks/demo.py
+	$(PY) benchmarks/demo.py
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	# one pytest worker per core (tests/conftest.py pins each to its core); slow tests first
-	$(BIN)/python -m pytest -q -n auto --dist worksteal
+	$(PY) -m pytest -q -n auto --dist worksteal
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks && $(BIN)/ruff format --check src tests benchmarks

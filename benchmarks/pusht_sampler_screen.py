@@ -4,15 +4,17 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sampler --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen steering --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen updates --seeds 0 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen updates --updates 240000 --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen retune --seeds 0 1
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
 steering: under DDPM-30, closed loop, P = 0: AC alone, SG alone and both, at the
           settings listed in STEERING
-updates:  DP and SG+AC (w 0.1, tau 0.99) at P = 0 and 1 under DDPM-30, on policies trained
-          twice as long (`chunkrl train --preset pusht-dp --optim.steps 120000`, into
-          runs/bench/pusht/dp120k_seed*), against the same cells of the 60 000-update table
+updates:  DP and SG+AC (w 0.1, tau 0.99) at P = 0 and 1 under DDPM-30, and BID (as in the
+          table) at P = 0, on policies trained `--updates` long (`chunkrl train --preset
+          pusht-dp --optim.steps N`, into runs/bench/pusht/dp<N/1000>k_seed*): 120 000 against
+          the 60 000-update table, 240 000 against the 120 000-update one
 retune:   under DDPM-30, closed loop, P = 0, on the 120 000-update `pusht-dp` policies: SG+AC
           around the table's w 0.1 / tau 0.99 (RETUNE), into pusht_retune_120k.json
 Policies missing under runs/bench/pusht/ are trained first (pusht_sg_ac.py's `train`).
@@ -23,16 +25,18 @@ are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune: its own
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import time
 from pathlib import Path
 
 import torch
-from pusht_sg_ac import train  # the same policies as the table (benchmarks/ is on the path)
+from pusht_sg_ac import WEAK_STEP, train  # the table's policies (benchmarks/ is on the path)
 
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results
 from chunkrl.policies import load_policy
+from chunkrl.steering import BIDSource
 
 OUT = Path("benchmarks/results/pusht_sampler_screen.json")
 RETUNE_OUT = Path("benchmarks/results/pusht_retune_120k.json")
@@ -46,14 +50,14 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     "SG 0.1+AC 0.995": (0.1, "adaptive", {"tau": 0.995}),
     "SG 0.1+AC 0.98": (0.1, "adaptive", {"tau": 0.98}),
     "SG 0.05+AC 0.99": (0.05, "adaptive", {"tau": 0.99}),
+    "BID": (0.0, "replan", {}),  # the table's BID: 15 strong + 15 weak samples
 }
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
 RETUNE = ["SG 0.1+AC 0.995", "SG 0.1+AC 0.98", "SG 0.05+AC 0.99"]
-LONGER = ("dp120k", 120_000)
 
 
-def cells(screen: str, seeds: list[int]) -> list[tuple]:
+def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
     if screen == "sampler":
         return [
             (s, m, sampler, n)
@@ -64,19 +68,26 @@ def cells(screen: str, seeds: list[int]) -> list[tuple]:
     if screen in ("steering", "retune"):
         methods = STEERING if screen == "steering" else RETUNE
         return [(s, m, "ddpm", 30) for m in methods for s in seeds]
+    run = f"dp{updates // 1000}k"
+    bid = [(s, "BID", "ddpm", 30, run, 0.0) for s in seeds] if updates > 120_000 else []
     return [
-        (s, m, "ddpm", 30, LONGER[0], p)
+        (s, m, "ddpm", 30, run, p)
         for s in seeds
         for p in (0.0, 1.0)
         for m in ("DP", "SG 0.1+AC 0.99")
-    ]
+    ] + bid
 
 
 def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0) -> dict:
     w, executor, kwargs = METHODS[method]
-    run_dir = train(seed, run, LONGER[1] if run == LONGER[0] else None)
+    run_dir = train(seed, run, None if run == "dp" else int(run[2:-1]) * 1000)
     policy = load_policy(run_dir / "policy.safetensors").eval()
     policy.set_sampling(sg_weight=w, sampler=sampler, sample_steps=steps)
+    source = None
+    if method == "BID":
+        weak = load_policy(run_dir / "checkpoints" / f"policy_{WEAK_STEP:07d}.safetensors").eval()
+        weak.set_sampling(sampler=sampler, sample_steps=steps)
+        source = BIDSource(policy, weak, samples=15)
     t0 = time.perf_counter()
     results = evaluate(
         policy,
@@ -86,6 +97,7 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0) -> dict:
         executor_kwargs=dict(kwargs),
         envs_per_task=50,
         perturb=perturb,
+        chunk_source=source,
         progress=False,
     )
     m = summarize_results(results)["mean"]
@@ -111,6 +123,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--screen", choices=["sampler", "steering", "updates", "retune"], required=True)
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
+    ap.add_argument("--updates", type=int, default=120_000, help="the updates screen's policies")
     args = ap.parse_args()
     out = RETUNE_OUT if args.screen == "retune" else OUT
     rows = json.loads(out.read_text()) if out.exists() else []
@@ -125,12 +138,20 @@ def main() -> None:
         )
         for r in rows
     }
-    for cell in cells(args.screen, args.seeds):
+    for cell in cells(args.screen, args.seeds, args.updates):
         if _key(*cell) in done:
             continue
-        rows.append(run_cell(*cell))
-        print(json.dumps(rows[-1]), flush=True)
-        out.write_text(json.dumps(rows, indent=1) + "\n")
+        row = run_cell(*cell)
+        print(json.dumps(row), flush=True)
+        append(out, row)
+
+
+def append(out: Path, row: dict) -> None:
+    """Add one row under a lock: seeds may run as parallel processes on the same file."""
+    with open(out.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        rows = json.loads(out.read_text()) if out.exists() else []
+        out.write_text(json.dumps(rows + [row], indent=1) + "\n")
 
 
 if __name__ == "__main__":
