@@ -4,7 +4,8 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sampler --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen steering --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen updates --seeds 0 1
-    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen updates --updates 240000 --seeds 0 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen updates --updates 240000 \
+        --train-threads 1 --seeds S        # S = 0 and 1, side by side
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen retune --seeds 0 1
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
@@ -55,6 +56,9 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
 RETUNE = ["SG 0.1+AC 0.995", "SG 0.1+AC 0.98", "SG 0.05+AC 0.99"]
+TRAIN_THREADS = 0
+"""--train-threads: torch threads for a policy this script trains (0: every core; 1 for seeds
+trained side by side, which on 2 threads each ran 7x slower)."""
 
 
 def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
@@ -80,7 +84,8 @@ def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
 
 def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0) -> dict:
     w, executor, kwargs = METHODS[method]
-    run_dir = train(seed, run, None if run == "dp" else int(run[2:-1]) * 1000)
+    updates = None if run == "dp" else int(run[2:-1]) * 1000
+    run_dir = train(seed, run, updates, TRAIN_THREADS)
     policy = load_policy(run_dir / "policy.safetensors").eval()
     policy.set_sampling(sg_weight=w, sampler=sampler, sample_steps=steps)
     source = None
@@ -124,7 +129,10 @@ def main() -> None:
     ap.add_argument("--screen", choices=["sampler", "steering", "updates", "retune"], required=True)
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
     ap.add_argument("--updates", type=int, default=120_000, help="the updates screen's policies")
+    ap.add_argument("--train-threads", type=int, default=0)
     args = ap.parse_args()
+    global TRAIN_THREADS
+    TRAIN_THREADS = args.train_threads
     out = RETUNE_OUT if args.screen == "retune" else OUT
     rows = json.loads(out.read_text()) if out.exists() else []
     done = {

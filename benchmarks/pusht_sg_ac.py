@@ -74,11 +74,14 @@ def demos() -> Path:
     return DEMOS
 
 
-def train(seed: int, name: str = "dp", updates: int | None = None) -> Path:
-    """`chunkrl train --preset pusht-dp` for `seed` (`updates`: --optim.steps), into
-    runs/bench/pusht/<name>_seed<seed>; reused if it exists."""
+def train(seed: int, name: str = "dp", updates: int | None = None, threads: int = 0) -> Path:
+    """`chunkrl train --preset pusht-dp` for `seed` (`updates`: --optim.steps; `threads`:
+    --run.num-threads, 0 = every core), into runs/bench/pusht/<name>_seed<seed>; reused if it
+    exists, resumed from its last checkpoint if it was stopped (train_seconds.txt then holds
+    only the last part's seconds, and says so)."""
     run_dir = ROOT / f"{name}_seed{seed}"
     if not (run_dir / "policy.safetensors").exists():
+        resume = (run_dir / "checkpoints" / "last_state.safetensors").exists()
         cfg = copy.deepcopy(BC_PRESETS["pusht-dp"])
         cfg.dataset = demos()
         if updates is not None:
@@ -89,12 +92,15 @@ def train(seed: int, name: str = "dp", updates: int | None = None) -> Path:
             seed=seed,
             keep_checkpoints=True,
             checkpoint_every=WEAK_STEP,
-            overwrite=True,
+            overwrite=not resume,
+            resume=resume,
+            num_threads=threads,
         )
         cfg.eval = replace(cfg.eval, episodes=0)
         t0 = time.perf_counter()
         train_bc(cfg)
-        (run_dir / "train_seconds.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
+        note = " (resumed: the seconds after the resumption)" if resume else ""
+        (run_dir / "train_seconds.txt").write_text(f"{time.perf_counter() - t0:.1f}{note}\n")
     return run_dir
 
 
