@@ -10,7 +10,7 @@ os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 # starts (env workers, Ray) is pinned to its own core: without it the workers' torch threads
 # and env processes contend for both cores and the suite takes longer than on one worker.
 _WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
-if _WORKER.startswith("gw"):
+if _WORKER.startswith("gw") and hasattr(os, "sched_setaffinity"):  # Linux
     _cores = sorted(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {_cores[int(_WORKER[2:]) % len(_cores)]})
 

@@ -2,6 +2,7 @@
 starts, the env scheduler and the rollout collector (against a scripted counting env)."""
 
 import math
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -464,3 +465,24 @@ def test_the_trainers_adamw_takes_the_same_steps_as_torchs_default():
     default = train(lambda groups: torch.optim.AdamW(groups, weight_decay=1e-4))
     assert adamw([torch.zeros(1, requires_grad=True)]).defaults["foreach"] is True
     assert torch.equal(ours, default)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this OS")
+def test_the_update_runs_on_the_cores_this_process_may_use(tmp_path):
+    """`run.num_threads` 0 means the usable cores (a cpuset, a pinned worker), not the
+    machine's: two threads on one allowed core would only contend."""
+    from chunkrl.algos.lifecycle import RunLifecycle, usable_cores
+    from chunkrl.algos.run_dir import RunConfig
+
+    class Cfg:
+        run = RunConfig(run_dir=tmp_path / "r")
+
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(before)})
+    try:
+        assert usable_cores() == 1
+        with RunLifecycle(Cfg(), total=1, desc="t").updating():
+            assert torch.get_num_threads() == 1
+    finally:
+        os.sched_setaffinity(0, before)
+    assert usable_cores() == len(before)

@@ -96,8 +96,7 @@ class RunLifecycle:
         same bits (tested; the mt10-500k preset reproduces exactly); larger batches, and the ACT
         transformer at any batch, split their reductions over threads and differ in the last
         bits (a different run of the same seed; `num_threads=1` reproduces one-thread runs)."""
-        # the cores this process may run on, not the machine's (a cpuset or a pinned worker)
-        threads = self.rc.num_threads or len(os.sched_getaffinity(0))
+        threads = self.rc.num_threads or usable_cores()
         with self.clock.phase("update"):
             torch.set_num_threads(threads)
             try:
@@ -171,3 +170,11 @@ class RunLifecycle:
             self.bar.close()
         if self.tb is not None:
             self.tb.close()
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (a cpuset, a pinned worker), not the machine's;
+    the machine's where the OS cannot say (macOS has no affinity call)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
