@@ -1,6 +1,7 @@
 """Success of LeRobot 0.4.4's ACT against chunkrl's `aloha-act`, same demos, size and training.
 
     .venv/bin/python benchmarks/lerobot_act_success.py --task insertion --seeds 0 1 2
+    .venv/bin/python benchmarks/lerobot_act_success.py --task insertion --patch 1 --seeds S
 
 LeRobot installed as in benchmarks/lerobot_act_compare.py (its docstring). Trains LeRobot's
 `ACTPolicy` of chunkrl's preset size (d 128, 4 heads, 2 encoder + 2 CVAE-encoder layers, 1
@@ -14,17 +15,21 @@ Then the ACT-RL table's evaluation: 50 held-out episodes, each 20-action chunk r
 (k = 20), strict success, through chunkrl's `evaluate` (LeRobot's preprocessor,
 `predict_action_chunk`, its postprocessor). Beside it, on the same machine and episodes,
 chunkrl's `aloha-act` ACT of the task and seed (benchmarks/aloha_act_rl.py's, trained when
-missing). Rows go to benchmarks/results/lerobot_act_success.json; a stored LeRobot side of the
+missing), and with `--patch 1` chunkrl's ACT with one action per token instead of the
+preset's 4 (otherwise `aloha-act`). Rows go to benchmarks/results/lerobot_act_success.json; a stored LeRobot side of the
 same task, seed and updates is reused (only chunkrl's side is measured again).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
+import fcntl
 import json
 import platform
 import time
 import types
+from dataclasses import replace
 from datetime import date
 from pathlib import Path
 
@@ -33,7 +38,7 @@ import lerobot_act_compare as cmp
 import numpy as np
 import torch
 
-from chunkrl.algos import BC_PRESETS
+from chunkrl.algos import BC_PRESETS, train_bc
 from chunkrl.algos.bc import lr_at  # chunkrl's BC schedule: the same for both sides
 from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.envs import get_suite
@@ -107,12 +112,47 @@ def chunkrl_side(task: str, seed: int) -> dict:
     }
 
 
+def chunkrl_patch_side(task: str, seed: int, patch: int) -> dict:
+    """`aloha-act` with `--policy.act.action-patch <patch>` (1: one action per token, as
+    LeRobot's and the published ACT), the same seed and demos: how much of the difference to
+    LeRobot the action patches make. Trained when missing, one thread."""
+    run_dir = act_rl.ROOT / f"act_{task}_patch{patch}_seed{seed}"
+    if not (run_dir / "policy.safetensors").exists():
+        cfg = copy.deepcopy(BC_PRESETS["aloha-act"])
+        cfg.dataset = act_rl.demos(task)
+        cfg.policy.act = replace(cfg.policy.act, action_patch=patch)
+        cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
+        cfg.eval = replace(cfg.eval, episodes=0)
+        t0 = time.time()
+        train_bc(cfg)
+        (run_dir / "train_seconds.txt").write_text(f"{time.time() - t0:.0f}\n")
+    path = run_dir / "policy.safetensors"
+    return {
+        f"chunkrl_patch{patch}_policy": str(path),
+        f"chunkrl_patch{patch}_strict_success": act_rl.start_success(path, task),
+        f"chunkrl_patch{patch}_train_seconds": float((run_dir / "train_seconds.txt").read_text()),
+    }
+
+
+def store(out: Path, row: dict) -> None:
+    """Replace the row of the task and seed under a lock (seeds may run side by side)."""
+    with open(out.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        rows = json.loads(out.read_text())["runs"] if out.exists() else []
+        key = (row["task"], row["seed"])
+        rows = [r for r in rows if (r["task"], r["seed"]) != key] + [row]
+        out.write_text(json.dumps({"runs": rows}, indent=1) + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="insertion", choices=act_rl.TASKS)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--updates", type=int, default=OPTIM.steps, help="a quick check: fewer")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument(
+        "--patch", type=int, help="also chunkrl's ACT with this many actions per token (1)"
+    )
     args = ap.parse_args()
     api, _ = cmp.import_lerobot()
     torch.set_num_threads(1)  # as `aloha-act` trains
@@ -121,19 +161,21 @@ def main() -> None:
         key = (args.task, seed, args.updates)
         stored = [r for r in rows if (r["task"], r["seed"], r["updates"]) == key]
         row = stored[0] if stored else lerobot_side(api, args.task, seed, args.updates)
+        if args.patch is not None:
+            row = row | chunkrl_patch_side(args.task, seed, args.patch)
         row = (
             row
             | chunkrl_side(args.task, seed)
             | {
                 "episodes": act_rl.EPISODES,
                 "k": cmp.CHUNK,
-                "command": f"benchmarks/lerobot_act_success.py --task {args.task} --seeds {seed}",
+                "command": f"benchmarks/lerobot_act_success.py --task {args.task} --seeds {seed}"
+                + (f" --patch {args.patch}" if args.patch is not None else ""),
                 "date": date.today().isoformat(),
                 "machine": platform.node(),
             }
         )
-        rows = [r for r in rows if (r["task"], r["seed"]) != (args.task, seed)] + [row]
-        args.out.write_text(json.dumps({"runs": rows}, indent=1) + "\n")
+        store(args.out, row)
         print(
             f"{args.task} seed {seed}: LeRobot ACT strict {row['lerobot_strict_success']:.2f} "
             f"({row['lerobot_train_seconds']:.0f} s), chunkrl {row['chunkrl_strict_success']}"
