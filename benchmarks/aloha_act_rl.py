@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import fcntl
 import json
 import platform
 import time
@@ -44,6 +43,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from rows_file import upsert_row
 
 from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
 from chunkrl.data.collect import CollectConfig, collect_demos
@@ -82,17 +82,22 @@ class ActRecipe:
 
     demos: int = DEMOS
     preset: str = "aloha-act"
+    action_patch: int | None = None
+    """Actions per ACT token instead of the preset's (1: as LeRobot's and the published ACT)."""
 
     def label(self, src: str) -> str:
         """The ACT's name in a row: ACT (insertion), ACT (insertion, 200 demos), ..."""
         tags = [f"{self.demos} demos"] if self.demos != DEMOS else []
         if self.preset != "aloha-act":
             tags.append(f"{BC_PRESETS[self.preset].optim.steps // 1000} k updates")
+        if self.action_patch is not None:
+            tags.append(f"{self.action_patch} action(s) per token")
         return f"ACT ({', '.join([src, *tags])})"
 
     def run_dir(self, task: str, seed: int) -> Path:
         tags = f"_{self.demos}demos" if self.demos != DEMOS else ""
         tags += f"_{self.preset}" if self.preset != "aloha-act" else ""
+        tags += f"_patch{self.action_patch}" if self.action_patch is not None else ""
         return ROOT / f"act_{task}{tags}_seed{seed}"
 
 
@@ -102,6 +107,8 @@ def act(task: str, seed: int, recipe: ActRecipe = ActRecipe()) -> Path:
     if not (run_dir / "policy.safetensors").exists():
         cfg = copy.deepcopy(BC_PRESETS[recipe.preset])
         cfg = replace(cfg, dataset=demos(task, recipe.demos))
+        if recipe.action_patch is not None:
+            cfg.policy.act = replace(cfg.policy.act, action_patch=recipe.action_patch)
         cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
         cfg.eval = replace(cfg.eval, episodes=0)  # the rows below evaluate it
         t0 = time.time()
@@ -272,14 +279,8 @@ def stored_runs() -> list[dict]:
 
 
 def store(result: dict) -> None:
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    with open(RESULTS.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"runs": []}
-        key = (result["row"], result["seed"])
-        data["runs"] = [r for r in data["runs"] if (r["row"], r["seed"]) != key]
-        data["runs"].append({**result, "date": str(date.today()), "machine": platform.node()})
-        RESULTS.write_text(json.dumps(data, indent=1, default=str))
+    row = {**result, "date": str(date.today()), "machine": platform.node()}
+    upsert_row(RESULTS, row, key=("row", "seed"), nest="runs")
 
 
 def converged_at(curve: list[dict], final: float) -> int | None:

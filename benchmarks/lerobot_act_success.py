@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/lerobot_act_success.py --task insertion --seeds 0 1 2
     .venv/bin/python benchmarks/lerobot_act_success.py --task insertion --patch 1 --seeds S
+    .venv/bin/python benchmarks/lerobot_act_success.py --task insertion --table
 
 LeRobot installed as in benchmarks/lerobot_act_compare.py (its docstring). Trains LeRobot's
 `ACTPolicy` of chunkrl's preset size (d 128, 4 heads, 2 encoder + 2 CVAE-encoder layers, 1
@@ -23,13 +24,10 @@ same task, seed and updates is reused (only chunkrl's side is measured again).
 from __future__ import annotations
 
 import argparse
-import copy
-import fcntl
 import json
 import platform
 import time
 import types
-from dataclasses import replace
 from datetime import date
 from pathlib import Path
 
@@ -37,12 +35,14 @@ import aloha_act_rl as act_rl
 import lerobot_act_compare as cmp
 import numpy as np
 import torch
+from rows_file import upsert_row
 
-from chunkrl.algos import BC_PRESETS, train_bc
+from chunkrl.algos import BC_PRESETS
 from chunkrl.algos.bc import lr_at  # chunkrl's BC schedule: the same for both sides
 from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
+from chunkrl.eval.metrics import success_ci
 
 OUT = Path("benchmarks/results/lerobot_act_success.json")
 OPTIM = BC_PRESETS["aloha-act"].optim
@@ -116,32 +116,31 @@ def chunkrl_patch_side(task: str, seed: int, patch: int) -> dict:
     """`aloha-act` with `--policy.act.action-patch <patch>` (1: one action per token, as
     LeRobot's and the published ACT), the same seed and demos: how much of the difference to
     LeRobot the action patches make. Trained when missing, one thread."""
-    run_dir = act_rl.ROOT / f"act_{task}_patch{patch}_seed{seed}"
-    if not (run_dir / "policy.safetensors").exists():
-        cfg = copy.deepcopy(BC_PRESETS["aloha-act"])
-        cfg.dataset = act_rl.demos(task)
-        cfg.policy.act = replace(cfg.policy.act, action_patch=patch)
-        cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
-        cfg.eval = replace(cfg.eval, episodes=0)
-        t0 = time.time()
-        train_bc(cfg)
-        (run_dir / "train_seconds.txt").write_text(f"{time.time() - t0:.0f}\n")
-    path = run_dir / "policy.safetensors"
+    path = act_rl.act(task, seed, act_rl.ActRecipe(action_patch=patch))
     return {
         f"chunkrl_patch{patch}_policy": str(path),
         f"chunkrl_patch{patch}_strict_success": act_rl.start_success(path, task),
-        f"chunkrl_patch{patch}_train_seconds": float((run_dir / "train_seconds.txt").read_text()),
+        f"chunkrl_patch{patch}_train_seconds": float(
+            (path.parent / "train_seconds.txt").read_text()
+        ),
     }
 
 
-def store(out: Path, row: dict) -> None:
-    """Replace the row of the task and seed under a lock (seeds may run side by side)."""
-    with open(out.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        rows = json.loads(out.read_text())["runs"] if out.exists() else []
-        key = (row["task"], row["seed"])
-        rows = [r for r in rows if (r["task"], r["seed"]) != key] + [row]
-        out.write_text(json.dumps({"runs": rows}, indent=1) + "\n")
+def table(out: Path, task: str) -> None:
+    """Per column: the seeds' strict success, their mean and the pooled bootstrap interval
+    over every episode (`success_ci` of the counts)."""
+    rows = sorted(
+        (r for r in json.loads(out.read_text())["runs"] if r["task"] == task),
+        key=lambda r: r["seed"],
+    )
+    for col in ("lerobot", "chunkrl", "chunkrl_patch1"):
+        rates = [r[f"{col}_strict_success"] for r in rows if f"{col}_strict_success" in r]
+        wins = round(sum(rates) * act_rl.EPISODES)
+        lo, hi = success_ci(wins, len(rates) * act_rl.EPISODES)
+        print(
+            f"{col}: {' / '.join(f'{x:.2f}' for x in rates)}, mean {np.mean(rates):.3f}, "
+            f"pooled [{lo:.2f}, {hi:.2f}]"
+        )
 
 
 def main() -> None:
@@ -153,7 +152,10 @@ def main() -> None:
     ap.add_argument(
         "--patch", type=int, help="also chunkrl's ACT with this many actions per token (1)"
     )
+    ap.add_argument("--table", action="store_true", help="print the stored rows and stop")
     args = ap.parse_args()
+    if args.table:
+        return table(args.out, args.task)
     api, _ = cmp.import_lerobot()
     torch.set_num_threads(1)  # as `aloha-act` trains
     for seed in args.seeds:
@@ -175,7 +177,7 @@ def main() -> None:
                 "machine": platform.node(),
             }
         )
-        store(args.out, row)
+        upsert_row(args.out, row, key=("task", "seed"), nest="runs")  # seeds side by side
         print(
             f"{args.task} seed {seed}: LeRobot ACT strict {row['lerobot_strict_success']:.2f} "
             f"({row['lerobot_train_seconds']:.0f} s), chunkrl {row['chunkrl_strict_success']}"

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import fcntl
 import json
 import platform
 import time
@@ -27,6 +26,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from rows_file import upsert_row
 
 from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
 from chunkrl.data.collect import CollectConfig, collect_demos
@@ -95,15 +95,8 @@ def run(preset: str, ablation: str | None, seed: int) -> dict:
 
 def store(result: dict) -> None:
     """Append one run (replacing an older run of the same row and seed), under a lock."""
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    with open(RESULTS.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"runs": []}
-        data["runs"] = [
-            r for r in data["runs"] if (r["row"], r["seed"]) != (result["row"], result["seed"])
-        ]
-        data["runs"].append({**result, "date": str(date.today()), "machine": platform.node()})
-        RESULTS.write_text(json.dumps(data, indent=1))
+    row = {**result, "date": str(date.today()), "machine": platform.node()}
+    upsert_row(RESULTS, row, key=("row", "seed"), nest="runs")
 
 
 def _pooled_ci(runs: list[dict]) -> tuple[float, float]:

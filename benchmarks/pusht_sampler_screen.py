@@ -26,13 +26,13 @@ are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune: its own
 from __future__ import annotations
 
 import argparse
-import fcntl
 import json
 import time
 from pathlib import Path
 
 import torch
 from pusht_sg_ac import WEAK_STEP, train  # the table's policies (benchmarks/ is on the path)
+from rows_file import upsert_row
 
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results
@@ -56,9 +56,6 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
 RETUNE = ["SG 0.1+AC 0.995", "SG 0.1+AC 0.98", "SG 0.05+AC 0.99"]
-TRAIN_THREADS = 0
-"""--train-threads: torch threads for a policy this script trains (0: every core; 1 for seeds
-trained side by side, which on 2 threads each ran 7x slower)."""
 
 
 def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
@@ -82,10 +79,12 @@ def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
     ] + bid
 
 
-def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0) -> dict:
+def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> dict:
+    """One cell; `threads`: torch threads for a policy it trains (0: every core; 1 for seeds
+    trained side by side, which on 2 threads each ran 7x slower)."""
     w, executor, kwargs = METHODS[method]
     updates = None if run == "dp" else int(run[2:-1]) * 1000
-    run_dir = train(seed, run, updates, TRAIN_THREADS)
+    run_dir = train(seed, run, updates, threads)
     policy = load_policy(run_dir / "policy.safetensors").eval()
     policy.set_sampling(sg_weight=w, sampler=sampler, sample_steps=steps)
     source = None
@@ -131,8 +130,6 @@ def main() -> None:
     ap.add_argument("--updates", type=int, default=120_000, help="the updates screen's policies")
     ap.add_argument("--train-threads", type=int, default=0)
     args = ap.parse_args()
-    global TRAIN_THREADS
-    TRAIN_THREADS = args.train_threads
     out = RETUNE_OUT if args.screen == "retune" else OUT
     rows = json.loads(out.read_text()) if out.exists() else []
     done = {
@@ -149,17 +146,9 @@ def main() -> None:
     for cell in cells(args.screen, args.seeds, args.updates):
         if _key(*cell) in done:
             continue
-        row = run_cell(*cell)
+        row = run_cell(*cell, threads=args.train_threads)
         print(json.dumps(row), flush=True)
-        append(out, row)
-
-
-def append(out: Path, row: dict) -> None:
-    """Add one row under a lock: seeds may run as parallel processes on the same file."""
-    with open(out.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        rows = json.loads(out.read_text()) if out.exists() else []
-        out.write_text(json.dumps(rows + [row], indent=1) + "\n")
+        upsert_row(out, row)  # seeds may run as parallel processes on the same file
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import fcntl
 import json
 import platform
 import time
@@ -32,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from rows_file import upsert_row
 
 from chunkrl.algos import BC_PRESETS, train_bc
 from chunkrl.data.collect import CollectConfig, collect_demos
@@ -151,14 +151,8 @@ def run_cell(seed, method, spec, perturb, episodes, envs, video=0, setting="clos
 
 
 def store(row: dict) -> None:
-    """Append (or replace) one cell; a lock lets seeds run as parallel processes."""
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    with open(RESULTS.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        rows = json.loads(RESULTS.read_text()) if RESULTS.exists() else []
-        key = ("setting", "method", "perturb", "seed", "batch_envs")
-        rows = [r for r in rows if tuple(r[k] for k in key) != tuple(row[k] for k in key)]
-        RESULTS.write_text(json.dumps(rows + [row], indent=1) + "\n")
+    """Append (or replace) one cell; seeds may run as parallel processes."""
+    upsert_row(RESULTS, row, key=("setting", "method", "perturb", "seed", "batch_envs"))
     print(
         json.dumps(
             {k: row[k] for k in ("setting", "method", "perturb", "seed", "score", "success")}
