@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch import nn
 
-from chunkrl.core import CheckpointError, ConfigError, EnvError
+from chunkrl.core import CheckpointError, ConfigError, EnvError, WriteBehind
 from chunkrl.data import Episode, make_chunk_windows
 from chunkrl.policies import (
     FAMILIES,
@@ -237,6 +237,32 @@ def test_corrupt_missing_and_old_checkpoints(tmp_path):
         CheckpointError, match="alien.safetensors: unknown policy family 'transformer'"
     ):
         load_policy(alien)
+
+
+def test_checkpoints_written_in_the_background_are_the_tensors_at_hand_over(tmp_path):
+    """`WriteBehind` (every trainer's checkpoints): the file holds the weights as they were
+    when handed over, later writes to a path win, `flush` waits, and a failed write is raised
+    by the next flush."""
+    writer, policy = WriteBehind(), _policy()
+    path = tmp_path / "ckpt" / "last.safetensors"
+    save_policy(policy, path, writer=writer)
+    first = {k: v.clone() for k, v in policy.state_dict().items()}
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(1.0)  # training goes on while the file is written
+    writer.flush()
+    for k, v in load_policy(path).state_dict().items():
+        assert torch.equal(v, first[k]), k
+    save_policy(policy, path, writer=writer)
+    writer.flush()
+    assert torch.equal(
+        load_policy(path).state_dict()["net.0.weight"], policy.state_dict()["net.0.weight"]
+    )
+    (tmp_path / "file").write_text("")
+    save_tensors(tmp_path / "file" / "x.safetensors", {"x": torch.zeros(1)}, {}, writer)
+    with pytest.raises(CheckpointError, match="a background write failed"):
+        writer.flush()
+    writer.flush()  # raised once; the writer goes on
 
 
 def test_metaworld_relative_features(tmp_path):

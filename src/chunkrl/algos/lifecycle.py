@@ -31,6 +31,7 @@ from chunkrl.algos.timing import PhaseClock
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
     TrainingError,
+    WriteBehind,
     atomic_write_json,
     rng_state,
     seed_everything,
@@ -50,6 +51,9 @@ class RunLifecycle:
         self.total, self.desc, self.unit, self.halt_at = total, desc, unit, halt_at
         self.tb = None
         self.bar = None
+        self.writer = WriteBehind()
+        """Checkpoints go to disk in the background: the trainer goes on while they are
+        fsynced; `close` (every way a run ends) waits for them."""
         self.clock = PhaseClock()
         """Where the wall-clock goes (`with run.clock.phase("update"): ...`); the split is
         logged with every `log_time` and written to timing.json at the end."""
@@ -128,12 +132,14 @@ class RunLifecycle:
 
     def _save(self, modules, optimizers, generators, meta, extra, policy, policy_extra) -> None:
         meta = {**meta, "global_rng": rng_state()}
-        save_training_state(self.state_path, modules, optimizers, generators, meta, extra)
-        save_policy(policy, self.dir / "checkpoints" / "last.safetensors", extra=policy_extra)
+        w = self.writer
+        save_training_state(self.state_path, modules, optimizers, generators, meta, extra, w)
+        last = self.dir / "checkpoints" / "last.safetensors"
+        save_policy(policy, last, extra=policy_extra, writer=w)
         step = meta.get("step", meta.get("iteration"))  # BC updates, PPO iterations
         if self.rc.keep_checkpoints and step is not None:
             name = f"policy_{int(step):07d}.safetensors"
-            save_policy(policy, self.dir / "checkpoints" / name, extra=policy_extra)
+            save_policy(policy, self.dir / "checkpoints" / name, extra=policy_extra, writer=w)
 
     def halted(self, i: int) -> bool:
         return self.halt_at is not None and i >= self.halt_at
@@ -170,6 +176,7 @@ class RunLifecycle:
             self.bar.close()
         if self.tb is not None:
             self.tb.close()
+        self.writer.flush()  # the checkpoints handed over are on disk before the run returns
 
 
 def usable_cores() -> int:

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from chunkrl.core.errors import CheckpointError
-from chunkrl.core.io import load_tensors, save_tensors
+from chunkrl.core.io import WriteBehind, load_tensors, save_tensors
 
 
 def adamw(params, **kwargs) -> torch.optim.AdamW:
@@ -29,7 +29,9 @@ def save_training_state(
     generators: dict[str, torch.Generator],
     meta: dict[str, Any],
     extra_tensors: dict[str, torch.Tensor] | None = None,
+    writer: WriteBehind | None = None,
 ) -> None:
+    """One safetensors file; `writer`: write it in the background (see `WriteBehind`)."""
     tensors: dict[str, torch.Tensor] = {}
     opt_meta = {}
     for name, m in modules.items():
@@ -44,7 +46,8 @@ def save_training_state(
         tensors[f"generator.{name}"] = g.get_state()
     for k, v in (extra_tensors or {}).items():
         tensors[f"extra.{k}"] = v
-    save_tensors(path, tensors, {"format": "chunkrl.train_state.v1", "optim": opt_meta, **meta})
+    meta = {"format": "chunkrl.train_state.v1", "optim": opt_meta, **meta}
+    save_tensors(path, tensors, meta, writer)
 
 
 def load_training_state(

@@ -9,7 +9,7 @@ from chunkrl.core.errors import (
     TrainingError,
     WorkerDiedError,
 )
-from chunkrl.core.io import atomic_write_bytes, atomic_write_json, read_json
+from chunkrl.core.io import WriteBehind, atomic_write_bytes, atomic_write_json, read_json
 from chunkrl.core.seeding import EVAL_SEED_BASE, rng_state, seed_everything, set_rng_state
 
 __all__ = [
@@ -22,6 +22,7 @@ __all__ = [
     "TrainingError",
     "WorkerDiedError",
     "atomic_write_bytes",
+    "WriteBehind",
     "atomic_write_json",
     "read_json",
     "rng_state",

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import threading
+from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,8 +34,61 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+def atomic_write_json(path: str | os.PathLike, obj: Any, writer: WriteBehind | None = None) -> None:
+    data = (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()
+    if writer is None:
+        atomic_write_bytes(path, data)
+    else:
+        writer.write(path, data)
+
+
+class WriteBehind:
+    """Atomic writes (`atomic_write_bytes`) done in order by a background thread, so that a
+    trainer does not wait for the disk (fsync) at every checkpoint. `write` returns once the
+    bytes are handed over: the caller serialises first, so later changes to its tensors do
+    not reach the file. `flush` waits until everything handed over is on disk. The thread
+    lives while writes are pending and is not a daemon: a process that ends, even by an
+    exception, first finishes them. An error in the thread comes back from the next `write`
+    or `flush` (the writes after it are dropped)."""
+
+    def __init__(self) -> None:
+        self._pending: deque[tuple[str | os.PathLike, bytes]] = deque()
+        self._done = threading.Condition()
+        self._running = False
+        self._error: BaseException | None = None
+
+    def write(self, path: str | os.PathLike, data: bytes) -> None:
+        self._raise()
+        with self._done:
+            self._pending.append((path, data))
+            if not self._running:
+                self._running = True
+                threading.Thread(target=self._drain, name="write-behind").start()
+
+    def flush(self) -> None:
+        """Block until every write handed over so far is on disk (or failed: raised here)."""
+        with self._done:
+            self._done.wait_for(lambda: not self._running)
+        self._raise()
+
+    def _drain(self) -> None:
+        while True:
+            with self._done:
+                if not self._pending:
+                    self._running = False
+                    self._done.notify_all()
+                    return
+                path, data = self._pending.popleft()
+            try:
+                if self._error is None:
+                    atomic_write_bytes(path, data)
+            except BaseException as e:
+                self._error = e
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise CheckpointError(f"a background write failed: {error}") from error
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -42,14 +97,22 @@ def read_json(path: str | os.PathLike) -> Any:
 
 
 def save_tensors(
-    path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta: dict[str, Any]
+    path: str | os.PathLike,
+    tensors: dict[str, torch.Tensor],
+    meta: dict[str, Any],
+    writer: WriteBehind | None = None,
 ) -> None:
-    """Atomically write tensors plus JSON metadata as one safetensors file."""
+    """Atomically write tensors plus JSON metadata as one safetensors file (by `writer` in
+    the background when given: the tensors are serialised before this returns)."""
     # imported here so that importing chunkrl.core (env workers do) does not load torch
     from safetensors.torch import save as st_save
 
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
-    atomic_write_bytes(path, st_save(tensors, metadata={"chunkrl": json.dumps(meta)}))
+    data = st_save(tensors, metadata={"chunkrl": json.dumps(meta)})
+    if writer is None:
+        atomic_write_bytes(path, data)
+    else:
+        writer.write(path, data)
 
 
 def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

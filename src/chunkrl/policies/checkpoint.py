@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import torch
 
 from chunkrl.core.errors import CheckpointError, ChunkRLError
-from chunkrl.core.io import atomic_write_json, load_tensors, save_tensors
+from chunkrl.core.io import WriteBehind, atomic_write_json, load_tensors, save_tensors
 from chunkrl.policies.actor_critic import ActorCritic
 from chunkrl.policies.base import ChunkPolicy
 
@@ -49,9 +49,13 @@ def build_policy(family: str, config: dict[str, Any]) -> ChunkPolicy:
 
 
 def save_policy(
-    module: ChunkPolicy | ActorCritic, path: str | os.PathLike, extra: dict | None = None
+    module: ChunkPolicy | ActorCritic,
+    path: str | os.PathLike,
+    extra: dict | None = None,
+    writer: WriteBehind | None = None,
 ) -> None:
-    """Write `path` (.safetensors) and a readable `path.with_suffix('.json')`."""
+    """Write `path` (.safetensors) and a readable `path.with_suffix('.json')` (`writer`: in
+    the background, see `WriteBehind`)."""
     path = Path(path)
     policy = module.policy if isinstance(module, ActorCritic) else module
     meta = {
@@ -61,8 +65,8 @@ def save_policy(
         "actor_critic": module.settings() if isinstance(module, ActorCritic) else None,
         "extra": extra or {},
     }
-    save_tensors(path, module.state_dict(), meta)
-    atomic_write_json(path.with_suffix(".json"), meta)
+    save_tensors(path, module.state_dict(), meta, writer)
+    atomic_write_json(path.with_suffix(".json"), meta, writer)
 
 
 def load_policy(path: str | os.PathLike) -> ChunkPolicy | ActorCritic:
