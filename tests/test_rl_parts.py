@@ -3,6 +3,7 @@ starts, the env scheduler and the rollout collector (against a scripted counting
 
 import math
 import os
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -425,6 +426,65 @@ def test_collector_hands_each_env_its_next_start_and_reports_every_outcome():
     collector.restore(collector.state())
     assert [(t, s) for t, s, _ in log] == [(0, collector.now[0].seed), (1, collector.now[1].seed)]
     venv.close()
+
+
+class _UnevenSeedEnv(_SeedEnv):
+    """A `_SeedEnv` whose steps take `delay` seconds: one worker's envs run slow, so the
+    other runs ahead of it."""
+
+    def __init__(self, task_index, delay):
+        super().__init__(task_index, [])
+        self.delay = delay
+
+    def step(self, action):
+        time.sleep(self.delay)
+        return super().step(action)
+
+
+def _collect_twice(overlapped: bool, decisions: int):
+    """Two rollouts of 4 envs on 2 worker processes, worker 1's envs slow; episodes of 2-4
+    steps at k = 2, so most decisions end one and many new episodes end in their first."""
+    fns = [lambda i=i: _UnevenSeedEnv(i, 0.004 if i >= 2 else 0.0) for i in range(4)]
+    venv = ChunkVecEnv(fns, num_workers=2)
+    collector = ChunkRolloutCollector(venv, Chain([_Source(range(4))]), np.random.default_rng(0), 2)
+    assert venv.overlappable
+    if not overlapped:
+        collector._collect_overlapped = collector._collect_in_step
+    collector.begin(np.arange(4))
+    ac, out = _ac(h=2, obs_dim=2), []
+    torch.manual_seed(1)
+    for _ in range(2):
+        rollout, ends = collector.collect(ac, decisions)
+        out.append((rollout, [(e.task, e.start.seed, e.success, e.length) for e in ends], ends))
+    venv.close()
+    return out
+
+
+def test_workers_stepped_one_at_a_time_give_the_same_rollouts_as_stepped_together(
+    monkeypatch,
+):
+    from chunkrl.algos import rollout as rollout_module
+
+    held = []
+    book = rollout_module._Overlapped._book
+
+    def counting_book(self, t):
+        held.extend(self.held.get(t, []))
+        book(self, t)
+
+    monkeypatch.setattr(rollout_module._Overlapped, "_book", counting_book)
+    together, apart = _collect_twice(False, 10), _collect_twice(True, 10)
+    assert held  # worker 0 ran ahead, and envs waited at an episode end for their next start
+    for (r1, e1, ends1), (r2, e2, ends2) in zip(together, apart):
+        assert e1 == e2 and len(e1) > 10  # the same starts handed out in the same order
+        for key in ("obs", "chunks", "logp", "values", "rewards", "steps", "final_obs"):
+            assert torch.equal(getattr(r1, key), getattr(r2, key)), key
+        assert torch.equal(r1.terminated, r2.terminated)
+        assert torch.equal(r1.truncated, r2.truncated)
+        assert r1.env_steps == r2.env_steps
+        for a, b in zip(ends1, ends2):
+            np.testing.assert_array_equal(a.obs, b.obs)
+            np.testing.assert_array_equal(a.actions, b.actions)
 
 
 def test_schedulers_say_which_envs_run_and_when_they_change():

@@ -80,6 +80,7 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
         # the busiest worker's simulator time over all rollouts (resets included): what the
         # training env steps would take with nothing but the simulator running
         "rollout_sim_seconds": progress.sim_seconds,
+        "rollout_sim_cpu_seconds": progress.sim_cpu_seconds,  # the same in CPU time
         "iterations": progress.iteration,
     }
 
@@ -94,6 +95,7 @@ class _Progress:
     raw_sps: float = 0.0
     sim_ratios: list = field(default_factory=list)
     sim_seconds: float = 0.0
+    sim_cpu_seconds: float = 0.0
 
 
 def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progress):
@@ -129,6 +131,7 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progr
 
         s.sim_ratios.append(rollout.sim_wall / rollout.wall)
         s.sim_seconds += rollout.sim_wall
+        s.sim_cpu_seconds += rollout.sim_cpu
         train = [e for e in ends if not e.start.from_demo]
         if train:
             curve["train"].append([s.env_steps, float(np.mean([e.success for e in train]))])

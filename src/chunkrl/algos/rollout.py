@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from chunkrl.algos.starts import EpisodeStarts, Start
-from chunkrl.envs import ChunkVecEnv
+from chunkrl.envs import HOLD, ChunkVecEnv
 from chunkrl.policies import GaussianChunkHead
 
 
@@ -41,6 +41,8 @@ class Rollout:
     wall: float
     sim_wall: float
     """The busiest worker's simulator time over the rollout (what it would take alone)."""
+    sim_cpu: float
+    """The same in CPU time: without the time a worker waited for a core."""
 
 
 @dataclass
@@ -98,7 +100,12 @@ class ChunkRolloutCollector:
         self._restart(np.asarray(state["active"], int), now, nxt)
 
     def collect(self, ac, num_chunks: int) -> tuple[Rollout, list[EpisodeEnd]]:
-        """`num_chunks` decisions of every active env with the sampling policy `ac`."""
+        """`num_chunks` decisions of every active env with the sampling policy `ac`.
+
+        With two or more worker processes the workers are stepped one at a time
+        (`_collect_overlapped`): each gets its next chunks as soon as its own envs are done,
+        so none waits for the others or for the policy call. The same run gives the same
+        rollout either way, bit for bit (tested)."""
         T, N, k, A = num_chunks, len(self.active), self.k, ac.config.action_dim
         D = ac.config.obs_dim
         buf = {
@@ -110,8 +117,25 @@ class ChunkRolloutCollector:
             "terminated": torch.zeros(T, N, dtype=torch.bool),
             "truncated": torch.zeros(T, N, dtype=torch.bool),
         }
-        ends: list[EpisodeEnd] = []
-        t0, env_steps, sim_wall = time.perf_counter(), 0, 0.0
+        t0 = time.perf_counter()
+        self._ends, self._env_steps, self._sim_wall, self._sim_cpu = [], 0, 0.0, 0.0
+        if self.venv.overlappable and not _draws_random_numbers(ac):
+            self._collect_overlapped(ac, T, buf)
+        else:
+            self._collect_in_step(ac, T, buf)
+        rollout = Rollout(
+            **buf,
+            tasks=self.tasks,
+            env_steps=self._env_steps,
+            wall=time.perf_counter() - t0,
+            sim_wall=self._sim_wall,
+            sim_cpu=self._sim_cpu,
+        )
+        return rollout, self._ends
+
+    def _collect_in_step(self, ac, T: int, buf: dict) -> None:
+        """All workers step together: one policy call, one vector-env call per decision."""
+        k, A = self.k, ac.config.action_dim
         for t in range(T):
             obs_t = torch.as_tensor(self.obs)
             with torch.no_grad():
@@ -123,31 +147,31 @@ class ChunkRolloutCollector:
             pool_chunk = np.zeros((self.venv.num_envs, k, A), np.float32)
             pool_chunk[self.active] = env_chunk
             out = self.venv.step(pool_chunk, active=self.run_mask, next_reset=self.next_reset)
-            out = out.select(self.active)
             buf["obs"][t], buf["chunks"][t], buf["logp"][t], buf["values"][t] = (
                 obs_t,
                 chunk,
                 logp,
                 value,
             )
-            buf["rewards"][t] = torch.as_tensor(out.reward_sum, dtype=torch.float32)
-            buf["steps"][t] = torch.as_tensor(out.steps)
-            buf["terminated"][t] = torch.as_tensor(out.terminated)
-            buf["truncated"][t] = torch.as_tensor(out.truncated)
-            buf["final_obs"][t] = torch.as_tensor(out.final_obs)
-            env_steps += int(out.steps.sum())
-            sim_wall += out.sim_wall
-            space = self.venv.single_action_space  # what the env executes: clipped to it
-            ends += self._bookkeep(out, np.clip(env_chunk, space.low, space.high))
+            out = out.select(self.active)
+            self._finish_step(buf, t, out, env_chunk)
             self.obs = out.obs
-        rollout = Rollout(
-            **buf,
-            tasks=self.tasks,
-            env_steps=env_steps,
-            wall=time.perf_counter() - t0,
-            sim_wall=sim_wall,
-        )
-        return rollout, ends
+
+    def _collect_overlapped(self, ac, T: int, buf: dict) -> None:
+        _Overlapped(self, ac, T, buf).run()
+
+    def _finish_step(self, buf: dict, t: int, out, env_chunk: np.ndarray) -> None:
+        """Decision t's outcome (rows: the active envs) into the buffer and the bookkeeping."""
+        buf["rewards"][t] = torch.as_tensor(out.reward_sum, dtype=torch.float32)
+        buf["steps"][t] = torch.as_tensor(out.steps)
+        buf["terminated"][t] = torch.as_tensor(out.terminated)
+        buf["truncated"][t] = torch.as_tensor(out.truncated)
+        buf["final_obs"][t] = torch.as_tensor(out.final_obs)
+        self._env_steps += int(out.steps.sum())
+        self._sim_wall += out.sim_wall
+        self._sim_cpu += out.sim_cpu
+        space = self.venv.single_action_space  # what the env executes: clipped to it
+        self._ends += self._bookkeep(out, np.clip(env_chunk, space.low, space.high))
 
     def _bookkeep(self, out, executed: np.ndarray) -> list[EpisodeEnd]:
         """Extend each env's trajectory; close the finished ones and draw their next starts
@@ -171,3 +195,122 @@ class ChunkRolloutCollector:
             ends.append(EpisodeEnd(task, start, success, length, obs, actions, diverged))
             self.traj[i] = ([], [])
         return ends
+
+
+def _draws_random_numbers(ac) -> bool:
+    """Whether the policy's forward pass draws random numbers (dropout in training mode). The
+    overlapped schedule runs it once per worker and decision, so only the in-step schedule
+    keeps such a policy's stream of random numbers."""
+    dropouts = (torch.nn.Dropout, torch.nn.Dropout1d, torch.nn.Dropout2d, torch.nn.AlphaDropout)
+    for m in ac.modules():
+        if m.training and isinstance(m, dropouts) and m.p > 0:
+            return True
+        if m.training and isinstance(m, torch.nn.MultiheadAttention) and m.dropout > 0:
+            return True
+    return False
+
+
+class _Overlapped:
+    """One rollout with the workers stepped one at a time: worker g's decision t goes out as
+    soon as g's own decision t-1 is back, so no worker waits for another, and the policy call
+    for one worker's envs runs while the others simulate. What the in-step schedule gets by
+    doing everything in order, this one keeps by construction, so both give the same rollout:
+    - the policy runs on all N rows every time (the rows of other workers hold whatever they
+      last saw): each row is computed in a batch of the same size, at the same place;
+    - decision t's sampling noise is drawn for all N rows at once, by the first worker to
+      reach t;
+    - decision t's episode ends are booked (next starts drawn, in env order) once every
+      worker has returned t;
+    - an env whose episode ended in a decision not booked yet is sent `HOLD`: should its new
+      episode end in this call too, the env waits at that end, and is reset from the start
+      the booking gives it before its worker goes on."""
+
+    def __init__(self, collector: ChunkRolloutCollector, ac, T: int, buf: dict):
+        self.c, self.ac, self.T, self.buf = collector, ac, T, buf
+        venv = collector.venv
+        self.slices = venv.worker_slices
+        self.row_of = {int(i): r for r, i in enumerate(collector.active)}
+        self.next_t = [0] * len(self.slices)
+        self.parts: list[dict[int, dict]] = [{} for _ in range(T)]
+        self.ended: list[list[int]] = [[] for _ in range(T)]
+        self.unbooked_ends = np.zeros(venv.num_envs, np.int64)
+        self.held: dict[int, list[int]] = {}  # decision -> envs waiting at an episode end
+        self.noise: list[torch.Tensor] = []
+        shape = (T, len(collector.active), collector.k, ac.config.action_dim)
+        self.env_chunks = np.zeros(shape, np.float32)
+        self.sent_hold: list[set[int]] = [set() for _ in self.slices]
+        self.busy: set[int] = set()
+        self.booked = 0
+
+    def run(self) -> None:
+        for g in range(len(self.slices)):
+            self._send(g)
+        while self.booked < self.T:
+            g, reply = self.c.venv.next_result()
+            self._take(g, reply)
+            while self.booked < self.T and len(self.parts[self.booked]) == len(self.slices):
+                self._book(self.booked)
+                self.booked += 1
+            for w in range(len(self.slices)):
+                if self._can_send(w):
+                    self._send(w)
+
+    def _can_send(self, g: int) -> bool:
+        """Worker g is idle, has decisions left, and none of its envs waits for a reset."""
+        sl = self.slices[g]
+        waiting = any(sl.start <= i < sl.stop for envs in self.held.values() for i in envs)
+        return self.next_t[g] < self.T and g not in self.busy and not waiting
+
+    def _send(self, g: int) -> None:
+        c, t, sl = self.c, self.next_t[g], self.slices[g]
+        obs = torch.as_tensor(c.obs)
+        with torch.no_grad():
+            dist = self.ac.distribution(obs, c.k)
+            if len(self.noise) == t:  # the draw the in-step schedule's dist.sample() makes
+                self.noise.append(torch.empty_like(dist.loc).normal_())
+            chunk = self.noise[t] * dist.scale + dist.loc
+            logp = GaussianChunkHead.log_prob(dist, chunk)
+            value = self.ac.value(obs)
+        rows = [self.row_of[i] for i in range(sl.start, sl.stop) if i in self.row_of]
+        for key, x in (("obs", obs), ("chunks", chunk), ("logp", logp), ("values", value)):
+            self.buf[key][t, rows] = x[rows]
+        self.env_chunks[t, rows] = self.ac.normalizer.unnormalize_actions(chunk[rows]).numpy()
+        n = sl.stop - sl.start
+        chunks = np.zeros((n, c.k, self.ac.config.action_dim), np.float32)
+        hold = {i for i in range(sl.start, sl.stop) if self.unbooked_ends[i]}
+        next_reset = [HOLD if i in hold else c.next_reset[i] for i in range(sl.start, sl.stop)]
+        for r in rows:
+            chunks[int(c.active[r]) - sl.start] = self.env_chunks[t, r]
+        active = c.run_mask[sl]
+        self.c.venv.submit_worker(g, chunks, np.full(n, c.k), active, next_reset)
+        self.sent_hold[g], self.next_t[g] = hold, t + 1
+        self.busy.add(g)
+
+    def _take(self, g: int, reply: dict) -> None:
+        """Worker g's reply to its last decision: its envs' next observations, and which of
+        them ended an episode (and, if sent `HOLD`, wait at its end)."""
+        t, sl = self.next_t[g] - 1, self.slices[g]
+        self.parts[t][g] = reply
+        self.busy.discard(g)
+        for i in range(sl.start, sl.stop):
+            if i not in self.row_of:
+                continue
+            j = i - sl.start
+            self.c.obs[self.row_of[i]] = reply["obs"][j]
+            if reply["terminated"][j] or reply["truncated"][j]:
+                self.ended[t].append(i)
+                self.unbooked_ends[i] += 1
+                if i in self.sent_hold[g]:
+                    self.held.setdefault(t, []).append(i)
+
+    def _book(self, t: int) -> None:
+        """Decision t is back from every worker: book it as the in-step schedule would, then
+        reset the envs that waited at an episode end from the starts the booking drew."""
+        c = self.c
+        out = c.venv.merge([self.parts[t].pop(g) for g in range(len(self.slices))])
+        c._finish_step(self.buf, t, out.select(c.active), self.env_chunks[t])
+        for i in self.ended[t]:
+            self.unbooked_ends[i] -= 1
+        for i in self.held.pop(t, []):
+            spec = c.now[self.row_of[i]].reset_spec()  # the start its auto-reset would take
+            c.obs[self.row_of[i]] = c.venv.reset_envs([i], [spec])[0]

@@ -38,6 +38,7 @@ def ppo_scalars(stats, batch, rollout, ends, parts, raw_sps, names) -> dict:
         "perf/rollout_over_raw_sim": sps / raw_sps,
         # against this rollout's own simulator time, so other load hits both sides alike
         "perf/rollout_over_sim_time": rollout.sim_wall / rollout.wall,
+        "perf/rollout_over_sim_cpu_time": rollout.sim_cpu / rollout.wall,
         "env/physics_errors": sum(e.physics_error for e in ends),
     }
     replay = starts.find(FailedGoalReplay)

@@ -14,13 +14,14 @@ from chunkrl.envs.registry import (
     task_env_fns,
     valid_env_names,
 )
-from chunkrl.envs.vector import ChunkVecEnv, ResetSpec, VecChunkStep
+from chunkrl.envs.vector import HOLD, ChunkVecEnv, ResetSpec, VecChunkStep
 from chunkrl.envs.wrappers import RewardShaping, TaskEnvWrapper
 
 __all__ = [
     "ChunkStep",
     "ChunkVecEnv",
     "ChunkedEnv",
+    "HOLD",
     "ResetSpec",
     "RewardShaping",
     "Suite",

@@ -15,6 +15,7 @@ import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from multiprocessing.connection import wait as wait_for_replies
 from typing import Any
 
 import gymnasium as gym
@@ -36,6 +37,11 @@ class ResetSpec:
 
     seed: int | None = None
     replay_actions: np.ndarray | None = None
+
+
+HOLD = "hold"
+"""A `next_reset` entry that says: if this episode ends in this call, leave the env at its end
+(no auto-reset); the caller resets it once it knows how the next episode starts."""
 
 
 def _as_spec(spec: ResetSpec | int | None) -> ResetSpec | None:
@@ -62,8 +68,10 @@ class VecChunkStep:
     suites without a score: 1 if the episode succeeded, else 0); `episode_physics_error`
     whether the simulator diverged and cut the episode off (`info["physics_error"]`, ALOHA).
     `sim_seconds` is the time each env spent simulating its part of the call (its steps and
-    an auto-reset; not rendering) and `sim_wall` the busiest worker's total: what the call
-    would have taken with nothing but the simulator running.
+    an auto-reset; not rendering), `sim_cpu_seconds` the CPU time of the same (without the
+    time the worker waited for a core: another process's, or the hypervisor's), and
+    `sim_wall` / `sim_cpu` the busiest worker's totals of each: what the call would have
+    taken with nothing but the simulator running.
     """
 
     obs: np.ndarray
@@ -83,8 +91,10 @@ class VecChunkStep:
     episode_score: np.ndarray
     episode_physics_error: np.ndarray
     sim_seconds: np.ndarray
+    sim_cpu_seconds: np.ndarray
     frames: dict[int, list[np.ndarray]]
     sim_wall: float = 0.0
+    sim_cpu: float = 0.0
 
     @property
     def done(self) -> np.ndarray:
@@ -94,9 +104,10 @@ class VecChunkStep:
         """The rows `ids` only (renumbered 0..len(ids)-1), e.g. the envs that were active."""
         ids = np.asarray(ids)
         where = {int(i): j for j, i in enumerate(ids)}
-        arrays = {k: v[ids] for k, v in vars(self).items() if k not in ("frames", "sim_wall")}
+        skip = ("frames", "sim_wall", "sim_cpu")
+        arrays = {k: v[ids] for k, v in vars(self).items() if k not in skip}
         frames = {where[i]: f for i, f in self.frames.items() if i in where}
-        return VecChunkStep(**arrays, frames=frames, sim_wall=self.sim_wall)
+        return VecChunkStep(**arrays, frames=frames, sim_wall=self.sim_wall, sim_cpu=self.sim_cpu)
 
 
 _EPISODE_KEYS = (
@@ -192,6 +203,7 @@ class _EnvGroup:
             "episode_score": np.zeros(n),
             "episode_physics_error": np.zeros(n, bool),
             "sim_seconds": np.zeros(n),
+            "sim_cpu_seconds": np.zeros(n),
             "frames": {},
         }
 
@@ -200,7 +212,7 @@ class _EnvGroup:
         env, h = self.envs[i], chunk.shape[0]
         discount = self.gamma ** np.arange(h)
         frames = [] if render else None
-        t0, render_s = time.perf_counter(), 0.0
+        t0, cpu0, render_s, render_cpu = time.perf_counter(), time.thread_time(), 0.0, 0.0
         obs, term, trunc, k = self.last_obs[i], False, False, 0
         for k in range(length):
             out["step_obs"][i, k] = obs
@@ -215,9 +227,10 @@ class _EnvGroup:
                 if not self.ep_first_success[i]:
                     self.ep_first_success[i] = self.ep_length[i] + k + 1
             if frames is not None:
-                t_render = time.perf_counter()
+                t_render, cpu_render = time.perf_counter(), time.thread_time()
                 frames.append(env.render())
                 render_s += time.perf_counter() - t_render
+                render_cpu += time.thread_time() - cpu_render
             if term or trunc:
                 break
         steps = k + 1
@@ -235,9 +248,10 @@ class _EnvGroup:
         if term or trunc:
             for key in _EPISODE_KEYS:
                 out[f"episode_{key}"][i] = getattr(self, f"ep_{key}")[i]
-            if self.autoreset:
+            if self.autoreset and not (isinstance(next_reset, str) and next_reset == HOLD):
                 obs = self.reset([i], [next_reset])[0]
         out["sim_seconds"][i] = time.perf_counter() - t0 - render_s
+        out["sim_cpu_seconds"][i] = time.thread_time() - cpu0 - render_cpu
         self.last_obs[i] = obs
         out["obs"][i] = obs
 
@@ -340,6 +354,12 @@ class _ProcessGroups:
     def pid(self, g: int) -> int:
         return self._procs[g].pid
 
+    def ready(self, groups: list[int]) -> int:
+        """The first of `groups` (oldest first) whose reply has arrived, waiting for one."""
+        by_conn = {self._conns[g]: g for g in groups}
+        arrived = {by_conn[c] for c in wait_for_replies(list(by_conn))}
+        return next(g for g in groups if g in arrived)
+
     def _died(self, g: int) -> EnvError:
         """The one-line error for a worker that vanished (killed, out of memory, crashed)."""
         self._broken = True
@@ -410,6 +430,8 @@ class ChunkVecEnv:
         num_workers = min(num_workers, self.num_envs)
         self.num_workers, self.gamma, self.autoreset = num_workers, gamma, autoreset
         self._closed = False
+        self._in_flight: list[int] = []
+        """Workers sent a `submit_worker` call whose reply is not read yet, oldest first."""
         self.restarts = 0
         """Workers replaced after they died (Ray backend)."""
         bounds = np.linspace(0, self.num_envs, max(num_workers, 1) + 1).round().astype(int)
@@ -557,7 +579,13 @@ class ChunkVecEnv:
             for sl in self._slices
         ]
         replies = self._call({g: ("step", a) for g, a in enumerate(args)})
-        parts = [replies[g] for g in range(len(args))]
+        out = self.merge([replies[g] for g in range(len(args))])
+        if self._groups.restartable:
+            self._track_step(chunks, out, active, next_reset)
+        return out
+
+    def merge(self, parts: list[dict]) -> VecChunkStep:
+        """One call's replies of every worker, in worker order -> the pool's `VecChunkStep`."""
         merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "frames"}
         frames = {}
         for sl, p in zip(self._slices, parts):
@@ -565,10 +593,38 @@ class ChunkVecEnv:
                 frames[sl.start + i] = f
         # a worker steps its envs one after another, the workers side by side
         sim_wall = max(float(p["sim_seconds"].sum()) for p in parts)
-        out = VecChunkStep(**merged, frames=frames, sim_wall=sim_wall)
-        if self._groups.restartable:
-            self._track_step(chunks, out, active, next_reset)
-        return out
+        sim_cpu = max(float(p["sim_cpu_seconds"].sum()) for p in parts)
+        return VecChunkStep(**merged, frames=frames, sim_wall=sim_wall, sim_cpu=sim_cpu)
+
+    # --- workers one at a time (the collector's overlapped schedule) ------------------------
+    @property
+    def worker_slices(self) -> list[slice]:
+        """The envs each worker owns, in worker order."""
+        return list(self._slices)
+
+    @property
+    def overlappable(self) -> bool:
+        """Whether its workers can be stepped one at a time (`submit_worker`, `next_result`),
+        so that one simulates while another waits for its next chunks: the process pool with
+        two or more workers. Ray actors step together: a replaced one replays its envs up to
+        the last call that every actor finished."""
+        return isinstance(self._groups, _ProcessGroups) and len(self._slices) > 1
+
+    def submit_worker(self, g: int, chunks, lengths, active, next_reset) -> None:
+        """Worker g runs chunk j `(h, action_dim)` in its j-th env (rows of its slice only;
+        `next_reset` entries may be `HOLD`). The reply comes from `next_result`."""
+        if not self.overlappable:
+            raise EnvError("submit_worker needs the process backend with 2+ workers")
+        chunks = np.asarray(chunks, dtype=np.float32)
+        self._groups.submit(g, "step", (chunks, lengths, active, set(), next_reset))
+        self._in_flight.append(g)
+
+    def next_result(self) -> tuple[int, dict]:
+        """The reply of a worker that has finished its call (the oldest submitted first when
+        several have): `(worker, its reply)`; `merge` joins a call's replies."""
+        g = self._groups.ready(self._in_flight)
+        self._in_flight.remove(g)
+        return g, self._groups.result(g)
 
     def close(self):
         if self._closed:
