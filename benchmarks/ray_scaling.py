@@ -18,7 +18,6 @@ Run it with nothing else on the machine.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import platform
 import sys
@@ -29,25 +28,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bench_setup import preset_on_one_task
 
-from chunkrl.algos import PPO_PRESETS, finetune
+from chunkrl.algos import finetune
 from chunkrl.envs import ChunkVecEnv, ResetSpec, get_suite, task_env_fns
 from chunkrl.policies import load_policy
 
 
 def finetune_run(init: str, steps: int, backend: str, run_dir: Path) -> dict:
-    cfg = copy.deepcopy(PPO_PRESETS["mt10-500k"])
-    cfg = replace(cfg, init=Path(init))
-    cfg.run = replace(
-        cfg.run, run_dir=run_dir, overwrite=True, progress=False, backend=backend, num_workers=2
-    )
-    cfg.env = replace(
-        cfg.env,
-        tasks=("reach-v3",),
-        envs_per_task=16,
-        max_envs_per_task=16,
-        task_sampling="uniform",
-    )
+    cfg = preset_on_one_task(Path(init), run_dir)
+    cfg.run = replace(cfg.run, backend=backend, num_workers=2)
     cfg.ppo = replace(cfg.ppo, steps=steps)
     cfg.eval = replace(cfg.eval, every=0, final_episodes=0)
     t0 = time.perf_counter()

@@ -11,7 +11,10 @@ checkpoint on the given tasks. Two raw-simulator baselines, both from the same r
   probe    : the start-of-run probe, the run's envs replaying chunks the policy sent, from
              fresh goals (no resets inside it)
   sim-time : the workers' own simulator time over every training rollout (steps and
-             auto-resets), i.e. the same trajectories with nothing but the simulator running
+             auto-resets), i.e. the same trajectories with nothing but the simulator running;
+             also in CPU time (`sim-cpu`: without the time a worker waited for a core), the
+             stricter of the two on a machine whose hypervisor steals time (its share over
+             the run is recorded from /proc/stat)
 SB3 2.9.2 PPO: `MlpPolicy`, its default hyper-parameters, `--sb3-envs` envs in one process
 (DummyVecEnv, as `make_vec_env` gives), one torch thread; env steps/s over `learn`.
 Run it with nothing else on the machine.
@@ -22,13 +25,12 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import platform
 import time
 from dataclasses import replace
-from datetime import date
 from pathlib import Path
 
 import torch
+from bench_setup import steal_share, steal_ticks, write_record
 
 from chunkrl.algos import PPO_PRESETS, finetune
 from chunkrl.envs import get_suite, make_env
@@ -61,6 +63,7 @@ def chunkrl_run(args) -> dict:
         overwrite=True,
         progress=False,
         backend=args.backend,
+        num_threads=args.num_threads,
     )
     if args.tasks != ["all"]:
         cfg.env = replace(
@@ -71,11 +74,13 @@ def chunkrl_run(args) -> dict:
             task_sampling="uniform",
         )
     cfg.ppo = replace(cfg.ppo, steps=args.steps)
-    t0 = time.perf_counter()
+    before, t0 = steal_ticks(), time.perf_counter()
     r = finetune(cfg)
-    wall = time.perf_counter() - t0
+    wall, after = time.perf_counter() - t0, steal_ticks()
+    steal = steal_share(before, after)
     sps = r["env_steps"] / wall
     sim_sps = r["env_steps"] / r["rollout_sim_seconds"]
+    sim_cpu_sps = r["env_steps"] / r["rollout_sim_cpu_seconds"]
     split = r["timing"]
     episodes = cfg.eval.episodes * len(r["report"]["summary"]["tasks"])
     evals = eval_env_steps(args.run_dir, cfg.eval.max_episode_steps, episodes)
@@ -90,6 +95,9 @@ def chunkrl_run(args) -> dict:
         "raw_sim_time_steps_per_s": sim_sps,
         "whole_over_probe": sps / r["raw_sps"],
         "whole_over_sim_time": sps / sim_sps,
+        "raw_sim_cpu_steps_per_s": sim_cpu_sps,
+        "whole_over_sim_cpu_time": sps / sim_cpu_sps,
+        "steal_share": steal,
         "rollout_over_sim_time_median": r["rollout_over_sim_time"],
         "iterations": r["iterations"],
         "update_s_per_iteration": split["update"] / max(r["iterations"], 1),
@@ -105,10 +113,17 @@ def sb3_run(task: str, steps: int, n_envs: int) -> dict:
 
     venv = make_vec_env(lambda: make_env("metaworld/mt10", task=task), n_envs=n_envs, seed=0)
     model = PPO("MlpPolicy", venv, seed=0, verbose=0, device="cpu")
-    t0 = time.perf_counter()
+    before, t0 = steal_ticks(), time.perf_counter()
     model.learn(total_timesteps=steps)
-    wall = time.perf_counter() - t0
-    return {"env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall, "n_envs": n_envs}
+    wall, after = time.perf_counter() - t0, steal_ticks()
+    steal = steal_share(before, after)
+    return {
+        "env_steps": steps,
+        "wall_s": wall,
+        "env_steps_per_s": steps / wall,
+        "n_envs": n_envs,
+        "steal_share": steal,
+    }
 
 
 def main() -> None:
@@ -118,6 +133,7 @@ def main() -> None:
     ap.add_argument("--envs-per-task", type=int, default=16)
     ap.add_argument("--steps", type=int, default=200_000)
     ap.add_argument("--backend", default="process", choices=["process", "ray"])
+    ap.add_argument("--num-threads", type=int, default=0, help="run.num_threads (0: every core)")
     ap.add_argument("--sb3-steps", type=int, default=50_000, help="0: no SB3 run")
     ap.add_argument("--sb3-envs", type=int, default=4)
     ap.add_argument("--run-dir", type=Path, default=Path("runs/bench/wallclock"))
@@ -134,10 +150,7 @@ def main() -> None:
             record["chunkrl"]["env_steps_per_s"] / record["sb3"]["env_steps_per_s"]
         )
         print(json.dumps(record["sb3"], indent=2), f"ratio {record['chunkrl_over_sb3']:.2f}")
-    record.update(date=str(date.today()), machine=f"{platform.node()}, 2 cores")
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(record, indent=2) + "\n")
+    write_record(record, args.out)
 
 
 if __name__ == "__main__":

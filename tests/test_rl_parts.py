@@ -205,6 +205,21 @@ def test_demo_buffer_admission_and_eviction():
     other.add_expert([_ep(0, 20), _ep(0, 30), _ep(1, 10)])
     other.load_state_tensors(state)
     assert len(other) == len(buf) and (other.admitted, other.rejected_too_long) == (4, 1)
+    for got, want in zip(other.tensors(), buf.tensors()):  # every sample, in order
+        assert torch.equal(got, want)
+    assert len(state) == 7  # the agent episodes end to end: one tensor per field
+    n = int(state["counters"][2])  # checkpoints written before: four tensors per episode
+    ends = np.cumsum(state["agent.lengths"].numpy())[:-1]
+    old = {k: v for k, v in state.items() if not k.startswith("agent.")}
+    for field in ("obs", "chunks", "mask", "task"):
+        for i, part in enumerate(np.split(state[f"agent.{field}"].numpy(), ends)):
+            old[f"agent.{i}.{field}"] = torch.as_tensor(part)
+    other.load_state_tensors(old)
+    assert n == 2 and all(torch.equal(a, b) for a, b in zip(other.tensors(), buf.tensors()))
+    fresh = DemoBuffer(6, 4, 2, capacity=70)  # no agent episodes yet
+    fresh.add_expert([_ep(0, 20)])
+    other.load_state_tensors(fresh.state_tensors())
+    assert other.agent_fraction == 0 and other.admitted == 0
 
 
 def test_demo_buffer_takes_a_trajectory_as_a_window_at_every_step():
@@ -448,8 +463,7 @@ def _collect_twice(overlapped: bool, decisions: int):
     venv = ChunkVecEnv(fns, num_workers=2)
     collector = ChunkRolloutCollector(venv, Chain([_Source(range(4))]), np.random.default_rng(0), 2)
     assert venv.overlappable
-    if not overlapped:
-        collector._collect_overlapped = collector._collect_in_step
+    collector._overlap_pays = lambda ac: overlapped
     collector.begin(np.arange(4))
     ac, out = _ac(h=2, obs_dim=2), []
     torch.manual_seed(1)
@@ -485,6 +499,32 @@ def test_workers_stepped_one_at_a_time_give_the_same_rollouts_as_stepped_togethe
         for a, b in zip(ends1, ends2):
             np.testing.assert_array_equal(a.obs, b.obs)
             np.testing.assert_array_equal(a.actions, b.actions)
+
+
+def test_workers_are_stepped_apart_only_where_the_extra_policy_calls_pay():
+    venv = ChunkVecEnv([lambda i=i: _SeedEnv(i, []) for i in range(4)], num_workers=2)
+    collector = ChunkRolloutCollector(venv, Chain([_Source(range(4))]), np.random.default_rng(0), 2)
+    ac = _ac(h=2, obs_dim=2)
+    assert not collector._overlap_pays(ac)  # nothing measured yet: the first rollout steps together
+    collector.begin(np.arange(4))
+    collector.collect(ac, 3)
+    policy_s, sim_s = collector._last_costs
+    assert policy_s > 0 and sim_s >= 0
+    collector._last_costs = (0.001, 0.02)  # a cheap MLP beside MetaWorld chunks
+    assert collector._overlap_pays(ac)
+    collector._last_costs = (
+        0.004,
+        0.001,
+    )  # an ACT at action level: one extra call per decision costs more
+    assert not collector._overlap_pays(ac)
+    venv.close()
+    in_process = ChunkVecEnv([lambda: _SeedEnv(0, [])] * 2, num_workers=0)
+    collector = ChunkRolloutCollector(
+        in_process, Chain([_Source({0})]), np.random.default_rng(0), 2
+    )
+    collector._last_costs = (0.0, 1.0)
+    assert not collector._overlap_pays(ac)  # one process: nothing to overlap
+    in_process.close()
 
 
 def test_schedulers_say_which_envs_run_and_when_they_change():

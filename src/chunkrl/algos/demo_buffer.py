@@ -137,17 +137,21 @@ class DemoBuffer:
 
     # --- checkpointing ----------------------------------------------------------------------
     def state_tensors(self) -> dict[str, torch.Tensor]:
-        """Agent episodes and counters as tensors (expert part is rebuilt from the dataset)."""
+        """Agent episodes and counters as tensors (expert part is rebuilt from the dataset):
+        the episodes' samples end to end in one tensor per field, with each episode's length,
+        so a checkpoint holds a handful of tensors, not four per episode."""
         out = {
             "counters": torch.tensor(
                 [self.admitted, self.rejected, len(self._agent), self.rejected_too_long]
-            )
+            ),
+            "agent.lengths": torch.tensor([len(ep[0]) for ep in self._agent], dtype=torch.long),
         }
-        for i, (o, c, m, t) in enumerate(self._agent):
-            out[f"agent.{i}.obs"] = torch.as_tensor(o)
-            out[f"agent.{i}.chunks"] = torch.as_tensor(c)
-            out[f"agent.{i}.mask"] = torch.as_tensor(m)
-            out[f"agent.{i}.task"] = torch.as_tensor(t)
+        shapes = ((self.obs_dim,), (self.horizon, self.action_dim), (self.horizon,), ())
+        dtypes = (np.float32, np.float32, bool, np.int64)
+        for j, field in enumerate(("obs", "chunks", "mask", "task")):
+            parts = [ep[j] for ep in self._agent]
+            empty = np.zeros((0, *shapes[j]), dtypes[j])
+            out[f"agent.{field}"] = torch.as_tensor(np.concatenate(parts) if parts else empty)
         out["limits"] = torch.tensor(sorted(self.limits.items())).reshape(-1, 2)
         return out
 
@@ -157,8 +161,14 @@ class DemoBuffer:
         self.rejected_too_long = counters[3]
         while self._agent:
             self._drop_oldest()
-        for i in range(n):
-            ep = tuple(tensors[f"agent.{i}.{k}"].numpy() for k in ("obs", "chunks", "mask", "task"))
+        fields = ("obs", "chunks", "mask", "task")
+        if "agent.lengths" in tensors:
+            ends = np.cumsum(tensors["agent.lengths"].numpy())
+            split = [np.split(tensors[f"agent.{f}"].numpy(), ends[:-1]) for f in fields]
+            episodes = list(zip(*split)) if n else []
+        else:  # checkpoints written before: four tensors per episode
+            episodes = [tuple(tensors[f"agent.{i}.{f}"].numpy() for f in fields) for i in range(n)]
+        for ep in episodes:
             self._agent.append(ep)
             self._agent_size += len(ep[0])
         self.limits = {int(k): int(v) for k, v in tensors["limits"].tolist()}

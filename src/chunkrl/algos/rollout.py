@@ -64,6 +64,8 @@ class ChunkRolloutCollector:
     def __init__(self, venv: ChunkVecEnv, starts: EpisodeStarts, rng: np.random.Generator, k: int):
         self.venv, self.starts, self.rng, self.k = venv, starts, rng, k
         self.active = np.arange(0)
+        self._last_costs: tuple[float, float] | None = None
+        """(policy seconds a call, busiest worker's simulation seconds a decision), last rollout"""
 
     def begin(self, active: np.ndarray) -> None:
         """Start new episodes in the envs `active` (pool ids); the others stay idle."""
@@ -104,8 +106,10 @@ class ChunkRolloutCollector:
 
         With two or more worker processes the workers are stepped one at a time
         (`_collect_overlapped`): each gets its next chunks as soon as its own envs are done,
-        so none waits for the others or for the policy call. The same run gives the same
-        rollout either way, bit for bit (tested)."""
+        so none waits for the others or for the policy call. That runs the policy once per
+        worker and decision, so it is used where the last rollout's policy calls were cheap
+        beside its simulation (`_overlap_pays`). The same run gives the same rollout either
+        way, bit for bit (tested)."""
         T, N, k, A = num_chunks, len(self.active), self.k, ac.config.action_dim
         D = ac.config.obs_dim
         buf = {
@@ -119,10 +123,12 @@ class ChunkRolloutCollector:
         }
         t0 = time.perf_counter()
         self._ends, self._env_steps, self._sim_wall, self._sim_cpu = [], 0, 0.0, 0.0
-        if self.venv.overlappable and not _draws_random_numbers(ac):
+        self._policy_calls, self._policy_s = 0, 0.0
+        if self._overlap_pays(ac):
             self._collect_overlapped(ac, T, buf)
         else:
             self._collect_in_step(ac, T, buf)
+        self._last_costs = (self._policy_s / max(self._policy_calls, 1), self._sim_wall / T)
         rollout = Rollout(
             **buf,
             tasks=self.tasks,
@@ -133,16 +139,34 @@ class ChunkRolloutCollector:
         )
         return rollout, self._ends
 
+    def _overlap_pays(self, ac) -> bool:
+        """Whether stepping the workers one at a time is worth its extra policy calls: a
+        worker then waits for its own call only, but the policy runs once per worker, so the
+        G - 1 extra calls must take less than a decision's simulation (measured on the last
+        rollout; the first one steps the workers together)."""
+        if not self.venv.overlappable or _draws_random_numbers(ac) or self._last_costs is None:
+            return False
+        policy_s, sim_s = self._last_costs
+        return (len(self.venv.worker_slices) - 1) * policy_s < sim_s
+
+    def _policy_step(self, ac, obs: torch.Tensor, noise: torch.Tensor | None = None):
+        """Chunk, log-prob and value for every row of `obs` (a sample, or `noise` scaled)."""
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            dist = ac.distribution(obs, self.k)
+            chunk = dist.sample() if noise is None else noise * dist.scale + dist.loc
+            logp = GaussianChunkHead.log_prob(dist, chunk)
+            value = ac.value(obs)
+        self._policy_calls += 1
+        self._policy_s += time.perf_counter() - t0
+        return chunk, logp, value
+
     def _collect_in_step(self, ac, T: int, buf: dict) -> None:
         """All workers step together: one policy call, one vector-env call per decision."""
         k, A = self.k, ac.config.action_dim
         for t in range(T):
             obs_t = torch.as_tensor(self.obs)
-            with torch.no_grad():
-                dist = ac.distribution(obs_t, k)
-                chunk = dist.sample()
-                logp = GaussianChunkHead.log_prob(dist, chunk)
-                value = ac.value(obs_t)
+            chunk, logp, value = self._policy_step(ac, obs_t)
             env_chunk = ac.normalizer.unnormalize_actions(chunk).numpy()
             pool_chunk = np.zeros((self.venv.num_envs, k, A), np.float32)
             pool_chunk[self.active] = env_chunk
@@ -264,13 +288,10 @@ class _Overlapped:
     def _send(self, g: int) -> None:
         c, t, sl = self.c, self.next_t[g], self.slices[g]
         obs = torch.as_tensor(c.obs)
-        with torch.no_grad():
-            dist = self.ac.distribution(obs, c.k)
-            if len(self.noise) == t:  # the draw the in-step schedule's dist.sample() makes
-                self.noise.append(torch.empty_like(dist.loc).normal_())
-            chunk = self.noise[t] * dist.scale + dist.loc
-            logp = GaussianChunkHead.log_prob(dist, chunk)
-            value = self.ac.value(obs)
+        if len(self.noise) == t:  # the draw the in-step schedule's dist.sample() makes
+            shape = (len(obs), c.k, self.ac.config.action_dim)
+            self.noise.append(torch.empty(shape).normal_())
+        chunk, logp, value = c._policy_step(self.ac, obs, self.noise[t])
         rows = [self.row_of[i] for i in range(sl.start, sl.stop) if i in self.row_of]
         for key, x in (("obs", obs), ("chunks", chunk), ("logp", logp), ("values", value)):
             self.buf[key][t, rows] = x[rows]
