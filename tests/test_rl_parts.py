@@ -512,10 +512,9 @@ def test_workers_are_stepped_apart_only_where_the_extra_policy_calls_pay():
     assert policy_s > 0 and sim_s >= 0
     collector._last_costs = (0.001, 0.02)  # a cheap MLP beside MetaWorld chunks
     assert collector._overlap_pays(ac)
-    collector._last_costs = (
-        0.004,
-        0.001,
-    )  # an ACT at action level: one extra call per decision costs more
+    collector._last_costs = (0.005, 0.02)  # the ACT at k = 8: the extra call takes a core too long
+    assert not collector._overlap_pays(ac)
+    collector._last_costs = (0.004, 0.001)  # the ACT at action level
     assert not collector._overlap_pays(ac)
     venv.close()
     in_process = ChunkVecEnv([lambda: _SeedEnv(0, [])] * 2, num_workers=0)

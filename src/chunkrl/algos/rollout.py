@@ -20,6 +20,11 @@ from chunkrl.algos.starts import EpisodeStarts, Start
 from chunkrl.envs import HOLD, ChunkVecEnv
 from chunkrl.policies import GaussianChunkHead
 
+APART_MAX_POLICY_SHARE = 0.15
+"""Stepping the workers apart was faster where one policy call cost 2-8 % of a decision's
+simulation (MetaWorld's MLP: 1.12-1.25x), slower where it cost 32 % (the ALOHA ACT at k = 8:
+0.90x) and no faster at 184 % (the ACT at action level): benchmarks/rollout_schedules.py."""
+
 
 @dataclass
 class Rollout:
@@ -141,13 +146,15 @@ class ChunkRolloutCollector:
 
     def _overlap_pays(self, ac) -> bool:
         """Whether stepping the workers one at a time is worth its extra policy calls: a
-        worker then waits for its own call only, but the policy runs once per worker, so the
-        G - 1 extra calls must take less than a decision's simulation (measured on the last
-        rollout; the first one steps the workers together)."""
+        worker then waits for its own call only, but the policy runs once per worker, and on
+        a 2-core machine those calls take cores from the simulating workers. So the G - 1
+        extra calls must cost under `APART_MAX_POLICY_SHARE` of a decision's simulation, as
+        measured on the last rollout (the first one steps the workers together)."""
         if not self.venv.overlappable or _draws_random_numbers(ac) or self._last_costs is None:
             return False
         policy_s, sim_s = self._last_costs
-        return (len(self.venv.worker_slices) - 1) * policy_s < sim_s
+        extra = (len(self.venv.worker_slices) - 1) * policy_s
+        return extra < APART_MAX_POLICY_SHARE * sim_s
 
     def _policy_step(self, ac, obs: torch.Tensor, noise: torch.Tensor | None = None):
         """Chunk, log-prob and value for every row of `obs` (a sample, or `noise` scaled)."""
