@@ -501,7 +501,8 @@ def test_workers_stepped_one_at_a_time_give_the_same_rollouts_as_stepped_togethe
             np.testing.assert_array_equal(a.actions, b.actions)
 
 
-def test_workers_are_stepped_apart_only_where_the_extra_policy_calls_pay():
+def test_workers_are_stepped_apart_only_where_the_extra_policy_calls_pay(monkeypatch):
+    monkeypatch.setattr("chunkrl.algos.rollout.usable_cores", lambda: 2)  # whatever this host has
     venv = ChunkVecEnv([lambda i=i: _SeedEnv(i, []) for i in range(4)], num_workers=2)
     collector = ChunkRolloutCollector(venv, Chain([_Source(range(4))]), np.random.default_rng(0), 2)
     ac = _ac(h=2, obs_dim=2)
@@ -516,6 +517,9 @@ def test_workers_are_stepped_apart_only_where_the_extra_policy_calls_pay():
     assert not collector._overlap_pays(ac)
     collector._last_costs = (0.004, 0.001)  # the ACT at action level
     assert not collector._overlap_pays(ac)
+    collector._last_costs = (0.001, 0.02)
+    monkeypatch.setattr("chunkrl.algos.rollout.usable_cores", lambda: 1)
+    assert not collector._overlap_pays(ac)  # more workers than cores: they share them anyway
     venv.close()
     in_process = ChunkVecEnv([lambda: _SeedEnv(0, [])] * 2, num_workers=0)
     collector = ChunkRolloutCollector(

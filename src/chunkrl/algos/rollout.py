@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from chunkrl.algos.lifecycle import usable_cores
 from chunkrl.algos.starts import EpisodeStarts, Start
 from chunkrl.envs import HOLD, ChunkVecEnv
 from chunkrl.policies import GaussianChunkHead
@@ -147,10 +148,13 @@ class ChunkRolloutCollector:
     def _overlap_pays(self, ac) -> bool:
         """Whether stepping the workers one at a time is worth its extra policy calls: a
         worker then waits for its own call only, but the policy runs once per worker, and on
-        a 2-core machine those calls take cores from the simulating workers. So the G - 1
-        extra calls must cost under `APART_MAX_POLICY_SHARE` of a decision's simulation, as
+        a 2-core machine those calls take cores from the simulating workers. So each worker
+        needs a core of its own (more workers share the cores anyway), and the G - 1 extra
+        calls must cost under `APART_MAX_POLICY_SHARE` of a decision's simulation, as
         measured on the last rollout (the first one steps the workers together)."""
         if not self.venv.overlappable or _draws_random_numbers(ac) or self._last_costs is None:
+            return False
+        if len(self.venv.worker_slices) > usable_cores():
             return False
         policy_s, sim_s = self._last_costs
         extra = (len(self.venv.worker_slices) - 1) * policy_s
