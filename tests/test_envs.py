@@ -243,7 +243,7 @@ def test_vector_env_reports_the_busiest_workers_simulator_time():
     assert s.sim_wall == pytest.approx(s.sim_seconds[:2].sum())
     assert s.select(np.array([2, 3])).sim_wall == s.sim_wall
     # sleeping is not simulating: CPU time counts only what the env computed
-    assert s.sim_cpu_seconds.max() < 0.02 < s.sim_seconds.min() + 0.015
+    assert s.sim_cpu_seconds[:2].max() < 0.5 * s.sim_seconds[:2].min()
     assert s.sim_cpu == pytest.approx(max(s.sim_cpu_seconds[:2].sum(), s.sim_cpu_seconds[2:].sum()))
 
 

@@ -111,7 +111,7 @@ class ChunkRolloutCollector:
         """`num_chunks` decisions of every active env with the sampling policy `ac`.
 
         With two or more worker processes the workers are stepped one at a time
-        (`_collect_overlapped`): each gets its next chunks as soon as its own envs are done,
+        (`_Overlapped`): each gets its next chunks as soon as its own envs are done,
         so none waits for the others or for the policy call. That runs the policy once per
         worker and decision, so it is used where the last rollout's policy calls were cheap
         beside its simulation (`_overlap_pays`). The same run gives the same rollout either
@@ -131,7 +131,7 @@ class ChunkRolloutCollector:
         self._ends, self._env_steps, self._sim_wall, self._sim_cpu = [], 0, 0.0, 0.0
         self._policy_calls, self._policy_s = 0, 0.0
         if self._overlap_pays(ac):
-            self._collect_overlapped(ac, T, buf)
+            _Overlapped(self, ac, T, buf).run()
         else:
             self._collect_in_step(ac, T, buf)
         self._last_costs = (self._policy_s / max(self._policy_calls, 1), self._sim_wall / T)
@@ -191,9 +191,6 @@ class ChunkRolloutCollector:
             out = out.select(self.active)
             self._finish_step(buf, t, out, env_chunk)
             self.obs = out.obs
-
-    def _collect_overlapped(self, ac, T: int, buf: dict) -> None:
-        _Overlapped(self, ac, T, buf).run()
 
     def _finish_step(self, buf: dict, t: int, out, env_chunk: np.ndarray) -> None:
         """Decision t's outcome (rows: the active envs) into the buffer and the bookkeeping."""

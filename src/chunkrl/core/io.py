@@ -35,7 +35,11 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, writer: WriteBehind | None = None) -> None:
-    data = (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()
+    _write(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), writer)
+
+
+def _write(path: str | os.PathLike, data: bytes, writer: WriteBehind | None) -> None:
+    """`atomic_write_bytes` now, or by `writer` in the background."""
     if writer is None:
         atomic_write_bytes(path, data)
     else:
@@ -108,11 +112,7 @@ def save_tensors(
     from safetensors.torch import save as st_save
 
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
-    data = st_save(tensors, metadata={"chunkrl": json.dumps(meta)})
-    if writer is None:
-        atomic_write_bytes(path, data)
-    else:
-        writer.write(path, data)
+    _write(path, st_save(tensors, metadata={"chunkrl": json.dumps(meta)}), writer)
 
 
 def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
