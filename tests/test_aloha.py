@@ -316,3 +316,12 @@ def test_diffusion_trains_and_evaluates_on_aloha(cube_demos, tmp_path):
         perturb=1.0,
     )
     assert res[0].length == 6 and res[0].evaluations == 6 * 10
+
+
+def test_act_refuses_task_heads_and_a_negative_kl_weight():
+    """ACT has one action head for all tasks: task heads would be silently ignored."""
+    with pytest.raises(ConfigError, match="^policy.task_heads: the ACT family has one action head"):
+        _act(task_heads=True, tasks=("transfer_cube", "insertion"))
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ConfigError, match="policy.kl_weight must be >= 0"):
+            _act(kl_weight=bad)

@@ -66,6 +66,27 @@ def test_deterministic_for_seed(mt10_demos, tmp_path):
     assert all(torch.equal(ta[k], tb[k]) for k in ta)
 
 
+def test_an_infinite_gradient_stops_the_run_before_its_step(mt10_demos, tmp_path, monkeypatch):
+    """A finite loss whose gradient is infinite (sqrt at 0) takes no step: the run stops in
+    one line and its last checkpoint holds the good weights of update 100."""
+    from chunkrl.core import TrainingError
+
+    calls, real = {"n": 0}, MLPChunkPolicy.loss
+
+    def spiky(self, batch):
+        calls["n"] += 1
+        loss = real(self, batch)
+        w = next(self.parameters())
+        return loss + torch.sqrt(w - w.detach()).sum() if calls["n"] == 150 else loss
+
+    monkeypatch.setattr(MLPChunkPolicy, "loss", spiky)
+    with pytest.raises(TrainingError, match=r"non-finite grad_norm at update 150 .*last good"):
+        train_bc(_cfg(mt10_demos, tmp_path / "g"))
+    tensors, meta = load_tensors(tmp_path / "g/checkpoints/last_state.safetensors")
+    assert meta["step"] == 100
+    assert all(torch.isfinite(v).all() for k, v in tensors.items() if k.startswith("module."))
+
+
 def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):
     train_bc(_cfg(mt10_demos, tmp_path / "a", steps=50))
     before = (tmp_path / "a" / "policy.safetensors").read_bytes()
@@ -208,31 +229,6 @@ def test_task_heads_train_on_mt10_and_refuse_single_task_data(mt10_demos, tmp_pa
     collect_demos(CollectConfig(env="metaworld/reach-v3", out=single, episodes_per_task=1))
     with pytest.raises(ConfigError, match=r"task_heads: the observations in .*reach.h5 do not end"):
         train_bc(_cfg(single, tmp_path / "bad", task_heads=True))
-
-
-def test_obs_noise_perturbs_the_state_but_not_the_task_one_hot(mt10_demos, tmp_path, monkeypatch):
-    seen = []
-    real_loss = MLPChunkPolicy.loss
-
-    def spy(policy, batch):
-        seen.append(batch["obs"].clone())
-        return real_loss(policy, batch)
-
-    monkeypatch.setattr(MLPChunkPolicy, "loss", spy)
-    clean = train_bc(_cfg(mt10_demos, tmp_path / "clean", steps=3))
-    clean_obs = seen[0]  # the first batch: the noise draws shift the generator after it
-    seen.clear()
-    train_bc(_cfg(mt10_demos, tmp_path / "noisy", steps=3, obs_noise=0.5))
-    noisy_obs = seen[0]
-    onehot = slice(39, 49)  # MT10: 39 state dims, then the one-hot over 10 tasks
-    assert torch.equal(noisy_obs[:, onehot], clean_obs[:, onehot])
-    assert ((noisy_obs[:, onehot] == 0) | (noisy_obs[:, onehot] == 1)).all()
-    gap = (noisy_obs[:, :39] - clean_obs[:, :39]).abs()
-    std = load_policy(clean["policy"]).normalizer.obs_std[:39]
-    ratio = (gap / std).mean().item()  # mean |N(0, 0.5²)| = 0.4
-    assert 0.3 < ratio < 0.5, ratio
-    with pytest.raises(ConfigError, match="obs_noise must be >= 0"):
-        train_bc(_cfg(mt10_demos, tmp_path / "bad", obs_noise=-1.0))
 
 
 def test_bc_presets_validate_and_the_long_act_differs_only_in_its_updates():

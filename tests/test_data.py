@@ -93,6 +93,58 @@ def test_non_finite_values_are_refused_at_load(tmp_path, field, value):
     assert str(e.value) == msg
 
 
+def _ragged(ep):
+    ep.obs = ep.obs[:, :2]
+    return ep
+
+
+def _flat(ep):
+    ep.obs = ep.obs[:, 0]
+    return ep
+
+
+def _far_task(ep):
+    ep.task_index = 5
+    return ep
+
+
+@pytest.mark.parametrize(
+    ("env_args", "change", "says"),
+    [
+        ({"env": "x"}, None, "env_args must name the env and list its tasks"),
+        ({"tasks": ["a"]}, None, "env_args must name the env and list its tasks"),
+        ({"env": "x", "tasks": ["a"]}, _ragged, r"episode 1's obs has shape \(4, 2\); every "),
+        ({"env": "x", "tasks": ["a"]}, _flat, r"episode 1's obs has shape \(4,\); every "),
+        (
+            {"env": "x", "tasks": ["a"]},
+            _far_task,
+            "episode 1 has task_index 5, outside its 1 tasks",
+        ),
+    ],
+)
+def test_a_dataset_in_another_layout_is_one_line_naming_the_file(tmp_path, env_args, change, says):
+    eps = [_ep(5), _ep(4, seed=1)]
+    if change is not None:
+        eps[1] = change(eps[1])
+    path = tmp_path / "odd.h5"
+    write_episodes(path, eps, env_args)
+    with pytest.raises(DatasetError, match=f"^dataset {path}: {says}"):
+        read_episodes(path)
+
+
+def test_bc_refuses_a_dataset_of_another_size_than_its_suite_before_the_run(tmp_path):
+    from chunkrl.algos import BCConfig, RunConfig, train_bc
+
+    path = tmp_path / "small.h5"  # 3 observation values a step; reach-v3 has 39
+    write_episodes(path, [_ep(5), _ep(4, seed=1)], {"env": "metaworld/reach-v3", "tasks": ["a"]})
+    cfg = BCConfig(dataset=path, run=RunConfig(run_dir=tmp_path / "run", progress=False))
+    with pytest.raises(
+        DatasetError, match="obs has 3 values a step, metaworld/reach-v3's observations have 39"
+    ):
+        train_bc(cfg)
+    assert not (tmp_path / "run").exists()
+
+
 def test_cli_train_on_a_poisoned_dataset_prints_one_error_line(tmp_path, capsys):
     from chunkrl.cli import main
 
@@ -124,6 +176,16 @@ def test_collected_demos_are_successful_and_capped(mt10_demos):
     assert all(np.abs(e.actions).max() <= 1.0 for e in eps)
     assert all(e.seed < 1_000_000 for e in eps)  # disjoint from evaluation seeds
     assert 0.5 < meta["expert"]["reach-v3"]["expert_success"] <= 1.0
+    # the stored success is the env's: replaying a demo's actions from its seed succeeds
+    from chunkrl.envs import make_env
+
+    for ep in (eps[0], eps[-1]):
+        env = make_env(meta["env"], task=ep.task, max_episode_steps=200)
+        obs, _ = env.reset(seed=ep.seed)
+        np.testing.assert_allclose(obs, ep.obs[0], rtol=0, atol=1e-6)
+        infos = [env.step(a)[4] for a in ep.actions]
+        env.close()
+        assert any(i["success"] for i in infos)
 
 
 def test_reach_expert_aims_the_tcp_unless_run_as_shipped():

@@ -257,7 +257,7 @@ def test_tiny_diffusion_bc_loss_falls_and_evaluates_with_every_steering(pusht_de
 
 def test_steering_methods_combine_and_refuse_conflicts():
     from chunkrl.policies import MLPChunkPolicy, MLPPolicyConfig
-    from chunkrl.steering.methods import SteeringConfig, apply_sampling, plan_steering
+    from chunkrl.steering.methods import SteeringConfig, SteeringPlan, apply_sampling, plan_steering
 
     plan = plan_steering(SteeringConfig(steer="sg+ac", sg_weight=1.5, ac_tau=0.9))
     assert plan.executor == "adaptive" and plan.executor_kwargs == {"tau": 0.9}
@@ -268,8 +268,33 @@ def test_steering_methods_combine_and_refuse_conflicts():
     with pytest.raises(ConfigError, match="unknown method 'cfg'"):
         plan_steering(SteeringConfig(steer="sg+cfg"))
     mlp = MLPChunkPolicy(MLPPolicyConfig(obs_dim=4, action_dim=2))
-    with pytest.raises(ConfigError, match="needs a diffusion policy"):
+    with pytest.raises(ConfigError, match="^steer sg: a mlp policy .* needs a diffusion policy"):
         apply_sampling(mlp, plan)
+    with pytest.raises(ConfigError, match="^--sampler / --sample-steps: a mlp policy"):
+        apply_sampling(
+            mlp, SteeringPlan(None, sampling={"sampler": "ddpm"}), "--sampler / --sample-steps"
+        )
+
+
+@pytest.mark.parametrize(
+    ("change", "says"),
+    [
+        ({"kernel": 4}, "policy.kernel must be odd and >= 1, got 4"),
+        ({"unet_dims": ()}, r"policy.unet_dims must be one or more positive widths, got \(\)"),
+        ({"denoiser": "mlp", "mlp_hidden": (32, 0)}, "policy.mlp_hidden must be one or more"),
+        ({"time_dim": 2}, "policy.time_dim must be even and >= 4, got 2"),
+        ({"train_steps": 0}, "policy.train_steps must be >= 1, got 0"),
+        ({"chunk_size": 6, "unet_dims": (8, 16, 32)}, "chunk_size 6 must divide by 2"),
+    ],
+)
+def test_a_denoiser_that_cannot_be_built_is_refused_by_validate(change, says):
+    """Checked with the rest of the config, before any run folder exists (an even kernel
+    used to fail at the first update, time_dim 2 to give NaN)."""
+    cfg = DiffusionPolicyConfig(obs_dim=12, raw_obs_dim=4, obs_frames=3, action_dim=2, chunk_size=8)
+    for k, v in change.items():
+        setattr(cfg, k, v)
+    with pytest.raises(ConfigError, match=says):
+        cfg.validate()
 
 
 def test_cli_eval_steers_a_diffusion_checkpoint(pusht_demos, tmp_path):

@@ -237,6 +237,28 @@ def test_corrupt_missing_and_old_checkpoints(tmp_path):
         CheckpointError, match="alien.safetensors: unknown policy family 'transformer'"
     ):
         load_policy(alien)
+    name = next(k for k, v in tensors.items() if v.is_floating_point())
+    diverged = tmp_path / "nan.safetensors"
+    save_tensors(diverged, {**tensors, name: tensors[name] * float("nan")}, meta)
+    with pytest.raises(CheckpointError, match=f"nan.safetensors has non-finite values in {name}$"):
+        load_actor_critic(diverged)
+
+
+def test_a_training_state_with_non_finite_weights_is_refused(tmp_path):
+    from chunkrl.algos.training_state import load_training_state, save_training_state
+
+    net = torch.nn.Linear(2, 2)
+    opt = torch.optim.AdamW(net.parameters())
+    path = tmp_path / "state.safetensors"
+    save_training_state(path, {"net": net}, {"opt": opt}, {}, {"step": 3})
+    assert load_training_state(path, {"net": net}, {"opt": opt}, {})[0]["step"] == 3
+    with torch.no_grad():
+        net.bias[0] = float("inf")
+    save_training_state(path, {"net": net}, {"opt": opt}, {}, {"step": 4})
+    with pytest.raises(
+        CheckpointError, match="state.safetensors has non-finite values in module.net.bias"
+    ):
+        load_training_state(path, {"net": net}, {"opt": opt}, {})
 
 
 def test_checkpoints_written_in_the_background_are_the_tensors_at_hand_over(tmp_path):

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from chunkrl.cli import main
-from chunkrl.core import ConfigError, atomic_write_json
+from chunkrl.core import CheckpointError, atomic_write_json
 from chunkrl.eval import EpisodeResult, write_report
 from chunkrl.eval.html_report import build_html_report, pick_tb_tags, write_html_report
 from chunkrl.eval.report import eval_point
@@ -173,7 +173,7 @@ def test_cli_report_of_a_non_run_folder_is_one_line(tmp_path, capsys):
         assert main(["report", str(folder)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and "\n" not in err and str(folder) in err and says in err
-    with pytest.raises(ConfigError, match="not valid JSON"):
+    with pytest.raises(CheckpointError, match=r"config.json is missing or not valid JSON"):
         (tmp_path / "config.json").write_text("{")
         build_html_report(tmp_path)
 

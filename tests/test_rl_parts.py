@@ -589,3 +589,20 @@ def test_the_update_runs_on_the_cores_this_process_may_use(tmp_path):
     finally:
         os.sched_setaffinity(0, before)
     assert usable_cores() == len(before)
+
+
+def test_a_clipped_step_on_a_non_finite_loss_or_gradient_leaves_the_weights():
+    """The one optimiser step of BC, PPO and the self-BC extra steps (training_state)."""
+    from chunkrl.algos.training_state import adamw, clipped_step
+
+    net = torch.nn.Linear(3, 1)
+    opt, before = adamw(net.parameters(), lr=0.1), [p.clone() for p in net.parameters()]
+    x = torch.ones(2, 3)
+    nan_loss = net(x).sum() * float("nan")
+    inf_grad = torch.sqrt(net.weight - net.weight.detach()).sum() + net(x).sum()  # finite: 0 + ..
+    assert torch.isfinite(inf_grad)
+    assert clipped_step(net, opt, nan_loss, 1.0)[0] == "loss/total"
+    assert clipped_step(net, opt, inf_grad, 1.0)[0] == "grad_norm"
+    assert all(torch.equal(p, b) for p, b in zip(net.parameters(), before))
+    assert clipped_step(net, opt, net(x).sum(), 1.0) is None
+    assert not torch.equal(net.weight, before[0])

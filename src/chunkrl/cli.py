@@ -1,4 +1,4 @@
-"""`chunkrl collect | train | finetune | eval | envs | report` — typed configs made a CLI by tyro.
+"""`chunkrl collect | train | finetune | eval | export | envs | report` — typed configs, a tyro CLI.
 
 Every user-facing error is a `ChunkRLError`: printed as one line, exit status 2.
 """
@@ -98,6 +98,7 @@ def run_eval(cfg: EvalConfig) -> dict:
         apply_sampling(
             policy,
             SteeringPlan(None, sampling={"sampler": cfg.sampler, "sample_steps": cfg.sample_steps}),
+            asked_by="--sampler / --sample-steps",
         )
     apply_sampling(policy, steering)
     source = None
@@ -134,7 +135,7 @@ def run_eval(cfg: EvalConfig) -> dict:
             "checkpoint": str(cfg.checkpoint),
             "env": env,
             "executor": executor,
-            "executor_kwargs": {k: v for k, v in kwargs.items() if k != "action_mean"},
+            "executor_kwargs": kwargs,
             "steer": cfg.steer,
             "sampling": getattr(policy, "sampling", None),
             "perturb": cfg.perturb,

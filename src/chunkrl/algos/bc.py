@@ -19,11 +19,12 @@ import torch
 
 from chunkrl.algos.lifecycle import RunLifecycle
 from chunkrl.algos.run_dir import RunConfig
-from chunkrl.algos.training_state import adamw
+from chunkrl.algos.training_state import adamw, clipped_step
 from chunkrl.core import ConfigError
 from chunkrl.core.validation import require_at_least, require_positive
 from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.data.episodes import Episode
+from chunkrl.data.hdf5 import check_suite_sizes
 from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import eval_point
@@ -81,9 +82,6 @@ class BCOptimConfig:
     lr_schedule: Literal["cosine", "constant"] = "cosine"
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
-    obs_noise: float = 0.0
-    """Std of Gaussian noise on every training observation, in units of each dimension's std
-    over the dataset (the task one-hot stays clean); 0: off."""
 
 
 @dataclass
@@ -120,8 +118,10 @@ class BCConfig:
         require_at_least(self.optim, ("steps", "batch_size"), "optim")
         require_at_least(self, ("log_every",))
         require_positive(self.optim, ("lr",), "optim")
-        require_at_least(self.optim, ("obs_noise",), "optim", minimum=0)
+        require_positive(self.optim, ("grad_clip",), "optim")
+        require_at_least(self.optim, ("weight_decay",), "optim", minimum=0)
         require_at_least(self.eval, ("every", "episodes", "video"), "eval", minimum=0)
+        require_at_least(self.eval, ("episodes_during",), "eval")
         if self.policy.loss not in ("mse", "l1"):
             raise ConfigError(f"policy.loss must be mse or l1, got {self.policy.loss!r}")
         if self.max_demos_per_task is not None:
@@ -232,20 +232,13 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
     return pcfg
 
 
-def _obs_noise_scale(obs_noise: float, policy, windows) -> torch.Tensor:
-    """Per-dimension std of the training observation noise; the task one-hot stays clean."""
-    scale = obs_noise * policy.normalizer.obs_std.clone()
-    tasks = policy.config.tasks
-    if tasks and _ends_with_onehot(windows.obs, len(tasks)):
-        scale[-len(tasks) :] = 0.0
-    return scale
-
-
 def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     """Train, checkpoint, evaluate: `{"policy": path, "run_dir": ..., "report": ...}`.
     `halt_at` (tests) stops after that update's checkpoint, as if killed."""
     cfg.validate()
     episodes, meta = read_episodes(cfg.dataset)  # fails before touching run_dir
+    if not cfg.dataset.is_dir():  # a LeRobot folder's reader checks this itself
+        check_suite_sizes(cfg.dataset, meta["env"], episodes[0])
     episodes = subsample_demos(episodes, cfg.max_demos_per_task)
     windows = make_chunk_windows(episodes, cfg.policy.chunk_size, cfg.policy.obs_frames())
     pcfg = _policy_config(cfg, windows, meta)
@@ -262,7 +255,6 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     run.open_logs(start)
     # recorded in every policy file so `finetune` can find the same demos for its buffer
     data_info = {"dataset": str(cfg.dataset), "max_demos_per_task": cfg.max_demos_per_task}
-    noise_scale = _obs_noise_scale(cfg.optim.obs_noise, policy, windows)
     log.info("BC on %d windows from %d episodes (%s)", len(windows), len(episodes), cfg.dataset)
 
     def run_eval(episodes: int, video: int = 0):
@@ -275,7 +267,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg.optim)
         with run.updating():
-            loss = _bc_update(policy, opt, windows, cfg, gens["batches"], noise_scale, run, step)
+            loss = _bc_update(policy, opt, windows, cfg, gens["batches"], run, step)
         loss_acc += loss
         done = step + 1
         run.bar.update()
@@ -303,18 +295,16 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     return run.finish(policy, extra, results, title, meta_out, curve, cfg.optim.steps)
 
 
-def _bc_update(policy, opt, windows, cfg: BCConfig, gen, noise_scale, run, step: int) -> float:
+def _bc_update(policy, opt, windows, cfg: BCConfig, gen, run, step: int) -> float:
     """One BC gradient step on a fresh batch; a non-finite loss stops the run before the
     step, so the weights on disk stay good."""
     obs, actions, mask = windows.sample(cfg.optim.batch_size, gen)
-    if cfg.optim.obs_noise > 0:
-        obs = obs + torch.randn(obs.shape, generator=gen) * noise_scale
     loss = policy.loss({"obs": obs, "actions": actions, "mask": mask})
-    run.check_finite({"bc/loss": loss.item()}, f"update {step + 1}")
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
-    opt.step()
+    stats = {"bc/loss": loss.item()}
+    bad = clipped_step(policy, opt, loss, cfg.optim.grad_clip)
+    if bad is not None:
+        stats[bad[0]] = bad[1]
+    run.check_finite(stats, f"update {step + 1}")
     policy.after_update()
     return loss.item()
 

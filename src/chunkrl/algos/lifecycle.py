@@ -6,7 +6,7 @@
     run.open_logs(step)                          # TensorBoard + progress bar
     ... run.log(scalars, step); run.check_finite(losses, "iteration 3")
     ... if run.checkpoint_due(i): run.save(...); if run.halted(i): return run.halt(i)
-    report = run.finish(policy, extra, results, title, meta, curve)
+    report = run.finish(policy, extra, results, title, meta, curve, step)
 
 Checkpoints are one safetensors training state (modules, optimisers, generators, the global
 RNGs, counters, each stateful part's JSON) plus a loadable policy file, both written atomically. A non-finite

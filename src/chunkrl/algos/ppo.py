@@ -163,9 +163,9 @@ def _update(cfg: PPOConfig, p: PPOParts, rollout, beta: float, iteration: int):
     if p.kl.beta > 0:
         batch["prior_mean"] = p.kl.prior_means(batch["obs"])
     stats = ppo_update(p.ac, p.opt, batch, cfg.ppo, beta, p.aux, p.gens["minibatch"])
-    if p.self_bc is not None and cfg.bc.extra_steps:
-        losses = p.self_bc.extra_steps(p.ac, p.opt, cfg.bc.extra_steps, cfg.ppo.max_grad_norm)
-        stats["loss/bc_extra"] = float(np.mean(losses))
+    finite = all(np.isfinite(v) for v in stats.values())
+    if p.self_bc is not None and cfg.bc.extra_steps and finite:
+        stats.update(p.self_bc.extra_steps(p.ac, p.opt, cfg.bc.extra_steps, cfg.ppo.max_grad_norm))
     return batch, stats
 
 

@@ -205,7 +205,7 @@ def _preset(**groups) -> PPOConfig:
 
 
 PRESETS: dict[str, PPOConfig] = {
-    # 0.988 +- 0.004 MT10 success over 5 seeds from SFT10 (BENCHMARKS.md)
+    # 0.984 +- 0.008 MT10 success over 5 seeds from SFT10 (BENCHMARKS.md, README)
     "mt10-500k": PPOConfig(),
     # at 1 M steps the value clip helps and goal replay does not (2 seeds each)
     "mt10-1m": _preset(ppo={"steps": 1_000_000, "value_clip": 0.2}, starts={"goal_replay": 0.0}),

@@ -78,6 +78,8 @@ class PPOParts:
         return meta, {f"buffer.{n}": v for n, v in self.buffer.state_tensors().items()}
 
     def load_state(self, meta: dict, extra: dict) -> None:
+        """The inverse of `state`, except the collector: its state (the episodes a checkpoint
+        interrupted) is restored by the first rollout of the resumed run (`ppo._start_episodes`)."""
         self.rng.bit_generator.state = meta["rng"]
         self.buffer.load_state_tensors(
             {n[7:]: v for n, v in extra.items() if n.startswith("buffer.")}

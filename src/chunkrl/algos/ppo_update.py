@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from chunkrl.algos.demo_buffer import DemoBuffer
+from chunkrl.algos.training_state import clipped_step
 from chunkrl.policies import GaussianChunkHead
 
 MAX_LOG_RATIO = 20.0
@@ -77,17 +78,17 @@ class SelfBC:
         bc = bc_nll(ac, *self.buffer.sample(self.batch_size, self.gen))
         return self.coef * bc, bc.item()
 
-    def extra_steps(self, ac, opt, steps: int, max_grad_norm: float) -> list[float]:
-        """BC-only updates after the PPO epochs (fresh buffer minibatches)."""
+    def extra_steps(self, ac, opt, steps: int, max_grad_norm: float) -> dict[str, float]:
+        """BC-only updates after the PPO epochs (fresh buffer minibatches); their mean loss,
+        or the non-finite statistic that stopped them before a bad step."""
         losses = []
         for _ in range(steps):
             bc = bc_nll(ac, *self.buffer.sample(self.batch_size, self.gen))
-            opt.zero_grad(set_to_none=True)
-            (self.coef * bc).backward()
-            torch.nn.utils.clip_grad_norm_(ac.parameters(), max_grad_norm)
-            opt.step()
+            bad = clipped_step(ac, opt, self.coef * bc, max_grad_norm)
+            if bad is not None:
+                return {f"{bad[0]} (bc extra)": bad[1]}
             losses.append(bc.item())
-        return losses
+        return {"loss/bc_extra": float(np.mean(losses))}
 
 
 class KLAnchor:
@@ -145,7 +146,7 @@ def ppo_update(ac, opt, batch: dict, cfg, beta: float, aux: list, gen: torch.Gen
                 if got is not None:
                     loss = loss + got[0]
                     stats.setdefault(term.name, []).append(got[1])
-            bad = _step(ac, opt, loss, cfg.max_grad_norm)
+            bad = clipped_step(ac, opt, loss, cfg.max_grad_norm)
             if bad is not None:  # the caller stops the run on it
                 stats.setdefault(bad[0], []).append(bad[1])
                 return _means(stats)
@@ -156,20 +157,6 @@ def ppo_update(ac, opt, batch: dict, cfg, beta: float, aux: list, gen: torch.Gen
             if cfg.target_kl is not None and out["approx_kl"] > cfg.target_kl:
                 return _means(stats)
     return _means(stats)
-
-
-def _step(ac, opt, loss: torch.Tensor, max_norm: float) -> tuple[str, float] | None:
-    """One clipped optimiser step. A non-finite loss or gradient norm takes no step and comes
-    back as (stat name, value): the caller stops the run with the last good step's weights."""
-    opt.zero_grad(set_to_none=True)
-    if not torch.isfinite(loss):
-        return "loss/total", loss.item()
-    loss.backward()
-    norm = torch.nn.utils.clip_grad_norm_(ac.parameters(), max_norm)
-    if not torch.isfinite(norm):
-        return "grad_norm", norm.item()
-    opt.step()
-    return None
 
 
 def _means(stats: dict[str, list[float]]) -> dict[str, float]:

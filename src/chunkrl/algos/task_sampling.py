@@ -2,11 +2,11 @@
 
 On MT10 half the tasks are solved from the start and the env steps they take are wasted. With
 `task_sampling="adaptive"` the trainer builds a *pool* of `max_envs_per_task` envs per task but
-runs only `envs_per_task * num_tasks` of them (the same budget as uniform sampling). At every
-episode boundary it re-divides those active slots: every task keeps at least one env, and the
-rest go one at a time to the task with the largest `weight / (envs + 1)` (D'Hondt's rule), with
-`weight = max(1 - success, floor)` from an exponential moving average of each task's training
-success. A task's envs are taken alternately from the worker processes, so the workers stay
+runs only `envs_per_task * num_tasks` of them (the same budget as uniform sampling). Every
+`reschedule_every` iterations it re-divides those active slots (their envs start fresh
+episodes): every task keeps at least one env, and the rest go one at a time to the task with
+the largest `weight / (envs + 1)` (D'Hondt's rule), with `weight = max(1 - success, floor)`
+from an exponential moving average of each task's training success. A task's envs are taken alternately from the worker processes, so the workers stay
 evenly loaded whatever the split.
 """
 

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from chunkrl.core.errors import CheckpointError
-from chunkrl.core.io import WriteBehind, load_tensors, save_tensors
+from chunkrl.core.io import WriteBehind, load_tensors, require_finite, save_tensors
 
 
 def adamw(params, **kwargs) -> torch.optim.AdamW:
@@ -20,6 +20,23 @@ def adamw(params, **kwargs) -> torch.optim.AdamW:
     rates, clipped gradients) in fewer, larger kernels. The fused kernel is faster still but rounds
     differently, so it would move every stored result."""
     return torch.optim.AdamW(params, foreach=True, **kwargs)
+
+
+def clipped_step(
+    module: nn.Module, opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float
+) -> tuple[str, float] | None:
+    """One optimiser step on `loss` with the gradient norm clipped to `max_norm`. A non-finite
+    loss or gradient norm takes no step and comes back as (stat name, value), so the caller
+    can stop the run while the weights (and the last checkpoint) are still the good ones."""
+    opt.zero_grad(set_to_none=True)
+    if not torch.isfinite(loss):
+        return "loss/total", loss.item()
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(module.parameters(), max_norm)
+    if not torch.isfinite(norm):
+        return "grad_norm", norm.item()
+    opt.step()
+    return None
 
 
 def save_training_state(
@@ -60,6 +77,7 @@ def load_training_state(
     tensors, meta = load_tensors(path)
     if meta.get("format") != "chunkrl.train_state.v1":
         raise CheckpointError(f"{path} is not a chunkrl training state")
+    require_finite({k: v for k, v in tensors.items() if k.startswith(("module.", "optim."))}, path)
     try:
         for name, m in modules.items():
             p = f"module.{name}."

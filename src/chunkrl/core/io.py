@@ -96,8 +96,12 @@ class WriteBehind:
 
 
 def read_json(path: str | os.PathLike) -> Any:
-    with open(path) as f:
-        return json.load(f)
+    """A JSON file's contents; a missing, unreadable or garbled file is one line naming it."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path} is missing or not valid JSON ({e})") from None
 
 
 def save_tensors(
@@ -133,3 +137,11 @@ def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict
     if not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint {path} has no chunkrl metadata")
     return tensors, meta
+
+
+def require_finite(tensors: dict[str, torch.Tensor], path: str | os.PathLike) -> None:
+    """Refuse a file whose floating tensors hold NaN or inf (a run that diverged before it
+    was saved), naming the first such tensor."""
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(t.isfinite().all()):
+            raise CheckpointError(f"checkpoint {path} has non-finite values in {name}")

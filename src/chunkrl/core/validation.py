@@ -12,10 +12,10 @@ def _name(group: str, name: str) -> str:
 def require_at_least(
     cfg: object, names: tuple[str, ...] | list[str], group: str = "", minimum: float = 1
 ) -> None:
-    """Raise ConfigError for the first field in `names` below `minimum`."""
+    """Raise ConfigError for the first field in `names` below `minimum` (or NaN)."""
     for name in names:
         value = getattr(cfg, name)
-        if value < minimum:
+        if not value >= minimum:
             raise ConfigError(f"{_name(group, name)} must be >= {minimum}, got {value}")
 
 

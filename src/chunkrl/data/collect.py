@@ -12,7 +12,8 @@ import numpy as np
 from tqdm import tqdm
 
 from chunkrl.core.errors import ConfigError
-from chunkrl.data.episodes import EVAL_SEED_BASE, Episode
+from chunkrl.core.seeding import EVAL_SEED_BASE
+from chunkrl.data.episodes import Episode
 from chunkrl.data.hdf5 import write_episodes
 from chunkrl.envs import get_suite, make_env
 from chunkrl.experts import make_expert

@@ -6,9 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from chunkrl.core.seeding import EVAL_SEED_BASE
-
-__all__ = ["EVAL_SEED_BASE", "UNKNOWN_SEED", "Episode"]
+__all__ = ["UNKNOWN_SEED", "Episode"]
 
 UNKNOWN_SEED = -1
 """`Episode.seed` of an episode whose env seed is not known (a dataset from elsewhere)."""

@@ -102,7 +102,14 @@ def read_episodes(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any
     if Path(path).is_dir():
         from chunkrl.data.lerobot import read_lerobot  # it imports this module
 
-        return read_lerobot(path)
+        episodes, meta = read_lerobot(path)
+    else:
+        episodes, meta = _read_hdf5(path)
+    _check_layout(path, episodes, meta)
+    return episodes, meta
+
+
+def _read_hdf5(path) -> tuple[list[Episode], dict[str, Any]]:
     meta = read_meta(path)
     episodes = []
     with _open(path) as f:
@@ -138,6 +145,40 @@ def read_episodes(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any
             _check_finite(path, k, ep)
             episodes.append(ep)
     return episodes, meta
+
+
+def _check_layout(path, episodes: list[Episode], meta: dict[str, Any]) -> None:
+    """What training reads beyond the arrays: env_args naming the env and its task list,
+    `(T, width)` arrays of one width across episodes, task indices inside that list."""
+    if not isinstance(meta.get("env"), str) or not isinstance(meta.get("tasks"), list):
+        raise DatasetError(f"dataset {path}: env_args must name the env and list its tasks")
+    first = episodes[0]
+    for i, ep in enumerate(episodes):
+        for name in ("obs", "actions"):
+            arr, ref = getattr(ep, name), getattr(first, name)
+            if arr.ndim != 2 or arr.shape[1] != ref.shape[1]:
+                raise DatasetError(
+                    f"dataset {path}: episode {i}'s {name} has shape {arr.shape}; every "
+                    f"episode's must be (steps, {ref.shape[1] if ref.ndim == 2 else 'width'})"
+                )
+        if not 0 <= ep.task_index < len(meta["tasks"]):
+            raise DatasetError(
+                f"dataset {path}: episode {i} has task_index {ep.task_index}, outside its "
+                f"{len(meta['tasks'])} tasks"
+            )
+
+
+def check_suite_sizes(path, env: str, episode: Episode) -> None:
+    """A dataset must hold its suite's observation and action sizes."""
+    from chunkrl.envs import space_sizes  # here: data/ must not import the envs at import time
+
+    want = space_sizes(env)
+    for name, label in (("obs", "observations"), ("actions", "actions")):
+        got = getattr(episode, name).shape[1]
+        if got != want[name]:
+            raise DatasetError(
+                f"dataset {path}: {name} has {got} values a step, {env}'s {label} have {want[name]}"
+            )
 
 
 def _check_finite(path, key: str, ep: Episode) -> None:

@@ -413,11 +413,10 @@ def _foreign_episode_attrs(root: Path, tasks: list[str], name: str, frames, rows
 
 def _check_sizes(root: Path, env: str, episode: Episode) -> None:
     """A dataset from elsewhere must hold the suite's observation and action sizes."""
-    from chunkrl.envs import make_env
+    from chunkrl.envs import space_sizes
 
-    e = make_env(env)
-    want = {STATE: e.observation_space.shape[0], ACTION: e.action_space.shape[0]}
-    e.close()
+    sizes = space_sizes(env)
+    want = {STATE: sizes["obs"], ACTION: sizes["actions"]}
     got = {STATE: episode.obs.shape[1], ACTION: episode.actions.shape[1]}
     for key in (STATE, ACTION):
         if got[key] != want[key]:

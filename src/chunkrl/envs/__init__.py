@@ -11,6 +11,7 @@ from chunkrl.envs.registry import (
     gym_id,
     make_env,
     register_suite,
+    space_sizes,
     task_env_fns,
     valid_env_names,
 )
@@ -32,6 +33,7 @@ __all__ = [
     "gym_id",
     "make_env",
     "register_suite",
+    "space_sizes",
     "task_env_fns",
     "valid_env_names",
 ]

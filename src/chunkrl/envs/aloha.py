@@ -41,7 +41,6 @@ TASKS = ("transfer_cube", "insertion")
 MAX_EPISODE_STEPS = 400
 DT = 0.02  # 50 Hz control
 JOINT_DIM = 14
-OBJECT_SLOTS = ("cube", "peg", "socket")
 OBS_SLICES = {
     "qpos": (0, 14),
     "qvel": (14, 28),

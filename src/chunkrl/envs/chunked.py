@@ -26,6 +26,8 @@ class ChunkStep:
 
 
 def discounted_sum(rewards: np.ndarray, gamma: float) -> float:
+    """`sum_i gamma^i r_i`, elementwise then `np.sum`: one fixed summation order whatever
+    numpy's dot would dispatch to (the chunk vector env's workers use it too)."""
     return float(np.sum(np.asarray(rewards) * gamma ** np.arange(len(rewards))))
 
 

@@ -128,6 +128,16 @@ _REWARD_KWARGS = {
 }
 
 
+def space_sizes(name: str) -> dict[str, int]:
+    """`{"obs": observation width, "actions": action width}` of suite `name` (one env built
+    and closed to ask)."""
+    env = make_env(name)
+    try:
+        return {"obs": env.observation_space.shape[0], "actions": env.action_space.shape[0]}
+    finally:
+        env.close()
+
+
 def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env:
     """Build an env by name.
 

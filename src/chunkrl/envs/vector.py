@@ -22,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from chunkrl.core.errors import EnvError, WorkerDiedError
+from chunkrl.envs.chunked import discounted_sum
 
 log = logging.getLogger(__name__)
 
@@ -209,8 +210,7 @@ class _EnvGroup:
 
     def _step_env(self, i: int, chunk, length: int, render: bool, next_reset, out: dict) -> None:
         """Run env i's chunk (its first `length` actions) and write row i of `out`."""
-        env, h = self.envs[i], chunk.shape[0]
-        discount = self.gamma ** np.arange(h)
+        env = self.envs[i]
         frames = [] if render else None
         t0, cpu0, render_s, render_cpu = time.perf_counter(), time.thread_time(), 0.0, 0.0
         obs, term, trunc, k = self.last_obs[i], False, False, 0
@@ -235,9 +235,7 @@ class _EnvGroup:
                 break
         steps = k + 1
         out["steps"][i] = steps
-        # elementwise then np.sum (as envs/chunked.py's discounted_sum): one fixed
-        # summation order whatever numpy's dot dispatches to
-        out["reward_sum"][i] = float(np.sum(out["rewards"][i, :steps] * discount[:steps]))
+        out["reward_sum"][i] = discounted_sum(out["rewards"][i, :steps], self.gamma)
         self.ep_return[i] += out["rewards"][i, :steps].sum()
         self.ep_length[i] += steps
         self.ep_success[i] |= out["success"][i]

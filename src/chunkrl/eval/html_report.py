@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from chunkrl.core import ConfigError, atomic_write_bytes
+from chunkrl.core import ConfigError, atomic_write_bytes, read_json
 from chunkrl.eval.report import plot_learning_curve, plot_loss_curve, plot_success
 
 log = logging.getLogger(__name__)
@@ -92,12 +92,7 @@ class RunParts:
 
 
 def _read_json_file(path: Path) -> dict | None:
-    if not path.exists():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path} is not valid JSON ({e}); was it written by chunkrl?") from None
+    return read_json(path) if path.exists() else None
 
 
 def find_run_parts(run_dir: str | Path) -> RunParts:

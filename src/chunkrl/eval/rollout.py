@@ -14,8 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from chunkrl.core.errors import EnvError
-from chunkrl.core.seeding import torch_threads
-from chunkrl.data.episodes import EVAL_SEED_BASE
+from chunkrl.core.seeding import EVAL_SEED_BASE, torch_threads
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
 from chunkrl.experts import ScriptedPolicy
 from chunkrl.policies import ChunkPolicy

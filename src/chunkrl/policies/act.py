@@ -2,8 +2,8 @@
 decodes a whole action chunk from `h` learned queries, trained as a conditional VAE.
 
 Tokens: the latent `z` and one token per named observation group (`token_slices`, from the
-suite's `obs_slices`: joints, velocities, each object slot, the task one-hot), plus one for
-the policy's extra features if it has any. Each token is its group projected to `d_model`
+suite's `obs_groups`, else its `obs_slices`; ALOHA's: the joint positions, and the scene's
+object slots with the task one-hot), plus one for the policy's extra features if it has any. Each token is its group projected to `d_model`
 plus a learned position embedding; image features would be more tokens in the same list.
 Training (`loss`): a CVAE encoder reads `[CLS, state, a_1..a_h]` and gives `q(z | a, o)`;
 the loss is the masked L1 between predicted and demonstrated chunks plus
@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from chunkrl.core.errors import ConfigError
-from chunkrl.policies.base import ChunkPolicy, PolicyConfig
+from chunkrl.policies.base import ChunkPolicy, PolicyConfig, masked_step_mean
 from chunkrl.policies.checkpoint import register_family
 
 
@@ -47,7 +47,7 @@ class ACTSettings:
 class ACTPolicyConfig(PolicyConfig, ACTSettings):
     token_slices: dict[str, list[int]] = field(default_factory=dict)
     """Observation group -> `[lo, hi)` columns, one token each ({} : the whole observation
-    as one token). Filled from the suite's `obs_slices` at training time."""
+    as one token). Filled from the suite's `obs_groups` (else `obs_slices`) at training time."""
 
     def validate(self) -> None:
         super().validate()
@@ -64,6 +64,13 @@ class ACTPolicyConfig(PolicyConfig, ACTSettings):
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"policy.dropout must be in [0, 1), got {self.dropout}")
+        if not self.kl_weight >= 0:
+            raise ConfigError(f"policy.kl_weight must be >= 0, got {self.kl_weight}")
+        if self.task_heads:
+            raise ConfigError(
+                "policy.task_heads: the ACT family has one action head for all tasks (a "
+                "suite's task one-hot reaches it through its tokens); not supported"
+            )
         for name, (lo, hi) in self.token_slices.items():
             if not 0 <= lo < hi <= self.obs_dim:
                 raise ConfigError(
@@ -173,6 +180,5 @@ class ACTPolicy(ChunkPolicy):
             z = obs_in.new_zeros(len(obs_in), self.config.latent_dim)
             kl = obs_in.new_zeros(())
         pred = self.action_chunk(self.decode(obs_in, z))
-        m = mask.unsqueeze(-1).float()
-        l1 = ((pred - target).abs() * m).sum() / (m.sum() * target.shape[-1])
+        l1 = masked_step_mean((pred - target).abs(), mask)
         return {"l1": l1, "kl": self.config.kl_weight * kl}

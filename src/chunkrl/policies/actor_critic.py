@@ -19,8 +19,6 @@ from chunkrl.policies.base import ChunkPolicy
 from chunkrl.policies.heads import GaussianChunkHead, ValueHead, mlp
 
 TRAINABLE = ("all", "heads", "action_head", "residual")
-FROZEN_MEAN = ("heads", "residual")
-"""Modes in which the family's chunk is a constant of the RL parameters."""
 
 
 class ActorCritic(nn.Module):

@@ -41,7 +41,8 @@ class PolicyConfig:
     """Consecutive observations the env stacks into one (oldest first; `make_env(...,
     obs_frames=n)`): `obs_dim` is their total width. 1: the observation alone."""
     env: str = ""
-    """Env the policy was trained for (informational; checked at eval)."""
+    """Env the policy was trained for (informational: evaluation checks the observation
+    size, and names this env when it does not match)."""
     tasks: tuple[str, ...] = field(default_factory=tuple)
 
     def validate(self) -> None:
@@ -56,6 +57,13 @@ class PolicyConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def masked_step_mean(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The mean of `err` `(B, h, A)` over the chunk steps `mask` `(B, h)` keeps (padding past
+    an episode's end drops out) and their action dimensions: every family's loss reduction."""
+    m = mask.unsqueeze(-1).float()
+    return (err * m).sum() / (m.sum() * err.shape[-1])
 
 
 class ChunkPolicy(nn.Module):

@@ -16,7 +16,13 @@ from typing import Any, TypeVar
 import torch
 
 from chunkrl.core.errors import CheckpointError, ChunkRLError
-from chunkrl.core.io import WriteBehind, atomic_write_json, load_tensors, save_tensors
+from chunkrl.core.io import (
+    WriteBehind,
+    atomic_write_json,
+    load_tensors,
+    require_finite,
+    save_tensors,
+)
 from chunkrl.policies.actor_critic import ActorCritic
 from chunkrl.policies.base import ChunkPolicy
 
@@ -110,6 +116,7 @@ def _read(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, A
         )
     if fmt != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a chunkrl policy (format {fmt!r})")
+    require_finite(tensors, path)
     return tensors, meta
 
 

@@ -31,7 +31,8 @@ import torch
 from torch import nn
 
 from chunkrl.core.errors import ConfigError
-from chunkrl.policies.base import ChunkPolicy, PolicyConfig
+from chunkrl.core.validation import require_at_least
+from chunkrl.policies.base import ChunkPolicy, PolicyConfig, masked_step_mean
 from chunkrl.policies.checkpoint import register_family
 
 
@@ -75,6 +76,7 @@ class DiffusionPolicyConfig(PolicyConfig, DiffusionSettings):
         super().validate()
         if self.denoiser not in ("unet", "mlp"):
             raise ConfigError(f"policy.denoiser must be 'unet' or 'mlp', got {self.denoiser!r}")
+        self._validate_network()
         if self.obs_features or self.task_heads:
             raise ConfigError(
                 "policy.obs_features / policy.task_heads: the diffusion family conditions on "
@@ -101,6 +103,27 @@ class DiffusionPolicyConfig(PolicyConfig, DiffusionSettings):
             raise ConfigError("policy.eta and policy.sg_weight must be >= 0, clip_sample > 0")
         if not 0 <= self.ema_decay < 1:
             raise ConfigError(f"policy.ema_decay must be in [0, 1), got {self.ema_decay}")
+
+    def _validate_network(self) -> None:
+        """The denoiser's sizes, before a run folder exists (a bad one would otherwise fail
+        at the first update, or give NaN through the time embedding)."""
+        require_at_least(self, ("train_steps",), "policy")
+        if self.time_dim < 4 or self.time_dim % 2:
+            raise ConfigError(f"policy.time_dim must be even and >= 4, got {self.time_dim}")
+        widths = self.unet_dims if self.denoiser == "unet" else self.mlp_hidden
+        name = "unet_dims" if self.denoiser == "unet" else "mlp_hidden"
+        if not widths or min(widths) < 1:
+            raise ConfigError(f"policy.{name} must be one or more positive widths, got {widths}")
+        if self.denoiser == "mlp":
+            return
+        if self.kernel < 1 or self.kernel % 2 == 0:
+            raise ConfigError(f"policy.kernel must be odd and >= 1, got {self.kernel}")
+        levels = len(self.unet_dims)
+        if self.chunk_size % 2 ** (levels - 1):
+            raise ConfigError(
+                f"policy.chunk_size {self.chunk_size} must divide by 2^(levels - 1) = "
+                f"{2 ** (levels - 1)} for a {levels}-level UNet (policy.unet_dims)"
+            )
 
 
 def cosine_alpha_bars(steps: int, s: float = 0.008) -> torch.Tensor:
@@ -228,12 +251,6 @@ class DiffusionPolicy(ChunkPolicy):
         h, a = config.chunk_size, config.action_dim
         cond_dim = config.obs_history * config.raw_obs_dim
         if config.denoiser == "unet":
-            levels = len(config.unet_dims)
-            if h % 2 ** (levels - 1):
-                raise ConfigError(
-                    f"policy.chunk_size {h} must divide by 2^(levels - 1) = {2 ** (levels - 1)} "
-                    f"for a {levels}-level UNet (policy.unet_dims)"
-                )
             self.net = UNet1D(a, cond_dim, config.unet_dims, config.kernel, config.time_dim)
         else:
             self.net = MLPDenoiser(h, a, cond_dim, config.mlp_hidden, config.time_dim)
@@ -260,9 +277,7 @@ class DiffusionPolicy(ChunkPolicy):
         noise = torch.randn_like(a0)
         ab = self.alpha_bars[k].view(-1, 1, 1)
         noisy = ab.sqrt() * a0 + (1 - ab).sqrt() * noise
-        err = (self.net(noisy, k, cond) - noise) ** 2
-        m = batch["mask"].unsqueeze(-1).float()
-        return (err * m).sum() / (m.sum() * a0.shape[-1])
+        return masked_step_mean((self.net(noisy, k, cond) - noise) ** 2, batch["mask"])
 
     @torch.no_grad()
     def after_update(self) -> None:

@@ -8,7 +8,7 @@ from typing import Literal
 import torch
 
 from chunkrl.core.errors import ConfigError
-from chunkrl.policies.base import ChunkPolicy, PolicyConfig
+from chunkrl.policies.base import ChunkPolicy, PolicyConfig, masked_step_mean
 from chunkrl.policies.checkpoint import register_family
 from chunkrl.policies.heads import TaskHeads, mlp
 
@@ -50,8 +50,6 @@ class MLPChunkPolicy(ChunkPolicy):
         """Masked MSE or L1 between the predicted and the demonstrated chunk in normalised
         action units, averaged over the unpadded steps' action dimensions."""
         target = self.normalizer.normalize_actions(batch["actions"])
-        m = batch["mask"].unsqueeze(-1).float()
-        denom = m.sum() * target.shape[-1]
         pred = self.mean(batch["obs"])
         err = (pred - target).abs() if self.config.loss == "l1" else (pred - target) ** 2
-        return (err * m).sum() / denom
+        return masked_step_mean(err, batch["mask"])

@@ -75,13 +75,14 @@ def plan_steering(cfg: SteeringConfig) -> SteeringPlan:
     return plan
 
 
-def apply_sampling(policy, plan: SteeringPlan) -> None:
-    """Self-guidance needs a sampler that has it (the diffusion family)."""
+def apply_sampling(policy, plan: SteeringPlan, asked_by: str = "steer sg") -> None:
+    """Self-guidance (or a sampler setting: `asked_by` names the option in the error) needs
+    a policy that samples by denoising (the diffusion family)."""
     if not plan.sampling:
         return
     if not hasattr(policy, "set_sampling"):
         raise ConfigError(
-            f"steer sg: a {getattr(policy, 'family', type(policy).__name__)} policy does not "
-            "sample by denoising; self-guidance needs a diffusion policy"
+            f"{asked_by}: a {getattr(policy, 'family', type(policy).__name__)} policy does not "
+            "sample by denoising; this needs a diffusion policy"
         )
     policy.set_sampling(**plan.sampling)
