@@ -48,7 +48,7 @@ from rows_file import upsert_row
 from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
 from chunkrl.data.collect import CollectConfig, collect_demos
 from chunkrl.eval import evaluate
-from chunkrl.eval.metrics import success_ci
+from chunkrl.eval.metrics import pooled_success_ci
 from chunkrl.eval.report import write_report
 from chunkrl.policies import load_policy
 
@@ -296,8 +296,7 @@ def pooled_ci(rows: list[dict]) -> tuple[float, float]:
     """Bootstrap 95 % interval of the strict success over the rows' episodes pooled, from the
     stored rates and episode counts (the repo's JSON is enough to print it)."""
     n = [r.get("episodes", EPISODES) for r in rows]
-    k = [round(r["strict_success"] * e) for r, e in zip(rows, n)]
-    return success_ci(sum(k), sum(n))
+    return pooled_success_ci([r["strict_success"] for r in rows], n)
 
 
 def _starts(rows: list[dict]) -> str:

@@ -42,7 +42,7 @@ from chunkrl.algos.bc import lr_at  # chunkrl's BC schedule: the same for both s
 from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
-from chunkrl.eval.metrics import success_ci
+from chunkrl.eval.metrics import pooled_success_ci
 
 OUT = Path("benchmarks/results/lerobot_act_success.json")
 OPTIM = BC_PRESETS["aloha-act"].optim
@@ -135,8 +135,7 @@ def table(out: Path, task: str) -> None:
     )
     for col in ("lerobot", "chunkrl", "chunkrl_patch1"):
         rates = [r[f"{col}_strict_success"] for r in rows if f"{col}_strict_success" in r]
-        wins = round(sum(rates) * act_rl.EPISODES)
-        lo, hi = success_ci(wins, len(rates) * act_rl.EPISODES)
+        lo, hi = pooled_success_ci(rates, [act_rl.EPISODES] * len(rates))
         print(
             f"{col}: {' / '.join(f'{x:.2f}' for x in rates)}, mean {np.mean(rates):.3f}, "
             f"pooled [{lo:.2f}, {hi:.2f}]"

@@ -30,7 +30,7 @@ from rows_file import upsert_row
 
 from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
 from chunkrl.data.collect import CollectConfig, collect_demos
-from chunkrl.eval.metrics import success_ci
+from chunkrl.eval.metrics import pooled_success_ci
 
 ROOT = Path("runs/bench")
 DEMOS = ROOT / "demos_mt10_10.h5"
@@ -102,9 +102,9 @@ def store(result: dict) -> None:
 def _pooled_ci(runs: list[dict]) -> tuple[float, float]:
     """Bootstrap 95 % interval of the success rate over every evaluation episode of the runs
     pooled, from each run's stored rate and episode count."""
-    n = [r["mean"]["episodes"] for r in runs]
-    k = [round(r["mean"]["success"] * e) for r, e in zip(runs, n)]
-    return success_ci(sum(k), sum(n))
+    return pooled_success_ci(
+        [r["mean"]["success"] for r in runs], [r["mean"]["episodes"] for r in runs]
+    )
 
 
 def table() -> str:

@@ -104,6 +104,15 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
     assert "optim.batch_size must be >= 1" in _one_line_error(capsys, rc)
     rc = main(["collect", "--episodes-per-task", "0", "--out", str(tmp_path / "y.h5")])
     assert "episodes_per_task" in _one_line_error(capsys, rc)
+    rc = main(["collect", "--max-attempts-factor", "0", "--out", str(tmp_path / "y.h5")])
+    assert "max_attempts_factor must be >= 1, got 0" in _one_line_error(capsys, rc)
+    for flag, value, says in (
+        ("--envs-per-task", "0", "envs_per_task must be >= 1"),
+        ("--ensemble-m", "nan", "ensemble_m must be >= 0"),
+        ("--n-exec", "0", "n_exec must be >= 1"),
+    ):
+        rc = main(["eval", "--checkpoint", str(tmp_path / "none.safetensors"), flag, value])
+        assert says in _one_line_error(capsys, rc)
 
 
 def test_cli_checkpoint_obs_mismatch_and_corrupt(mt10_demos, tmp_path, capsys):

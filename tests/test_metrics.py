@@ -46,3 +46,10 @@ def test_success_ci_is_the_bootstrap_of_the_counts_without_its_sampling_noise():
 def test_no_successes():
     m = summarize([0, 0], [0, 0], [500, 500])
     assert m["success"] == 0 and math.isnan(m["length_success"])
+
+
+def test_pooled_success_ci_is_the_interval_of_the_summed_counts():
+    from chunkrl.eval.metrics import pooled_success_ci
+
+    assert pooled_success_ci([0.58, 0.52, 0.72], [50, 50, 50]) == success_ci(91, 150)
+    assert pooled_success_ci([0.5, 1.0], [10, 40]) == success_ci(45, 50)

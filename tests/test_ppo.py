@@ -209,6 +209,10 @@ def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
         ({"env": {"episode_steps": 0}}, "env.episode_steps must be >= 1"),
         ({"starts": {"goal_replay": 1.5}}, r"starts.goal_replay must be in \[0, 1\]"),
         ({"env": {"task_sampling": "adaptive", "max_envs_per_task": 1}}, "max_envs_per_task"),
+        ({"ppo": {"vf_coef": float("nan")}}, "ppo.vf_coef must be >= 0, got nan"),
+        ({"bc": {"coef": -0.1}}, "bc.coef must be >= 0"),
+        ({"bc": {"length_limit": 0}}, "bc.length_limit must be >= 1"),
+        ({"ppo": {"init_log_std": float("inf")}}, "ppo.init_log_std must be finite"),
     ]
     for groups, message in bad:
         with pytest.raises(ConfigError, match=message):

@@ -15,6 +15,7 @@ from typing import Annotated, Literal
 import tyro
 
 from chunkrl.core.errors import ChunkRLError, ConfigError, WorkerDiedError
+from chunkrl.core.validation import require_at_least
 from chunkrl.steering.methods import SteeringConfig
 
 log = logging.getLogger("chunkrl")
@@ -68,6 +69,11 @@ class EvalConfig(SteeringConfig):
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.video < 0:
             raise ConfigError(f"video must be >= 0, got {self.video}")
+        require_at_least(self, ("envs_per_task",))
+        require_at_least(self, ("ensemble_m",), minimum=0)
+        for name in ("n_exec", "max_episode_steps"):
+            if getattr(self, name) is not None:
+                require_at_least(self, (name,))
         if self.expert == (self.checkpoint is not None):
             raise ConfigError("give either --checkpoint or --expert")
         if self.expert and (self.env is None or self.out is None):

@@ -7,6 +7,7 @@ documented result needs it (BENCHMARKS.md). A preset is data, not a code path.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -162,7 +163,11 @@ class PPOConfig:
         require_at_least(e, ("envs_per_task", "episode_steps", "reschedule_every"), "env")
         require_at_least(p, ("steps", "rollout_chunks", "epochs", "minibatch_size"), "ppo")
         require_at_least(b, ("batch_size", "capacity"), "bc")
-        require_at_least(b, ("extra_steps",), "bc", minimum=0)
+        require_at_least(b, ("extra_steps", "coef"), "bc", minimum=0)
+        if b.length_limit is not None:
+            require_at_least(b, ("length_limit",), "bc")
+        if not math.isfinite(p.init_log_std):
+            raise ConfigError(f"ppo.init_log_std must be finite, got {p.init_log_std}")
         require_positive(p, ("actor_lr", "critic_lr", "clip", "max_grad_norm"), "ppo")
         require_at_least(p, ("vf_coef", "ent_coef", "kl_coef", "warmup_steps"), "ppo", minimum=0)
         for name in ("value_clip", "target_kl"):

@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from chunkrl.core.errors import ConfigError
 from chunkrl.core.seeding import EVAL_SEED_BASE
+from chunkrl.core.validation import require_at_least
 from chunkrl.data.episodes import Episode
 from chunkrl.data.hdf5 import write_episodes
 from chunkrl.envs import get_suite, make_env
@@ -60,6 +61,8 @@ class CollectConfig:
             )
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        require_at_least(self, ("max_attempts_factor",))
+        require_at_least(self, ("num_workers",), minimum=0)
         if not 0.0 <= self.action_noise <= 1.0:
             raise ConfigError(f"action_noise must be in [0, 1], got {self.action_noise}")
         last = self.seed + self.max_attempts_factor * self.episodes_per_task

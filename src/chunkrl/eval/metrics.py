@@ -45,6 +45,13 @@ def success_ci(successes: int, episodes: int, level: float = 0.95) -> tuple[floa
     return (lo / n, min(hi, n) / n)
 
 
+def pooled_success_ci(rates, episodes) -> tuple[float, float]:
+    """`success_ci` over several runs' episodes pooled, from each run's stored success rate
+    and episode count (a results file holds no per-episode rows)."""
+    wins = sum(round(r * n) for r, n in zip(rates, episodes))
+    return success_ci(wins, sum(episodes))
+
+
 def shortest_fraction_mean(lengths, fraction: float = 0.1) -> float:
     """Mean of the shortest `fraction` of lengths (at least one)."""
     x = np.sort(np.asarray(lengths, dtype=np.float64))
