@@ -108,7 +108,7 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
     assert "max_attempts_factor must be >= 1, got 0" in _one_line_error(capsys, rc)
     for flag, value, says in (
         ("--envs-per-task", "0", "envs_per_task must be >= 1"),
-        ("--ensemble-m", "nan", "ensemble_m must be >= 0"),
+        ("--ensemble-m", "nan", "ensemble_m must be a finite number"),
         ("--n-exec", "0", "n_exec must be >= 1"),
     ):
         rc = main(["eval", "--checkpoint", str(tmp_path / "none.safetensors"), flag, value])

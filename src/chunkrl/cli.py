@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,7 +71,8 @@ class EvalConfig(SteeringConfig):
         if self.video < 0:
             raise ConfigError(f"video must be >= 0, got {self.video}")
         require_at_least(self, ("envs_per_task",))
-        require_at_least(self, ("ensemble_m",), minimum=0)
+        if not math.isfinite(self.ensemble_m):
+            raise ConfigError(f"ensemble_m must be a finite number, got {self.ensemble_m}")
         for name in ("n_exec", "max_episode_steps"):
             if getattr(self, name) is not None:
                 require_at_least(self, (name,))
@@ -111,7 +113,9 @@ def run_eval(cfg: EvalConfig) -> dict:
     if steering.bid:
         weak = load_policy(cfg.bid_weak).eval()
         apply_sampling(
-            weak, SteeringPlan(None, sampling=dict(getattr(policy, "sampling", {}), sg_weight=0.0))
+            weak,
+            SteeringPlan(None, sampling=dict(getattr(policy, "sampling", {}), sg_weight=0.0)),
+            asked_by="--steer bid (--bid-weak)",
         )
         source = BIDSource(policy, weak, cfg.bid_samples, cfg.bid_rho)
     results = evaluate(

@@ -121,7 +121,8 @@ class BCConfig:
         require_positive(self.optim, ("grad_clip",), "optim")
         require_at_least(self.optim, ("weight_decay",), "optim", minimum=0)
         require_at_least(self.eval, ("every", "episodes", "video"), "eval", minimum=0)
-        require_at_least(self.eval, ("episodes_during",), "eval")
+        if self.eval.every > 0:
+            require_at_least(self.eval, ("episodes_during",), "eval")
         if self.policy.loss not in ("mse", "l1"):
             raise ConfigError(f"policy.loss must be mse or l1, got {self.policy.loss!r}")
         if self.max_demos_per_task is not None:
@@ -237,8 +238,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     `halt_at` (tests) stops after that update's checkpoint, as if killed."""
     cfg.validate()
     episodes, meta = read_episodes(cfg.dataset)  # fails before touching run_dir
-    if not cfg.dataset.is_dir():  # a LeRobot folder's reader checks this itself
-        check_suite_sizes(cfg.dataset, meta["env"], episodes[0])
+    check_suite_sizes(cfg.dataset, meta["env"], episodes[0])
     episodes = subsample_demos(episodes, cfg.max_demos_per_task)
     windows = make_chunk_windows(episodes, cfg.policy.chunk_size, cfg.policy.obs_frames())
     pcfg = _policy_config(cfg, windows, meta)

@@ -84,9 +84,9 @@ class SelfBC:
         losses = []
         for _ in range(steps):
             bc = bc_nll(ac, *self.buffer.sample(self.batch_size, self.gen))
-            bad = clipped_step(ac, opt, self.coef * bc, max_grad_norm)
+            bad = clipped_step(ac, opt, self.coef * bc, max_grad_norm, "loss/bc_extra")
             if bad is not None:
-                return {f"{bad[0]} (bc extra)": bad[1]}
+                return dict([bad])
             losses.append(bc.item())
         return {"loss/bc_extra": float(np.mean(losses))}
 

@@ -23,14 +23,18 @@ def adamw(params, **kwargs) -> torch.optim.AdamW:
 
 
 def clipped_step(
-    module: nn.Module, opt: torch.optim.Optimizer, loss: torch.Tensor, max_norm: float
+    module: nn.Module,
+    opt: torch.optim.Optimizer,
+    loss: torch.Tensor,
+    max_norm: float,
+    loss_name: str = "loss/total",
 ) -> tuple[str, float] | None:
     """One optimiser step on `loss` with the gradient norm clipped to `max_norm`. A non-finite
-    loss or gradient norm takes no step and comes back as (stat name, value), so the caller
-    can stop the run while the weights (and the last checkpoint) are still the good ones."""
+    loss or gradient norm takes no step and comes back as (`loss_name` or "grad_norm", value),
+    so the caller can stop the run while the weights (and the last checkpoint) are good."""
     opt.zero_grad(set_to_none=True)
     if not torch.isfinite(loss):
-        return "loss/total", loss.item()
+        return loss_name, loss.item()
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(module.parameters(), max_norm)
     if not torch.isfinite(norm):
