@@ -154,7 +154,7 @@ BC_PRESETS: dict[str, BCConfig] = {
     # MLP denoiser: what the benchmark's 3 seeds x 24 evaluations fit on 2 cores
     # (BENCHMARKS.md); 120 000 updates (2 seeds: DP 0.92 / 0.91 at P = 0 where 60 000 gave
     # 0.88 / 0.83; SG+AC 0.65 / 0.64 at P = 1 where 60 000 gave 0.55 / 0.55; 40 000 lower
-    # still); DDPM-30 because DDIM-10 scored 0.63 closed loop
+    # still; 240 000 raised BID more than SG+AC); DDPM-30 because DDIM-10 scored 0.63 closed loop
     "pusht-dp": BCConfig(
         dataset=Path("runs/demos/pusht_500.h5"),
         policy=BCPolicyConfig(
