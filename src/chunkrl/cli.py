@@ -1,4 +1,4 @@
-"""`chunkrl collect | train | finetune | eval | export | envs | report` — typed configs, a tyro CLI.
+"""`chunkrl collect | train | finetune | eval | export | envs | report`: typed configs, tyro.
 
 Every user-facing error is a `ChunkRLError`: printed as one line, exit status 2.
 """

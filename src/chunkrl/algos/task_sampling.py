@@ -6,8 +6,8 @@ runs only `envs_per_task * num_tasks` of them (the same budget as uniform sampli
 `reschedule_every` iterations it re-divides those active slots (their envs start fresh
 episodes): every task keeps at least one env, and the rest go one at a time to the task with
 the largest `weight / (envs + 1)` (D'Hondt's rule), with `weight = max(1 - success, floor)`
-from an exponential moving average of each task's training success. A task's envs are taken alternately from the worker processes, so the workers stay
-evenly loaded whatever the split.
+from an exponential moving average of each task's training success. A task's envs are taken
+alternately from the worker processes, so the workers stay evenly loaded whatever the split.
 """
 
 from __future__ import annotations

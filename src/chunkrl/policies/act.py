@@ -3,8 +3,9 @@ decodes a whole action chunk from `h` learned queries, trained as a conditional 
 
 Tokens: the latent `z` and one token per named observation group (`token_slices`, from the
 suite's `obs_groups`, else its `obs_slices`; ALOHA's: the joint positions, and the scene's
-object slots with the task one-hot), plus one for the policy's extra features if it has any. Each token is its group projected to `d_model`
-plus a learned position embedding; image features would be more tokens in the same list.
+object slots with the task one-hot), plus one for the policy's extra features if it has any.
+Each token is its group projected to `d_model` plus a learned position embedding; image
+features would be more tokens in the same list.
 Training (`loss`): a CVAE encoder reads `[CLS, state, a_1..a_h]` and gives `q(z | a, o)`;
 the loss is the masked L1 between predicted and demonstrated chunks plus
 `kl_weight * KL(q || N(0, I))`. At inference `z = 0` (the prior's mean), so `mean_chunk` is
