@@ -388,7 +388,7 @@ def test_demo_starts_and_goal_replay_keep_their_outcomes_apart():
 
 class _SeedEnv(gym.Env):
     """Obs = [goal seed, step]; an episode lasts `seed % 3 + 2` steps and succeeds on even
-    seeds; records every reset."""
+    seeds; step t pays t and reaches stage t; records every reset."""
 
     observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
     action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
@@ -406,7 +406,8 @@ class _SeedEnv(gym.Env):
         done = self.t >= self.seed_ % 3 + 2
         success = done and self.seed_ % 2 == 0
         obs = np.array([self.seed_, self.t], np.float32)
-        return obs, 0.0, success, done and not success, {"success": success}
+        info = {"success": success, "stage": self.t}
+        return obs, float(self.t), success, done and not success, info
 
 
 def test_collector_hands_each_env_its_next_start_and_reports_every_outcome():
@@ -430,6 +431,7 @@ def test_collector_hands_each_env_its_next_start_and_reports_every_outcome():
         assert end.obs.shape == (length, 2) and (end.obs[:, 0] == end.start.seed).all()
         assert end.obs[:, 1].tolist() == list(range(length))
         assert np.abs(end.actions).max() <= 1.0
+        assert end.episode_return == length * (length + 1) / 2 and end.max_stage == length
     assert source.told == [(e.task, e.start.seed, e.success) for e in ends]
     # every env was reset on its starts in the order they were handed out, nothing else
     for env in (0, 1):

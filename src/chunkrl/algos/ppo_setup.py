@@ -110,7 +110,8 @@ def build_parts(cfg: PPOConfig, inputs: PPOInputs, k: int) -> PPOParts:
             limits = {i: cfg.bc.length_limit for i in range(len(inputs.task_names))}
         buffer.add_expert(inputs.expert, limits)
         aux.append(SelfBC(buffer, cfg.bc.coef, cfg.bc.batch_size, gens["bc"]))
-    prior = copy.deepcopy(ac).eval().requires_grad_(False)
+    # the frozen copy only where the anchor is ever on (beta = coef * decay^i)
+    prior = copy.deepcopy(ac).eval().requires_grad_(False) if cfg.ppo.kl_coef > 0 else None
     kl = KLAnchor(prior, cfg.ppo.kl_coef, cfg.ppo.kl_decay)
     aux.append(kl)
     fns = _train_env_fns(cfg, inputs.env_name, inputs.tasks)

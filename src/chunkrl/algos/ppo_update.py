@@ -92,7 +92,8 @@ class SelfBC:
 
 
 class KLAnchor:
-    """`beta_KL * KL(pi || pi_0)`, with `beta_KL = coef * decay ** iteration`."""
+    """`beta_KL * KL(pi || pi_0)`, with `beta_KL = coef * decay ** iteration`; `prior` (the
+    frozen initial policy) may be None when `coef` is 0."""
 
     name = "loss/kl_prior"
 

@@ -64,6 +64,10 @@ class EpisodeEnd:
     """`(length, action_dim)`: the actions the env executed (clipped to its action space)."""
     physics_error: bool = False
     """The simulator diverged and the env cut the episode off there (ALOHA)."""
+    episode_return: float = 0.0
+    """The training reward summed over the episode (after the run's scaling and bonus)."""
+    max_stage: int = 0
+    """Highest reward stage reached (staged suites: ALOHA's 0-4; 0 elsewhere)."""
 
 
 class ChunkRolloutCollector:
@@ -224,7 +228,8 @@ class ChunkRolloutCollector:
             self.next_reset[self.active[i]] = self.next[i].reset_spec()
             obs, actions = (np.concatenate(x)[:length] for x in self.traj[i])
             diverged = bool(out.episode_physics_error[i])
-            ends.append(EpisodeEnd(task, start, success, length, obs, actions, diverged))
+            ret, stage = float(out.episode_return[i]), int(out.episode_max_stage[i])
+            ends.append(EpisodeEnd(task, start, success, length, obs, actions, diverged, ret, stage))
             self.traj[i] = ([], [])
         return ends
 

@@ -55,6 +55,8 @@ def ppo_scalars(stats, batch, rollout, ends, parts, raw_sps, names) -> dict:
     if train_ends:
         out["train/success"] = np.mean([e.success for e in train_ends])
         out["train/episode_length"] = np.mean([e.length for e in train_ends])
+        out["train/episode_return"] = np.mean([e.episode_return for e in train_ends])
+        out["train/max_stage"] = np.mean([e.max_stage for e in train_ends])
         for t in sorted({e.task for e in train_ends}):
             out[f"train_task/{names[t]}"] = np.mean([e.success for e in train_ends if e.task == t])
     return out

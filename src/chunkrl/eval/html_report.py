@@ -40,6 +40,7 @@ TB_TAG_PREFERENCE = (
     "perf/*",
     "time/*",
     "train/episode_length",
+    "train/episode_return",
     "schedule/actor_lr",
     "bc/lr",
 )
