@@ -229,7 +229,9 @@ class ChunkRolloutCollector:
             obs, actions = (np.concatenate(x)[:length] for x in self.traj[i])
             diverged = bool(out.episode_physics_error[i])
             ret, stage = float(out.episode_return[i]), int(out.episode_max_stage[i])
-            ends.append(EpisodeEnd(task, start, success, length, obs, actions, diverged, ret, stage))
+            ends.append(
+                EpisodeEnd(task, start, success, length, obs, actions, diverged, ret, stage)
+            )
             self.traj[i] = ([], [])
         return ends
 
