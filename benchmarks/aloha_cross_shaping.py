@@ -9,17 +9,19 @@ ACT off stage 0 on Insertion, where the staged reward pays PPO nothing?
 Each run is `chunkrl finetune --preset aloha-residual --env.name aloha/insertion --ppo.steps
 <steps>` from benchmarks/aloha_act_rl.py's Transfer Cube ACT of the seed, with every training
 step paying `weight x reach` on top of the staged reward (then the preset's scaling):
-`reach` is the mean over the two arms of `1 - tanh(5 d)`, d the distance from an arm's
-fingertip midpoint to the centre of the object it must hold (right: peg, left: socket), plus,
+`reach` is the mean over the two arms of `1 - tanh(5 d)`, d the distance from the centre of an
+arm's two finger geoms to the centre of the object it must hold (right: peg, left: socket), plus,
 from stage 2 (both objects held and lifted) on, `1 - tanh(5 d)` of the peg-socket distance;
-`--touch` adds 0.5 for each arm whose fingers touch its object (gym-aloha's stage 1 needs both).
+`--touch` adds 0.5 (times the weight) for each arm whose fingers touch its object (gym-aloha's
+stage 1 needs both).
 The shaping lives in this script (patched onto the ALOHA env before the worker processes
 fork), not in the library: it did not help (BENCHMARKS.md). Evaluation: the ACT-RL table's 50
 held-out Insertion episodes, strict success and the histogram of each episode's highest
 stage. Rows: benchmarks/results/aloha_cross_shaping.json. `--closest`: for the Transfer Cube
-ACT and every stored run of the seeds, how near each arm's fingertips come to its object in
-the first CLOSEST_EPISODES held-out Insertion episodes (whole chunks, the policy's mean),
-into the same file's `closest` rows.
+ACT and every stored run of the seeds, how near each arm's fingers come to its object, and the
+highest stage, in the first CLOSEST_EPISODES held-out Insertion episodes (whole chunks, the
+policy's mean), and for reference the ACT's right fingers to the cube it grasps on Transfer
+Cube; into the same file's `closest` rows.
 """
 
 from __future__ import annotations
@@ -53,8 +55,9 @@ CLOSEST_EPISODES = 10
 REACH = {"transfer_cube": (("right", "box"),), "insertion": (("right", "peg"), ("left", "socket"))}
 
 
-def fingertips(sim, arm: str) -> np.ndarray:
-    """The midpoint of an arm's two finger geoms (world frame)."""
+def finger_centre(sim, arm: str) -> np.ndarray:
+    """The midpoint of an arm's two finger geoms' centres (world frame; a held cube's centre
+    sits about 5.6 cm from it, the `--closest` reference row)."""
     d, m = sim.physics.data, sim.physics.model
     ids = [
         m.name2id(f"vx300s_{arm}/10_{side}_gripper_finger", "geom") for side in ("left", "right")
@@ -77,7 +80,7 @@ def touching(env) -> float:
 def reach_reward(env, stage: int, touch: bool = False) -> float:
     """In [0, 2] (3 with `touch`): the module docstring's reach term for the env's state."""
     near = [
-        1.0 - np.tanh(5.0 * np.linalg.norm(fingertips(env.sim, arm) - body_pos(env.sim, body)))
+        1.0 - np.tanh(5.0 * np.linalg.norm(finger_centre(env.sim, arm) - body_pos(env.sim, body)))
         for arm, body in REACH[env.task]
     ]
     reward = float(np.mean(near))
@@ -88,8 +91,9 @@ def reach_reward(env, stage: int, touch: bool = False) -> float:
 
 
 def patch_reach_shaping(weight: float, touch: bool = False) -> None:
-    """Every AlohaEnv built after this pays `weight x reach_reward` more a step (not on a step
-    whose physics diverged: that one pays 0 as before)."""
+    """Every AlohaEnv of this process, and of the worker processes forked after this, pays
+    `weight x reach_reward` more a step (the class is patched; a step whose physics diverged
+    pays 0 as before)."""
     step = aloha.AlohaEnv.step
 
     def shaped_step(self, action):
@@ -135,34 +139,46 @@ def run_seed(seed: int, weight: float, steps: int, ppo: dict, name: str) -> dict
     }
 
 
-def closest_approach(policy_path: Path, k: int = 20) -> dict:
-    """Per arm, the mean over the first CLOSEST_EPISODES held-out Insertion episodes of the
-    nearest its fingertips came to its object (m), executing each chunk's first k actions."""
+def closest_approach(policy_path: Path, task: str = "insertion") -> dict:
+    """Per arm, the mean over the first CLOSEST_EPISODES held-out episodes of `task` of the
+    nearest its fingers came to its object (m), and the highest stage of each episode;
+    whole chunks of the policy's mean."""
     policy = load_policy(policy_path)
-    env = aloha.AlohaEnv("insertion")
-    nearest = {arm: [] for arm, _ in REACH["insertion"]}
+    k = policy.config.chunk_size
+    env = aloha.AlohaEnv(task)
+    nearest = {arm: [] for arm, _ in REACH[task]}
+    stages = []
     for j in range(CLOSEST_EPISODES):
         obs, _ = env.reset(seed=EVAL_SEED_BASE + j)
-        best = {arm: np.inf for arm in nearest}
-        done = False
+        best, stage, done = {arm: np.inf for arm in nearest}, 0, False
         while not done:
             for action in policy.predict(obs)[0][:k]:
-                obs, _, terminated, truncated, _ = env.step(action)
-                for arm, body in REACH["insertion"]:
-                    d = np.linalg.norm(fingertips(env.sim, arm) - body_pos(env.sim, body))
+                obs, _, terminated, truncated, info = env.step(action)
+                stage = max(stage, info["stage"])
+                for arm, body in REACH[task]:
+                    d = np.linalg.norm(finger_centre(env.sim, arm) - body_pos(env.sim, body))
                     best[arm] = min(best[arm], float(d))
                 done = terminated or truncated
                 if done:
                     break
         for arm in nearest:
             nearest[arm].append(best[arm])
-    return {f"{arm}_m": round(float(np.mean(v)), 4) for arm, v in nearest.items()}
+        stages.append(stage)
+    out = {f"{arm}_m": round(float(np.mean(v)), 4) for arm, v in nearest.items()}
+    return {**out, "max_stages": stages}
 
 
 def closest_rows(seeds: list[int]) -> None:
     runs = sorted(RUNS.glob("*_seed*")) if RUNS.exists() else []
     for seed in seeds:
-        policies = {"ACT (cube)": act_rl.act("transfer_cube", seed)}
+        act = act_rl.act("transfer_cube", seed)
+        reference = {"closest": "ACT (cube) on transfer_cube", "seed": seed}
+        upsert_row(
+            RESULTS,
+            {**reference, **closest_approach(act, "transfer_cube")},
+            key=("closest", "seed"),
+        )
+        policies = {"ACT (cube)": act}
         for run in runs:
             if run.name.endswith(f"_seed{seed}") and (run / "policy.safetensors").exists():
                 policies[run.name.removesuffix(f"_seed{seed}")] = run / "policy.safetensors"
@@ -173,12 +189,10 @@ def closest_rows(seeds: list[int]) -> None:
 
 
 def cpu_model() -> str:
-    for line in (
-        Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
-    ):
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    lines = cpuinfo.read_text().splitlines() if cpuinfo.exists() else []
+    models = [line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")]
+    return models[0] if models else platform.machine()
 
 
 def main() -> None:

@@ -3,9 +3,11 @@
 
     .venv/bin/python benchmarks/denoiser_timing.py --out benchmarks/results/denoiser_timing.json
 
-The `pusht-dp` preset's policy with its MLP denoiser swapped for the UNet at three sizes;
-random inputs (the cost does not depend on them). Median of `--repeats` timed calls after two
-warm-up calls. Parameters: the denoiser's own (its EMA copy not counted).
+The `pusht-dp` preset's policy with its MLP denoiser swapped for the UNet at three sizes. An
+update is BC's step (the trainers' AdamW with the preset's weight decay, the loss, the clipped
+step, the EMA update) on a random batch: drawing the batch from the dataset is not timed.
+Median of `--repeats` timed calls after two warm-up calls. Parameters: the denoiser's own (its
+EMA copy not counted).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 import torch
 
 from chunkrl.algos import BC_PRESETS
+from chunkrl.algos.training_state import adamw, clipped_step
 from chunkrl.envs import space_sizes
 from chunkrl.policies.diffusion import DiffusionPolicy, DiffusionPolicyConfig
 
@@ -58,7 +61,7 @@ def time_denoiser(fields: dict, repeats: int) -> dict:
         **asdict(settings),
     )
     policy = DiffusionPolicy(cfg)
-    opt = torch.optim.AdamW(policy.net.parameters(), preset.optim.lr)
+    opt = adamw(policy.parameters(), lr=preset.optim.lr, weight_decay=preset.optim.weight_decay)
     batch = {
         "obs": torch.randn(preset.optim.batch_size, cfg.obs_dim),
         "actions": torch.randn(preset.optim.batch_size, cfg.chunk_size, cfg.action_dim),
@@ -66,10 +69,8 @@ def time_denoiser(fields: dict, repeats: int) -> dict:
     }
 
     def update():
-        loss = policy.loss(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        clipped_step(policy, opt, policy.loss(batch), preset.optim.grad_clip)
+        policy.after_update()
 
     obs = torch.randn(1, cfg.obs_dim)
     with torch.no_grad():

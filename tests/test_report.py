@@ -123,6 +123,7 @@ def test_pick_tb_tags_prefers_losses_and_caps():
     tags = ["task_envs/a", "train/success", "perf/x", "loss/b", "ppo/clipfrac", "loss/a"]
     assert pick_tb_tags(tags) == ["loss/b", "loss/a", "ppo/clipfrac", "perf/x"]
     assert pick_tb_tags(tags, cap=2) == ["loss/b", "loss/a"]
+    assert pick_tb_tags(["loss/a", "train/episode_return"], cap=1) == ["train/episode_return"]
     assert pick_tb_tags(["task_envs/a", "custom/q"]) == ["custom/q"]
 
 

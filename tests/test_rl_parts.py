@@ -471,7 +471,10 @@ def _collect_twice(overlapped: bool, decisions: int):
     torch.manual_seed(1)
     for _ in range(2):
         rollout, ends = collector.collect(ac, decisions)
-        out.append((rollout, [(e.task, e.start.seed, e.success, e.length) for e in ends], ends))
+        summary = [
+            (e.task, e.start.seed, e.success, e.length, e.episode_return, e.max_stage) for e in ends
+        ]
+        out.append((rollout, summary, ends))
     venv.close()
     return out
 

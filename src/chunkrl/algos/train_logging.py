@@ -18,8 +18,9 @@ log = logging.getLogger(__name__)
 
 def ppo_scalars(stats, batch, rollout, ends, parts, raw_sps, names) -> dict:
     """TensorBoard scalars of one iteration: losses, schedules, buffer, episode starts,
-    throughput, training success (over `ends` not started from a demo), and the episodes
-    the simulator cut off by diverging."""
+    throughput, the training episodes' success, length, return and highest stage (over `ends`
+    not started from a demo; the stage is 0 on suites without stages), and the episodes the
+    simulator cut off by diverging."""
     ac, opt, buffer, starts = parts.ac, parts.opt, parts.buffer, parts.starts
     train_ends = [e for e in ends if not e.start.from_demo]
     sps = rollout.env_steps / rollout.wall

@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 # TensorBoard tags worth a plot, most informative first; per-task counters and the success
 # curves (already drawn from learning_curve.json) are left out.
 TB_TAG_PREFERENCE = (
+    "train/episode_return",
     "loss/*",
     "bc/loss",
     "ppo/approx_kl",
@@ -40,7 +41,6 @@ TB_TAG_PREFERENCE = (
     "perf/*",
     "time/*",
     "train/episode_length",
-    "train/episode_return",
     "schedule/actor_lr",
     "bc/lr",
 )
