@@ -27,7 +27,6 @@ Cube; into the same file's `closest` rows.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import os
 import platform
@@ -41,9 +40,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 import aloha_act_rl as act_rl  # noqa: E402
+from aloha_lever_screen import lever_config  # noqa: E402
 from rows_file import upsert_row  # noqa: E402
 
-from chunkrl.algos import PPO_PRESETS, finetune  # noqa: E402
+from chunkrl.algos import finetune  # noqa: E402
 from chunkrl.core.seeding import EVAL_SEED_BASE  # noqa: E402
 from chunkrl.envs import aloha  # noqa: E402
 from chunkrl.eval import evaluate  # noqa: E402
@@ -107,13 +107,9 @@ def patch_reach_shaping(weight: float, touch: bool = False) -> None:
 
 def run_seed(seed: int, weight: float, steps: int, ppo: dict, name: str) -> dict:
     init = act_rl.act("transfer_cube", seed)
-    cfg = copy.deepcopy(PPO_PRESETS["aloha-residual"])
-    cfg = replace(cfg, init=init)
-    cfg.env = replace(cfg.env, name="aloha/insertion")
-    cfg.ppo = replace(cfg.ppo, steps=steps, **ppo)
-    cfg.eval = replace(cfg.eval, final_episodes=0)  # the 50 episodes below
+    cfg = lever_config(init, seed, steps, name, {"ppo": ppo})  # aloha-residual on insertion
     run_dir = RUNS / f"{name}_seed{seed}"
-    cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
+    cfg.run = replace(cfg.run, run_dir=run_dir)
     t0 = time.time()
     r = finetune(cfg)
     seconds = time.time() - t0
@@ -134,7 +130,7 @@ def run_seed(seed: int, weight: float, steps: int, ppo: dict, name: str) -> dict
         "strict_success": float(np.mean([x.success for x in results])),
         "max_stage_histogram": np.bincount([x.max_stage for x in results], minlength=5).tolist(),
         "curve": r["history"],
-        "machine": f"{os.cpu_count()}-core {cpu_model()}",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
         "date": date.today().isoformat(),
     }
 
@@ -186,13 +182,6 @@ def closest_rows(seeds: list[int]) -> None:
             row = {"closest": name, "seed": seed, **closest_approach(path)}
             upsert_row(RESULTS, row, key=("closest", "seed"))
             print(json.dumps(row))
-
-
-def cpu_model() -> str:
-    cpuinfo = Path("/proc/cpuinfo")
-    lines = cpuinfo.read_text().splitlines() if cpuinfo.exists() else []
-    models = [line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")]
-    return models[0] if models else platform.machine()
 
 
 def main() -> None:
