@@ -30,7 +30,7 @@ from chunkrl.policies.diffusion import DiffusionPolicy, DiffusionPolicyConfig
 
 DENOISERS = {
     "mlp 3 x 512 (pusht-dp)": {"denoiser": "mlp"},
-    "unet 64/128/256 (the family's default)": {"denoiser": "unet", "unet_dims": (64, 128, 256)},
+    "unet 64/128/256 (the family's UNet sizes)": {"denoiser": "unet", "unet_dims": (64, 128, 256)},
     "unet 32/64/128": {"denoiser": "unet", "unet_dims": (32, 64, 128)},
     "unet 32/64": {"denoiser": "unet", "unet_dims": (32, 64)},
 }

@@ -302,7 +302,14 @@ def test_diffusion_trains_and_evaluates_on_aloha(cube_demos, tmp_path):
         eval=BCEvalConfig(episodes=0),
         log_every=10,
     )
-    cfg.policy.diffusion.unet_dims, cfg.policy.diffusion.time_dim = (16, 32), 16
+    d = cfg.policy.diffusion  # the UNet, and DDIM-10 (the defaults are the MLP, DDPM-30)
+    d.denoiser, d.unet_dims, d.time_dim, d.sampler, d.sample_steps = (
+        "unet",
+        (16, 32),
+        16,
+        "ddim",
+        10,
+    )
     policy = load_policy(train_bc(cfg)["policy"]).eval()
     assert policy.config.obs_dim == 3 * 51
     res = evaluate(

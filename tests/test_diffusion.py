@@ -20,7 +20,9 @@ from chunkrl.steering import AdaptiveChunking, BIDSource, ChunkEMA, Replan
 
 
 def _dp(denoiser="unet", seed=0, **kw) -> DiffusionPolicy:
+    """A tiny policy sampling with DDIM-10 unless `kw` says otherwise."""
     torch.manual_seed(seed)
+    kw = {"sampler": "ddim", "sample_steps": 10, **kw}
     cfg = DiffusionPolicyConfig(
         obs_dim=3 * 4,
         raw_obs_dim=4,
@@ -223,7 +225,14 @@ def test_tiny_diffusion_bc_loss_falls_and_evaluates_with_every_steering(pusht_de
         eval=BCEvalConfig(episodes=0),
         log_every=50,
     )
-    cfg.policy.diffusion.unet_dims, cfg.policy.diffusion.time_dim = (16, 32), 16
+    d = cfg.policy.diffusion  # the UNet, and DDIM-10 (the defaults are the MLP, DDPM-30)
+    d.denoiser, d.unet_dims, d.time_dim, d.sampler, d.sample_steps = (
+        "unet",
+        (16, 32),
+        16,
+        "ddim",
+        10,
+    )
     res = train_bc(cfg)
     policy = load_policy(res["policy"]).eval()
     assert isinstance(policy, DiffusionPolicy) and policy.config.obs_frames == 3
@@ -279,12 +288,18 @@ def test_steering_methods_combine_and_refuse_conflicts():
 @pytest.mark.parametrize(
     ("change", "says"),
     [
-        ({"kernel": 4}, "policy.kernel must be odd and >= 1, got 4"),
-        ({"unet_dims": ()}, r"policy.unet_dims must be one or more positive widths, got \(\)"),
+        ({"denoiser": "unet", "kernel": 4}, "policy.kernel must be odd and >= 1, got 4"),
+        (
+            {"denoiser": "unet", "unet_dims": ()},
+            r"policy.unet_dims must be one or more positive widths, got \(\)",
+        ),
         ({"denoiser": "mlp", "mlp_hidden": (32, 0)}, "policy.mlp_hidden must be one or more"),
         ({"time_dim": 2}, "policy.time_dim must be even and >= 4, got 2"),
         ({"train_steps": 0}, "policy.train_steps must be >= 1, got 0"),
-        ({"chunk_size": 6, "unet_dims": (8, 16, 32)}, "chunk_size 6 must divide by 2"),
+        (
+            {"denoiser": "unet", "chunk_size": 6, "unet_dims": (8, 16, 32)},
+            "chunk_size 6 must divide by 2",
+        ),
     ],
 )
 def test_a_denoiser_that_cannot_be_built_is_refused_by_validate(change, says):
@@ -328,6 +343,8 @@ def test_cli_eval_steers_a_diffusion_checkpoint(pusht_demos, tmp_path):
         "--policy.diffusion.mlp-hidden",
         "32",
         "32",
+        "--policy.diffusion.sample-steps",
+        "10",
     ]
     assert main(args) == 0
     weak = run / "checkpoints" / "policy_0000010.safetensors"

@@ -38,10 +38,14 @@ from chunkrl.policies.checkpoint import register_family
 
 @dataclass
 class DiffusionSettings:
-    """The family's own knobs (`chunkrl train --policy.diffusion.*`)."""
+    """The family's own knobs (`chunkrl train --policy.diffusion.*`). The defaults are the
+    recipe measured on Push-T (the `pusht-dp` preset): an MLP denoiser, DDPM over 30 of the
+    100 steps. The UNet is there for larger machines: here its update costs 4-26x the MLP's
+    (BENCHMARKS.md, `benchmarks/denoiser_timing.py`), and DDIM-10 scored 0.63 / 0.65 against
+    DDPM-30's 0.88 / 0.83 on the same two Push-T policies."""
 
-    denoiser: str = "unet"
-    """"unet" (1-D conv UNet, FiLM) or "mlp"."""
+    denoiser: str = "mlp"
+    """"mlp" or "unet" (1-D conv UNet, FiLM)."""
     obs_history: int = 2
     unet_dims: tuple[int, ...] = (64, 128, 256)
     """unet: channels per resolution level."""
@@ -51,9 +55,9 @@ class DiffusionSettings:
     time_dim: int = 64
     train_steps: int = 100
     """Diffusion steps of the (cosine) noise schedule."""
-    sampler: str = "ddim"
-    """"ddim" or "ddpm"."""
-    sample_steps: int = 10
+    sampler: str = "ddpm"
+    """"ddpm" or "ddim"."""
+    sample_steps: int = 30
     eta: float = 0.0
     """DDIM's noise (0: deterministic given the start noise)."""
     sg_weight: float = 0.0
