@@ -7,6 +7,7 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen updates --updates 240000 \
         --train-threads 1 --seeds S        # S = 0 and 1, side by side
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen retune --seeds 0 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen ac-motion --updates 240000 --seeds 0 1
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
@@ -18,6 +19,12 @@ updates:  DP and SG+AC (w 0.1, tau 0.99) at P = 0 and 1 under DDPM-30, and BID (
           the 60 000-update table, 240 000 against the 120 000-update one
 retune:   under DDPM-30, closed loop, P = 0, on the 120 000-update `pusht-dp` policies: SG+AC
           around the table's w 0.1 / tau 0.99 (RETUNE), into pusht_retune_120k.json
+ac-motion: under DDPM-30 on the `--updates` policies, SG 0.1 with adaptive chunking that
+          compares the two first actions as motions from the agent's position (`MotionAC`,
+          this script only): tau 0.9 / 0.97 / 0.99 at P = 0, 0.99 at P = 1; and the library's
+          AC (tau 0.99) counted: how often it replaces the queue, by the queued action's size
+          in normalised units (Push-T's actions are target positions, so the library's cosine
+          compares points of the arena, not motions)
 Policies missing under runs/bench/pusht/ are trained first (pusht_sg_ac.py's `train`).
 100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
 are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune: its own file).
@@ -30,6 +37,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from pusht_sg_ac import WEAK_STEP, train  # the table's policies (benchmarks/ is on the path)
 from rows_file import upsert_row
@@ -38,6 +46,7 @@ from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results
 from chunkrl.policies import load_policy
 from chunkrl.steering import BIDSource
+from chunkrl.steering.executors import EXECUTORS, AdaptiveChunking
 
 OUT = Path("benchmarks/results/pusht_sampler_screen.json")
 RETUNE_OUT = Path("benchmarks/results/pusht_retune_120k.json")
@@ -52,10 +61,60 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     "SG 0.1+AC 0.98": (0.1, "adaptive", {"tau": 0.98}),
     "SG 0.05+AC 0.99": (0.05, "adaptive", {"tau": 0.99}),
     "BID": (0.0, "replan", {}),  # the table's BID: 15 strong + 15 weak samples
+    "SG 0.1+AC 0.99 counted": (0.1, "adaptive_counted", {"tau": 0.99}),
+    "SG 0.1+AC-motion 0.9": (0.1, "adaptive_motion", {"tau": 0.9}),
+    "SG 0.1+AC-motion 0.97": (0.1, "adaptive_motion", {"tau": 0.97}),
+    "SG 0.1+AC-motion 0.99": (0.1, "adaptive_motion", {"tau": 0.99}),
 }
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
 RETUNE = ["SG 0.1+AC 0.995", "SG 0.1+AC 0.98", "SG 0.05+AC 0.99"]
+AC_MOTION = [(m, 0.0) for m in METHODS if "counted" in m or "motion" in m]
+AC_MOTION.append(("SG 0.1+AC-motion 0.99", 1.0))
+AGENT_NOW = slice(22, 24)  # the agent's xy in the newest of the two stacked frames
+NORM_BINS = (0.0, 0.5, 1.0, 2.0, np.inf)
+
+
+class CountedAC(AdaptiveChunking):
+    """The library's adaptive chunking, recording each merge: the queued first action's
+    norm in normalised units and whether the queue was replaced."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.agent = np.zeros((self.num_envs, 2), np.float32)
+        self.merges: list[tuple[float, bool]] = []
+
+    def replaces(self, i, chunk) -> bool:
+        return self.similarity(self.queue[i, 0], chunk[0]) < self.tau
+
+    def merge(self, i, chunk) -> None:
+        replace = self.replaces(i, chunk)
+        self.merges.append(
+            (float(np.linalg.norm((self.queue[i, 0] - self.mean) / self.std)), replace)
+        )
+        if replace:
+            self.queue[i], self.remaining[i] = chunk, self.chunk_size
+
+    def replaced_share(self) -> dict:
+        """Share of merges that replaced the queue, overall and by the norm bins."""
+        norms, replaced = (np.array(v) for v in zip(*self.merges))
+        out = {"all": float(replaced.mean())}
+        for lo, hi in zip(NORM_BINS[:-1], NORM_BINS[1:]):
+            m = (norms >= lo) & (norms < hi)
+            out[f"{lo}-{hi}"] = [int(m.sum()), float(replaced[m].mean()) if m.any() else None]
+        return out
+
+
+class MotionAC(CountedAC):
+    """The lever: cosine of the two first actions as motions from the agent's position."""
+
+    def replaces(self, i, chunk) -> bool:
+        a = (self.queue[i, 0] - self.agent[i]) / self.std
+        b = (chunk[0] - self.agent[i]) / self.std
+        return float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-8)) < self.tau
+
+
+EXECUTORS.update(adaptive_counted=CountedAC, adaptive_motion=MotionAC)  # this process only
 
 
 def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
@@ -66,6 +125,9 @@ def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
             for m in ("DP", "SG 0.25+AC 0.97")
             for sampler, n in SAMPLERS
         ]
+    if screen == "ac-motion":
+        run = f"dp{updates // 1000}k"
+        return [(s, m, "ddpm", 30, run, p) for s in seeds for m, p in AC_MOTION]
     if screen in ("steering", "retune"):
         methods = STEERING if screen == "steering" else RETUNE
         return [(s, m, "ddpm", 30) for m in methods for s in seeds]
@@ -83,6 +145,7 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> 
     """One cell; `threads`: torch threads for a policy it trains (0: every core; 1 for seeds
     trained side by side, which on 2 threads each ran 7x slower)."""
     w, executor, kwargs = METHODS[method]
+    kwargs = dict(kwargs)
     updates = None if run == "dp" else int(run[2:-1]) * 1000
     run_dir = train(seed, run, updates, threads)
     policy = load_policy(run_dir / "policy.safetensors").eval()
@@ -92,6 +155,12 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> 
         weak = load_policy(run_dir / "checkpoints" / f"policy_{WEAK_STEP:07d}.safetensors").eval()
         weak.set_sampling(sampler=sampler, sample_steps=steps)
         source = BIDSource(policy, weak, samples=15)
+    if executor in ("adaptive_counted", "adaptive_motion"):
+        kwargs.update(
+            action_mean=policy.normalizer.act_mean.numpy(),
+            action_std=policy.normalizer.act_std.numpy(),
+        )
+        source = _agent_telling_source(policy)
     t0 = time.perf_counter()
     results = evaluate(
         policy,
@@ -106,6 +175,8 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> 
     )
     m = summarize_results(results)["mean"]
     extra = {} if run == "dp" else {"policy": run, "perturb": perturb}
+    if source is not None and hasattr(source, "executor"):
+        extra["replaced_share"] = source.executor.replaced_share()
     return {
         **extra,
         "seed": seed,
@@ -118,6 +189,17 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> 
     }
 
 
+def _agent_telling_source(policy):
+    """Chunks from `policy`, telling the executor each queried env's agent position."""
+
+    def source(obs, ids, ex):
+        ex.agent[ids] = obs[:, AGENT_NOW]
+        source.executor = ex
+        return policy.predict(obs, deterministic=True)
+
+    return source
+
+
 def _key(seed, method, sampler, steps, run="dp", perturb=0.0) -> tuple:
     return seed, method, sampler, steps, run, float(perturb)
 
@@ -125,7 +207,9 @@ def _key(seed, method, sampler, steps, run="dp", perturb=0.0) -> tuple:
 def main() -> None:
     torch.set_num_threads(1)
     ap = argparse.ArgumentParser()
-    ap.add_argument("--screen", choices=["sampler", "steering", "updates", "retune"], required=True)
+    ap.add_argument(
+        "--screen", choices=["sampler", "steering", "updates", "retune", "ac-motion"], required=True
+    )
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
     ap.add_argument("--updates", type=int, default=120_000, help="the updates screen's policies")
     ap.add_argument("--train-threads", type=int, default=0)
