@@ -38,6 +38,16 @@ def _dp(denoiser="unet", seed=0, **kw) -> DiffusionPolicy:
     return DiffusionPolicy(cfg).eval()
 
 
+def test_the_family_defaults_to_the_measured_push_t_recipe():
+    """`--policy.family diffusion` alone gives the denoiser and sampler `pusht-dp` measured
+    (BENCHMARKS.md § Diffusion policy), not an unmeasured one."""
+    from chunkrl.algos.bc import BC_PRESETS
+
+    measured, default = BC_PRESETS["pusht-dp"].policy.diffusion, BCPolicyConfig().diffusion
+    for name in ("denoiser", "mlp_hidden", "sampler", "sample_steps", "eta", "obs_history"):
+        assert getattr(default, name) == getattr(measured, name), name
+
+
 @pytest.mark.parametrize("denoiser", ["unet", "mlp"])
 def test_ddim_eta0_is_deterministic_given_the_start_noise(denoiser):
     policy, obs = _dp(denoiser), torch.randn(5, 12)
