@@ -20,6 +20,7 @@ from chunkrl.algos.ppo_config import (
 )
 from chunkrl.algos.ppo_setup import _train_env_fns
 from chunkrl.core import ConfigError, TrainingError
+from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
 from chunkrl.policies import load_policy, load_tensors
 
@@ -199,6 +200,11 @@ def test_annealed_learning_rates_fall_linearly_to_zero(weak_bc, tmp_path):
     for (_, lr), before in zip(points, steps):
         assert lr == pytest.approx(2e-4 * max(0.0, 1 - before / 1_000), rel=1e-5)
     assert points[-1][1] < points[0][1] <= 2e-4 and r["env_steps"] >= 1_000
+    # MetaWorld's reward has no stages: no constant-0 stage curve beside the return
+    tags = acc.Tags()["scalars"]
+    assert "train/episode_return" in tags and "train/max_stage" not in tags
+    assert get_suite("metaworld/mt10").reward_stages == 0
+    assert get_suite("aloha/insertion").reward_stages == 4
 
 
 def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):

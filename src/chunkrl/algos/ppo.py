@@ -135,7 +135,9 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progr
         train = [e for e in ends if not e.start.from_demo]
         if train:
             curve["train"].append([s.env_steps, float(np.mean([e.success for e in train]))])
-        scalars = ppo_scalars(stats, batch, rollout, ends, p, s.raw_sps, inputs.task_names)
+        scalars = ppo_scalars(
+            stats, batch, rollout, ends, p, s.raw_sps, inputs.task_names, inputs.staged_reward
+        )
         run.log({**scalars, "schedule/beta_ppo": beta, "schedule/beta_kl": p.kl.beta}, s.env_steps)
         run.log_time(s.env_steps)
         run.bar.set_postfix(succ=f"{scalars.get('train/success', float('nan')):.2f}")

@@ -44,6 +44,11 @@ class PPOInputs:
         """Task index -> name (the suite's order), for the logs."""
         return get_suite(self.env_name).tasks
 
+    @property
+    def staged_reward(self) -> bool:
+        """Whether the suite's reward has stages (ALOHA's 0-4), for the logs."""
+        return get_suite(self.env_name).reward_stages > 0
+
 
 @dataclass
 class PPOParts:

@@ -16,11 +16,11 @@ from chunkrl.algos.goal_replay import FailedGoalReplay
 log = logging.getLogger(__name__)
 
 
-def ppo_scalars(stats, batch, rollout, ends, parts, raw_sps, names) -> dict:
+def ppo_scalars(stats, batch, rollout, ends, parts, raw_sps, names, staged=False) -> dict:
     """TensorBoard scalars of one iteration: losses, schedules, buffer, episode starts,
-    throughput, the training episodes' success, length, return and highest stage (over `ends`
-    not started from a demo; the stage is 0 on suites without stages), and the episodes the
-    simulator cut off by diverging."""
+    throughput, the training episodes' success, length, return and, on a suite with a
+    `staged` reward, highest stage (over `ends` not started from a demo), and the episodes
+    the simulator cut off by diverging."""
     ac, opt, buffer, starts = parts.ac, parts.opt, parts.buffer, parts.starts
     train_ends = [e for e in ends if not e.start.from_demo]
     sps = rollout.env_steps / rollout.wall
@@ -57,7 +57,8 @@ def ppo_scalars(stats, batch, rollout, ends, parts, raw_sps, names) -> dict:
         out["train/success"] = np.mean([e.success for e in train_ends])
         out["train/episode_length"] = np.mean([e.length for e in train_ends])
         out["train/episode_return"] = np.mean([e.episode_return for e in train_ends])
-        out["train/max_stage"] = np.mean([e.max_stage for e in train_ends])
+        if staged:
+            out["train/max_stage"] = np.mean([e.max_stage for e in train_ends])
         for t in sorted({e.task for e in train_ends}):
             out[f"train_task/{names[t]}"] = np.mean([e.success for e in train_ends if e.task == t])
     return out

@@ -352,4 +352,5 @@ def aloha_suite(rest: str) -> Suite:
         MAX_EPISODE_STEPS,
         obs_slices=dict(OBS_SLICES),
         obs_groups=dict(OBS_GROUPS),
+        reward_stages=4,
     )

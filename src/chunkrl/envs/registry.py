@@ -43,6 +43,9 @@ class Suite:
     demo_max_steps: int = 0
     """Steps a scripted demo may take before `chunkrl collect` discards it (0: the episode
     limit)."""
+    reward_stages: int = 0
+    """The highest stage of a staged reward (ALOHA: 4, reported per step as `info["stage"]`);
+    0: the suite's reward has no stages (training then logs none)."""
 
     def feature_spec(self, name: str) -> dict:
         """A copy of feature set `name`'s spec ("" = no features: `{}`)."""
