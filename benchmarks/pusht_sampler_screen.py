@@ -7,7 +7,8 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen updates --updates 240000 \
         --train-threads 1 --seeds S        # S = 0 and 1, side by side
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen retune --seeds 0 1
-    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen ac-motion --updates 240000 --seeds 0 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen ac-motion --updates 240000 \
+        --seeds 0 1
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
@@ -42,6 +43,7 @@ import torch
 from pusht_sg_ac import WEAK_STEP, train  # the table's policies (benchmarks/ is on the path)
 from rows_file import upsert_row
 
+from chunkrl.envs.pusht import OBS_SLICES
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results
 from chunkrl.policies import load_policy
@@ -71,7 +73,6 @@ STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
 RETUNE = ["SG 0.1+AC 0.995", "SG 0.1+AC 0.98", "SG 0.05+AC 0.99"]
 AC_MOTION = [(m, 0.0) for m in METHODS if "counted" in m or "motion" in m]
 AC_MOTION.append(("SG 0.1+AC-motion 0.99", 1.0))
-AGENT_NOW = slice(22, 24)  # the agent's xy in the newest of the two stacked frames
 NORM_BINS = (0.0, 0.5, 1.0, 2.0, np.inf)
 
 
@@ -85,6 +86,7 @@ class CountedAC(AdaptiveChunking):
         self.merges: list[tuple[float, bool]] = []
 
     def replaces(self, i, chunk) -> bool:
+        """The library's rule: cosine of the two first actions in normalised units."""
         return self.similarity(self.queue[i, 0], chunk[0]) < self.tau
 
     def merge(self, i, chunk) -> None:
@@ -109,6 +111,7 @@ class MotionAC(CountedAC):
     """The lever: cosine of the two first actions as motions from the agent's position."""
 
     def replaces(self, i, chunk) -> bool:
+        """Cosine of the two moves the first actions ask for, scaled by the action std."""
         a = (self.queue[i, 0] - self.agent[i]) / self.std
         b = (chunk[0] - self.agent[i]) / self.std
         return float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-8)) < self.tau
@@ -190,10 +193,13 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> 
 
 
 def _agent_telling_source(policy):
-    """Chunks from `policy`, telling the executor each queried env's agent position."""
+    """Chunks from `policy`, telling the executor each queried env's agent position (the
+    first two values of the newest stacked frame: frames are stacked oldest first)."""
+    lo, hi = OBS_SLICES["agent"]
+    newest = (policy.config.obs_frames - 1) * policy.config.raw_obs_dim
 
     def source(obs, ids, ex):
-        ex.agent[ids] = obs[:, AGENT_NOW]
+        ex.agent[ids] = obs[:, newest + lo : newest + hi]
         source.executor = ex
         return policy.predict(obs, deterministic=True)
 
@@ -211,7 +217,9 @@ def main() -> None:
         "--screen", choices=["sampler", "steering", "updates", "retune", "ac-motion"], required=True
     )
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
-    ap.add_argument("--updates", type=int, default=120_000, help="the updates screen's policies")
+    ap.add_argument(
+        "--updates", type=int, default=120_000, help="the updates and ac-motion screens' policies"
+    )
     ap.add_argument("--train-threads", type=int, default=0)
     args = ap.parse_args()
     out = RETUNE_OUT if args.screen == "retune" else OUT

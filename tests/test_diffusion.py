@@ -5,7 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-from chunkrl.algos.bc import BCConfig, BCEvalConfig, BCOptimConfig, BCPolicyConfig, train_bc
+from chunkrl.algos.bc import (
+    BC_PRESETS,
+    BCConfig,
+    BCEvalConfig,
+    BCOptimConfig,
+    BCPolicyConfig,
+    train_bc,
+)
 from chunkrl.algos.run_dir import RunConfig
 from chunkrl.core import ConfigError
 from chunkrl.data import make_chunk_windows, read_episodes
@@ -41,8 +48,6 @@ def _dp(denoiser="unet", seed=0, **kw) -> DiffusionPolicy:
 def test_the_family_defaults_to_the_measured_push_t_recipe():
     """`--policy.family diffusion` alone gives the denoiser and sampler `pusht-dp` measured
     (BENCHMARKS.md § Diffusion policy), not an unmeasured one."""
-    from chunkrl.algos.bc import BC_PRESETS
-
     measured, default = BC_PRESETS["pusht-dp"].policy.diffusion, BCPolicyConfig().diffusion
     for name in ("denoiser", "mlp_hidden", "sampler", "sample_steps", "eta", "obs_history"):
         assert getattr(default, name) == getattr(measured, name), name

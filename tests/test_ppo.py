@@ -20,7 +20,6 @@ from chunkrl.algos.ppo_config import (
 )
 from chunkrl.algos.ppo_setup import _train_env_fns
 from chunkrl.core import ConfigError, TrainingError
-from chunkrl.envs import get_suite
 from chunkrl.eval import evaluate
 from chunkrl.policies import load_policy, load_tensors
 
@@ -203,8 +202,6 @@ def test_annealed_learning_rates_fall_linearly_to_zero(weak_bc, tmp_path):
     # MetaWorld's reward has no stages: no constant-0 stage curve beside the return
     tags = acc.Tags()["scalars"]
     assert "train/episode_return" in tags and "train/max_stage" not in tags
-    assert get_suite("metaworld/mt10").reward_stages == 0
-    assert get_suite("aloha/insertion").reward_stages == 4
 
 
 def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):

@@ -611,3 +611,36 @@ def test_a_clipped_step_on_a_non_finite_loss_or_gradient_leaves_the_weights():
     assert all(torch.equal(p, b) for p, b in zip(net.parameters(), before))
     assert clipped_step(net, opt, net(x).sum(), 1.0) is None
     assert not torch.equal(net.weight, before[0])
+
+
+def test_iteration_scalars_log_the_highest_stage_only_on_a_staged_suite():
+    """`train/max_stage` is the mean highest stage of the iteration's training episodes where
+    the suite's reward has stages (ALOHA), and absent elsewhere (no constant-0 curve)."""
+    from types import SimpleNamespace
+
+    from chunkrl.algos.rollout import EpisodeEnd
+    from chunkrl.algos.train_logging import ppo_scalars
+    from chunkrl.envs import get_suite
+
+    policy = MLPChunkPolicy(MLPPolicyConfig(obs_dim=3, action_dim=2, chunk_size=2))
+    ac = ActorCritic(policy)
+    parts = SimpleNamespace(
+        ac=ac,
+        opt=torch.optim.SGD(ac.parameters(), lr=0.1),
+        buffer=DemoBuffer(obs_dim=3, horizon=2, action_dim=2, capacity=100),
+        starts=Chain([FreshGoals()]),
+    )
+    batch = {"values": torch.zeros(4), "ret": torch.arange(4.0)}
+    rollout = SimpleNamespace(env_steps=8, wall=1.0, sim_wall=0.5, sim_cpu=0.4)
+
+    def end(stage, ret, source="fresh"):
+        e = np.zeros((1, 3))
+        return EpisodeEnd(0, Start(1, source), False, 1, e, e[:, :2], False, ret, stage)
+
+    ends = [end(2, 1.0), end(4, 3.0), end(1, 9.0, source="demo")]  # demo starts: not counted
+    args = ({}, batch, rollout, ends, parts, 16.0, ("a",))
+    staged = ppo_scalars(*args, staged=True)
+    assert staged["train/max_stage"] == 3.0 and staged["train/episode_return"] == 2.0
+    assert "train/max_stage" not in ppo_scalars(*args, staged=False)
+    assert get_suite("aloha/insertion").reward_stages == 4
+    assert get_suite("metaworld/mt10").reward_stages == get_suite("pusht/pusht").reward_stages == 0

@@ -42,7 +42,7 @@ class DiffusionSettings:
     recipe measured on Push-T (the `pusht-dp` preset): an MLP denoiser, DDPM over 30 of the
     100 steps. The UNet is there for larger machines: here its update costs 4-26x the MLP's
     (BENCHMARKS.md, `benchmarks/denoiser_timing.py`), and DDIM-10 scored 0.63 / 0.65 against
-    DDPM-30's 0.88 / 0.83 on the same two Push-T policies."""
+    DDPM-30's 0.88 / 0.83 on the same two 60 000-update Push-T policies."""
 
     denoiser: str = "mlp"
     """"mlp" or "unet" (1-D conv UNet, FiLM)."""
