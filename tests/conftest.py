@@ -29,3 +29,14 @@ def mt10_demos(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("demos") / "mt10_3.h5"
     collect_demos(CollectConfig(env="metaworld/mt10", out=out, episodes_per_task=3, num_workers=2))
     return out
+
+
+@pytest.fixture
+def tiny_unet():
+    """A tiny UNet denoiser sampled by DDIM-10, for the tests that exercise them (the
+    diffusion family's defaults are the MLP and DDPM-30)."""
+    from chunkrl.policies.diffusion import DiffusionSettings
+
+    return DiffusionSettings(
+        denoiser="unet", unet_dims=(16, 32), time_dim=16, sampler="ddim", sample_steps=10
+    )

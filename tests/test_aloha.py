@@ -293,25 +293,17 @@ def test_the_vector_env_reports_which_episode_a_physics_error_cut_off():
         venv.close()
 
 
-def test_diffusion_trains_and_evaluates_on_aloha(cube_demos, tmp_path):
+def test_diffusion_trains_and_evaluates_on_aloha(cube_demos, tmp_path, tiny_unet):
     cfg = BCConfig(
         dataset=cube_demos,
         run=RunConfig(run_dir=tmp_path / "dp", seed=0, num_workers=0),
-        policy=BCPolicyConfig(family="diffusion", chunk_size=8),
+        policy=BCPolicyConfig(family="diffusion", chunk_size=8, diffusion=tiny_unet),
         optim=BCOptimConfig(steps=20, batch_size=16),
         eval=BCEvalConfig(episodes=0),
         log_every=10,
     )
-    d = cfg.policy.diffusion  # the UNet, and DDIM-10 (the defaults are the MLP, DDPM-30)
-    d.denoiser, d.unet_dims, d.time_dim, d.sampler, d.sample_steps = (
-        "unet",
-        (16, 32),
-        16,
-        "ddim",
-        10,
-    )
     policy = load_policy(train_bc(cfg)["policy"]).eval()
-    assert policy.config.obs_dim == 3 * 51
+    assert policy.config.obs_dim == 3 * 51 and policy.config.denoiser == "unet"
     res = evaluate(
         policy,
         "aloha/transfer_cube",

@@ -230,27 +230,22 @@ def test_expert_reaches_the_goal_on_seeded_episodes(pusht_demos):
     assert meta["expert"]["pusht"]["attempts"] <= 4
 
 
-def test_tiny_diffusion_bc_loss_falls_and_evaluates_with_every_steering(pusht_demos, tmp_path):
+def test_tiny_diffusion_bc_loss_falls_and_evaluates_with_every_steering(
+    pusht_demos, tmp_path, tiny_unet
+):
     out, _ = pusht_demos
     cfg = BCConfig(
         dataset=out,
         run=RunConfig(run_dir=tmp_path / "dp", seed=0, num_workers=0),
-        policy=BCPolicyConfig(family="diffusion", chunk_size=8),
+        policy=BCPolicyConfig(family="diffusion", chunk_size=8, diffusion=tiny_unet),
         optim=BCOptimConfig(steps=150, batch_size=64, lr=1e-3),
         eval=BCEvalConfig(episodes=0),
         log_every=50,
     )
-    d = cfg.policy.diffusion  # the UNet, and DDIM-10 (the defaults are the MLP, DDPM-30)
-    d.denoiser, d.unet_dims, d.time_dim, d.sampler, d.sample_steps = (
-        "unet",
-        (16, 32),
-        16,
-        "ddim",
-        10,
-    )
     res = train_bc(cfg)
     policy = load_policy(res["policy"]).eval()
     assert isinstance(policy, DiffusionPolicy) and policy.config.obs_frames == 3
+    assert policy.config.denoiser == "unet"
     assert (tmp_path / "dp" / "loss_curve.png").exists()
     windows = make_chunk_windows(read_episodes(out)[0], 8, frames=3)
     batch = dict(zip(("obs", "actions", "mask"), windows.sample(512, torch.Generator())))
