@@ -9,6 +9,7 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen retune --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen ac-motion --updates 240000 \
         --seeds 0 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen ddim30 --updates 240000 --seeds S
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
@@ -26,6 +27,9 @@ ac-motion: under DDPM-30 on the `--updates` policies, SG 0.1 with adaptive chunk
           AC (tau 0.99) counted: how often it replaces the queue, by the queued action's size
           in normalised units (Push-T's actions are target positions, so the library's cosine
           compares points of the arena, not motions)
+ddim30:   the paper's sampler (DDIM-30, eta 0) on the `--updates` policies: DP, SG+AC at the
+          table's w 0.1 / tau 0.99 and at w 0.25 / tau 0.97, and BID (weak policy sampled
+          the same way), at P = 0, then the three cheap methods at P = 1
 Policies missing under runs/bench/pusht/ are trained first (pusht_sg_ac.py's `train`).
 100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
 are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune: its own file).
@@ -128,6 +132,10 @@ def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
             for m in ("DP", "SG 0.25+AC 0.97")
             for sampler, n in SAMPLERS
         ]
+    if screen == "ddim30":
+        run, sg_ac = f"dp{updates // 1000}k", ("DP", "SG 0.1+AC 0.99", "SG 0.25+AC 0.97")
+        first = [(s, m, "ddim", 30, run, 0.0) for s in seeds for m in (*sg_ac, "BID")]
+        return first + [(s, m, "ddim", 30, run, 1.0) for s in seeds for m in sg_ac]
     if screen == "ac-motion":
         run = f"dp{updates // 1000}k"
         return [(s, m, "ddpm", 30, run, p) for s in seeds for m, p in AC_MOTION]
@@ -214,7 +222,9 @@ def main() -> None:
     torch.set_num_threads(1)
     ap = argparse.ArgumentParser()
     ap.add_argument(
-        "--screen", choices=["sampler", "steering", "updates", "retune", "ac-motion"], required=True
+        "--screen",
+        choices=["sampler", "steering", "updates", "retune", "ac-motion", "ddim30"],
+        required=True,
     )
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
     ap.add_argument(
