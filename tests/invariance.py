@@ -28,7 +28,7 @@ SCALARS = (
 
 def weights_hash(path: Path) -> str:
     """Hash of the tensors' bytes, independent of their names (a rename is no change)."""
-    from chunkrl.policies import load_tensors
+    from chunkrl.core.io import load_tensors
 
     tensors, _ = load_tensors(path)
     digests = sorted(
@@ -40,7 +40,7 @@ def weights_hash(path: Path) -> str:
 def weights_sums(path: Path) -> dict[str, list[float]]:
     """Per tensor name (size, sum, sum of squares): comparable within a tolerance on a CPU
     whose float kernels round otherwise than the recording one's."""
-    from chunkrl.policies import load_tensors
+    from chunkrl.core.io import load_tensors
 
     tensors, _ = load_tensors(path)
     return {

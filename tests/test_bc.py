@@ -5,8 +5,9 @@ import torch
 from chunkrl.algos import BCConfig, RunConfig, train_bc
 from chunkrl.algos.bc import BCEvalConfig, BCOptimConfig, BCPolicyConfig
 from chunkrl.core import ConfigError, EnvError
+from chunkrl.core.io import load_tensors
 from chunkrl.eval import evaluate
-from chunkrl.policies import MLPChunkPolicy, load_policy, load_tensors
+from chunkrl.policies import MLPChunkPolicy, load_policy
 
 SECTIONS = {
     "policy": BCPolicyConfig,
@@ -140,7 +141,7 @@ def test_bc_policy_solves_easy_tasks(mt10_demos, tmp_path):
 
 
 def test_scripted_expert_through_evaluate():
-    from chunkrl.eval import ScriptedPolicy
+    from chunkrl.experts import ScriptedPolicy
 
     res = evaluate(
         ScriptedPolicy("metaworld/mt10"),
@@ -157,7 +158,7 @@ def test_scripted_expert_through_evaluate():
 def test_evaluation_queries_the_policy_on_one_thread_whatever_the_caller_set():
     import torch
 
-    from chunkrl.eval import ScriptedPolicy
+    from chunkrl.experts import ScriptedPolicy
 
     expert, seen = ScriptedPolicy("metaworld/mt10"), set()
 
@@ -186,7 +187,8 @@ def test_evaluation_queries_the_policy_on_one_thread_whatever_the_caller_set():
 def test_evaluation_envs_kept_between_evaluations_give_the_same_episodes():
     """A trainer's evaluations reuse one set of envs: the episodes (goal seed -> length,
     return) must be those of fresh envs, whatever the number of envs per task."""
-    from chunkrl.eval import ScriptedPolicy, eval_venv
+    from chunkrl.eval import eval_venv
+    from chunkrl.experts import ScriptedPolicy
 
     expert, tasks = ScriptedPolicy("metaworld/mt10"), ["drawer-close-v3", "window-open-v3"]
     fresh = evaluate(expert, "metaworld/mt10", 3, tasks=tasks, num_workers=0, progress=False)

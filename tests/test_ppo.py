@@ -20,8 +20,9 @@ from chunkrl.algos.ppo_config import (
 )
 from chunkrl.algos.ppo_setup import _train_env_fns
 from chunkrl.core import ConfigError, TrainingError
+from chunkrl.core.io import load_tensors
 from chunkrl.eval import evaluate
-from chunkrl.policies import load_policy, load_tensors
+from chunkrl.policies import load_policy
 
 
 def _bc(demos, run_dir, steps=150):
@@ -179,8 +180,23 @@ def test_ppo_with_self_bc_improves_weak_policy(weak_bc, tmp_path):
             "epochs": 4,
             "clip": 0.2,
             "gamma": 0.99,
+            "gae_lambda": 0.95,
+            "init_log_std": -1.0,
+            "max_grad_norm": 0.5,
+            "vf_coef": 0.5,
+            "ent_coef": 0.0,
+            "kl_coef": 0.0,
+            "target_kl": None,
+            "trainable": "all",
         },
-        bc={"coef": 0.1, "extra_steps": 0, "batch_size": 256},
+        bc={
+            "coef": 0.1,
+            "extra_steps": 0,
+            "batch_size": 256,
+            "grow": True,
+            "capacity": 600_000,
+            "length_limit": None,
+        },
     )
     s0, s1 = success(weak_bc), success(finetune(cfg)["policy"])
     assert s1 >= s0 + 0.15, (s0, s1)

@@ -17,8 +17,8 @@ from test_ppo import _ppo, weak_bc  # noqa: F401  (weak_bc: the fixture)
 
 from chunkrl.algos import finetune
 from chunkrl.core import EnvError, WorkerDiedError
+from chunkrl.core.io import load_tensors
 from chunkrl.envs import ChunkVecEnv, ResetSpec, task_env_fns
-from chunkrl.policies import load_tensors
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -23,9 +23,10 @@ from chunkrl.algos.rollout import ChunkRolloutCollector
 from chunkrl.algos.starts import Chain, FreshGoals
 from chunkrl.algos.training_state import adamw
 from chunkrl.core import ConfigError
+from chunkrl.core.io import load_tensors
 from chunkrl.data import UNKNOWN_SEED, read_episodes
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
-from chunkrl.policies import ActorCritic, load_actor_critic, load_policy, load_tensors
+from chunkrl.policies import ActorCritic, load_actor_critic, load_policy
 
 log = logging.getLogger(__name__)
 

@@ -3,11 +3,9 @@
 from chunkrl.eval.metrics import bootstrap_ci, shortest_fraction_mean, success_ci, summarize
 from chunkrl.eval.report import markdown_table, summarize_results, write_report
 from chunkrl.eval.rollout import EpisodeResult, eval_venv, evaluate
-from chunkrl.experts import ScriptedPolicy
 
 __all__ = [
     "EpisodeResult",
-    "ScriptedPolicy",
     "bootstrap_ci",
     "success_ci",
     "eval_venv",

@@ -1,6 +1,5 @@
 """Chunk policies (one module per family), the actor-critic wrapper RL trains, checkpoints."""
 
-from chunkrl.core.io import load_tensors, save_tensors
 from chunkrl.policies.act import ACTPolicy, ACTPolicyConfig
 from chunkrl.policies.actor_critic import ActorCritic
 from chunkrl.policies.base import ChunkPolicy, PolicyConfig
@@ -32,8 +31,6 @@ __all__ = [
     "build_policy",
     "load_actor_critic",
     "load_policy",
-    "load_tensors",
     "register_family",
     "save_policy",
-    "save_tensors",
 ]
