@@ -6,6 +6,7 @@ import torch
 from torch import nn
 
 from chunkrl.core import CheckpointError, ConfigError, EnvError, WriteBehind
+from chunkrl.core.io import load_tensors, save_tensors
 from chunkrl.data import Episode, make_chunk_windows
 from chunkrl.policies import (
     FAMILIES,
@@ -18,10 +19,8 @@ from chunkrl.policies import (
     ValueHead,
     load_actor_critic,
     load_policy,
-    load_tensors,
     register_family,
     save_policy,
-    save_tensors,
 )
 
 # MetaWorld's `metaworld_relative` feature spec (what training copies from the suite)

@@ -188,6 +188,7 @@ def test_ppo_with_self_bc_improves_weak_policy(weak_bc, tmp_path):
             "kl_coef": 0.0,
             "target_kl": None,
             "trainable": "all",
+            "chunk": None,
         },
         bc={
             "coef": 0.1,
@@ -196,7 +197,9 @@ def test_ppo_with_self_bc_improves_weak_policy(weak_bc, tmp_path):
             "grow": True,
             "capacity": 600_000,
             "length_limit": None,
+            "enabled": True,
         },
+        starts={"goal_replay": 0.0, "demo_starts": 0.0},
     )
     s0, s1 = success(weak_bc), success(finetune(cfg)["policy"])
     assert s1 >= s0 + 0.15, (s0, s1)
