@@ -8,6 +8,8 @@ from chunkrl.core import ConfigError, EnvError
 from chunkrl.core.io import load_tensors
 from chunkrl.eval import evaluate
 from chunkrl.policies import MLPChunkPolicy, load_policy
+from chunkrl.policies.act import ACTSettings
+from chunkrl.policies.diffusion import DiffusionSettings
 
 SECTIONS = {
     "policy": BCPolicyConfig,
@@ -94,11 +96,53 @@ def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):
     with pytest.raises(ConfigError, match="exists"):
         train_bc(_cfg(mt10_demos, tmp_path / "a", steps=50))
     assert (tmp_path / "a" / "policy.safetensors").read_bytes() == before
-    with pytest.raises(ConfigError, match="lr must be > 0"):
+    with pytest.raises(ConfigError, match="lr must be a finite number > 0"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", lr=0.0))
+    with pytest.raises(ConfigError, match="optim.lr must be a finite number > 0, got inf"):
+        train_bc(_cfg(mt10_demos, tmp_path / "c", lr=float("inf")))
     with pytest.raises(ConfigError, match="loss must be mse or l1, got 'nll'"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", loss="nll"))
     assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize(
+    ("policy", "says"),
+    [
+        (
+            BCPolicyConfig(family="diffusion", diffusion=DiffusionSettings(obs_history=0)),
+            r"^policy.diffusion.obs_history must be >= 1, got 0$",
+        ),
+        (
+            BCPolicyConfig(family="act", act=ACTSettings(d_model=130, heads=4)),
+            r"^policy.act.d_model 130 is not divisible by heads 4$",
+        ),
+    ],
+)
+def test_a_familys_bad_setting_is_named_as_the_cli_spells_it(mt10_demos, tmp_path, policy, says):
+    cfg = _cfg(mt10_demos, tmp_path / "r")
+    cfg.policy = policy
+    with pytest.raises(ConfigError, match=says):
+        train_bc(cfg)
+    assert not (tmp_path / "r").exists()
+
+
+def test_overwrite_deletes_only_a_run_folder_without_the_runs_inputs(mt10_demos, tmp_path):
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "todo.txt").write_text("keep me")
+    with pytest.raises(ConfigError, match="not a chunkrl run folder"):
+        train_bc(_cfg(mt10_demos, notes, steps=5, overwrite=True))
+    assert (notes / "todo.txt").read_text() == "keep me"
+    # a run folder that holds the dataset it trains on
+    inside = tmp_path / "run_with_data"
+    train_bc(_cfg(mt10_demos, inside, steps=5))
+    demos = inside / "demos.h5"
+    demos.write_bytes(mt10_demos.read_bytes())
+    with pytest.raises(ConfigError, match="which holds dataset"):
+        train_bc(_cfg(demos, inside, steps=5, overwrite=True))
+    assert demos.exists()
+    train_bc(_cfg(mt10_demos, inside, steps=5, overwrite=True))  # a plain run folder: replaced
+    assert not demos.exists() and (inside / "policy.safetensors").exists()
 
 
 def test_eval_rejects_mismatched_env(mt10_demos, tmp_path):

@@ -225,7 +225,8 @@ def test_annealed_learning_rates_fall_linearly_to_zero(weak_bc, tmp_path):
 
 def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
     bad = [
-        ({"ppo": {"actor_lr": 0.0}}, "ppo.actor_lr must be > 0"),
+        ({"ppo": {"actor_lr": 0.0}}, "ppo.actor_lr must be a finite number > 0"),
+        ({"ppo": {"critic_lr": float("inf")}}, "ppo.critic_lr must be a finite number > 0"),
         ({"ppo": {"chunk": 5}}, "ppo.chunk 5 exceeds the policy's chunk size 4"),
         ({"env": {"tasks": ("reach-v2",)}}, "not in metaworld/mt10"),
         ({"env": {"episode_steps": 0}}, "env.episode_steps must be >= 1"),

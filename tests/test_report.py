@@ -187,3 +187,15 @@ def test_evaluation_summary_counts_episodes_a_physics_error_cut_off(tmp_path, ca
     episodes = json.loads((tmp_path / "eval" / "results.json").read_text())["episodes"]
     assert [e["physics_error"] for e in episodes] == [False, False, True]
     assert "1 evaluation episodes were cut off by a physics error" in caplog.text
+
+
+def test_results_md_has_a_score_column_only_where_episodes_are_graded(tmp_path):
+    from chunkrl.eval import markdown_table, summarize_results
+
+    binary = summarize_results(_episodes({"reach-v3": [True, False]}))
+    assert "score" not in markdown_table(binary)
+    graded = _episodes({"pusht": [True, False]})
+    graded[1].score = 0.5  # Push-T: the best coverage over 0.95, short of success
+    table = markdown_table(summarize_results(graded))
+    assert "| 95 % CI | score | return |" in table
+    assert "| pusht | 2 | 0.500 | " in table and "| 0.750 | 5.0 |" in table

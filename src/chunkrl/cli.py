@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 import tyro
 
 from chunkrl.core.errors import ChunkRLError, ConfigError, WorkerDiedError
-from chunkrl.core.validation import require_at_least
+from chunkrl.core.validation import check_output_parent, require_at_least
 from chunkrl.steering.methods import SteeringConfig
 
 log = logging.getLogger("chunkrl")
@@ -82,6 +82,24 @@ class EvalConfig(SteeringConfig):
             raise ConfigError("--expert needs --env and --out")
         if "bid" in self.steer and self.bid_weak is None:
             raise ConfigError("--steer bid needs --bid-weak (an earlier, weaker checkpoint)")
+        if self.bid_weak is not None and "bid" not in self.steer:
+            raise ConfigError("--bid-weak is used only with --steer bid")
+        require_at_least(self, ("num_workers",), minimum=0)
+        out = self.out_dir()
+        check_output_parent(out)
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"out {out} is a file; give the path of a folder")
+
+    def out_dir(self) -> Path:
+        """--out, or eval_<method>[_<checkpoint>] in the checkpoint's run folder."""
+        if self.out is not None:
+            return self.out
+        ckpt = self.checkpoint
+        run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
+        method = (self.steer or self.executor).replace("+", "_")
+        # another checkpoint of the same run (checkpoints/policy_<step>) gets its own folder
+        suffix = "" if ckpt.name == "policy.safetensors" else f"_{ckpt.stem}"
+        return run / f"eval_{method}{suffix}"
 
 
 def run_eval(cfg: EvalConfig) -> dict:
@@ -96,6 +114,9 @@ def run_eval(cfg: EvalConfig) -> dict:
         ScriptedPolicy(cfg.env, cfg.expert_fixes) if cfg.expert else load_policy(cfg.checkpoint)
     )
     env = cfg.env or policy.config.env
+    trained_on = getattr(policy.config, "env", "")
+    if not cfg.expert and trained_on and env != trained_on:  # allowed: zero-shot rows do it
+        log.warning("%s was trained on %s; evaluating it on %s", cfg.checkpoint, trained_on, env)
     steering = plan_steering(cfg)
     executor, kwargs = steering.executor or cfg.executor, dict(steering.executor_kwargs)
     if executor == "open_loop":
@@ -136,10 +157,9 @@ def run_eval(cfg: EvalConfig) -> dict:
         progress=cfg.progress,
     )
     method = cfg.steer or executor
-    out = cfg.out or _default_eval_dir(cfg.checkpoint, method.replace("+", "_"))
     return write_report(
         results,
-        out,
+        cfg.out_dir(),
         {
             "title": f"{'scripted expert' if cfg.expert else cfg.checkpoint} on {env} ({method})",
             "checkpoint": str(cfg.checkpoint),
@@ -152,11 +172,6 @@ def run_eval(cfg: EvalConfig) -> dict:
             "episodes_per_task": cfg.episodes,
         },
     )
-
-
-def _default_eval_dir(ckpt: Path, executor: str) -> Path:
-    run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
-    return run / f"eval_{executor}"
 
 
 @dataclass
@@ -315,13 +330,29 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0
     cls, fn, presets = commands[argv[0]]
+    cfg = None
     try:
         cfg = _parse(argv[0], cls, presets, argv[1:])
         fn(cfg)
     except ChunkRLError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"interrupted{_resume_hint(cfg)}", file=sys.stderr)
+        return 130
     return 0
+
+
+def _resume_hint(cfg) -> str:
+    """What an interrupted run left: its last checkpoint, if it got to one."""
+    from chunkrl.algos.training_state import latest_state
+
+    run = getattr(cfg, "run", None)
+    if run is None or not hasattr(run, "run_dir"):
+        return ""
+    if latest_state(run.run_dir) is None:
+        return f" before the first checkpoint of {run.run_dir}"
+    return f"; {run.run_dir} keeps its last checkpoint: rerun with --run.resume to continue"
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -228,9 +229,20 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
         env=meta["env"],
         tasks=tasks,
     )
-    pcfg.validate()
+    try:
+        pcfg.validate()
+    except ConfigError as e:
+        raise ConfigError(_cli_names(str(e), p)) from None
     ObsFeatures(pcfg.obs_features, spec, pcfg.obs_dim)  # checks the spec against the data
     return pcfg
+
+
+def _cli_names(message: str, p: BCPolicyConfig) -> str:
+    """A family's own field as the CLI spells it: policy.d_model -> policy.act.d_model."""
+    if p.family not in _FAMILY_GROUPS:
+        return message
+    names = "|".join(asdict(getattr(p, p.family)))
+    return re.sub(rf"\bpolicy\.({names})\b", rf"policy.{p.family}.\1", message)
 
 
 def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:

@@ -107,7 +107,7 @@ class SelfBCConfig:
     demos: Path | None = None
     """Expert demos for the buffer (default: the dataset recorded in the checkpoint)."""
     max_demos_per_task: int | None = None
-    """First N demos per task (default: what the checkpoint recorded, when --demos is unset)."""
+    """First N demos per task (default: what the checkpoint recorded, when --bc.demos is unset)."""
     grow: bool = True
     """Admit the agent's own successes (False: the fixed expert demos only)."""
     coef: float = 0.1

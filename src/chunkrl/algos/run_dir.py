@@ -11,7 +11,7 @@ from typing import Literal
 
 from chunkrl.algos.training_state import latest_state
 from chunkrl.core import ConfigError, atomic_write_json, read_json
-from chunkrl.core.validation import require_at_least
+from chunkrl.core.validation import check_output_parent, require_at_least
 
 
 @dataclass
@@ -85,10 +85,36 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def check_deletable(run_dir: Path, config: dict) -> None:
+    """`--run.overwrite` deletes only a run folder (one with a config.json) that holds none
+    of the run's own inputs and not the working directory."""
+    if not (run_dir / "config.json").is_file():
+        raise ConfigError(
+            f"run_dir {run_dir} is not a chunkrl run folder (no config.json): "
+            "--run.overwrite deletes only run folders; pick another --run.run-dir"
+        )
+    root = run_dir.resolve()
+    inputs = [("the working directory", Path.cwd())]
+    inputs += [
+        (f"{key} ({value})", Path(value))
+        for key, value in _flatten(config).items()
+        if key != "run.run_dir" and isinstance(value, str) and value and Path(value).exists()
+    ]
+    for what, path in inputs:
+        if path.resolve().is_relative_to(root):
+            raise ConfigError(
+                f"--run.overwrite would delete {run_dir}, which holds {what}; "
+                "pick another --run.run-dir"
+            )
+
+
 def start_run(cfg) -> None:
     """Prepare `cfg.run.run_dir` for a new or resumed run and write `config.json` into it."""
     run_dir: Path = cfg.run.run_dir
     current = json.loads(json.dumps(asdict(cfg), default=str))
+    check_output_parent(run_dir, "run_dir")
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"run_dir {run_dir} is a file; give the path of a folder")
     if cfg.run.resume:
         if latest_state(run_dir) is None:
             raise ConfigError(
@@ -107,6 +133,7 @@ def start_run(cfg) -> None:
             raise ConfigError(
                 f"run_dir {run_dir} exists; pass --run.resume to continue or --run.overwrite"
             )
+        check_deletable(run_dir, current)
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", current)

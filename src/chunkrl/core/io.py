@@ -16,6 +16,11 @@ from chunkrl.core.errors import CheckpointError
 if TYPE_CHECKING:
     import torch
 
+# mkstemp makes 0600 files; written files get the mode open() would give them (read once,
+# here: reading the umask means setting it, which must not race the write-behind thread)
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write `data` to `path` via a temp file in the same folder and `os.replace`."""
@@ -23,6 +28,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -126,6 +132,12 @@ def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    if path.is_dir():
+        hint = path / "policy.safetensors"
+        raise CheckpointError(
+            f"checkpoint {path} is a folder"
+            + (f"; did you mean {hint}?" if hint.exists() else "; give a .safetensors file")
+        )
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = json.loads((f.metadata() or {}).get("chunkrl", "null"))

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
 from chunkrl.core.errors import ConfigError
 
 
@@ -12,16 +15,49 @@ def _name(group: str, name: str) -> str:
 def require_at_least(
     cfg: object, names: tuple[str, ...] | list[str], group: str = "", minimum: float = 1
 ) -> None:
-    """Raise ConfigError for the first field in `names` below `minimum` (or NaN)."""
+    """Raise ConfigError for the first field in `names` below `minimum` (or NaN, or inf)."""
     for name in names:
         value = getattr(cfg, name)
-        if not value >= minimum:
+        if not (value >= minimum and math.isfinite(value)):
             raise ConfigError(f"{_name(group, name)} must be >= {minimum}, got {value}")
 
 
 def require_positive(cfg: object, names: tuple[str, ...] | list[str], group: str = "") -> None:
-    """Raise ConfigError for the first field in `names` that is not > 0."""
+    """Raise ConfigError for the first field in `names` that is not a finite number > 0."""
     for name in names:
         value = getattr(cfg, name)
-        if not value > 0:
-            raise ConfigError(f"{_name(group, name)} must be > 0, got {value}")
+        if not (value > 0 and math.isfinite(value)):
+            raise ConfigError(f"{_name(group, name)} must be a finite number > 0, got {value}")
+
+
+def check_output_parent(path: Path, field: str = "out") -> None:
+    """The nearest existing folder above `path` must be a folder, not a file."""
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"{field} {path}: {parent} is a file, not a folder")
+            return
+
+
+def check_output_file(path: Path, overwrite: bool, field: str = "out") -> None:
+    """A file to write: under a folder, not itself a folder, not replaced unless asked."""
+    check_output_parent(path, field)
+    if path.is_dir():
+        raise ConfigError(f"{field} {path} is a folder; give the path of a file to write")
+    if path.exists() and not overwrite:
+        raise ConfigError(f"{field} {path} exists; pass --overwrite to replace it")
+
+
+def check_output_folder(path: Path, overwrite: bool, marker: str, what: str, field: str = "out"):
+    """A folder to write: not a file; a non-empty one is replaced only when asked and only
+    when it is one of ours (it holds `marker`), so --overwrite cannot delete anything else."""
+    check_output_parent(path, field)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{field} {path} is a file; give the path of a folder to write")
+    if path.exists() and any(path.iterdir()):
+        if not overwrite:
+            raise ConfigError(f"{field} {path} exists; pass --overwrite to replace it")
+        if not (path / marker).exists():
+            raise ConfigError(
+                f"{field} {path} is not {what} (no {marker}): --overwrite replaces only {what}"
+            )

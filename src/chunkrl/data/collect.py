@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,9 +12,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from chunkrl.core.errors import ConfigError
+from chunkrl.core.errors import ConfigError, DatasetError
 from chunkrl.core.seeding import EVAL_SEED_BASE
-from chunkrl.core.validation import require_at_least
+from chunkrl.core.validation import check_output_file, require_at_least
 from chunkrl.data.episodes import Episode
 from chunkrl.data.hdf5 import write_episodes
 from chunkrl.envs import get_suite, make_env
@@ -70,8 +71,7 @@ class CollectConfig:
             raise ConfigError(
                 f"seed range up to {last} overlaps evaluation seeds (>= {EVAL_SEED_BASE})"
             )
-        if self.out.exists() and not self.overwrite:
-            raise ConfigError(f"out {self.out} exists; pass --overwrite to replace it")
+        check_output_file(self.out, self.overwrite)
 
 
 def _collect_task(args) -> tuple[list[Episode], int]:
@@ -123,6 +123,12 @@ def _collect_task(args) -> tuple[list[Episode], int]:
     return kept, attempts
 
 
+def _ignore_interrupts() -> None:
+    """In a collecting worker: Ctrl-C is the parent's to handle (one line, not a traceback
+    per worker)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def collect_demos(cfg: CollectConfig) -> dict:
     """Run the scripted expert on every task of `cfg.env`; write successes to `cfg.out`.
 
@@ -145,7 +151,9 @@ def collect_demos(cfg: CollectConfig) -> dict:
     results = []
     bar = tqdm(total=len(jobs), desc=f"collect {cfg.env}", unit="task")
     if cfg.num_workers > 0 and len(jobs) > 1:
-        with mp.get_context("fork").Pool(min(cfg.num_workers, len(jobs))) as pool:
+        with mp.get_context("fork").Pool(
+            min(cfg.num_workers, len(jobs)), initializer=_ignore_interrupts
+        ) as pool:
             for r in pool.imap(_collect_task, jobs):
                 results.append(r)
                 bar.update()
@@ -169,6 +177,12 @@ def collect_demos(cfg: CollectConfig) -> dict:
         }
         if len(kept) < cfg.episodes_per_task:
             log.warning("%s: only %d/%d successful demos", task, len(kept), cfg.episodes_per_task)
+    empty = [t for t, v in per_task.items() if v["kept"] == 0]
+    if empty:  # a dataset without a task would train a policy that never saw it
+        raise DatasetError(
+            f"the expert succeeded in none of its attempts on {', '.join(empty)} "
+            f"(max_steps {max_steps}); nothing written to {cfg.out}"
+        )
     env_args = {
         "env": cfg.env,
         "tasks": list(suite.tasks),

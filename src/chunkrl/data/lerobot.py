@@ -44,6 +44,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from chunkrl.core.errors import ConfigError, DatasetError
+from chunkrl.core.validation import check_output_file, check_output_folder
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 from chunkrl.data.hdf5 import FORMAT_VERSION, _check_finite, read_episodes, write_episodes
 
@@ -575,10 +576,10 @@ class ExportConfig:
             raise ConfigError(f"fps must be >= 1, got {self.fps}")
         if self.out.resolve() == self.dataset.resolve():
             raise ConfigError(f"out {self.out} is the dataset being read; write elsewhere")
-        if self.out.exists() and not self.overwrite:
-            raise ConfigError(f"out {self.out} exists; pass --overwrite to replace it")
-        if self.format == "hdf5" and self.out.is_dir():
-            raise ConfigError(f"out {self.out} is a folder; --format hdf5 writes a file")
+        if self.format == "hdf5":
+            check_output_file(self.out, self.overwrite)
+        else:
+            check_output_folder(self.out, self.overwrite, "meta/info.json", "a LeRobot dataset")
 
 
 def export_dataset(cfg: ExportConfig) -> dict[str, Any]:

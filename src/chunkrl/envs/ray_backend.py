@@ -36,7 +36,12 @@ def ensure_ray(address: str | None) -> None:
         return
     kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
     if address:
-        ray.init(address=address, **kwargs)
+        try:
+            ray.init(address=address, **kwargs)
+        except (ConnectionError, TimeoutError) as e:
+            raise EnvError(
+                f"ray_address {address!r}: no Ray cluster reachable there ({e})"
+            ) from None
     else:
         # the object store is for chunk replies (kilobytes): keep it small on a laptop
         ray.init(object_store_memory=256 * 2**20, **kwargs)

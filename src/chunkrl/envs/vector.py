@@ -271,6 +271,8 @@ class _EnvGroup:
 
 
 def _worker(conn, env_fns, gamma, autoreset):
+    # Ctrl-C reaches the whole process group: the parent handles it and closes the workers
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         group = _EnvGroup(env_fns, gamma, autoreset)
         conn.send(("ok", None))

@@ -49,16 +49,21 @@ def _summ(rs: list[EpisodeResult]) -> dict:
 
 
 def markdown_table(summary: dict, title: str | None = None) -> str:
+    """Per-task rows and the mean; a score column where the suite grades episodes (Push-T)."""
     rows = list(summary["tasks"].items()) + [("**mean**", summary["mean"])]
+    graded = any(m.get("score", m["success"]) != m["success"] for _, m in rows)
+    score_head, score_rule = (" score |", "---|") if graded else ("", "")
     lines = [f"### {title}", ""] if title else []
     lines += [
-        "| task | episodes | success | 95 % CI | return | len (succ.) | len p10 | shortest-10 % |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| task | episodes | success | 95 % CI |{score_head} return | len (succ.) | len p10 "
+        "| shortest-10 % |",
+        f"|---|---|---|---|{score_rule}---|---|---|---|",
     ]
     for name, m in rows:
         lo, hi = m["success_ci95"]
+        score = f" {_f(m.get('score'))} |" if graded else ""
         lines.append(
-            f"| {name} | {m['episodes']} | {m['success']:.3f} | {_f(lo)}–{_f(hi)} | "
+            f"| {name} | {m['episodes']} | {m['success']:.3f} | {_f(lo)}–{_f(hi)} |{score} "
             f"{m['return']:.1f} | {_f(m['length_success'], 1)} | {_f(m['length_p10'], 1)} | "
             f"{_f(m['length_shortest10_mean'], 1)} |"
         )

@@ -88,7 +88,8 @@ class DiffusionPolicyConfig(PolicyConfig, DiffusionSettings):
             )
         if self.sampler not in ("ddim", "ddpm"):
             raise ConfigError(f"policy.sampler must be 'ddim' or 'ddpm', got {self.sampler!r}")
-        if self.obs_history < 1 or self.obs_frames != self.obs_history + 1:
+        require_at_least(self, ("obs_history",), "policy")
+        if self.obs_frames != self.obs_history + 1:
             raise ConfigError(
                 f"policy.obs_frames must be obs_history + 1 = {self.obs_history + 1} (the "
                 f"extra frame is self-guidance's past condition), got {self.obs_frames}"

@@ -32,6 +32,13 @@ class BIDSource:
             raise ConfigError(f"BID needs at least 2 samples, got {samples}")
         if weak.config.chunk_size != policy.config.chunk_size:
             raise ConfigError("BID: the weak policy must predict chunks of the same size")
+        for name in ("obs_dim", "action_dim", "obs_frames"):
+            if getattr(weak.config, name) != getattr(policy.config, name):
+                raise ConfigError(
+                    f"BID: the weak policy's {name} {getattr(weak.config, name)} differs from "
+                    f"the policy's {getattr(policy.config, name)} (--bid-weak is another "
+                    "checkpoint of the same run)"
+                )
         self.policy, self.weak, self.n, self.rho = policy, weak, int(samples), float(rho)
 
     @property

@@ -1,0 +1,133 @@
+"""Where the commands write: nothing a user has is replaced or deleted unasked, a path that
+cannot be written is one line before any work, and Ctrl-C is one line too."""
+
+import os
+import shutil
+import stat
+from pathlib import Path
+
+import pytest
+
+import chunkrl.cli as cli
+from chunkrl.cli import main
+from chunkrl.core.io import atomic_write_bytes
+from chunkrl.policies import load_policy, save_policy
+
+DATA = Path(__file__).parent / "data"
+DEMOS = DATA / "mt10_2.h5"
+BC = DATA / "bc_tiny.safetensors"
+
+
+def _one_line_error(capsys, rc, code: int = 2) -> str:
+    err = capsys.readouterr().err.strip()
+    assert rc == code and len(err.splitlines()) == 1, err
+    return err
+
+
+def test_written_files_get_the_mode_open_would_give_them(tmp_path):
+    # a temp file is made 0600; the renamed result must be readable as any other file is
+    umask = os.umask(0)
+    os.umask(umask)
+    atomic_write_bytes(tmp_path / "a.json", b"{}")
+    assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o666 & ~umask != 0o600
+
+
+def test_eval_writes_each_checkpoint_of_a_run_to_its_own_folder(tmp_path, caplog):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    policy = load_policy(BC)
+    policy.config.env = "metaworld/mt10-elsewhere"  # as if trained on another suite
+    save_policy(policy, run / "policy.safetensors")
+    shutil.copy(BC, run / "checkpoints" / "policy_0000010.safetensors")
+    args = ["--env", "metaworld/mt10", "--tasks", "reach-v3", "--episodes", "1", "--no-progress"]
+    assert main(["eval", "--checkpoint", str(run / "policy.safetensors"), *args]) == 0
+    early = run / "checkpoints" / "policy_0000010.safetensors"
+    assert main(["eval", "--checkpoint", str(early), *args]) == 0
+    assert (run / "eval_open_loop" / "results.json").exists()
+    assert (run / "eval_open_loop_policy_0000010" / "results.json").exists()
+    # evaluating a policy on another env than its own is allowed (zero-shot rows), and said
+    said = [r.getMessage() for r in caplog.records if "was trained on" in r.getMessage()]
+    assert len(said) == 1, said  # the early checkpoint is the policy's own, on its own env
+    assert said[0].endswith("trained on metaworld/mt10-elsewhere; evaluating it on metaworld/mt10")
+
+
+def test_unwritable_or_wrong_paths_are_one_line_before_any_work(tmp_path, capsys):
+    a_file = tmp_path / "demos.h5"
+    shutil.copy(DEMOS, a_file)
+    rc = main(["collect", "--env", "metaworld/reach-v3", "--out", str(a_file / "x.h5")])
+    assert "is a file, not a folder" in _one_line_error(capsys, rc)
+    rc = main(["collect", "--env", "metaworld/reach-v3", "--out", str(tmp_path), "--overwrite"])
+    assert "is a folder; give the path of a file" in _one_line_error(capsys, rc)
+    rc = main(["train", "--dataset", str(DEMOS), "--run.run-dir", str(a_file / "run")])
+    assert "is a file, not a folder" in _one_line_error(capsys, rc)
+    rc = main(["train", "--dataset", str(DEMOS), "--run.run-dir", str(a_file)])
+    assert "is a file; give the path of a folder" in _one_line_error(capsys, rc)
+    rc = main(["eval", "--checkpoint", str(BC), "--out", str(a_file)])
+    assert "is a file; give the path of a folder" in _one_line_error(capsys, rc)
+    rc = main(["eval", "--checkpoint", str(tmp_path)])
+    assert f"checkpoint {tmp_path} is a folder" in _one_line_error(capsys, rc)
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(BC, run / "policy.safetensors")
+    rc = main(["eval", "--checkpoint", str(run)])
+    assert f"did you mean {run / 'policy.safetensors'}?" in _one_line_error(capsys, rc)
+    rc = main(["eval", "--checkpoint", str(BC), "--num-workers", "-2"])
+    assert "num_workers must be >= 0" in _one_line_error(capsys, rc)
+    assert a_file.read_bytes() == DEMOS.read_bytes()
+
+
+def test_export_overwrite_replaces_only_a_lerobot_dataset(tmp_path, capsys):
+    mine = tmp_path / "my_run"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    args = ["export", "--dataset", str(DEMOS), "--out", str(mine), "--overwrite"]
+    rc = main(args)
+    assert "is not a LeRobot dataset (no meta/info.json)" in _one_line_error(capsys, rc)
+    assert (mine / "notes.txt").read_text() == "keep me"
+    out = tmp_path / "lerobot"
+    assert main(["export", "--dataset", str(DEMOS), "--out", str(out)]) == 0
+    assert main(["export", "--dataset", str(DEMOS), "--out", str(out), "--overwrite"]) == 0
+
+
+def test_collect_that_keeps_no_demo_of_a_task_fails_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "none.h5"
+    args = ["collect", "--env", "metaworld/reach-v3", "--max-steps", "3", "--out", str(out)]
+    rc = main([*args, "--episodes-per-task", "1", "--max-attempts-factor", "1"])
+    last = capsys.readouterr().err.strip().splitlines()[-1]  # after collect's progress bar
+    assert rc == 2 and "succeeded in none of its attempts on reach-v3" in last
+    assert not out.exists()
+
+
+def test_ctrl_c_is_one_line_that_says_how_to_resume(monkeypatch, capsys, tmp_path):
+    def interrupted(cfg):
+        raise KeyboardInterrupt
+
+    commands = cli._commands()
+    monkeypatch.setattr(
+        cli, "_commands", lambda: {k: (c, interrupted, p) for k, (c, _, p) in commands.items()}
+    )
+    run = tmp_path / "run"
+    rc = main(["finetune", "--init", str(BC), "--run.run-dir", str(run)])
+    said = _one_line_error(capsys, rc, code=130)
+    assert said == f"interrupted before the first checkpoint of {run}"
+    (run / "checkpoints").mkdir(parents=True)
+    shutil.copy(BC, run / "checkpoints" / "last_state.safetensors")
+    rc = main(["finetune", "--init", str(BC), "--run.run-dir", str(run)])
+    assert "keeps its last checkpoint: rerun with --run.resume" in _one_line_error(capsys, rc, 130)
+    rc = main(["collect", "--env", "metaworld/reach-v3"])
+    assert _one_line_error(capsys, rc, code=130) == "interrupted"
+
+
+def test_a_ray_address_with_no_cluster_is_one_line(monkeypatch):
+    import ray
+
+    from chunkrl.core.errors import EnvError
+    from chunkrl.envs.ray_backend import ensure_ray
+
+    def no_cluster(**kwargs):
+        raise ConnectionError("Could not find any running Ray instance")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", no_cluster)
+    with pytest.raises(EnvError, match="ray_address '10.0.0.1:6379': no Ray cluster reachable"):
+        ensure_ray("10.0.0.1:6379")
