@@ -245,3 +245,50 @@ def test_noisy_collection_stores_clean_labels_and_what_ran(tmp_path):
     assert not np.allclose(noisy[0].obs[5:10], clean[0].obs[5:10])
     with pytest.raises(Exception, match="action_noise must be in"):
         CollectConfig(out=tmp_path / "x.h5", action_noise=-0.1).validate()
+
+
+def test_a_killed_collect_resumes_to_the_demos_an_uninterrupted_one_writes(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from chunkrl.core import ConfigError
+    from chunkrl.data import collect
+    from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
+
+    cfg = CollectConfig(
+        env="metaworld/reach-v3",
+        out=tmp_path / "through.h5",
+        episodes_per_task=4,
+        num_workers=0,
+        action_noise=0.1,  # the noise stream must continue where it stopped, too
+    )
+    collect_demos(cfg)
+    through, _ = read_episodes(cfg.out)
+    monkeypatch.setattr(collect, "SAVE_EVERY_S", 0.0)
+    real, calls = collect._attempt, []
+
+    def killed_at_the_third(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(collect, "_attempt", killed_at_the_third)
+    out = tmp_path / "killed.h5"
+    with pytest.raises(KeyboardInterrupt):
+        collect_demos(replace(cfg, out=out))
+    assert not out.exists() and (partial_dir(out) / "reach-v3_0.h5").exists()
+    monkeypatch.setattr(collect, "_attempt", real)
+    with pytest.raises(ConfigError, match="was interrupted .* pass --resume"):
+        collect_demos(replace(cfg, out=out))
+    with pytest.raises(ConfigError, match="other settings .*: action_noise, seed$"):
+        collect_demos(replace(cfg, out=out, resume=True, seed=7, action_noise=0.2))
+    collect_demos(replace(cfg, out=out, resume=True))
+    resumed, _ = read_episodes(out)
+    assert [e.seed for e in resumed] == [e.seed for e in through]
+    for a, b in zip(resumed, through):
+        assert np.array_equal(a.obs, b.obs) and np.array_equal(
+            a.executed_actions, b.executed_actions
+        )
+    assert not partial_dir(out).exists()
+    with pytest.raises(ConfigError, match="--resume: no interrupted collect"):
+        collect_demos(replace(cfg, out=tmp_path / "new.h5", resume=True))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import shutil
 import signal
 import time
 from dataclasses import dataclass
@@ -13,10 +14,11 @@ import numpy as np
 from tqdm import tqdm
 
 from chunkrl.core.errors import ConfigError, DatasetError
+from chunkrl.core.io import atomic_write_json, read_json
 from chunkrl.core.seeding import EVAL_SEED_BASE
 from chunkrl.core.validation import check_output_file, require_at_least
 from chunkrl.data.episodes import Episode
-from chunkrl.data.hdf5 import write_episodes
+from chunkrl.data.hdf5 import read_episodes, write_episodes
 from chunkrl.envs import get_suite, make_env
 from chunkrl.experts import make_expert
 
@@ -51,7 +53,10 @@ class CollectConfig:
     then show how to recover from small deviations, which a policy trained on noise-free
     demos never sees. 0: noise-free. The executed actions are stored as `executed_actions`."""
     overwrite: bool = False
-    """Replace `out` if it exists."""
+    """Replace `out` if it exists (and forget an interrupted collect into it)."""
+    resume: bool = False
+    """Continue an interrupted collect into `out` (the same flags; the demos it had are kept
+    in `.<out name>.partial/` beside it)."""
 
     def validate(self) -> None:
         if self.episodes_per_task < 1:
@@ -72,55 +77,157 @@ class CollectConfig:
                 f"seed range up to {last} overlaps evaluation seeds (>= {EVAL_SEED_BASE})"
             )
         check_output_file(self.out, self.overwrite)
-
-
-def _collect_task(args) -> tuple[list[Episode], int]:
-    env_name, task, n, max_steps, seed, max_attempts, fixes, noise, shard, shards = args
-    env = make_env(env_name, task=task, max_episode_steps=max_steps)
-    expert = make_expert(env_name, task, fixes)
-    # one noise stream per (seed, task), independent of worker scheduling
-    rng = np.random.default_rng([seed, env.task_index])
-    kept, attempts = [], 0
-    while len(kept) < n and attempts < max_attempts:
-        goal_seed = seed + shard + shards * attempts  # shards interleave one task's seeds
-        attempts += 1
-        obs, _ = env.reset(seed=goal_seed)
-        if hasattr(expert, "reset"):  # experts that plan per episode (ALOHA, Push-T)
-            expert.reset(goal_seed)
-        obs_l, act_l, exe_l, rew_l, done_l = [], [], [], [], []
-        success = False
-        for _ in range(max_steps):
-            action = expert.act(obs)
-            executed = action
-            if noise > 0:
-                executed = action + rng.normal(0.0, noise, action.shape).astype(np.float32)
-                executed = np.clip(executed, env.action_space.low, env.action_space.high)
-            obs_l.append(obs)
-            act_l.append(action)
-            exe_l.append(executed)
-            obs, r, term, trunc, info = env.step(executed)
-            rew_l.append(r)
-            done_l.append(term)
-            if info["success"]:
-                success = True
-            if term or trunc:
-                break
-        if success:
-            kept.append(
-                Episode(
-                    obs=np.stack(obs_l),
-                    actions=np.stack(act_l),
-                    rewards=np.asarray(rew_l, np.float32),
-                    dones=np.asarray(done_l),
-                    task=task,
-                    task_index=env.task_index,
-                    seed=goal_seed,
-                    success=True,
-                    executed_actions=np.stack(exe_l) if noise > 0 else None,
-                )
+        partial = partial_dir(self.out)
+        if self.resume and not (partial / "settings.json").exists():
+            raise ConfigError(f"--resume: no interrupted collect into {self.out} ({partial})")
+        if partial.exists() and not (self.resume or self.overwrite):
+            raise ConfigError(
+                f"a collect into {self.out} was interrupted ({partial} keeps its demos): pass "
+                "--resume to continue it or --overwrite to start again"
             )
+
+
+SAVE_EVERY_S = 5.0
+"""How often a collecting job saves its demos so far to the partial folder (seconds)."""
+
+
+@dataclass(frozen=True)
+class _Job:
+    """One task (or one shard of a single-task suite's seeds) for one worker."""
+
+    env: str
+    task: str
+    n: int
+    max_steps: int
+    seed: int
+    max_attempts: int
+    fixes: bool
+    noise: float
+    shard: int
+    shards: int
+    partial: Path
+
+    @property
+    def name(self) -> str:
+        return f"{self.task}_{self.shard}"
+
+
+def _collect_task(job: _Job) -> tuple[list[Episode], int]:
+    """Attempts until `job.n` successes or `job.max_attempts`, from where a killed collect
+    left the job (its saved demos, attempt count and noise stream), saving as it goes."""
+    env = make_env(job.env, task=job.task, max_episode_steps=job.max_steps)
+    expert = make_expert(job.env, job.task, job.fixes)
+    # one noise stream per (seed, task), independent of worker scheduling
+    rng = np.random.default_rng([job.seed, env.task_index])
+    kept, attempts, done = _load_job(job, rng)
+    saved = time.perf_counter()
+    while not done and len(kept) < job.n and attempts < job.max_attempts:
+        goal_seed = job.seed + job.shard + job.shards * attempts  # shards interleave seeds
+        attempts += 1
+        episode = _attempt(env, expert, job, goal_seed, rng)
+        if episode is not None:
+            kept.append(episode)
+        if time.perf_counter() - saved >= SAVE_EVERY_S:
+            _save_job(job, kept, attempts, rng, done=False)
+            saved = time.perf_counter()
+    if not done:
+        _save_job(job, kept, attempts, rng, done=True)
     env.close()
     return kept, attempts
+
+
+def _attempt(env, expert, job: _Job, goal_seed: int, rng) -> Episode | None:
+    """One expert episode; the episode if it succeeded within `job.max_steps`."""
+    obs, _ = env.reset(seed=goal_seed)
+    if hasattr(expert, "reset"):  # experts that plan per episode (ALOHA, Push-T)
+        expert.reset(goal_seed)
+    obs_l, act_l, exe_l, rew_l, done_l = [], [], [], [], []
+    success = False
+    for _ in range(job.max_steps):
+        action = expert.act(obs)
+        executed = action
+        if job.noise > 0:
+            executed = action + rng.normal(0.0, job.noise, action.shape).astype(np.float32)
+            executed = np.clip(executed, env.action_space.low, env.action_space.high)
+        obs_l.append(obs)
+        act_l.append(action)
+        exe_l.append(executed)
+        obs, r, term, trunc, info = env.step(executed)
+        rew_l.append(r)
+        done_l.append(term)
+        if info["success"]:
+            success = True
+        if term or trunc:
+            break
+    if not success:
+        return None
+    return Episode(
+        obs=np.stack(obs_l),
+        actions=np.stack(act_l),
+        rewards=np.asarray(rew_l, np.float32),
+        dones=np.asarray(done_l),
+        task=job.task,
+        task_index=env.task_index,
+        seed=goal_seed,
+        success=True,
+        executed_actions=np.stack(exe_l) if job.noise > 0 else None,
+    )
+
+
+def _save_job(job: _Job, kept: list[Episode], attempts: int, rng, done: bool) -> None:
+    """The demos first, then the state that says how many of them count (a kill between
+    the two leaves an older state, which names fewer demos)."""
+    if kept:
+        layout = {"env": job.env, "tasks": list(get_suite(job.env).tasks)}
+        write_episodes(job.partial / f"{job.name}.h5", kept, layout)
+    state = {"kept": len(kept), "attempts": attempts, "rng": rng.bit_generator.state}
+    atomic_write_json(job.partial / f"{job.name}.json", {**state, "done": done})
+
+
+def _load_job(job: _Job, rng) -> tuple[list[Episode], int, bool]:
+    path = job.partial / f"{job.name}.json"
+    if not path.exists():
+        return [], 0, False
+    state = read_json(path)
+    kept = (
+        read_episodes(job.partial / f"{job.name}.h5")[0][: state["kept"]] if state["kept"] else []
+    )
+    rng.bit_generator.state = state["rng"]
+    return kept, state["attempts"], state["done"]
+
+
+def partial_dir(out: Path) -> Path:
+    """Where a collect into `out` keeps its demos until `out` is written."""
+    return out.with_name(f".{out.name}.partial")
+
+
+def _open_partial(cfg: CollectConfig, max_steps: int, shards: int) -> tuple[Path, int]:
+    """A fresh partial folder, or with `resume` the interrupted one (its shard count: the
+    seeds a shard draws depend on it); its settings must be this collect's."""
+    partial = partial_dir(cfg.out)
+    settings = {
+        "env": cfg.env,
+        "episodes_per_task": cfg.episodes_per_task,
+        "max_steps": max_steps,
+        "seed": cfg.seed,
+        "max_attempts_factor": cfg.max_attempts_factor,
+        "expert_fixes": cfg.expert_fixes,
+        "action_noise": cfg.action_noise,
+    }
+    if cfg.resume:
+        saved = read_json(partial / "settings.json")
+        changed = sorted(k for k in settings if saved.get(k) != settings[k])
+        if changed:
+            raise ConfigError(
+                f"--resume with other settings than the interrupted collect into {cfg.out}: "
+                f"{', '.join(changed)}"
+            )
+        log.info("resuming the collect into %s from %s", cfg.out, partial)
+        return partial, int(saved["shards"])
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    atomic_write_json(partial / "settings.json", {**settings, "shards": shards})
+    return partial, shards
 
 
 def _ignore_interrupts() -> None:
@@ -129,24 +236,43 @@ def _ignore_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _jobs(cfg: CollectConfig, tasks, max_steps: int, shards: int, partial: Path) -> list[_Job]:
+    n, f = cfg.episodes_per_task, cfg.max_attempts_factor
+    quota = [n // shards + (w < n % shards) for w in range(shards)]
+    return [
+        _Job(
+            env=cfg.env,
+            task=t,
+            n=q,
+            max_steps=max_steps,
+            seed=cfg.seed,
+            max_attempts=f * q,
+            fixes=cfg.expert_fixes,
+            noise=cfg.action_noise,
+            shard=w,
+            shards=shards,
+            partial=partial,
+        )
+        for t in tasks
+        for w, q in enumerate(quota)
+        if q > 0
+    ]
+
+
 def collect_demos(cfg: CollectConfig) -> dict:
     """Run the scripted expert on every task of `cfg.env`; write successes to `cfg.out`.
 
-    Returns a summary with the expert's per-task success rate (successes / attempts).
+    Returns a summary with the expert's per-task success rate (successes / attempts). Demos
+    so far are kept in a partial folder beside `out` until it is written, so a killed
+    collect continues with `resume` and ends with the same file as one that ran through.
     """
     cfg.validate()
     suite = get_suite(cfg.env)
     max_steps = cfg.max_steps or suite.demo_max_steps or suite.max_episode_steps
     # one job per task; a single-task suite splits its task into one shard per worker
     shards = max(1, cfg.num_workers) if len(suite.tasks) == 1 else 1
-    n, f = cfg.episodes_per_task, cfg.max_attempts_factor
-    quota = [n // shards + (w < n % shards) for w in range(shards)]
-    jobs = [
-        (cfg.env, t, q, max_steps, cfg.seed, f * q, cfg.expert_fixes, cfg.action_noise, w, shards)
-        for t in suite.tasks
-        for w, q in enumerate(quota)
-        if q > 0
-    ]
+    partial, shards = _open_partial(cfg, max_steps, shards)
+    jobs = _jobs(cfg, suite.tasks, max_steps, shards, partial)
     t0 = time.perf_counter()
     results = []
     bar = tqdm(total=len(jobs), desc=f"collect {cfg.env}", unit="task")
@@ -165,7 +291,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
     seconds = time.perf_counter() - t0
     episodes, per_task = [], {}
     for task in suite.tasks:
-        parts = [r for job, r in zip(jobs, results) if job[1] == task]
+        parts = [r for job, r in zip(jobs, results) if job.task == task]
         kept = sorted((e for k, _ in parts for e in k), key=lambda e: e.seed)
         attempts = sum(a for _, a in parts)
         episodes.extend(kept)
@@ -179,6 +305,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
             log.warning("%s: only %d/%d successful demos", task, len(kept), cfg.episodes_per_task)
     empty = [t for t, v in per_task.items() if v["kept"] == 0]
     if empty:  # a dataset without a task would train a policy that never saw it
+        shutil.rmtree(partial)  # every job ran to its end: nothing to resume
         raise DatasetError(
             f"the expert succeeded in none of its attempts on {', '.join(empty)} "
             f"(max_steps {max_steps}); nothing written to {cfg.out}"
@@ -195,6 +322,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
         "collect_seconds": seconds,
     }
     write_episodes(cfg.out, episodes, env_args)
+    shutil.rmtree(partial)
     total_kept = sum(v["kept"] for v in per_task.values())
     total_att = sum(v["attempts"] for v in per_task.values())
     return {
