@@ -367,7 +367,15 @@ def read_tb_scalars(tb_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(tb_dir), size_guidance={"scalars": 0})  # 0: keep every point
-    acc.Reload()
+    # a resumed run re-logs the steps after its last checkpoint: TensorBoard drops the
+    # first copies, as it should, with a warning that reads like damage
+    tb_log = logging.getLogger("tensorboard")
+    level = tb_log.level
+    tb_log.setLevel(logging.ERROR)
+    try:
+        acc.Reload()
+    finally:
+        tb_log.setLevel(level)
     out = {}
     for tag in acc.Tags().get("scalars", []):
         events = acc.Scalars(tag)
