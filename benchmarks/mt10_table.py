@@ -29,7 +29,7 @@ import numpy as np
 from rows_file import upsert_row
 
 from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
-from chunkrl.data.collect import CollectConfig, collect_demos
+from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
 from chunkrl.eval.metrics import pooled_success_ci
 
 ROOT = Path("runs/bench")
@@ -184,7 +184,9 @@ def main() -> None:
     if args.preset is None:
         ap.error("give --preset (or --table)")
     if not DEMOS.exists():
-        collect_demos(CollectConfig(out=DEMOS, episodes_per_task=10))
+        collect_demos(
+            CollectConfig(out=DEMOS, episodes_per_task=10, resume=partial_dir(DEMOS).exists())
+        )
     for seed in args.seeds:
         store(run(args.preset, args.ablation, seed))
 

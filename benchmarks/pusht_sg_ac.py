@@ -34,7 +34,7 @@ import torch
 from rows_file import upsert_row
 
 from chunkrl.algos import BC_PRESETS, train_bc
-from chunkrl.data.collect import CollectConfig, collect_demos
+from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results, write_report
 from chunkrl.policies import load_policy
@@ -70,7 +70,14 @@ STATIC = {
 
 def demos() -> Path:
     if not DEMOS.exists():
-        collect_demos(CollectConfig(env="pusht/pusht", out=DEMOS, episodes_per_task=500))
+        collect_demos(
+            CollectConfig(
+                env="pusht/pusht",
+                out=DEMOS,
+                episodes_per_task=500,
+                resume=partial_dir(DEMOS).exists(),
+            )
+        )
     return DEMOS
 
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 from chunkrl.algos import BC_PRESETS, train_bc
-from chunkrl.data.collect import CollectConfig, collect_demos
+from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results
 from chunkrl.policies import load_policy
@@ -77,7 +77,14 @@ def diffusion_on_push() -> Path:
     --preset pusht-dp --optim.steps 20000` on those demos (both reused if they exist)."""
     demos, run_dir = ROOT / "push_100.h5", ROOT / "dp_push_seed0"
     if not demos.exists():
-        collect_demos(CollectConfig(env="metaworld/push-v3", out=demos, episodes_per_task=100))
+        collect_demos(
+            CollectConfig(
+                env="metaworld/push-v3",
+                out=demos,
+                episodes_per_task=100,
+                resume=partial_dir(demos).exists(),
+            )
+        )
     if not (run_dir / "policy.safetensors").exists():
         cfg = copy.deepcopy(BC_PRESETS["pusht-dp"])
         cfg.dataset = demos

@@ -100,6 +100,9 @@ def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):
         train_bc(_cfg(mt10_demos, tmp_path / "c", lr=0.0))
     with pytest.raises(ConfigError, match="optim.lr must be a finite number > 0, got inf"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", lr=float("inf")))
+    with pytest.raises(ConfigError, match=r"optim.grad_clip must be a number > 0 \(inf: no"):
+        train_bc(_cfg(mt10_demos, tmp_path / "c", grad_clip=float("nan")))
+    train_bc(_cfg(mt10_demos, tmp_path / "noclip", steps=5, grad_clip=float("inf")))  # no clip
     with pytest.raises(ConfigError, match="loss must be mse or l1, got 'nll'"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", loss="nll"))
     assert not (tmp_path / "c").exists()
@@ -130,6 +133,9 @@ def test_overwrite_deletes_only_a_run_folder_without_the_runs_inputs(mt10_demos,
     notes = tmp_path / "notes"
     notes.mkdir()
     (notes / "todo.txt").write_text("keep me")
+    with pytest.raises(ConfigError, match="not a chunkrl run folder"):
+        train_bc(_cfg(mt10_demos, notes, steps=5, overwrite=True))
+    (notes / "config.json").write_text('{"model_type": "bert"}')  # another tool's folder
     with pytest.raises(ConfigError, match="not a chunkrl run folder"):
         train_bc(_cfg(mt10_demos, notes, steps=5, overwrite=True))
     assert (notes / "todo.txt").read_text() == "keep me"

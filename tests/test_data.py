@@ -292,3 +292,55 @@ def test_a_killed_collect_resumes_to_the_demos_an_uninterrupted_one_writes(tmp_p
     assert not partial_dir(out).exists()
     with pytest.raises(ConfigError, match="--resume: no interrupted collect"):
         collect_demos(replace(cfg, out=tmp_path / "new.h5", resume=True))
+
+
+def test_a_collect_killed_in_its_worker_pool_resumes_with_other_workers(tmp_path, monkeypatch):
+    """reach-v3 split into two shards on two workers, both killed at their third attempt,
+    resumed in-process: the shards' seeds and noise come from the saved state."""
+    from dataclasses import replace
+
+    from chunkrl.data import collect
+    from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
+
+    cfg = CollectConfig(
+        env="metaworld/reach-v3",
+        out=tmp_path / "through.h5",
+        episodes_per_task=6,
+        num_workers=2,
+        action_noise=0.1,
+    )
+    collect_demos(cfg)
+    through, _ = read_episodes(cfg.out)
+    monkeypatch.setattr(collect, "SAVE_EVERY_S", 0.0)
+    real, calls = collect._attempt, []
+
+    def killed_at_the_third(*args):  # each forked worker counts its own calls
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("killed")
+        return real(*args)
+
+    monkeypatch.setattr(collect, "_attempt", killed_at_the_third)
+    out = tmp_path / "killed.h5"
+    with pytest.raises(RuntimeError, match="killed"):
+        collect_demos(replace(cfg, out=out))
+    assert {p.name for p in partial_dir(out).glob("*.json")} >= {"reach-v3_0.json"}
+    monkeypatch.setattr(collect, "_attempt", real)
+    collect_demos(replace(cfg, out=out, resume=True, num_workers=0))
+    resumed, _ = read_episodes(out)
+    assert [e.seed for e in resumed] == [e.seed for e in through] == list(range(6))
+    for a, b in zip(resumed, through):
+        assert np.array_equal(a.executed_actions, b.executed_actions)
+    assert not partial_dir(out).exists() and not list(tmp_path.glob(".*.done"))
+
+
+def test_two_collects_never_write_into_one_partial_folder(tmp_path):
+    from chunkrl.core import ConfigError
+    from chunkrl.data import collect
+    from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
+
+    out = tmp_path / "d.h5"
+    with collect._lock(partial_dir(out)):  # as a running collect (or its orphaned workers)
+        with pytest.raises(ConfigError, match="another collect is writing into"):
+            collect_demos(CollectConfig(env="metaworld/reach-v3", out=out, overwrite=True))
+    assert not out.exists()

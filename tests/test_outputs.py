@@ -29,7 +29,7 @@ def test_written_files_get_the_mode_open_would_give_them(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     atomic_write_bytes(tmp_path / "a.json", b"{}")
-    assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o666 & ~umask != 0o600
+    assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o666 & ~umask
 
 
 def test_eval_writes_each_checkpoint_of_a_run_to_its_own_folder(tmp_path, caplog):
@@ -43,8 +43,10 @@ def test_eval_writes_each_checkpoint_of_a_run_to_its_own_folder(tmp_path, caplog
     assert main(["eval", "--checkpoint", str(run / "policy.safetensors"), *args]) == 0
     early = run / "checkpoints" / "policy_0000010.safetensors"
     assert main(["eval", "--checkpoint", str(early), *args]) == 0
-    assert (run / "eval_open_loop" / "results.json").exists()
+    assert main(["eval", "--checkpoint", str(early), *args, "--perturb", "0.5"]) == 0
+    assert (run / "eval_open_loop_metaworld-mt10" / "results.json").exists()  # not its env
     assert (run / "eval_open_loop_policy_0000010" / "results.json").exists()
+    assert (run / "eval_open_loop_policy_0000010_P0.5" / "results.json").exists()
     # evaluating a policy on another env than its own is allowed (zero-shot rows), and said
     said = [r.getMessage() for r in caplog.records if "was trained on" in r.getMessage()]
     assert len(said) == 1, said  # the early checkpoint is the policy's own, on its own env
@@ -124,10 +126,14 @@ def test_a_ray_address_with_no_cluster_is_one_line(monkeypatch):
     from chunkrl.core.errors import EnvError
     from chunkrl.envs.ray_backend import ensure_ray
 
-    def no_cluster(**kwargs):
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    # nothing listens on port 1: refused at once, before Ray's minute of retries
+    with pytest.raises(EnvError, match="ray_address '127.0.0.1:1': no Ray cluster reachable"):
+        ensure_ray("127.0.0.1:1")
+
+    def no_cluster(**kwargs):  # an address Ray looks up itself
         raise ConnectionError("Could not find any running Ray instance")
 
-    monkeypatch.setattr(ray, "is_initialized", lambda: False)
     monkeypatch.setattr(ray, "init", no_cluster)
-    with pytest.raises(EnvError, match="ray_address '10.0.0.1:6379': no Ray cluster reachable"):
-        ensure_ray("10.0.0.1:6379")
+    with pytest.raises(EnvError, match="ray_address 'auto': no Ray cluster reachable"):
+        ensure_ray("auto")

@@ -62,7 +62,8 @@ class EvalConfig(SteeringConfig):
     video: int = 0
     """Write MP4s of the first K episodes of each task."""
     out: Path | None = None
-    """Output folder (default: eval/ beside the checkpoint's run folder)."""
+    """Output folder (default: eval_<method>[_<what differs>] in the checkpoint's run folder,
+    e.g. eval_sg_ac_P1: one folder per checkpoint, env, perturbation and sampler)."""
     progress: bool = True
 
     def validate(self) -> None:
@@ -85,21 +86,33 @@ class EvalConfig(SteeringConfig):
         if self.bid_weak is not None and "bid" not in self.steer:
             raise ConfigError("--bid-weak is used only with --steer bid")
         require_at_least(self, ("num_workers",), minimum=0)
-        out = self.out_dir()
-        check_output_parent(out)
-        if out.exists() and not out.is_dir():
-            raise ConfigError(f"out {out} is a file; give the path of a folder")
+        if self.out is not None:
+            _check_out_folder(self.out)
 
-    def out_dir(self) -> Path:
-        """--out, or eval_<method>[_<checkpoint>] in the checkpoint's run folder."""
+    def out_dir(self, trained_on: str = "") -> Path:
+        """--out, or in the checkpoint's run folder eval_<method>, then what sets this
+        evaluation apart: another checkpoint of the run, another env than the policy's
+        (`trained_on`), a perturbation, a sampler."""
         if self.out is not None:
             return self.out
         ckpt = self.checkpoint
         run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
-        method = (self.steer or self.executor).replace("+", "_")
-        # another checkpoint of the same run (checkpoints/policy_<step>) gets its own folder
-        suffix = "" if ckpt.name == "policy.safetensors" else f"_{ckpt.stem}"
-        return run / f"eval_{method}{suffix}"
+        parts = [(self.steer or self.executor).replace("+", "_")]
+        if ckpt.name != "policy.safetensors":  # e.g. checkpoints/policy_<step>
+            parts.append(ckpt.stem)
+        if self.env and self.env != trained_on:
+            parts.append(self.env.replace("/", "-"))
+        if self.perturb:
+            parts.append(f"P{self.perturb:g}")
+        if self.sampler or self.sample_steps:
+            parts.append(f"{self.sampler or ''}{self.sample_steps or ''}")
+        return run / f"eval_{'_'.join(parts)}"
+
+
+def _check_out_folder(out: Path) -> None:
+    check_output_parent(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"out {out} is a file; give the path of a folder")
 
 
 def run_eval(cfg: EvalConfig) -> dict:
@@ -115,6 +128,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     )
     env = cfg.env or policy.config.env
     trained_on = getattr(policy.config, "env", "")
+    out = cfg.out_dir(trained_on)
+    _check_out_folder(out)
     if not cfg.expert and trained_on and env != trained_on:  # allowed: zero-shot rows do it
         log.warning("%s was trained on %s; evaluating it on %s", cfg.checkpoint, trained_on, env)
     steering = plan_steering(cfg)
@@ -159,7 +174,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     method = cfg.steer or executor
     return write_report(
         results,
-        cfg.out_dir(),
+        out,
         {
             "title": f"{'scripted expert' if cfg.expert else cfg.checkpoint} on {env} ({method})",
             "checkpoint": str(cfg.checkpoint),
@@ -334,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = _parse(argv[0], cls, presets, argv[1:])
         fn(cfg)
-    except ChunkRLError as e:
+    except (ChunkRLError, OSError) as e:  # OSError: a disk that is full, a folder not ours
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -344,9 +359,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _resume_hint(cfg) -> str:
-    """What an interrupted run left: its last checkpoint, if it got to one."""
+    """What an interrupted command left: a run's last checkpoint, a collect's demos so far."""
     from chunkrl.algos.training_state import latest_state
+    from chunkrl.data.collect import partial_dir
 
+    if isinstance(getattr(cfg, "out", None), Path) and hasattr(cfg, "resume"):  # collect
+        partial = partial_dir(cfg.out)
+        return (
+            f"; {partial} keeps the demos so far: rerun with --resume" if partial.exists() else ""
+        )
     run = getattr(cfg, "run", None)
     if run is None or not hasattr(run, "run_dir"):
         return ""

@@ -119,7 +119,7 @@ class BCConfig:
         require_at_least(self.optim, ("steps", "batch_size"), "optim")
         require_at_least(self, ("log_every",))
         require_positive(self.optim, ("lr",), "optim")
-        require_positive(self.optim, ("grad_clip",), "optim")
+        require_positive(self.optim, ("grad_clip",), "optim", allow_inf=True)
         require_at_least(self.optim, ("weight_decay",), "optim", minimum=0)
         require_at_least(self.eval, ("every", "episodes", "video"), "eval", minimum=0)
         if self.eval.every > 0:

@@ -62,9 +62,10 @@ class RunLifecycle:
     def state_path(self) -> Path:
         return self.dir / "checkpoints" / "last_state.safetensors"
 
-    def start(self) -> None:
-        """Create (or check, on resume) the run folder and seed every generator."""
-        start_run(self.cfg)
+    def start(self, inputs: tuple = ()) -> None:
+        """Create (or check, on resume) the run folder and seed every generator. `inputs`:
+        files the run reads beyond its config's paths (--run.overwrite keeps them)."""
+        start_run(self.cfg, inputs)
         torch.set_num_threads(1)  # policy calls beside the env workers; updates: `updating`
         seed_everything(self.rc.seed)
 

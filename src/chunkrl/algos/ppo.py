@@ -44,7 +44,7 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
     inputs = load_inputs(cfg)  # a bad input fails here, before anything is written
     k = cfg.ppo.chunk or inputs.ac.chunk_size
     run = RunLifecycle(cfg, cfg.ppo.steps, f"ppo k={k}", halt_at=halt_at)
-    run.start()
+    run.start(inputs=(inputs.demos_path,) if inputs.demos_path else ())  # e.g. the init's demos
     p = build_parts(cfg, inputs, k)
     evals = _Evaluations(cfg, inputs)
     try:

@@ -168,7 +168,8 @@ class PPOConfig:
             require_at_least(b, ("length_limit",), "bc")
         if not math.isfinite(p.init_log_std):
             raise ConfigError(f"ppo.init_log_std must be finite, got {p.init_log_std}")
-        require_positive(p, ("actor_lr", "critic_lr", "clip", "max_grad_norm"), "ppo")
+        require_positive(p, ("actor_lr", "critic_lr", "clip"), "ppo")
+        require_positive(p, ("max_grad_norm",), "ppo", allow_inf=True)
         require_at_least(p, ("vf_coef", "ent_coef", "kl_coef", "warmup_steps"), "ppo", minimum=0)
         for name in ("value_clip", "target_kl"):
             if getattr(p, name) is not None:

@@ -85,22 +85,33 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def check_deletable(run_dir: Path, config: dict) -> None:
-    """`--run.overwrite` deletes only a run folder (one with a config.json) that holds none
-    of the run's own inputs and not the working directory."""
-    if not (run_dir / "config.json").is_file():
+def _is_run_folder(folder: Path) -> bool:
+    """Its config.json is one a chunkrl run wrote (other tools write config.json files too)."""
+    try:
+        saved = json.loads((folder / "config.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(saved, dict) and "run_dir" in (saved.get("run") or {})
+
+
+def check_deletable(run_dir: Path, config: dict, inputs: tuple = ()) -> None:
+    """`--run.overwrite` deletes only a run folder (its config.json is a run's) that holds
+    none of the run's inputs (its config's paths and `inputs`) and not the working
+    directory."""
+    if not _is_run_folder(run_dir):
         raise ConfigError(
-            f"run_dir {run_dir} is not a chunkrl run folder (no config.json): "
-            "--run.overwrite deletes only run folders; pick another --run.run-dir"
+            f"run_dir {run_dir} is not a chunkrl run folder (no config.json with a run "
+            "section): --run.overwrite deletes only run folders; pick another --run.run-dir"
         )
     root = run_dir.resolve()
-    inputs = [("the working directory", Path.cwd())]
-    inputs += [
+    held = [("the working directory", Path.cwd())]
+    held += [
         (f"{key} ({value})", Path(value))
         for key, value in _flatten(config).items()
         if key != "run.run_dir" and isinstance(value, str) and value and Path(value).exists()
     ]
-    for what, path in inputs:
+    held += [(f"an input ({path})", Path(path)) for path in inputs]
+    for what, path in held:
         if path.resolve().is_relative_to(root):
             raise ConfigError(
                 f"--run.overwrite would delete {run_dir}, which holds {what}; "
@@ -108,7 +119,7 @@ def check_deletable(run_dir: Path, config: dict) -> None:
             )
 
 
-def start_run(cfg) -> None:
+def start_run(cfg, inputs: tuple = ()) -> None:
     """Prepare `cfg.run.run_dir` for a new or resumed run and write `config.json` into it."""
     run_dir: Path = cfg.run.run_dir
     current = json.loads(json.dumps(asdict(cfg), default=str))
@@ -133,7 +144,7 @@ def start_run(cfg) -> None:
             raise ConfigError(
                 f"run_dir {run_dir} exists; pass --run.resume to continue or --run.overwrite"
             )
-        check_deletable(run_dir, current)
+        check_deletable(run_dir, current, inputs)
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", current)

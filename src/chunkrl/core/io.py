@@ -16,10 +16,22 @@ from chunkrl.core.errors import CheckpointError
 if TYPE_CHECKING:
     import torch
 
-# mkstemp makes 0600 files; written files get the mode open() would give them (read once,
-# here: reading the umask means setting it, which must not race the write-behind thread)
+# mkstemp makes 0600 files; written files get the mode open() would give them. os.umask can
+# only read the mask by setting it, which could race other threads: Linux shows it in
+# /proc; elsewhere the mask at import stands
 _UMASK = os.umask(0)
 os.umask(_UMASK)
+
+
+def _umask() -> int:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return _UMASK
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -28,7 +40,10 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        os.fchmod(fd, 0o666 & ~_UMASK)
+        try:
+            os.fchmod(fd, 0o666 & ~_umask())
+        except OSError:  # a filesystem without modes: whatever it gives
+            pass
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

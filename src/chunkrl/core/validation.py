@@ -8,6 +8,13 @@ from pathlib import Path
 from chunkrl.core.errors import ConfigError
 
 
+def _finite(value) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int too large for a float
+        return False
+
+
 def _name(group: str, name: str) -> str:
     return f"{group}.{name}" if group else name
 
@@ -18,16 +25,20 @@ def require_at_least(
     """Raise ConfigError for the first field in `names` below `minimum` (or NaN, or inf)."""
     for name in names:
         value = getattr(cfg, name)
-        if not (value >= minimum and math.isfinite(value)):
+        if not (value >= minimum and _finite(value)):
             raise ConfigError(f"{_name(group, name)} must be >= {minimum}, got {value}")
 
 
-def require_positive(cfg: object, names: tuple[str, ...] | list[str], group: str = "") -> None:
-    """Raise ConfigError for the first field in `names` that is not a finite number > 0."""
+def require_positive(
+    cfg: object, names: tuple[str, ...] | list[str], group: str = "", allow_inf: bool = False
+) -> None:
+    """Raise ConfigError for the first field in `names` that is not a finite number > 0
+    (`allow_inf`: or inf, for a limit that inf turns off, such as a gradient-norm clip)."""
     for name in names:
         value = getattr(cfg, name)
-        if not (value > 0 and math.isfinite(value)):
-            raise ConfigError(f"{_name(group, name)} must be a finite number > 0, got {value}")
+        if not (value > 0 and (_finite(value) or (allow_inf and value == math.inf))):
+            what = "a number > 0 (inf: no limit)" if allow_inf else "a finite number > 0"
+            raise ConfigError(f"{_name(group, name)} must be {what}, got {value}")
 
 
 def check_output_parent(path: Path, field: str = "out") -> None:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import multiprocessing as mp
+import os
 import shutil
 import signal
 import time
@@ -87,7 +89,7 @@ class CollectConfig:
             )
 
 
-SAVE_EVERY_S = 5.0
+SAVE_EVERY_S = 10.0
 """How often a collecting job saves its demos so far to the partial folder (seconds)."""
 
 
@@ -106,6 +108,9 @@ class _Job:
     shard: int
     shards: int
     partial: Path
+    parent: int
+    """The collecting process: a worker whose parent is gone stops (an orphan would go on
+    writing into the partial folder)."""
 
     @property
     def name(self) -> str:
@@ -122,6 +127,8 @@ def _collect_task(job: _Job) -> tuple[list[Episode], int]:
     kept, attempts, done = _load_job(job, rng)
     saved = time.perf_counter()
     while not done and len(kept) < job.n and attempts < job.max_attempts:
+        if job.parent not in (os.getpid(), os.getppid()):
+            raise SystemExit(f"collect worker: the collect ({job.parent}) is gone")
         goal_seed = job.seed + job.shard + job.shards * attempts  # shards interleave seeds
         attempts += 1
         episode = _attempt(env, expert, job, goal_seed, rng)
@@ -201,9 +208,10 @@ def partial_dir(out: Path) -> Path:
     return out.with_name(f".{out.name}.partial")
 
 
-def _open_partial(cfg: CollectConfig, max_steps: int, shards: int) -> tuple[Path, int]:
+def _open_partial(cfg: CollectConfig, max_steps: int, shards: int):
     """A fresh partial folder, or with `resume` the interrupted one (its shard count: the
-    seeds a shard draws depend on it); its settings must be this collect's."""
+    seeds a shard draws depend on it), locked for this collect; its settings must be this
+    collect's. Returns (folder, shards, lock): the lock holds while its file stays open."""
     partial = partial_dir(cfg.out)
     settings = {
         "env": cfg.env,
@@ -214,20 +222,51 @@ def _open_partial(cfg: CollectConfig, max_steps: int, shards: int) -> tuple[Path
         "expert_fixes": cfg.expert_fixes,
         "action_noise": cfg.action_noise,
     }
+    shutil.rmtree(_done_dir(partial), ignore_errors=True)
+    lock = _lock(partial)
     if cfg.resume:
         saved = read_json(partial / "settings.json")
         changed = sorted(k for k in settings if saved.get(k) != settings[k])
         if changed:
+            lock.close()
             raise ConfigError(
                 f"--resume with other settings than the interrupted collect into {cfg.out}: "
                 f"{', '.join(changed)}"
             )
         log.info("resuming the collect into %s from %s", cfg.out, partial)
-        return partial, int(saved["shards"])
-    shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
+        return partial, int(saved["shards"]), lock
+    for old in partial.iterdir():  # what an earlier collect left, all but the lock
+        if old.name != LOCK:
+            shutil.rmtree(old) if old.is_dir() else old.unlink()
     atomic_write_json(partial / "settings.json", {**settings, "shards": shards})
-    return partial, shards
+    return partial, shards, lock
+
+
+LOCK = ".lock"
+
+
+def _lock(partial: Path):
+    """An exclusive lock on the partial folder (forked workers share it: it holds until the
+    last of them is gone), so two collects never write into one folder."""
+    partial.mkdir(parents=True, exist_ok=True)
+    f = open(partial / LOCK, "a")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise ConfigError(f"another collect is writing into {partial}; wait for it") from None
+    return f
+
+
+def _done_dir(partial: Path) -> Path:
+    return partial.with_name(partial.name + ".done")
+
+
+def _remove_partial(partial: Path) -> None:
+    """Renamed first: a kill while deleting leaves nothing that reads as an interrupted
+    collect."""
+    os.replace(partial, _done_dir(partial))
+    shutil.rmtree(_done_dir(partial))
 
 
 def _ignore_interrupts() -> None:
@@ -252,6 +291,7 @@ def _jobs(cfg: CollectConfig, tasks, max_steps: int, shards: int, partial: Path)
             shard=w,
             shards=shards,
             partial=partial,
+            parent=os.getpid(),
         )
         for t in tasks
         for w, q in enumerate(quota)
@@ -271,8 +311,14 @@ def collect_demos(cfg: CollectConfig) -> dict:
     max_steps = cfg.max_steps or suite.demo_max_steps or suite.max_episode_steps
     # one job per task; a single-task suite splits its task into one shard per worker
     shards = max(1, cfg.num_workers) if len(suite.tasks) == 1 else 1
-    partial, shards = _open_partial(cfg, max_steps, shards)
-    jobs = _jobs(cfg, suite.tasks, max_steps, shards, partial)
+    partial, shards, lock = _open_partial(cfg, max_steps, shards)
+    with lock:
+        return _collect(cfg, suite, max_steps, _jobs(cfg, suite.tasks, max_steps, shards, partial))
+
+
+def _collect(cfg: CollectConfig, suite, max_steps: int, jobs: list[_Job]) -> dict:
+    """The jobs in the worker pool (or here), then the dataset from their demos."""
+    partial = jobs[0].partial
     t0 = time.perf_counter()
     results = []
     bar = tqdm(total=len(jobs), desc=f"collect {cfg.env}", unit="task")
@@ -305,7 +351,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
             log.warning("%s: only %d/%d successful demos", task, len(kept), cfg.episodes_per_task)
     empty = [t for t, v in per_task.items() if v["kept"] == 0]
     if empty:  # a dataset without a task would train a policy that never saw it
-        shutil.rmtree(partial)  # every job ran to its end: nothing to resume
+        _remove_partial(partial)  # every job ran to its end: nothing to resume
         raise DatasetError(
             f"the expert succeeded in none of its attempts on {', '.join(empty)} "
             f"(max_steps {max_steps}); nothing written to {cfg.out}"
@@ -322,7 +368,7 @@ def collect_demos(cfg: CollectConfig) -> dict:
         "collect_seconds": seconds,
     }
     write_episodes(cfg.out, episodes, env_args)
-    shutil.rmtree(partial)
+    _remove_partial(partial)
     total_kept = sum(v["kept"] for v in per_task.values())
     total_att = sum(v["attempts"] for v in per_task.values())
     return {

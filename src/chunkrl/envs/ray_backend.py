@@ -11,6 +11,7 @@ CPU so Ray spreads them over the nodes.
 from __future__ import annotations
 
 import os
+import socket
 
 from chunkrl.core.errors import EnvError, WorkerDiedError
 
@@ -29,6 +30,18 @@ READY_TIMEOUT_S = 300.0
 """How long an actor may take to be placed and build its envs before the run gives up."""
 
 
+def _check_reachable(address: str) -> None:
+    """A `host:port` (or `ray://host:port`) address answers a TCP connect within a few
+    seconds; Ray itself retries an absent head for over a minute, printing C++ warnings."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if address == "auto" or not host or not port.isdigit():
+        return  # "auto" and other forms: Ray's own lookup
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as e:
+        raise EnvError(f"ray_address {address!r}: no Ray cluster reachable there ({e})") from None
+
+
 def ensure_ray(address: str | None) -> None:
     """Connect to (or start) Ray once per process."""
     ray = _ray()
@@ -36,6 +49,7 @@ def ensure_ray(address: str | None) -> None:
         return
     kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
     if address:
+        _check_reachable(address)
         try:
             ray.init(address=address, **kwargs)
         except (ConnectionError, TimeoutError) as e:

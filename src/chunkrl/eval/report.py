@@ -51,7 +51,9 @@ def _summ(rs: list[EpisodeResult]) -> dict:
 def markdown_table(summary: dict, title: str | None = None) -> str:
     """Per-task rows and the mean; a score column where the suite grades episodes (Push-T)."""
     rows = list(summary["tasks"].items()) + [("**mean**", summary["mean"])]
-    graded = any(m.get("score", m["success"]) != m["success"] for _, m in rows)
+    # per task: score and success average the same episodes, so they are equal to the bit
+    # where scores are 0 / 1 (the mean row averages tasks, not episodes, for success)
+    graded = any(m.get("score", m["success"]) != m["success"] for m in summary["tasks"].values())
     score_head, score_rule = (" score |", "---|") if graded else ("", "")
     lines = [f"### {title}", ""] if title else []
     lines += [
