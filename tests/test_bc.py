@@ -293,3 +293,8 @@ def test_bc_presets_validate_and_the_long_act_differs_only_in_its_updates():
     act, long_act = BC_PRESETS["aloha-act"], BC_PRESETS["aloha-act-18k"]
     assert long_act.optim.steps == 3 * act.optim.steps == 18_000
     assert asdict(replace(long_act, optim=act.optim)) == asdict(act)
+
+
+def test_the_python_api_takes_paths_as_str(mt10_demos, tmp_path):
+    train_bc(_cfg(str(mt10_demos), str(tmp_path / "s"), steps=5))
+    assert (tmp_path / "s" / "policy.safetensors").exists()

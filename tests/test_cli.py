@@ -52,7 +52,7 @@ def test_cli_end_to_end(tmp_path, capsys):
         + ["--max-episode-steps", "100", "--no-progress"]  # every step is rendered
     )
     assert rc == 0
-    assert list((run / "eval_temporal_ensemble" / "videos").glob("reach-v3_seed*.mp4"))
+    assert list((run / "eval_temporal_ensemble_reach-v3" / "videos").glob("reach-v3_seed*.mp4"))
     ppo = tmp_path / "ppo"
     rc = main(
         ["finetune", "--preset", "mt10-500k", "--init", str(run / "policy.safetensors")]

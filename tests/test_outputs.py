@@ -44,9 +44,9 @@ def test_eval_writes_each_checkpoint_of_a_run_to_its_own_folder(tmp_path, caplog
     early = run / "checkpoints" / "policy_0000010.safetensors"
     assert main(["eval", "--checkpoint", str(early), *args]) == 0
     assert main(["eval", "--checkpoint", str(early), *args, "--perturb", "0.5"]) == 0
-    assert (run / "eval_open_loop_metaworld-mt10" / "results.json").exists()  # not its env
-    assert (run / "eval_open_loop_policy_0000010" / "results.json").exists()
-    assert (run / "eval_open_loop_policy_0000010_P0.5" / "results.json").exists()
+    assert (run / "eval_open_loop_metaworld-mt10_reach-v3" / "results.json").exists()
+    assert (run / "eval_open_loop_policy_0000010_reach-v3" / "results.json").exists()
+    assert (run / "eval_open_loop_policy_0000010_reach-v3_P0.5" / "results.json").exists()
     # evaluating a policy on another env than its own is allowed (zero-shot rows), and said
     said = [r.getMessage() for r in caplog.records if "was trained on" in r.getMessage()]
     assert len(said) == 1, said  # the early checkpoint is the policy's own, on its own env
@@ -137,3 +137,19 @@ def test_a_ray_address_with_no_cluster_is_one_line(monkeypatch):
     monkeypatch.setattr(ray, "init", no_cluster)
     with pytest.raises(EnvError, match="ray_address 'auto': no Ray cluster reachable"):
         ensure_ray("auto")
+
+
+def test_eval_runs_a_checkpoint_the_way_its_run_evaluated_it(tmp_path):
+    """A fine-tune executing k = 2 of each 4-action chunk records k; `chunkrl eval` takes it
+    unless told otherwise (open loop over whole chunks would be another controller)."""
+    import json
+
+    ckpt = tmp_path / "run" / "policy.safetensors"
+    save_policy(load_policy(BC), ckpt, extra={"executor": "open_loop", "n_exec": 2})
+    args = ["--tasks", "reach-v3", "--episodes", "1", "--max-episode-steps", "12", "--no-progress"]
+    assert main(["eval", "--checkpoint", str(ckpt), *args]) == 0
+    assert main(["eval", "--checkpoint", str(ckpt), *args, "--n-exec", "4"]) == 0
+    for folder, n in (("eval_open_loop_reach-v3", 2), ("eval_open_loop_reach-v3_n4", 4)):
+        r = json.loads((ckpt.parent / folder / "results.json").read_text())
+        assert r["meta"]["executor_kwargs"]["n_exec"] == n
+        assert r["episodes"][0]["queries"] == 12 // n

@@ -417,3 +417,17 @@ def test_a_registered_family_trains_with_bc_and_wraps_in_actor_critic(linear_fam
     assert torch.equal(back.value(o), ac.value(o))
     with pytest.raises(ValueError, match="'test-linear' is empty or already registered"):
         register_family(type("Other", (LinearChunkPolicy,), {}))
+
+
+def test_calling_a_policy_gives_its_env_space_chunk_with_gradients():
+    from pathlib import Path
+
+    from chunkrl.policies import load_policy
+
+    policy = load_policy(Path(__file__).parent / "data" / "bc_tiny.safetensors")
+    obs = torch.zeros(3, policy.config.obs_dim)
+    chunk = policy(obs)
+    assert chunk.shape == (3, policy.chunk_size, policy.config.action_dim)
+    assert torch.equal(chunk.detach(), torch.as_tensor(policy.predict(obs.numpy())))
+    chunk.sum().backward()
+    assert any(p.grad is not None for p in policy.parameters())

@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 import tyro
 
 from chunkrl.core.errors import ChunkRLError, ConfigError, WorkerDiedError
-from chunkrl.core.validation import check_output_parent, require_at_least
+from chunkrl.core.validation import as_paths, check_output_parent, require_at_least
 from chunkrl.steering.methods import SteeringConfig
 
 log = logging.getLogger("chunkrl")
@@ -38,10 +38,11 @@ class EvalConfig(SteeringConfig):
     """Episodes per task."""
     tasks: tuple[str, ...] = ()
     """Subset of the suite's tasks (default: all)."""
-    executor: Literal["open_loop", "closed_loop", "temporal_ensemble"] = "open_loop"
-    """How chunks run when --steer picks no executor (ac, ema and bid pick their own)."""
+    executor: Literal["open_loop", "closed_loop", "temporal_ensemble"] | None = None
+    """How chunks run when --steer picks no executor (ac, ema and bid pick their own);
+    default: the way the checkpoint's own run evaluated it (else open_loop)."""
     n_exec: int | None = None
-    """Open loop: actions run per chunk (default h)."""
+    """Open loop: actions run per chunk (default: the run's, e.g. a fine-tune's k; else h)."""
     ensemble_m: float = 0.01
     """Temporal ensembling weight decay m."""
     envs_per_task: int = 2
@@ -63,10 +64,12 @@ class EvalConfig(SteeringConfig):
     """Write MP4s of the first K episodes of each task."""
     out: Path | None = None
     """Output folder (default: eval_<method>[_<what differs>] in the checkpoint's run folder,
-    e.g. eval_sg_ac_P1: one folder per checkpoint, env, perturbation and sampler)."""
+    e.g. eval_sg_ac_P1: one folder per checkpoint, env, tasks, n_exec, perturbation and
+    sampler)."""
     progress: bool = True
 
     def validate(self) -> None:
+        as_paths(self, ("checkpoint", "bid_weak", "out"))
         if self.episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.video < 0:
@@ -89,24 +92,44 @@ class EvalConfig(SteeringConfig):
         if self.out is not None:
             _check_out_folder(self.out)
 
-    def out_dir(self, trained_on: str = "") -> Path:
+    def out_dir(self, trained_on: str = "", executor: str = "open_loop") -> Path:
         """--out, or in the checkpoint's run folder eval_<method>, then what sets this
         evaluation apart: another checkpoint of the run, another env than the policy's
-        (`trained_on`), a perturbation, a sampler."""
+        (`trained_on`), a task subset, actions per chunk, a perturbation, a sampler."""
         if self.out is not None:
             return self.out
         ckpt = self.checkpoint
         run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
-        parts = [(self.steer or self.executor).replace("+", "_")]
+        parts = [(self.steer or executor).replace("+", "_")]
         if ckpt.name != "policy.safetensors":  # e.g. checkpoints/policy_<step>
             parts.append(ckpt.stem)
         if self.env and self.env != trained_on:
             parts.append(self.env.replace("/", "-"))
+        if self.tasks:
+            parts.append("+".join(self.tasks))
+        if self.n_exec:
+            parts.append(f"n{self.n_exec}")
         if self.perturb:
             parts.append(f"P{self.perturb:g}")
         if self.sampler or self.sample_steps:
             parts.append(f"{self.sampler or ''}{self.sample_steps or ''}")
         return run / f"eval_{'_'.join(parts)}"
+
+
+def _executor_settings(cfg: EvalConfig, steering) -> tuple[str, dict]:
+    """The executor and its settings: --steer's, else --executor, else what the checkpoint's
+    run evaluated with (a fine-tune records its k), else open loop over whole chunks."""
+    from chunkrl.core.io import load_tensors
+
+    recorded = {} if cfg.expert else load_tensors(cfg.checkpoint)[1].get("extra", {})
+    executor = steering.executor or cfg.executor or recorded.get("executor", "open_loop")
+    kwargs = dict(steering.executor_kwargs)
+    if executor == "open_loop":
+        same = recorded.get("executor") == "open_loop"
+        kwargs["n_exec"] = cfg.n_exec or (recorded.get("n_exec") if same else None)
+    elif executor == "temporal_ensemble":
+        kwargs["m"] = cfg.ensemble_m
+    return executor, kwargs
 
 
 def _check_out_folder(out: Path) -> None:
@@ -128,16 +151,12 @@ def run_eval(cfg: EvalConfig) -> dict:
     )
     env = cfg.env or policy.config.env
     trained_on = getattr(policy.config, "env", "")
-    out = cfg.out_dir(trained_on)
+    out = cfg.out_dir(trained_on, _executor_settings(cfg, plan_steering(cfg))[0])
     _check_out_folder(out)
     if not cfg.expert and trained_on and env != trained_on:  # allowed: zero-shot rows do it
         log.warning("%s was trained on %s; evaluating it on %s", cfg.checkpoint, trained_on, env)
     steering = plan_steering(cfg)
-    executor, kwargs = steering.executor or cfg.executor, dict(steering.executor_kwargs)
-    if executor == "open_loop":
-        kwargs["n_exec"] = cfg.n_exec
-    elif executor == "temporal_ensemble":
-        kwargs["m"] = cfg.ensemble_m
+    executor, kwargs = _executor_settings(cfg, steering)
     if cfg.sampler or cfg.sample_steps:
         apply_sampling(
             policy,

@@ -22,7 +22,7 @@ from chunkrl.algos.lifecycle import RunLifecycle
 from chunkrl.algos.run_dir import RunConfig
 from chunkrl.algos.training_state import adamw, clipped_step
 from chunkrl.core import ConfigError
-from chunkrl.core.validation import require_at_least, require_positive
+from chunkrl.core.validation import as_paths, require_at_least, require_positive
 from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.data.episodes import Episode
 from chunkrl.data.hdf5 import check_suite_sizes
@@ -114,6 +114,7 @@ class BCConfig:
     log_every: int = 200
 
     def validate(self) -> None:
+        as_paths(self, ("dataset",))
         self.run.validate()
         require_at_least(self.policy, ("chunk_size",), "policy")
         require_at_least(self.optim, ("steps", "batch_size"), "optim")
@@ -296,14 +297,14 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
             run.log({"eval/success": curve["eval"][-1]["success"]}, done)
         if run.checkpoint_due(done) or done == cfg.optim.steps or run.halted(done):
             meta_ = {"step": done, "curve": curve}
-            policy_extra = {**data_info, "step": done}
+            policy_extra = {**data_info, "step": done, "executor": cfg.eval.executor}
             run.save({"policy": policy}, {"opt": opt}, gens, meta_, None, policy, policy_extra)
             if run.halted(done):
                 return run.halt(done)
     results = run_eval(cfg.eval.episodes, cfg.eval.video) if cfg.eval.episodes > 0 else None
     title = f"BC h={cfg.policy.chunk_size} on {cfg.dataset.name}, seed {cfg.run.seed}"
     meta_out = {"executor": cfg.eval.executor, "episodes_per_task": cfg.eval.episodes}
-    extra = {**data_info, "step": cfg.optim.steps}
+    extra = {**data_info, "step": cfg.optim.steps, "executor": cfg.eval.executor}
     return run.finish(policy, extra, results, title, meta_out, curve, cfg.optim.steps)
 
 

@@ -151,7 +151,7 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progr
         if run.checkpoint_due(s.iteration) or s.env_steps >= cfg.ppo.steps:
             meta, extra = p.state()
             meta.update(iteration=s.iteration, env_steps=s.env_steps, curve=curve)
-            policy_extra = {"env_steps": s.env_steps, "dataset": str(inputs.demos_path)}
+            policy_extra = {"env_steps": s.env_steps, **_recorded(cfg, inputs)}
             run.save({"policy": p.ac}, {"opt": p.opt}, p.gens, meta, extra, p.ac, policy_extra)
             if run.halted(s.iteration):
                 return run.halt(s.iteration)
@@ -220,6 +220,13 @@ class _Evaluations:
             self.venv = None
 
 
+def _recorded(cfg: PPOConfig, inputs: PPOInputs) -> dict:
+    """Stored with every policy file: the demos, and how the run evaluates the policy, k
+    actions a chunk (`chunkrl eval` takes it as its default)."""
+    k = cfg.ppo.chunk or inputs.ac.chunk_size
+    return {"dataset": str(inputs.demos_path), "executor": "open_loop", "n_exec": k}
+
+
 def _finish(cfg, run, p: PPOParts, inputs: PPOInputs, evals, k: int, env_steps: int, curve):
     results = None
     if cfg.eval.final_episodes:
@@ -229,7 +236,7 @@ def _finish(cfg, run, p: PPOParts, inputs: PPOInputs, evals, k: int, env_steps: 
     title = f"PPO k={k}{' + self-BC' if cfg.bc.enabled else ''} on {inputs.env_name}"
     out = run.finish(
         p.ac,
-        {"env_steps": env_steps, "dataset": str(inputs.demos_path)},
+        {"env_steps": env_steps, **_recorded(cfg, inputs)},
         results,
         f"{title}, seed {cfg.run.seed}",
         {"env_steps": env_steps, "episodes_per_task": cfg.eval.final_episodes},

@@ -14,7 +14,7 @@ from typing import Literal
 
 from chunkrl.algos.run_dir import RunConfig
 from chunkrl.core.errors import ConfigError
-from chunkrl.core.validation import require_at_least, require_positive
+from chunkrl.core.validation import as_paths, require_at_least, require_positive
 
 
 @dataclass
@@ -60,7 +60,8 @@ class PPOCoreConfig:
     """Chunk- or action-level PPO (k = 1) and the Gaussian head around the policy's chunk."""
 
     steps: int = 500_000
-    """Total env steps."""
+    """Total env steps (rounded up to whole iterations: a run ends after the iteration that
+    reaches it)."""
     chunk: int | None = None
     """k: actions executed and scored per decision (default the policy's h; 1 = action level)."""
     rollout_chunks: int = 16
@@ -158,6 +159,8 @@ class PPOConfig:
     eval: PPOEvalConfig = field(default_factory=PPOEvalConfig)
 
     def validate(self) -> None:
+        as_paths(self, ("init",))
+        as_paths(self.bc, ("demos",))
         self.run.validate()
         e, p, b, s = self.env, self.ppo, self.bc, self.starts
         require_at_least(e, ("envs_per_task", "episode_steps", "reschedule_every"), "env")

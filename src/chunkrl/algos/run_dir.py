@@ -11,7 +11,7 @@ from typing import Literal
 
 from chunkrl.algos.training_state import latest_state
 from chunkrl.core import ConfigError, atomic_write_json, read_json
-from chunkrl.core.validation import check_output_parent, require_at_least
+from chunkrl.core.validation import as_paths, check_output_parent, require_at_least
 
 
 @dataclass
@@ -42,12 +42,15 @@ class RunConfig:
     runs on the same cores slow both several times over). Batches above 128 give other bits
     on another thread count: 1 reproduces a number measured on one thread."""
     resume: bool = False
-    """Continue from run_dir/checkpoints/last_state.safetensors."""
+    """Continue from run_dir/checkpoints/last_state.safetensors. BC resumes bit for bit, and
+    so does PPO from a checkpoint at a task re-division (`env.reschedule_every`); from one in
+    between, the episodes running at the checkpoint start again on the same goals."""
     overwrite: bool = False
     """Delete an existing run_dir first."""
     progress: bool = True
 
     def validate(self) -> None:
+        as_paths(self, ("run_dir",))
         require_at_least(self, ("checkpoint_every",), "run")
         require_at_least(self, ("num_threads",), "run", minimum=0)
         require_at_least(self, ("num_workers",), "run", minimum=0)

@@ -1,4 +1,4 @@
-"""Foundations every layer may import: errors, seeding, atomic file writes, run folders."""
+"""Foundations every layer may import: errors, seeding, atomic file writes, config checks."""
 
 from chunkrl.core.errors import (
     CheckpointError,

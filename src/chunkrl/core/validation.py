@@ -15,6 +15,13 @@ def _finite(value) -> bool:
         return False
 
 
+def as_paths(cfg: object, names: tuple[str, ...]) -> None:
+    """Path fields given as `str` (from Python, not the CLI) become `Path`s."""
+    for name in names:
+        if isinstance(getattr(cfg, name), str):
+            setattr(cfg, name, Path(getattr(cfg, name)))
+
+
 def _name(group: str, name: str) -> str:
     return f"{group}.{name}" if group else name
 

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from chunkrl.core.errors import ConfigError, DatasetError
 from chunkrl.core.io import atomic_write_json, read_json
 from chunkrl.core.seeding import EVAL_SEED_BASE
-from chunkrl.core.validation import check_output_file, require_at_least
+from chunkrl.core.validation import as_paths, check_output_file, require_at_least
 from chunkrl.data.episodes import Episode
 from chunkrl.data.hdf5 import read_episodes, write_episodes
 from chunkrl.envs import get_suite, make_env
@@ -61,6 +61,7 @@ class CollectConfig:
     in `.<out name>.partial/` beside it)."""
 
     def validate(self) -> None:
+        as_paths(self, ("out",))
         if self.episodes_per_task < 1:
             raise ConfigError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.max_steps < 0:

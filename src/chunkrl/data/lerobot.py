@@ -44,7 +44,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from chunkrl.core.errors import ConfigError, DatasetError
-from chunkrl.core.validation import check_output_file, check_output_folder
+from chunkrl.core.validation import as_paths, check_output_file, check_output_folder
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 from chunkrl.data.hdf5 import FORMAT_VERSION, _check_finite, read_episodes, write_episodes
 
@@ -572,6 +572,7 @@ class ExportConfig:
     """Replace `out` if it exists."""
 
     def validate(self) -> None:
+        as_paths(self, ("dataset", "out"))
         if self.fps is not None and self.fps < 1:
             raise ConfigError(f"fps must be >= 1, got {self.fps}")
         if self.out.resolve() == self.dataset.resolve():

@@ -116,6 +116,11 @@ class ChunkPolicy(nn.Module):
         """Raw obs `(B, obs_dim)` -> deterministic normalised chunk `(B, h, A)`."""
         return self.mean_chunk(self.encode_obs(obs), self.task_onehot(obs))
 
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """`policy(obs)`: raw observations `(B, obs_dim)` -> env-space chunks `(B, h, A)`,
+        differentiable (`predict` is the checked, no-grad NumPy form evaluation uses)."""
+        return self.normalizer.unnormalize_actions(self.mean(obs))
+
     def check_obs(self, obs: torch.Tensor) -> None:
         if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:
             raise EnvError(

@@ -357,6 +357,8 @@ class DiffusionPolicy(ChunkPolicy):
 
     @torch.no_grad()
     def predict(self, obs, deterministic: bool = True) -> np.ndarray:
-        """Env-space chunks `(B, h, A)`, sampled (reproducible after `reseed`)."""
+        """Env-space chunks `(B, h, A)`, sampled whatever `deterministic` says: the sampler
+        draws the start noise (and DDPM's noise) from the policy's own generator, so a run of
+        calls is reproducible after `reseed`, and DDIM with eta 0 is fixed given that noise."""
         chunk = self.sample(self.encode_obs(self.obs_tensor(obs)))
         return self.normalizer.unnormalize_actions(chunk).numpy()
