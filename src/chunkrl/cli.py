@@ -46,6 +46,8 @@ class EvalConfig(SteeringConfig):
     ensemble_m: float = 0.01
     """Temporal ensembling weight decay m."""
     envs_per_task: int = 2
+    """Envs per task. A run's own evaluations use 1: the policy's batch differs with 2, and
+    so do the last bits of its actions (1 reproduces a run's numbers exactly)."""
     num_workers: int = 2
     backend: Literal["process", "ray"] = "process"
     """Env workers: processes on this machine, or Ray actors (docs/ray.md)."""
