@@ -344,3 +344,18 @@ def test_two_collects_never_write_into_one_partial_folder(tmp_path):
         with pytest.raises(ConfigError, match="another collect is writing into"):
             collect_demos(CollectConfig(env="metaworld/reach-v3", out=out, overwrite=True))
     assert not out.exists()
+
+
+def test_the_shards_of_a_single_task_collect_draw_their_own_noise(tmp_path):
+    from chunkrl.data.collect import CollectConfig, collect_demos
+
+    out = tmp_path / "noisy.h5"
+    collect_demos(
+        CollectConfig(
+            env="metaworld/reach-v3", out=out, episodes_per_task=2, num_workers=2, action_noise=0.1
+        )
+    )
+    (a, b), _ = read_episodes(out)  # goal seeds 0 and 1, one from each shard
+    noise_a, noise_b = a.executed_actions - a.actions, b.executed_actions - b.actions
+    n = min(a.length, b.length)
+    assert not np.allclose(noise_a[:n], noise_b[:n], atol=1e-3)

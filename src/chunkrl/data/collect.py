@@ -123,8 +123,10 @@ def _collect_task(job: _Job) -> tuple[list[Episode], int]:
     left the job (its saved demos, attempt count and noise stream), saving as it goes."""
     env = make_env(job.env, task=job.task, max_episode_steps=job.max_steps)
     expert = make_expert(job.env, job.task, job.fixes)
-    # one noise stream per (seed, task), independent of worker scheduling
-    rng = np.random.default_rng([job.seed, env.task_index])
+    # one noise stream per (seed, task), independent of worker scheduling; a task split
+    # into shards gets one per shard (one stream for all would repeat its noise per shard)
+    shard = [job.shard] if job.shards > 1 else []
+    rng = np.random.default_rng([job.seed, env.task_index, *shard])
     kept, attempts, done = _load_job(job, rng)
     saved = time.perf_counter()
     while not done and len(kept) < job.n and attempts < job.max_attempts:
