@@ -62,6 +62,12 @@ def test_cli_end_to_end(tmp_path, capsys):
     )
     assert rc == 0 and "rollout throughput" in capsys.readouterr().out
     assert (ppo / "learning_curve.png").exists()
+    # each policy file says how its run evaluated it: `chunkrl eval`'s defaults
+    from chunkrl.core.io import read_tensor_meta
+
+    assert read_tensor_meta(run / "policy.safetensors")["extra"]["executor"] == "open_loop"
+    extra = read_tensor_meta(ppo / "policy.safetensors")["extra"]
+    assert (extra["executor"], extra["n_exec"]) == ("open_loop", 4)
 
 
 def _one_line_error(capsys, rc):

@@ -356,6 +356,10 @@ def test_the_shards_of_a_single_task_collect_draw_their_own_noise(tmp_path):
         )
     )
     (a, b), _ = read_episodes(out)  # goal seeds 0 and 1, one from each shard
-    noise_a, noise_b = a.executed_actions - a.actions, b.executed_actions - b.actions
     n = min(a.length, b.length)
-    assert not np.allclose(noise_a[:n], noise_b[:n], atol=1e-3)
+    noise_a = (a.executed_actions - a.actions)[:n]
+    noise_b = (b.executed_actions - b.actions)[:n]
+    # where neither action was clipped at +-1 the executed one is label + noise exactly
+    free = (np.abs(a.executed_actions[:n]) < 1) & (np.abs(b.executed_actions[:n]) < 1)
+    assert free.sum() > 20
+    assert np.isclose(noise_a, noise_b, atol=1e-4)[free].mean() < 0.05  # one stream: all

@@ -149,7 +149,26 @@ def test_eval_runs_a_checkpoint_the_way_its_run_evaluated_it(tmp_path):
     args = ["--tasks", "reach-v3", "--episodes", "1", "--max-episode-steps", "12", "--no-progress"]
     assert main(["eval", "--checkpoint", str(ckpt), *args]) == 0
     assert main(["eval", "--checkpoint", str(ckpt), *args, "--n-exec", "4"]) == 0
-    for folder, n in (("eval_open_loop_reach-v3", 2), ("eval_open_loop_reach-v3_n4", 4)):
+    for folder, n in (("eval_open_loop_reach-v3_n2", 2), ("eval_open_loop_reach-v3", 4)):
         r = json.loads((ckpt.parent / folder / "results.json").read_text())
         assert r["meta"]["executor_kwargs"]["n_exec"] == n
         assert r["episodes"][0]["queries"] == 12 // n
+
+
+def test_eval_reads_the_run_folder_of_a_checkpoint_written_before_the_record(tmp_path, capsys):
+    """An older fine-tune's file records no executor: its run's config.json says k; and
+    --n-exec always means open loop, refused beside an executor that is not."""
+    import json
+
+    run = tmp_path / "old_ppo"
+    run.mkdir()
+    shutil.copy(BC, run / "policy.safetensors")  # no executor in its extra
+    (run / "config.json").write_text(
+        json.dumps({"run": {"run_dir": str(run)}, "ppo": {"chunk": 3}})
+    )
+    args = ["--tasks", "reach-v3", "--episodes", "1", "--max-episode-steps", "9", "--no-progress"]
+    assert main(["eval", "--checkpoint", str(run / "policy.safetensors"), *args]) == 0
+    r = json.loads((run / "eval_open_loop_reach-v3_n3" / "results.json").read_text())
+    assert r["episodes"][0]["queries"] == 3
+    rc = main(["eval", "--checkpoint", str(BC), "--executor", "closed_loop", "--n-exec", "2"])
+    assert "--n-exec sets the open-loop executor; closed_loop runs" in _one_line_error(capsys, rc)

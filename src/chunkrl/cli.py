@@ -46,8 +46,8 @@ class EvalConfig(SteeringConfig):
     ensemble_m: float = 0.01
     """Temporal ensembling weight decay m."""
     envs_per_task: int = 2
-    """Envs per task. A run's own evaluations use 1: the policy's batch differs with 2, and
-    so do the last bits of its actions (1 reproduces a run's numbers exactly)."""
+    """Envs per task. A run's own evaluations use 1 (and one torch thread): with 2 the
+    policy's batches differ, and so can the last bits of its actions."""
     num_workers: int = 2
     backend: Literal["process", "ray"] = "process"
     """Env workers: processes on this machine, or Ray actors (docs/ray.md)."""
@@ -94,37 +94,37 @@ class EvalConfig(SteeringConfig):
         if self.out is not None:
             _check_out_folder(self.out)
 
-    def out_dir(self, trained_on: str = "", executor: str = "open_loop") -> Path:
-        """--out, or in the checkpoint's run folder eval_<method>, then what sets this
-        evaluation apart: another checkpoint of the run, another env than the policy's
-        (`trained_on`), a task subset, actions per chunk, a perturbation, a sampler."""
-        if self.out is not None:
-            return self.out
-        ckpt = self.checkpoint
-        run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
-        parts = [(self.steer or executor).replace("+", "_")]
-        if ckpt.name != "policy.safetensors":  # e.g. checkpoints/policy_<step>
-            parts.append(ckpt.stem)
-        if self.env and self.env != trained_on:
-            parts.append(self.env.replace("/", "-"))
-        if self.tasks:
-            parts.append("+".join(self.tasks))
-        if self.n_exec:
-            parts.append(f"n{self.n_exec}")
-        if self.perturb:
-            parts.append(f"P{self.perturb:g}")
-        if self.sampler or self.sample_steps:
-            parts.append(f"{self.sampler or ''}{self.sample_steps or ''}")
-        return run / f"eval_{'_'.join(parts)}"
+
+def _recorded_eval(cfg: EvalConfig) -> dict:
+    """How the checkpoint's run evaluated it: the policy file's record (`executor`,
+    `n_exec`), else, for files written before it, what the run folder's config.json says."""
+    from chunkrl.core.io import read_json, read_tensor_meta
+
+    if cfg.expert:
+        return {}
+    extra = read_tensor_meta(cfg.checkpoint).get("extra", {})
+    if "executor" in extra:
+        return extra
+    saved_path = _run_folder(cfg.checkpoint) / "config.json"
+    try:
+        saved = read_json(saved_path) if saved_path.exists() else {}
+    except ChunkRLError:
+        return {}
+    if isinstance(saved.get("ppo"), dict):  # a fine-tune: open loop, k a chunk
+        return {"executor": "open_loop", "n_exec": saved["ppo"].get("chunk")}
+    return {"executor": saved["eval"]["executor"]} if "executor" in saved.get("eval", {}) else {}
 
 
-def _executor_settings(cfg: EvalConfig, steering) -> tuple[str, dict]:
-    """The executor and its settings: --steer's, else --executor, else what the checkpoint's
-    run evaluated with (a fine-tune records its k), else open loop over whole chunks."""
-    from chunkrl.core.io import load_tensors
-
-    recorded = {} if cfg.expert else load_tensors(cfg.checkpoint)[1].get("extra", {})
-    executor = steering.executor or cfg.executor or recorded.get("executor", "open_loop")
+def _executor_settings(cfg: EvalConfig, steering, recorded: dict) -> tuple[str, dict]:
+    """The executor and its settings: --steer's, else --executor (--n-exec: open loop),
+    else what the checkpoint's run evaluated with (a fine-tune's k), else whole chunks open
+    loop."""
+    executor = steering.executor or cfg.executor
+    if cfg.n_exec is not None:
+        if executor not in (None, "open_loop"):
+            raise ConfigError(f"--n-exec sets the open-loop executor; {executor} runs instead")
+        executor = "open_loop"
+    executor = executor or recorded.get("executor") or "open_loop"
     kwargs = dict(steering.executor_kwargs)
     if executor == "open_loop":
         same = recorded.get("executor") == "open_loop"
@@ -132,6 +132,43 @@ def _executor_settings(cfg: EvalConfig, steering) -> tuple[str, dict]:
     elif executor == "temporal_ensemble":
         kwargs["m"] = cfg.ensemble_m
     return executor, kwargs
+
+
+def _run_folder(ckpt: Path) -> Path:
+    return ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
+
+
+def _eval_folder(cfg: EvalConfig, policy, trained_on: str, executor: str, kwargs: dict) -> Path:
+    """--out, or in the checkpoint's run folder eval_<method>, then what sets this
+    evaluation apart: another checkpoint of the run, another env than the policy's, a task
+    subset, k other than the chunk, a perturbation, a sampler."""
+    from chunkrl.envs import get_suite
+
+    if cfg.out is not None:
+        return cfg.out
+    ckpt, env = cfg.checkpoint, cfg.env or trained_on
+    parts = [(cfg.steer or executor).replace("+", "_")]
+    if ckpt.name != "policy.safetensors":  # e.g. checkpoints/policy_<step>
+        parts.append(ckpt.stem)
+    if env != trained_on:
+        parts.append(env.replace("/", "-"))
+    tasks = sorted(set(cfg.tasks))
+    if tasks and tasks != sorted(get_suite(env).tasks):
+        name = "+".join(tasks)
+        parts.append(name if len(name) <= 60 else f"{len(tasks)}tasks-{_digest(name)}")
+    if kwargs.get("n_exec") not in (None, policy.chunk_size):
+        parts.append(f"n{kwargs['n_exec']}")
+    if cfg.perturb:
+        parts.append(f"P{cfg.perturb:g}")
+    if cfg.sampler or cfg.sample_steps:
+        parts.append(f"{cfg.sampler or ''}{cfg.sample_steps or ''}")
+    return _run_folder(ckpt) / f"eval_{'_'.join(parts)}"
+
+
+def _digest(text: str) -> str:
+    import hashlib
+
+    return hashlib.sha1(text.encode()).hexdigest()[:8]
 
 
 def _check_out_folder(out: Path) -> None:
@@ -153,12 +190,12 @@ def run_eval(cfg: EvalConfig) -> dict:
     )
     env = cfg.env or policy.config.env
     trained_on = getattr(policy.config, "env", "")
-    out = cfg.out_dir(trained_on, _executor_settings(cfg, plan_steering(cfg))[0])
+    steering = plan_steering(cfg)
+    executor, kwargs = _executor_settings(cfg, steering, _recorded_eval(cfg))
+    out = _eval_folder(cfg, policy, trained_on, executor, kwargs)
     _check_out_folder(out)
     if not cfg.expert and trained_on and env != trained_on:  # allowed: zero-shot rows do it
         log.warning("%s was trained on %s; evaluating it on %s", cfg.checkpoint, trained_on, env)
-    steering = plan_steering(cfg)
-    executor, kwargs = _executor_settings(cfg, steering)
     if cfg.sampler or cfg.sample_steps:
         apply_sampling(
             policy,

@@ -142,9 +142,17 @@ def save_tensors(
 
 def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """The tensors and the JSON metadata of a file written by `save_tensors`."""
+    return _read_tensor_file(Path(path), tensors=True)
+
+
+def read_tensor_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """The JSON metadata of a `save_tensors` file, without reading its tensors."""
+    return _read_tensor_file(Path(path), tensors=False)[1]
+
+
+def _read_tensor_file(path: Path, tensors: bool) -> tuple[dict[str, torch.Tensor], dict]:
     from safetensors import safe_open
 
-    path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
     if path.is_dir():
@@ -156,14 +164,14 @@ def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = json.loads((f.metadata() or {}).get("chunkrl", "null"))
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            out = {k: f.get_tensor(k) for k in f.keys()} if tensors else {}
     except Exception as e:  # safetensors raises several types for truncated/garbled files
         raise CheckpointError(
             f"checkpoint {path} is corrupt or not a safetensors file ({e})"
         ) from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint {path} has no chunkrl metadata")
-    return tensors, meta
+    return out, meta
 
 
 def require_finite(tensors: dict[str, torch.Tensor], path: str | os.PathLike) -> None:

@@ -124,6 +124,11 @@ class ActorCritic(nn.Module):
                 return self.policy.head_features(obs_in)
             return self.policy.mean_chunk(obs_in, self.policy.task_onehot(obs))
 
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """`ac(obs)`: raw observations -> the env-space mean chunk, residual or retrained
+        head included (`ac.policy(obs)` would leave them out)."""
+        return self.normalizer.unnormalize_actions(self.mean(obs))
+
     def mean(self, obs: torch.Tensor, cache: torch.Tensor | None = None) -> torch.Tensor:
         """The Gaussian's mean, a normalised chunk `(B, h, A)`; `cache` is
         `frozen_output(obs)` computed earlier (the frozen part is then not run again)."""

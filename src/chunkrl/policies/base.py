@@ -118,7 +118,8 @@ class ChunkPolicy(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """`policy(obs)`: raw observations `(B, obs_dim)` -> env-space chunks `(B, h, A)`,
-        differentiable (`predict` is the checked, no-grad NumPy form evaluation uses)."""
+        differentiable (`predict` is the checked, no-grad NumPy form evaluation uses). A
+        diffusion policy samples here, without gradients, from its own generator."""
         return self.normalizer.unnormalize_actions(self.mean(obs))
 
     def check_obs(self, obs: torch.Tensor) -> None:
