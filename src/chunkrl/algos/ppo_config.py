@@ -246,6 +246,7 @@ PRESETS: dict[str, PPOConfig] = {
             "init_log_std": -4.0,  # std 0.018: insertion fails under more (BENCHMARKS.md)
             "value_task_heads": False,
             "trainable": "heads",
+            # off: ahead at 1 M steps, behind on one of two seeds at aloha-residual's 2 M
             "kl_coef": 1e-4,
             "kl_decay": 0.995,
         },
