@@ -46,7 +46,7 @@ import numpy as np
 from rows_file import upsert_row
 
 from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
-from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
+from chunkrl.data.collect import collect_if_missing
 from chunkrl.eval import evaluate
 from chunkrl.eval.metrics import pooled_success_ci
 from chunkrl.eval.report import write_report
@@ -69,17 +69,9 @@ its first 8 actions (k = 8)."""
 def demos(task: str, n: int = DEMOS) -> Path:
     """`chunkrl collect --env aloha/<task> --episodes-per-task n` (seeds 0, 1, ...: a larger
     set contains the 50-demo set)."""
-    path = ROOT / f"demos_{task}_{n}.h5"
-    if not path.exists():
-        collect_demos(
-            CollectConfig(
-                env=f"aloha/{task}",
-                out=path,
-                episodes_per_task=n,
-                resume=partial_dir(path).exists(),
-            )
-        )
-    return path
+    return collect_if_missing(
+        ROOT / f"demos_{task}_{n}.h5", env=f"aloha/{task}", episodes_per_task=n
+    )
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ import numpy as np
 from rows_file import upsert_row
 
 from chunkrl.algos import BC_PRESETS, PPO_PRESETS, finetune, train_bc
-from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
+from chunkrl.data.collect import collect_if_missing
 from chunkrl.eval.metrics import pooled_success_ci
 
 ROOT = Path("runs/bench")
@@ -183,10 +183,7 @@ def main() -> None:
         return
     if args.preset is None:
         ap.error("give --preset (or --table)")
-    if not DEMOS.exists():
-        collect_demos(
-            CollectConfig(out=DEMOS, episodes_per_task=10, resume=partial_dir(DEMOS).exists())
-        )
+    collect_if_missing(DEMOS, episodes_per_task=10)
     for seed in args.seeds:
         store(run(args.preset, args.ablation, seed))
 

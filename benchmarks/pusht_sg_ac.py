@@ -34,7 +34,7 @@ import torch
 from rows_file import upsert_row
 
 from chunkrl.algos import BC_PRESETS, train_bc
-from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
+from chunkrl.data.collect import collect_if_missing
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results, write_report
 from chunkrl.policies import load_policy
@@ -69,16 +69,7 @@ STATIC = {
 
 
 def demos() -> Path:
-    if not DEMOS.exists():
-        collect_demos(
-            CollectConfig(
-                env="pusht/pusht",
-                out=DEMOS,
-                episodes_per_task=500,
-                resume=partial_dir(DEMOS).exists(),
-            )
-        )
-    return DEMOS
+    return collect_if_missing(DEMOS, env="pusht/pusht", episodes_per_task=500)
 
 
 def train(seed: int, name: str = "dp", updates: int | None = None, threads: int = 0) -> Path:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from chunkrl.algos import BC_PRESETS, BCConfig, train_bc
-from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
+from chunkrl.data.collect import collect_if_missing
 
 ROOT = Path("runs/bench/sft")
 PAPER = {10: (0.70, 69.5, 66.62), 100: (0.89, 67.8, 65.65)}
@@ -43,16 +43,7 @@ DESCRIBE = {"defaults": "", "mt10": ", relative features"}
 def demos_file(shipped: bool) -> Path:
     """The 100-demos-per-task MT10 file (collected if missing)."""
     path = ROOT / ("demos_mt10_100.h5" if shipped else "demos_mt10_100_fixed.h5")
-    if not path.exists():
-        collect_demos(
-            CollectConfig(
-                out=path,
-                episodes_per_task=100,
-                expert_fixes=not shipped,
-                resume=partial_dir(path).exists(),
-            )
-        )
-    return path
+    return collect_if_missing(path, episodes_per_task=100, expert_fixes=not shipped)
 
 
 def bc_config(

@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 from chunkrl.algos import BC_PRESETS, train_bc
-from chunkrl.data.collect import CollectConfig, collect_demos, partial_dir
+from chunkrl.data.collect import collect_if_missing
 from chunkrl.eval import evaluate
 from chunkrl.eval.report import summarize_results
 from chunkrl.policies import load_policy
@@ -76,15 +76,7 @@ def diffusion_on_push() -> Path:
     """`chunkrl collect --env metaworld/push-v3 --episodes-per-task 100`, then `chunkrl train
     --preset pusht-dp --optim.steps 20000` on those demos (both reused if they exist)."""
     demos, run_dir = ROOT / "push_100.h5", ROOT / "dp_push_seed0"
-    if not demos.exists():
-        collect_demos(
-            CollectConfig(
-                env="metaworld/push-v3",
-                out=demos,
-                episodes_per_task=100,
-                resume=partial_dir(demos).exists(),
-            )
-        )
+    collect_if_missing(demos, env="metaworld/push-v3", episodes_per_task=100)
     if not (run_dir / "policy.safetensors").exists():
         cfg = copy.deepcopy(BC_PRESETS["pusht-dp"])
         cfg.dataset = demos

@@ -363,3 +363,13 @@ def test_the_shards_of_a_single_task_collect_draw_their_own_noise(tmp_path):
     free = (np.abs(a.executed_actions[:n]) < 1) & (np.abs(b.executed_actions[:n]) < 1)
     assert free.sum() > 20
     assert np.isclose(noise_a, noise_b, atol=1e-4)[free].mean() < 0.05  # one stream: all
+
+
+def test_collect_if_missing_collects_once(tmp_path):
+    from chunkrl.data.collect import collect_if_missing
+
+    out = tmp_path / "d.h5"
+    assert collect_if_missing(out, env="metaworld/reach-v3", episodes_per_task=1) == out
+    before = out.stat().st_mtime_ns
+    collect_if_missing(out, env="metaworld/reach-v3", episodes_per_task=1)  # there: kept
+    assert out.stat().st_mtime_ns == before and len(read_episodes(out)[0]) == 1

@@ -381,3 +381,11 @@ def _collect(cfg: CollectConfig, suite, max_steps: int, jobs: list[_Job]) -> dic
         "expert_success": total_kept / max(total_att, 1),
         "seconds": seconds,
     }
+
+
+def collect_if_missing(out: Path, **fields) -> Path:
+    """The demos at `out`: collected (`CollectConfig` with `fields`) unless the file exists,
+    resuming a collect into it that was interrupted (benchmark scripts share demos)."""
+    if not out.exists():
+        collect_demos(CollectConfig(out=out, resume=partial_dir(out).exists(), **fields))
+    return out
