@@ -166,9 +166,13 @@ def test_eval_reads_the_run_folder_of_a_checkpoint_written_before_the_record(tmp
     (run / "config.json").write_text(
         json.dumps({"run": {"run_dir": str(run)}, "ppo": {"chunk": 3}})
     )
-    args = ["--tasks", "reach-v3", "--episodes", "1", "--max-episode-steps", "9", "--no-progress"]
+    args = ["--tasks", "reach-v3", "--episodes", "1", "--max-episode-steps", "12", "--no-progress"]
     assert main(["eval", "--checkpoint", str(run / "policy.safetensors"), *args]) == 0
     r = json.loads((run / "eval_open_loop_reach-v3_n3" / "results.json").read_text())
-    assert r["episodes"][0]["queries"] == 3
+    assert r["episodes"][0]["queries"] == 4
+    (run / "config.json").write_text('{"eval": null}')  # another tool's: no record there
+    assert main(["eval", "--checkpoint", str(run / "policy.safetensors"), *args]) == 0
+    r = json.loads((run / "eval_open_loop_reach-v3" / "results.json").read_text())
+    assert r["episodes"][0]["queries"] == 3  # 12 steps of whole 4-action chunks
     rc = main(["eval", "--checkpoint", str(BC), "--executor", "closed_loop", "--n-exec", "2"])
     assert "--n-exec sets the open-loop executor; closed_loop runs" in _one_line_error(capsys, rc)

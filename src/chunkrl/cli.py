@@ -110,9 +110,13 @@ def _recorded_eval(cfg: EvalConfig) -> dict:
         saved = read_json(saved_path) if saved_path.exists() else {}
     except ChunkRLError:
         return {}
-    if isinstance(saved.get("ppo"), dict):  # a fine-tune: open loop, k a chunk
-        return {"executor": "open_loop", "n_exec": saved["ppo"].get("chunk")}
-    return {"executor": saved["eval"]["executor"]} if "executor" in saved.get("eval", {}) else {}
+    section = lambda name: saved.get(name) if isinstance(saved, dict) else None  # noqa: E731
+    if isinstance(section("ppo"), dict):  # a fine-tune: open loop, k a chunk
+        return {"executor": "open_loop", "n_exec": section("ppo").get("chunk")}
+    evaluation = section("eval")
+    if isinstance(evaluation, dict) and isinstance(evaluation.get("executor"), str):
+        return {"executor": evaluation["executor"]}
+    return {}  # another tool's config.json, or none
 
 
 def _executor_settings(cfg: EvalConfig, steering, recorded: dict) -> tuple[str, dict]:
@@ -138,16 +142,22 @@ def _run_folder(ckpt: Path) -> Path:
     return ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
 
 
-def _eval_folder(cfg: EvalConfig, policy, trained_on: str, executor: str, kwargs: dict) -> Path:
+def _eval_folder(
+    cfg: EvalConfig, policy, trained_on: str, executor: str, kwargs: dict, steered: bool
+) -> Path:
     """--out, or in the checkpoint's run folder eval_<method>, then what sets this
     evaluation apart: another checkpoint of the run, another env than the policy's, a task
-    subset, k other than the chunk, a perturbation, a sampler."""
+    subset, k other than the chunk, a perturbation, a sampler. `steered`: --steer picked
+    the executor (ac, ema, bid), so its name says it."""
     from chunkrl.envs import get_suite
 
     if cfg.out is not None:
         return cfg.out
     ckpt, env = cfg.checkpoint, cfg.env or trained_on
-    parts = [(cfg.steer or executor).replace("+", "_")]
+    # a steer that picks no executor (sg) is named with the executor it runs on
+    parts = [cfg.steer.replace("+", "_")] if cfg.steer else []
+    if not steered:
+        parts.append(executor)
     if ckpt.name != "policy.safetensors":  # e.g. checkpoints/policy_<step>
         parts.append(ckpt.stem)
     if env != trained_on:
@@ -192,7 +202,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     trained_on = getattr(policy.config, "env", "")
     steering = plan_steering(cfg)
     executor, kwargs = _executor_settings(cfg, steering, _recorded_eval(cfg))
-    out = _eval_folder(cfg, policy, trained_on, executor, kwargs)
+    out = _eval_folder(cfg, policy, trained_on, executor, kwargs, steering.executor is not None)
     _check_out_folder(out)
     if not cfg.expert and trained_on and env != trained_on:  # allowed: zero-shot rows do it
         log.warning("%s was trained on %s; evaluating it on %s", cfg.checkpoint, trained_on, env)
