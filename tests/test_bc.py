@@ -298,3 +298,11 @@ def test_bc_presets_validate_and_the_long_act_differs_only_in_its_updates():
 def test_the_python_api_takes_paths_as_str(mt10_demos, tmp_path):
     train_bc(_cfg(str(mt10_demos), str(tmp_path / "s"), steps=5))
     assert (tmp_path / "s" / "policy.safetensors").exists()
+
+
+def test_another_familys_settings_are_said_to_be_unused(mt10_demos, tmp_path, caplog):
+    cfg = _cfg(mt10_demos, tmp_path / "r", steps=5)
+    cfg.policy.act = ACTSettings(d_model=64)  # the family stays mlp
+    train_bc(cfg)
+    said = [r.getMessage() for r in caplog.records if "not used" in r.getMessage()]
+    assert said == ["policy.act settings are not used: policy.family is mlp"]

@@ -64,6 +64,15 @@ class BCPolicyConfig:
         self-guidance conditions on (policies/diffusion.py); 1 otherwise."""
         return self.diffusion.obs_history + 1 if self.family == "diffusion" else 1
 
+    def warn_unused_groups(self) -> None:
+        """Another family's settings, changed from their defaults, are not used: say so."""
+        for name in _FAMILY_GROUPS:
+            group = getattr(self, name)
+            if name != self.family and group != type(group)():
+                log.warning(
+                    "policy.%s settings are not used: policy.family is %s", name, self.family
+                )
+
     def family_settings(self) -> dict:
         """The shared fields plus the chosen family's own group (e.g. `act`)."""
         shared = {k: v for k, v in asdict(self).items() if k not in _FAMILY_GROUPS}
@@ -117,6 +126,7 @@ class BCConfig:
         as_paths(self, ("dataset",))
         self.run.validate()
         require_at_least(self.policy, ("chunk_size",), "policy")
+        self.policy.warn_unused_groups()
         require_at_least(self.optim, ("steps", "batch_size"), "optim")
         require_at_least(self, ("log_every",))
         require_positive(self.optim, ("lr",), "optim")
