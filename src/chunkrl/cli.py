@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 import tyro
 
 from chunkrl.core.errors import ChunkRLError, ConfigError, WorkerDiedError
-from chunkrl.core.validation import as_paths, check_output_parent, require_at_least
+from chunkrl.core.validation import as_paths, check_output_dir, require_at_least
 from chunkrl.steering.methods import SteeringConfig
 
 log = logging.getLogger("chunkrl")
@@ -92,7 +92,7 @@ class EvalConfig(SteeringConfig):
             raise ConfigError("--bid-weak is used only with --steer bid")
         require_at_least(self, ("num_workers",), minimum=0)
         if self.out is not None:
-            _check_out_folder(self.out)
+            check_output_dir(self.out)
 
 
 def _recorded_eval(cfg: EvalConfig) -> dict:
@@ -110,13 +110,14 @@ def _recorded_eval(cfg: EvalConfig) -> dict:
         saved = read_json(saved_path) if saved_path.exists() else {}
     except ChunkRLError:
         return {}
-    section = lambda name: saved.get(name) if isinstance(saved, dict) else None  # noqa: E731
-    if isinstance(section("ppo"), dict):  # a fine-tune: open loop, k a chunk
-        return {"executor": "open_loop", "n_exec": section("ppo").get("chunk")}
-    evaluation = section("eval")
+    if not isinstance(saved, dict):
+        return {}  # another tool's config.json
+    if isinstance(saved.get("ppo"), dict):  # a fine-tune: open loop, k a chunk
+        return {"executor": "open_loop", "n_exec": saved["ppo"].get("chunk")}
+    evaluation = saved.get("eval")
     if isinstance(evaluation, dict) and isinstance(evaluation.get("executor"), str):
         return {"executor": evaluation["executor"]}
-    return {}  # another tool's config.json, or none
+    return {}
 
 
 def _executor_settings(cfg: EvalConfig, steering, recorded: dict) -> tuple[str, dict]:
@@ -181,12 +182,6 @@ def _digest(text: str) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:8]
 
 
-def _check_out_folder(out: Path) -> None:
-    check_output_parent(out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"out {out} is a file; give the path of a folder")
-
-
 def run_eval(cfg: EvalConfig) -> dict:
     from chunkrl.eval import evaluate, write_report
     from chunkrl.experts import ScriptedPolicy
@@ -203,7 +198,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     steering = plan_steering(cfg)
     executor, kwargs = _executor_settings(cfg, steering, _recorded_eval(cfg))
     out = _eval_folder(cfg, policy, trained_on, executor, kwargs, steering.executor is not None)
-    _check_out_folder(out)
+    check_output_dir(out)
     if not cfg.expert and trained_on and env != trained_on:  # allowed: zero-shot rows do it
         log.warning("%s was trained on %s; evaluating it on %s", cfg.checkpoint, trained_on, env)
     if cfg.sampler or cfg.sample_steps:

@@ -11,7 +11,7 @@ from typing import Literal
 
 from chunkrl.algos.training_state import latest_state
 from chunkrl.core import ConfigError, atomic_write_json, read_json
-from chunkrl.core.validation import as_paths, check_output_parent, require_at_least
+from chunkrl.core.validation import as_paths, check_output_dir, require_at_least
 
 
 @dataclass
@@ -126,9 +126,7 @@ def start_run(cfg, inputs: tuple = ()) -> None:
     """Prepare `cfg.run.run_dir` for a new or resumed run and write `config.json` into it."""
     run_dir: Path = cfg.run.run_dir
     current = json.loads(json.dumps(asdict(cfg), default=str))
-    check_output_parent(run_dir, "run_dir")
-    if run_dir.exists() and not run_dir.is_dir():
-        raise ConfigError(f"run_dir {run_dir} is a file; give the path of a folder")
+    check_output_dir(run_dir, "run_dir")
     if cfg.run.resume:
         if latest_state(run_dir) is None:
             raise ConfigError(

@@ -66,12 +66,17 @@ def check_output_file(path: Path, overwrite: bool, field: str = "out") -> None:
         raise ConfigError(f"{field} {path} exists; pass --overwrite to replace it")
 
 
+def check_output_dir(path: Path, field: str = "out") -> None:
+    """A folder to write into: under a folder, not itself a file."""
+    check_output_parent(path, field)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{field} {path} is a file; give the path of a folder")
+
+
 def check_output_folder(path: Path, overwrite: bool, marker: str, what: str, field: str = "out"):
     """A folder to write: not a file; a non-empty one is replaced only when asked and only
     when it is one of ours (it holds `marker`), so --overwrite cannot delete anything else."""
-    check_output_parent(path, field)
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"{field} {path} is a file; give the path of a folder to write")
+    check_output_dir(path, field)
     if path.exists() and any(path.iterdir()):
         if not overwrite:
             raise ConfigError(f"{field} {path} exists; pass --overwrite to replace it")

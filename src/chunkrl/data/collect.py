@@ -239,8 +239,10 @@ def _open_partial(cfg: CollectConfig, max_steps: int, shards: int):
         log.info("resuming the collect into %s from %s", cfg.out, partial)
         return partial, int(saved["shards"]), lock
     for old in partial.iterdir():  # what an earlier collect left, all but the lock
-        if old.name != LOCK:
-            shutil.rmtree(old) if old.is_dir() else old.unlink()
+        if old.is_dir():
+            shutil.rmtree(old)
+        elif old.name != LOCK:
+            old.unlink()
     atomic_write_json(partial / "settings.json", {**settings, "shards": shards})
     return partial, shards, lock
 
