@@ -199,3 +199,15 @@ def test_results_md_has_a_score_column_only_where_episodes_are_graded(tmp_path):
     table = markdown_table(summarize_results(graded))
     assert "| 95 % CI | score | return |" in table
     assert "| pusht | 2 | 0.500 | " in table and "| 0.750 | 5.0 |" in table
+
+
+def test_results_json_of_an_evaluation_without_successes_is_strict_json(tmp_path):
+    write_report(_episodes({"reach-v3": [False, False]}), tmp_path / "eval", {"title": "t"})
+    text = (tmp_path / "eval" / "results.json").read_text()
+
+    def refuse(constant):
+        raise ValueError(f"{constant} is not JSON")
+
+    mean = json.loads(text, parse_constant=refuse)["summary"]["mean"]
+    assert mean["success"] == 0.0 and mean["length_success"] is None
+    assert "| — |" in (tmp_path / "eval" / "results.md").read_text()

@@ -4,6 +4,7 @@ Tensors go to safetensors files with JSON metadata inside them; never pickle."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import threading
@@ -56,7 +57,21 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, writer: WriteBehind | None = None) -> None:
-    _write(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), writer)
+    """An undefined float (nan: a mean over no successful episode) is written as null, since
+    NaN is not JSON and other tools (jq, JavaScript) reject it. ±inf stays as Python writes it:
+    only a config's "no limit" (an unclipped gradient) holds one, and resuming compares it."""
+    text = json.dumps(_nan_to_null(obj), indent=2, sort_keys=True)
+    _write(path, (text + "\n").encode(), writer)
+
+
+def _nan_to_null(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return None if math.isnan(obj) else obj
+    if isinstance(obj, dict):
+        return {k: _nan_to_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nan_to_null(v) for v in obj]
+    return obj
 
 
 def _write(path: str | os.PathLike, data: bytes, writer: WriteBehind | None) -> None:
