@@ -19,7 +19,7 @@ def run_cli(*args, cwd=None):
 
 
 @pytest.mark.slow
-def test_cli_end_to_end(tmp_path, capsys):
+def test_cli_end_to_end(tmp_path, capsys, monkeypatch):
     """collect -> train -> eval -> finetune; the first through `python -m chunkrl.cli` in a
     subprocess (the entry point), the rest through `main` here (a subprocess costs ~4 s of
     imports each)."""
@@ -30,8 +30,9 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert r.returncode == 0, r.stderr
     assert "expert success" in r.stdout and demos.exists()
     run = tmp_path / "run"
+    monkeypatch.chdir(tmp_path)  # the dataset by a relative path: its file records it absolute
     rc = main(
-        ["train", "--dataset", str(demos), "--run.run-dir", str(run), "--optim.steps", "200"]
+        ["train", "--dataset", demos.name, "--run.run-dir", str(run), "--optim.steps", "200"]
         + ["--policy.hidden", "64", "64", "--eval.episodes", "1", "--run.no-progress"]
     )
     assert rc == 0 and "| **mean** | 10 |" in capsys.readouterr().out
@@ -68,6 +69,13 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert read_tensor_meta(run / "policy.safetensors")["extra"]["executor"] == "open_loop"
     extra = read_tensor_meta(ppo / "policy.safetensors")["extra"]
     assert (extra["executor"], extra["n_exec"]) == ("open_loop", 4)
+    assert extra["dataset"] == str(demos.resolve())  # a finetune may run from elsewhere
+    demos.rename(tmp_path / "moved.h5")
+    rc = main(
+        ["finetune", "--init", str(run / "policy.safetensors"), "--run.no-progress"]
+        + ["--run.run-dir", str(tmp_path / "ppo2")]
+    )
+    assert "d.h5, recorded in it) are not there; pass --bc.demos" in _one_line_error(capsys, rc)
 
 
 def _one_line_error(capsys, rc):

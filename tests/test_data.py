@@ -1,3 +1,5 @@
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -27,7 +29,10 @@ def test_hdf5_round_trip_robomimic_layout(tmp_path):
     write_episodes(path, eps, {"env": "x", "tasks": ["a", "b"]})
     with h5py.File(path) as f:
         assert set(f["data/demo_1"]) == {"obs", "actions", "rewards", "dones"}
+        assert list(f["data/demo_1/obs"]) == ["state"]  # robomimic's obs/<key>
         assert f["data/demo_1"].attrs["task"] == "b" and f["data/demo_1"].attrs["length"] == 3
+        env_args = json.loads(f["data"].attrs["env_args"])
+        assert env_args["env_name"] == "chunkrl/x" and env_args["type"] == 2  # robomimic's
     back, meta = read_episodes(path)
     assert meta["env"] == "x" and meta["num_episodes"] == 2
     for a, b in zip(eps, back):
@@ -73,7 +78,7 @@ def _poisoned(tmp_path, field="actions", value=np.nan):
     eps[1].executed_actions = eps[1].actions.copy()
     write_episodes(path, eps, {"env": "metaworld/reach-v3", "tasks": ["a"]})
     with h5py.File(path, "r+") as f:
-        arr = f[f"data/demo_1/{field}"]
+        arr = f[f"data/demo_1/{'obs/state' if field == 'obs' else field}"]
         if arr.ndim == 1:
             arr[2] = value
         else:
@@ -112,7 +117,7 @@ def _far_task(ep):
     ("env_args", "change", "says"),
     [
         ({"env": "x"}, None, "env_args must name the env and list its tasks"),
-        ({"tasks": ["a"]}, None, "env_args must name the env and list its tasks"),
+        ({"tasks": ["a"]}, None, "names no chunkrl env in env_args"),
         ({"env": "x", "tasks": ["a"]}, _ragged, r"episode 1's obs has shape \(4, 2\); every "),
         ({"env": "x", "tasks": ["a"]}, _flat, r"episode 1's obs has shape \(4,\); every "),
         (
@@ -128,7 +133,7 @@ def test_a_dataset_in_another_layout_is_one_line_naming_the_file(tmp_path, env_a
         eps[1] = change(eps[1])
     path = tmp_path / "odd.h5"
     write_episodes(path, eps, env_args)
-    with pytest.raises(DatasetError, match=f"^dataset {path}: {says}"):
+    with pytest.raises(DatasetError, match=f"^dataset {path}:? {says}"):
         read_episodes(path)
 
 
@@ -373,3 +378,130 @@ def test_collect_if_missing_collects_once(tmp_path):
     before = out.stat().st_mtime_ns
     collect_if_missing(out, env="metaworld/reach-v3", episodes_per_task=1)  # there: kept
     assert out.stat().st_mtime_ns == before and len(read_episodes(out)[0]) == 1
+
+
+def test_a_format_1_file_reads_as_its_rewrite_in_this_format(tmp_path):
+    from pathlib import Path
+
+    DEMOS = Path(__file__).parent / "data" / "mt10_2.h5"  # one `obs` dataset a demo: format 1
+    with h5py.File(DEMOS) as f:
+        assert f["data"].attrs["chunkrl_version"] == 1 and isinstance(
+            f["data/demo_0/obs"], h5py.Dataset
+        )
+    old, meta = read_episodes(DEMOS)
+    write_episodes(tmp_path / "v2.h5", old, {k: v for k, v in meta.items() if k != "num_episodes"})
+    new, _ = read_episodes(tmp_path / "v2.h5")
+    for a, b in zip(old, new, strict=True):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        assert (a.task, a.task_index, a.seed, a.success) == (
+            b.task,
+            b.task_index,
+            b.seed,
+            b.success,
+        )
+
+
+def _robomimic_file(path, demos=2, T=6):
+    """A robomimic file as another tool writes it: obs/<key> datasets, robomimic's env_args,
+    num_samples only, a mask/ split and a group that is no demo."""
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps({"env_name": "Reach", "type": 2, "env_kwargs": {}})
+        for i in range(demos):
+            g = data.create_group(f"demo_{i}")
+            g["obs/robot"] = rng.standard_normal((T, 30))
+            g["obs/goal"] = rng.standard_normal((T, 3, 3))  # flattened beside robot's
+            g["actions"] = rng.uniform(-1, 1, (T, 4))
+            g["rewards"], g["dones"] = np.zeros(T), np.eye(T)[-1]
+            g["states"] = np.zeros((T, 5))
+            g.attrs["num_samples"] = T
+        data.create_group("extra_info")
+        f["mask/train"] = np.array([b"demo_0"])
+    return path
+
+
+def test_a_robomimic_file_from_elsewhere_is_read_for_a_named_suite(tmp_path, caplog):
+    from chunkrl.cli import main
+    from chunkrl.data import UNKNOWN_SEED
+
+    path = _robomimic_file(tmp_path / "other.h5")
+    with pytest.raises(DatasetError, match="names no chunkrl env in env_args .* --env <suite>"):
+        read_episodes(path)
+    episodes, meta = read_episodes(path, env="metaworld/reach-v3")
+    assert meta["env"] == "metaworld/reach-v3" and meta["tasks"] == ["reach-v3"]
+    assert "mask/ filter keys ['train'] not applied" in caplog.text
+    assert "groups ['extra_info'] are not demo_<i>" in caplog.text
+    with h5py.File(path) as f:
+        obs = np.concatenate(
+            [f["data/demo_1/obs/goal"][()].reshape(6, 9), f["data/demo_1/obs/robot"]], 1
+        )
+    np.testing.assert_array_equal(episodes[1].obs, obs)  # keys in name order
+    ep = episodes[1]
+    assert (ep.task, ep.task_index, ep.seed, ep.success) == ("reach-v3", 0, UNKNOWN_SEED, True)
+    out = tmp_path / "ours.h5"
+    args = ["export", "--dataset", str(path), "--env", "metaworld/reach-v3", "--format", "hdf5"]
+    assert main([*args, "--out", str(out)]) == 0
+    assert len(read_episodes(out)[0]) == 2
+    with h5py.File(out) as f:
+        assert json.loads(f["data"].attrs["env_args"])["env_name"] == "chunkrl/metaworld-reach-v3"
+
+
+def _edit(path, fn):
+    with h5py.File(path, "r+") as f:
+        fn(f["data"])
+    return path
+
+
+@pytest.mark.parametrize(
+    ("edit", "says"),
+    [
+        (lambda d: d.attrs.__setitem__("env_args", "[1, 2]"), "env_args is not a JSON object"),
+        (lambda d: d["demo_1"].attrs.__setitem__("success", "False"), "success 'False' is not"),
+        (lambda d: d["demo_1/dones"].__setitem__(0, np.nan), "non-finite values in dones"),
+        (lambda d: d.move("demo_1", "demo_9") or d.create_group("demo_1"), "data/demo_1 is inc"),
+    ],
+)
+def test_odd_attributes_and_arrays_are_one_line_naming_the_demo(tmp_path, edit, says):
+    path = tmp_path / "d.h5"
+    write_episodes(path, [_ep(5), _ep(4, seed=1)], {"env": "x", "tasks": ["a"]})
+    if "dones" in says:  # a float dones array (other writers), so that it can hold a NaN
+        with h5py.File(path, "r+") as f:
+            del f["data/demo_1/dones"]
+            f["data/demo_1/dones"] = np.zeros(4)
+    _edit(path, edit)
+    with pytest.raises(DatasetError, match=f"^dataset {path}: .*{says}"):
+        read_episodes(path)
+
+
+def test_an_empty_demo_and_text_actions_are_refused_and_bytes_task_names_read(tmp_path):
+    path = tmp_path / "d.h5"
+    write_episodes(path, [_ep(5), _ep(4, seed=1)], {"env": "x", "tasks": ["a"]})
+    _edit(path, lambda d: d["demo_0"].attrs.__setitem__("task", np.bytes_(b"a")))
+    assert read_episodes(path)[0][0].task == "a"
+    empty = _ep(1, seed=1)
+    empty.obs, empty.actions, empty.rewards, empty.dones = (
+        x[:0] for x in (empty.obs, empty.actions, empty.rewards, empty.dones)
+    )
+    write_episodes(path, [_ep(5), empty], {"env": "x", "tasks": ["a"]})
+    with pytest.raises(DatasetError, match="data/demo_1 has no steps"):
+        read_episodes(path)
+    write_episodes(path, [_ep(5)], {"env": "x", "tasks": ["a"]})
+
+    def text_actions(d):
+        del d["demo_0/actions"]
+        d["demo_0/actions"] = np.array([[b"x", b"y"]] * 5)
+
+    _edit(path, text_actions)
+    with pytest.raises(DatasetError, match="demo_0 actions has non-numeric dtype"):
+        read_episodes(path)
+
+
+def test_bc_on_a_dataset_of_an_unknown_suite_names_the_file_and_field(tmp_path):
+    from chunkrl.algos import BCConfig, RunConfig, train_bc
+
+    path = tmp_path / "other.h5"
+    write_episodes(path, [_ep(5)], {"env": "robosuite/Lift", "tasks": ["a"]})
+    cfg = BCConfig(dataset=path, run=RunConfig(run_dir=tmp_path / "run", progress=False))
+    with pytest.raises(DatasetError, match=f"^dataset {path}: env_args.env 'robosuite/Lift' is"):
+        train_bc(cfg)

@@ -87,7 +87,11 @@ def _noisy_demos(path: Path) -> Path:
 
 @pytest.mark.parametrize("source", ["mt10_2", "noisy"])
 def test_hdf5_lerobot_hdf5_round_trip_is_exact(source, tmp_path):
-    src = DEMOS if source == "mt10_2" else _noisy_demos(tmp_path / "noisy.h5")
+    if source == "mt10_2":  # the stored file is format 1: as this version writes it first
+        src = tmp_path / "mt10_2.h5"
+        assert main(["export", "--dataset", str(DEMOS), "--format", "hdf5", "--out", str(src)]) == 0
+    else:
+        src = _noisy_demos(tmp_path / "noisy.h5")
     folder, back = tmp_path / "lr", tmp_path / "back.h5"
     assert main(["export", "--dataset", str(src), "--out", str(folder)]) == 0
     assert main(["export", "--dataset", str(folder), "--format", "hdf5", "--out", str(back)]) == 0
@@ -311,9 +315,17 @@ def _drop_chunkrl_entry(path: Path) -> None:
     path.write_text(json.dumps(info))
 
 
+def _drop_reward_column(path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    pq.write_table(table.drop_columns(["next.reward"]), path)
+
+
 @pytest.mark.parametrize(
     "file, damage, message",
     [
+        ("data/chunk-000/file-000.parquet", _drop_reward_column, "has no column next.reward$"),
         ("meta/info.json", _remove, "is missing"),
         ("meta/info.json", _garble, "is not valid JSON"),
         ("meta/info.json", _drop_chunkrl_entry, "names no chunkrl env"),

@@ -276,8 +276,12 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     if resumed is not None:
         start, curve = int(resumed[0]["step"]), resumed[0]["curve"]
     run.open_logs(start)
-    # recorded in every policy file so `finetune` can find the same demos for its buffer
-    data_info = {"dataset": str(cfg.dataset), "max_demos_per_task": cfg.max_demos_per_task}
+    # recorded in every policy file so `finetune` can find the same demos for its buffer;
+    # absolute, as a finetune may run from another folder
+    data_info = {
+        "dataset": str(cfg.dataset.resolve()),
+        "max_demos_per_task": cfg.max_demos_per_task,
+    }
     log.info("BC on %d windows from %d episodes (%s)", len(windows), len(episodes), cfg.dataset)
 
     def run_eval(episodes: int, video: int = 0):

@@ -224,7 +224,8 @@ def _recorded(cfg: PPOConfig, inputs: PPOInputs) -> dict:
     """Stored with every policy file: the demos, and how the run evaluates the policy, k
     actions a chunk (`chunkrl eval` takes it as its default)."""
     k = cfg.ppo.chunk or inputs.ac.chunk_size
-    return {"dataset": str(inputs.demos_path), "executor": "open_loop", "n_exec": k}
+    demos = str(inputs.demos_path.resolve()) if inputs.demos_path else None
+    return {"dataset": demos, "executor": "open_loop", "n_exec": k}
 
 
 def _finish(cfg, run, p: PPOParts, inputs: PPOInputs, evals, k: int, env_steps: int, curve):

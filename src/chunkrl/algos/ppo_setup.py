@@ -198,6 +198,11 @@ def _load_demos(cfg: PPOConfig, ac: ActorCritic, tasks: list[str]) -> tuple[list
         raise ConfigError(
             "self-BC and demo starts need --bc.demos (the checkpoint records no dataset)"
         )
+    if cfg.bc.demos is None and not demos_path.exists():
+        raise ConfigError(
+            f"the demos {cfg.init} was trained on ({demos_path}, recorded in it) are not there; "
+            "pass --bc.demos"
+        )
     episodes = read_episodes(demos_path)[0]
     expert = subsample_demos([e for e in episodes if e.task in tasks], max_demos)
     missing = sorted(set(tasks) - {e.task for e in expert})

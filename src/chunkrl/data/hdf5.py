@@ -2,27 +2,42 @@
 
 data/                      attrs: env_args (JSON), total, chunkrl_version
   demo_0/                  attrs: num_samples, task, task_index, seed, success, length
-    obs      (T, obs_dim)  float32
+    obs/state (T, obs_dim) float32  (robomimic's obs/<key>; format 1 had one dataset `obs`)
     actions  (T, act_dim)  float32
     rewards  (T,)          float32
     dones    (T,)          uint8
     executed_actions (T, act_dim) float32  only in demos collected with injected noise:
                            what the env ran; `actions` holds the expert's clean labels
+
+env_args holds robomimic's keys (env_name: the suite's gymnasium id, type 2: a gym env,
+env_kwargs) beside chunkrl's (env: the suite, tasks: its task list). A robomimic file from
+elsewhere (no `env` in env_args) is read for a suite named by the caller (`chunkrl export
+--dataset FILE.h5 --env <suite> --format hdf5 --out demos.h5` converts it): its obs/<key>
+datasets are concatenated in key order, a demo without chunkrl's attrs is a success of the
+suite's only task (or of the task its `task` attr names) from an unknown seed, and mask/
+filter keys are not applied (a warning says so).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
+import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from chunkrl.core.errors import DatasetError
-from chunkrl.data.episodes import Episode
+from chunkrl.core.errors import ConfigError, DatasetError, EnvError
+from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 
-FORMAT_VERSION = 1
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 2
+OBS_KEY = "state"
+ROBOMIMIC_GYM_TYPE = 2  # robomimic's EnvType.GYM_TYPE
+_DEMO = re.compile(r"demo_(\d+)")
 
 
 def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: dict[str, Any]):
@@ -35,31 +50,44 @@ def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: d
     try:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
-            data.attrs["env_args"] = json.dumps(env_args)
+            data.attrs["env_args"] = json.dumps(robomimic_env_args(env_args))
             data.attrs["total"] = int(sum(e.length for e in episodes))
             data.attrs["chunkrl_version"] = FORMAT_VERSION
             for i, ep in enumerate(episodes):
-                g = data.create_group(f"demo_{i}")
-                g.create_dataset("obs", data=ep.obs.astype(np.float32), compression="gzip")
-                g.create_dataset("actions", data=ep.actions.astype(np.float32))
-                g.create_dataset("rewards", data=ep.rewards.astype(np.float32))
-                g.create_dataset("dones", data=ep.dones.astype(np.uint8))
-                if ep.executed_actions is not None:
-                    g.create_dataset(
-                        "executed_actions", data=ep.executed_actions.astype(np.float32)
-                    )
-                g.attrs.update(
-                    num_samples=ep.length,
-                    task=ep.task,
-                    task_index=ep.task_index,
-                    seed=ep.seed,
-                    success=bool(ep.success),
-                    length=ep.length,
-                )
+                _write_demo(data.create_group(f"demo_{i}"), ep)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def _write_demo(g, ep: Episode) -> None:
+    g.create_dataset(f"obs/{OBS_KEY}", data=ep.obs.astype(np.float32), compression="gzip")
+    g.create_dataset("actions", data=ep.actions.astype(np.float32))
+    g.create_dataset("rewards", data=ep.rewards.astype(np.float32))
+    g.create_dataset("dones", data=ep.dones.astype(np.uint8))
+    if ep.executed_actions is not None:
+        g.create_dataset("executed_actions", data=ep.executed_actions.astype(np.float32))
+    g.attrs.update(
+        num_samples=ep.length,
+        task=ep.task,
+        task_index=ep.task_index,
+        seed=ep.seed,
+        success=bool(ep.success),
+        length=ep.length,
+    )
+
+
+def robomimic_env_args(env_args: dict[str, Any]) -> dict[str, Any]:
+    """chunkrl's env_args plus the keys robomimic reads: env_name is the suite's gymnasium id
+    (a converted file's own env_name named another env)."""
+    from chunkrl.envs.registry import gym_id  # here: data/ must not import the envs at import
+
+    out = {**env_args, "type": ROBOMIMIC_GYM_TYPE}
+    if isinstance(out.get("env"), str):
+        out["env_name"] = gym_id(out["env"])
+    out.setdefault("env_kwargs", {})
+    return out
 
 
 def _open(path: str | os.PathLike):
@@ -80,71 +108,150 @@ def _open(path: str | os.PathLike):
     return f
 
 
-def read_meta(path: str | os.PathLike) -> dict[str, Any]:
-    """The dataset's `env_args` plus counts, without loading the arrays. A folder is read as
-    a LeRobot dataset (data/lerobot.py)."""
+def read_meta(path: str | os.PathLike, env: str | None = None) -> dict[str, Any]:
+    """The dataset's `env_args` plus counts, without loading the arrays; `env`: the suite of
+    a file chunkrl did not write (the module docstring). A folder is read as a LeRobot
+    dataset (data/lerobot.py)."""
     if Path(path).is_dir():
         from chunkrl.data.lerobot import read_lerobot_meta  # it imports this module
 
         return read_lerobot_meta(path)
     with _open(path) as f:
-        try:
-            meta = json.loads(f["data"].attrs["env_args"])
-        except (KeyError, json.JSONDecodeError):
-            raise DatasetError(f"dataset {path}: data/ lacks a valid env_args attribute") from None
-        meta["num_episodes"] = len([k for k in f["data"] if k.startswith("demo_")])
+        meta = _env_args(path, f["data"], env)
+        meta["num_episodes"] = len(_demo_keys(path, f["data"], warn=False))
         return meta
 
 
-def read_episodes(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any]]:
-    """All episodes (in `demo_<i>` order) and the dataset's env_args. A folder is read as a
-    LeRobot dataset (data/lerobot.py), so every command that takes --dataset takes either."""
+def _env_args(path, data, env: str | None) -> dict[str, Any]:
+    try:
+        env_args = json.loads(data.attrs["env_args"])
+    except (KeyError, TypeError, json.JSONDecodeError):
+        raise DatasetError(f"dataset {path}: data/ lacks a valid env_args attribute") from None
+    if not isinstance(env_args, dict):
+        raise DatasetError(f"dataset {path}: data/ env_args is not a JSON object")
+    if isinstance(env_args.get("env"), str):
+        if not isinstance(env_args.get("tasks"), list):
+            raise DatasetError(f"dataset {path}: env_args must name the env and list its tasks")
+        if env is not None and env != env_args["env"]:
+            raise ConfigError(f"env {env!r}: dataset {path} was collected on {env_args['env']}")
+        return env_args
+    if env is None:
+        raise DatasetError(
+            f"dataset {path} names no chunkrl env in env_args (chunkrl did not write it): "
+            f"convert it with `chunkrl export --dataset {path} --env <suite> --format hdf5 "
+            "--out FILE.h5`"
+        )
+    from chunkrl.envs import get_suite  # the suite registry, for a dataset from elsewhere
+
+    tasks = list(get_suite(env).tasks)
+    return {**env_args, "env": env, "tasks": tasks, "source": f"HDF5 dataset {Path(path).name}"}
+
+
+def _demo_keys(path, data, warn: bool = True) -> list[str]:
+    """`demo_<i>` groups in numeric order; other groups are not demos (warned about)."""
+    keys = sorted((k for k in data if _DEMO.fullmatch(k)), key=lambda k: int(k[5:]))
+    others = sorted(k for k in data if not _DEMO.fullmatch(k))
+    if warn and others:
+        log.warning("dataset %s: data/ groups %s are not demo_<i>; not read", path, others)
+    return keys
+
+
+def read_episodes(
+    path: str | os.PathLike, env: str | None = None
+) -> tuple[list[Episode], dict[str, Any]]:
+    """All episodes (in `demo_<i>` order) and the dataset's env_args; `env`: the suite of a
+    file chunkrl did not write. A folder is read as a LeRobot dataset (data/lerobot.py), so
+    every command that takes --dataset takes either."""
     if Path(path).is_dir():
         from chunkrl.data.lerobot import read_lerobot  # it imports this module
 
-        episodes, meta = read_lerobot(path)
+        episodes, meta = read_lerobot(path, env)
     else:
-        episodes, meta = _read_hdf5(path)
+        episodes, meta = _read_hdf5(path, env)
     _check_layout(path, episodes, meta)
+    if "source" in meta and not Path(path).is_dir():  # from elsewhere: the suite's sizes
+        check_suite_sizes(path, meta["env"], episodes[0])
     return episodes, meta
 
 
-def _read_hdf5(path) -> tuple[list[Episode], dict[str, Any]]:
-    meta = read_meta(path)
-    episodes = []
+def _read_hdf5(path, env: str | None) -> tuple[list[Episode], dict[str, Any]]:
     with _open(path) as f:
         data = f["data"]
-        keys = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k[5:]))
+        meta = _env_args(path, data, env)
+        meta["num_episodes"] = len(keys := _demo_keys(path, data))
         if not keys:
             raise DatasetError(f"dataset {path} holds no demo_<i> groups")
-        for k in keys:
-            g = data[k]
-            try:
-                ep = Episode(
-                    obs=g["obs"][()],
-                    actions=g["actions"][()],
-                    rewards=g["rewards"][()],
-                    dones=g["dones"][()].astype(bool),
-                    task=str(g.attrs["task"]),
-                    task_index=int(g.attrs["task_index"]),
-                    seed=int(g.attrs["seed"]),
-                    success=bool(g.attrs["success"]),
-                    executed_actions=(
-                        g["executed_actions"][()] if "executed_actions" in g else None
-                    ),
-                )
-            except (KeyError, OSError) as e:
-                raise DatasetError(
-                    f"dataset {path}: data/{k} is incomplete or corrupt ({e})"
-                ) from None
-            lengths = {len(ep.obs), len(ep.actions), len(ep.rewards), len(ep.dones)}
-            if ep.executed_actions is not None:
-                lengths.add(len(ep.executed_actions))
-            if len(lengths) != 1:
-                raise DatasetError(f"dataset {path}: data/{k} arrays differ in length")
-            _check_finite(path, k, ep)
-            episodes.append(ep)
+        if "mask" in f:
+            log.warning("dataset %s: mask/ filter keys %s not applied", path, sorted(f["mask"]))
+        episodes = [_read_demo(path, data[k], k, meta) for k in keys]
     return episodes, meta
+
+
+def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
+    try:
+        arrays = {name: g[name][()] for name in ("actions", "rewards", "dones")}
+        arrays["obs"] = _obs(path, g, key)
+        if "executed_actions" in g:
+            arrays["executed_actions"] = g["executed_actions"][()]
+        attrs = _demo_attrs(path, g.attrs, key, meta)
+    except (KeyError, OSError) as e:
+        raise DatasetError(f"dataset {path}: data/{key} is incomplete or corrupt ({e})") from None
+    lengths = {len(a) for a in arrays.values()}
+    if len(lengths) != 1:
+        raise DatasetError(f"dataset {path}: data/{key} arrays differ in length")
+    if lengths == {0}:
+        raise DatasetError(f"dataset {path}: data/{key} has no steps")
+    _check_finite(path, key, arrays)
+    arrays["dones"] = arrays["dones"].astype(bool)
+    return Episode(**arrays, **attrs)
+
+
+def _obs(path, g, key: str) -> np.ndarray:
+    """A demo's observations: the dataset `obs` (format 1), or robomimic's obs/<key> group:
+    chunkrl's `state`, or every key of a file from elsewhere side by side in key order."""
+    import h5py
+
+    node = g["obs"]
+    if isinstance(node, h5py.Dataset):
+        return node[()]
+    if OBS_KEY in node:
+        return node[OBS_KEY][()]
+    names = sorted(node)
+    if not names:
+        raise DatasetError(f"dataset {path}: data/{key}/obs holds no observation datasets")
+    parts = [node[n][()] for n in names]
+    return np.concatenate([p.reshape(len(p), -1) for p in parts], axis=1)
+
+
+def _demo_attrs(path, attrs, key: str, meta: dict[str, Any]) -> dict[str, Any]:
+    """task, task_index, seed and success; in a file from elsewhere ("source" in meta) the
+    missing ones as the module docstring says."""
+    tasks = meta["tasks"]
+    if "source" not in meta:
+        task, index = _text(attrs["task"]), int(attrs["task_index"])
+        seed, success = int(attrs["seed"]), attrs["success"]
+    else:
+        if "task" in attrs:
+            task = _text(attrs["task"])
+        elif len(tasks) == 1:
+            task = tasks[0]
+        else:
+            raise DatasetError(
+                f"dataset {path}: data/{key} has no `task` attr and {meta['env']} has "
+                f"{len(tasks)} tasks"
+            )
+        if task not in tasks:
+            raise DatasetError(f"dataset {path}: data/{key} task {task!r} is not in {meta['env']}")
+        index, seed = tasks.index(task), int(attrs.get("seed", UNKNOWN_SEED))
+        success = attrs.get("success", True)  # robomimic's demos are the successful ones
+    if not isinstance(success, (bool, np.bool_)) and success not in (0, 1):
+        raise DatasetError(f"dataset {path}: data/{key} success {success!r} is not a boolean")
+    return {"task": task, "task_index": index, "seed": seed, "success": bool(success)}
+
+
+def _text(value) -> str:
+    """A string attr as h5py gives it: str, or bytes from other writers."""
+    return value.decode() if isinstance(value, (bytes, np.bytes_)) else str(value)
 
 
 def _check_layout(path, episodes: list[Episode], meta: dict[str, Any]) -> None:
@@ -172,7 +279,12 @@ def check_suite_sizes(path, env: str, episode: Episode) -> None:
     """A dataset must hold its suite's observation and action sizes."""
     from chunkrl.envs import space_sizes  # here: data/ must not import the envs at import time
 
-    want = space_sizes(env)
+    try:
+        want = space_sizes(env)
+    except EnvError as e:
+        raise DatasetError(
+            f"dataset {path}: env_args.env {env!r} is not a suite here ({e})"
+        ) from None
     for name, label in (("obs", "observations"), ("actions", "actions")):
         got = getattr(episode, name).shape[1]
         if got != want[name]:
@@ -181,12 +293,15 @@ def check_suite_sizes(path, env: str, episode: Episode) -> None:
             )
 
 
-def _check_finite(path, key: str, ep: Episode) -> None:
-    """A NaN or inf in a demo would poison the normaliser and every loss that sees it."""
-    for name in ("obs", "actions", "rewards", "executed_actions"):
-        arr = getattr(ep, name)
+def _check_finite(path, key: str, ep) -> None:
+    """A NaN or inf in a demo would poison the normaliser and every loss that sees it; a
+    non-numeric array is no demo. `ep`: an Episode or a dict of its arrays."""
+    for name in ("obs", "actions", "rewards", "dones", "executed_actions"):
+        arr = ep.get(name) if isinstance(ep, dict) else getattr(ep, name)
         if arr is None:
             continue
+        if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+            raise DatasetError(f"dataset {path}: {key} {name} has non-numeric dtype {arr.dtype}")
         bad = ~np.isfinite(arr)
         if bad.any():
             raise DatasetError(

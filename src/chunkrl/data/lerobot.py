@@ -467,16 +467,22 @@ def _load_info(root: Path) -> dict:
 def _read_parquet(file: Path, columns: list[str] | None = None) -> pa.Table:
     if not file.is_file():
         raise DatasetError(f"LeRobot dataset file {file} is missing")
-    try:
-        table = pq.read_table(file, columns=columns)
+    try:  # the schema first: pyarrow's error for a missing column lists the whole schema
+        names = pq.read_schema(file).names
     except (OSError, pa.ArrowException) as e:
-        raise DatasetError(
-            f"LeRobot dataset file {file} is not a readable parquet file ({e})"
-        ) from None
-    missing = [c for c in columns or [] if c not in table.column_names]
+        raise _unreadable(file, e) from None
+    missing = [c for c in columns or [] if c not in names]
     if missing:
         raise DatasetError(f"LeRobot dataset file {file} has no column {', '.join(missing)}")
-    return table
+    try:
+        return pq.read_table(file, columns=columns)
+    except (OSError, pa.ArrowException) as e:
+        raise _unreadable(file, e) from None
+
+
+def _unreadable(file: Path, e: Exception) -> DatasetError:
+    reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+    return DatasetError(f"LeRobot dataset file {file} is not a readable parquet file ({reason})")
 
 
 def _read_episodes_meta(root: Path, own: bool) -> list[dict]:
@@ -561,10 +567,12 @@ class ExportConfig:
     """Where to write: a folder (--format lerobot) or an .h5 file (--format hdf5)."""
     format: Literal["lerobot", "hdf5"] = "lerobot"
     """lerobot: a LeRobot v3.0 folder (LeRobot 0.4.4's `LeRobotDataset(repo_id, root=OUT)`
-    loads it); hdf5: chunkrl's robomimic layout, exactly the file it was exported from."""
+    loads it); hdf5: chunkrl's robomimic layout, the demos and attributes of the dataset it
+    was exported from (groups chunkrl does not read, such as states and mask, are not carried)."""
     env: str | None = None
-    """A LeRobot dataset chunkrl did not write: the suite its episodes come from (e.g.
-    pusht/pusht); its observation.state and action must have that suite's sizes."""
+    """A dataset chunkrl did not write (a LeRobot folder, a robomimic .h5): the suite its
+    episodes come from (e.g. pusht/pusht); its observations and actions must have that
+    suite's sizes."""
     fps: int | None = None
     """--format lerobot: frames per second (default: the suite's control rate, MetaWorld 80,
     ALOHA 50, Push-T 10)."""
@@ -586,14 +594,7 @@ class ExportConfig:
 def export_dataset(cfg: ExportConfig) -> dict[str, Any]:
     """Read `cfg.dataset` (either format) and write it to `cfg.out` in `cfg.format`."""
     cfg.validate()
-    if cfg.dataset.is_dir():
-        episodes, meta = read_lerobot(cfg.dataset, cfg.env)
-    else:
-        episodes, meta = read_episodes(cfg.dataset)
-        if cfg.env is not None and cfg.env != meta.get("env"):
-            raise ConfigError(
-                f"env {cfg.env!r}: dataset {cfg.dataset} was collected on {meta.get('env')}"
-            )
+    episodes, meta = read_episodes(cfg.dataset, cfg.env)
     # read_meta adds the episode count; it is not part of the env_args the dataset was made with
     env_args = {k: v for k, v in meta.items() if k != "num_episodes"}
     if cfg.format == "lerobot":
