@@ -168,7 +168,7 @@ def _mean_of(summaries: list[dict], key: str) -> str:
     """The mean over seeds, or — where a stored row lacks the metric."""
     if any(key not in m for m in summaries):
         return "—"
-    return f"{np.mean([m[key] for m in summaries]):.1f}"
+    return f"{np.mean(np.asarray([m[key] for m in summaries], float)):.1f}"  # null: nan
 
 
 def main() -> None:

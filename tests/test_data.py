@@ -119,7 +119,7 @@ def _far_task(ep):
         ({"env": "x"}, None, "env_args must name the env and list its tasks"),
         ({"tasks": ["a"]}, None, "names no chunkrl env in env_args"),
         ({"env": "x", "tasks": ["a"]}, _ragged, r"episode 1's obs has shape \(4, 2\); every "),
-        ({"env": "x", "tasks": ["a"]}, _flat, r"episode 1's obs has shape \(4,\); every "),
+        ({"env": "x", "tasks": ["a"]}, _flat, r"data/demo_1 obs has shape \(4,\)$"),
         (
             {"env": "x", "tasks": ["a"]},
             _far_task,
@@ -444,7 +444,14 @@ def test_a_robomimic_file_from_elsewhere_is_read_for_a_named_suite(tmp_path, cap
     assert main([*args, "--out", str(out)]) == 0
     assert len(read_episodes(out)[0]) == 2
     with h5py.File(out) as f:
-        assert json.loads(f["data"].attrs["env_args"])["env_name"] == "chunkrl/metaworld-reach-v3"
+        env_args = json.loads(f["data"].attrs["env_args"])
+    assert (env_args["env_name"], env_args["env_kwargs"]) == ("chunkrl/metaworld-reach-v3", {})
+    assert env_args["source_env_args"]["env_name"] == "Reach"  # the file's own, kept aside
+    with h5py.File(path, "r+") as f:
+        del f["data/demo_1/obs/goal"]
+        f["data/demo_1/obs/goal"] = np.zeros((5, 9))
+    with pytest.raises(DatasetError, match=r"data/demo_1/obs datasets \['goal', 'robot'\] differ"):
+        read_episodes(path, env="metaworld/reach-v3")
 
 
 def _edit(path, fn):
@@ -460,6 +467,10 @@ def _edit(path, fn):
         (lambda d: d["demo_1"].attrs.__setitem__("success", "False"), "success 'False' is not"),
         (lambda d: d["demo_1/dones"].__setitem__(0, np.nan), "non-finite values in dones"),
         (lambda d: d.move("demo_1", "demo_9") or d.create_group("demo_1"), "data/demo_1 is inc"),
+        (lambda d: d["demo_1"].attrs.__setitem__("seed", "x"), "demo_1 seed 'x' is not an int"),
+        (lambda d: d["demo_1"].attrs.__setitem__("success", [1, 0]), r"success array\(\[1, 0\]"),
+        (lambda d: d.move("demo_1", "demo_9") or d.create_dataset("demo_1", data=[1]), "not a gr"),
+        (lambda d: d["demo_1"].attrs.__setitem__("success", True), "--none--"),
     ],
 )
 def test_odd_attributes_and_arrays_are_one_line_naming_the_demo(tmp_path, edit, says):
@@ -470,6 +481,9 @@ def test_odd_attributes_and_arrays_are_one_line_naming_the_demo(tmp_path, edit, 
             del f["data/demo_1/dones"]
             f["data/demo_1/dones"] = np.zeros(4)
     _edit(path, edit)
+    if says == "--none--":  # a bool attr of h5py's own kind reads
+        assert read_episodes(path)[0][1].success
+        return
     with pytest.raises(DatasetError, match=f"^dataset {path}: .*{says}"):
         read_episodes(path)
 

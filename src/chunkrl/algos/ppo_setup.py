@@ -188,7 +188,8 @@ def _load_demos(cfg: PPOConfig, ac: ActorCritic, tasks: list[str]) -> tuple[list
     saw (the dataset and per-task count its checkpoint records)."""
     recorded = load_tensors(cfg.init)[1].get("extra", {})
     demos_path = cfg.bc.demos or recorded.get("dataset")
-    demos_path = Path(demos_path) if demos_path else None
+    # files written before the record was absolute hold "None" where a run had no demos
+    demos_path = Path(demos_path) if demos_path not in (None, "", "None") else None
     max_demos = cfg.bc.max_demos_per_task
     if max_demos is None and cfg.bc.demos is None:
         max_demos = recorded.get("max_demos_per_task")

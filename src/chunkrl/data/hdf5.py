@@ -79,14 +79,13 @@ def _write_demo(g, ep: Episode) -> None:
 
 
 def robomimic_env_args(env_args: dict[str, Any]) -> dict[str, Any]:
-    """chunkrl's env_args plus the keys robomimic reads: env_name is the suite's gymnasium id
-    (a converted file's own env_name named another env)."""
+    """chunkrl's env_args plus the keys robomimic reads, for the suite: its gymnasium id, no
+    kwargs (a converted file keeps its own under source_env_args)."""
     from chunkrl.envs.registry import gym_id  # here: data/ must not import the envs at import
 
-    out = {**env_args, "type": ROBOMIMIC_GYM_TYPE}
+    out = {**env_args, "type": ROBOMIMIC_GYM_TYPE, "env_kwargs": {}}  # a suite takes none here
     if isinstance(out.get("env"), str):
         out["env_name"] = gym_id(out["env"])
-    out.setdefault("env_kwargs", {})
     return out
 
 
@@ -115,7 +114,7 @@ def read_meta(path: str | os.PathLike, env: str | None = None) -> dict[str, Any]
     if Path(path).is_dir():
         from chunkrl.data.lerobot import read_lerobot_meta  # it imports this module
 
-        return read_lerobot_meta(path)
+        return read_lerobot_meta(path, env)
     with _open(path) as f:
         meta = _env_args(path, f["data"], env)
         meta["num_episodes"] = len(_demo_keys(path, f["data"], warn=False))
@@ -125,7 +124,7 @@ def read_meta(path: str | os.PathLike, env: str | None = None) -> dict[str, Any]
 def _env_args(path, data, env: str | None) -> dict[str, Any]:
     try:
         env_args = json.loads(data.attrs["env_args"])
-    except (KeyError, TypeError, json.JSONDecodeError):
+    except (KeyError, TypeError, ValueError):  # ValueError: bad JSON, bytes that are no text
         raise DatasetError(f"dataset {path}: data/ lacks a valid env_args attribute") from None
     if not isinstance(env_args, dict):
         raise DatasetError(f"dataset {path}: data/ env_args is not a JSON object")
@@ -144,7 +143,8 @@ def _env_args(path, data, env: str | None) -> dict[str, Any]:
     from chunkrl.envs import get_suite  # the suite registry, for a dataset from elsewhere
 
     tasks = list(get_suite(env).tasks)
-    return {**env_args, "env": env, "tasks": tasks, "source": f"HDF5 dataset {Path(path).name}"}
+    source = f"HDF5 dataset {Path(path).name}"
+    return {"env": env, "tasks": tasks, "source": source, "source_env_args": env_args}
 
 
 def _demo_keys(path, data, warn: bool = True) -> list[str]:
@@ -188,14 +188,23 @@ def _read_hdf5(path, env: str | None) -> tuple[list[Episode], dict[str, Any]]:
 
 
 def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
+    import h5py
+
+    if not isinstance(g, h5py.Group):
+        raise DatasetError(f"dataset {path}: data/{key} is not a group")
     try:
         arrays = {name: g[name][()] for name in ("actions", "rewards", "dones")}
-        arrays["obs"] = _obs(path, g, key)
+        arrays["obs"] = _obs(path, g, key, foreign="source" in meta)
         if "executed_actions" in g:
             arrays["executed_actions"] = g["executed_actions"][()]
         attrs = _demo_attrs(path, g.attrs, key, meta)
-    except (KeyError, OSError) as e:
+    except DatasetError:
+        raise
+    except (KeyError, OSError, TypeError, ValueError) as e:
         raise DatasetError(f"dataset {path}: data/{key} is incomplete or corrupt ({e})") from None
+    for name, arr in arrays.items():
+        if arr.ndim != (1 if name in ("rewards", "dones") else 2):
+            raise DatasetError(f"dataset {path}: data/{key} {name} has shape {arr.shape}")
     lengths = {len(a) for a in arrays.values()}
     if len(lengths) != 1:
         raise DatasetError(f"dataset {path}: data/{key} arrays differ in length")
@@ -206,7 +215,7 @@ def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
     return Episode(**arrays, **attrs)
 
 
-def _obs(path, g, key: str) -> np.ndarray:
+def _obs(path, g, key: str, foreign: bool) -> np.ndarray:
     """A demo's observations: the dataset `obs` (format 1), or robomimic's obs/<key> group:
     chunkrl's `state`, or every key of a file from elsewhere side by side in key order."""
     import h5py
@@ -214,12 +223,17 @@ def _obs(path, g, key: str) -> np.ndarray:
     node = g["obs"]
     if isinstance(node, h5py.Dataset):
         return node[()]
-    if OBS_KEY in node:
+    if not foreign:
         return node[OBS_KEY][()]
     names = sorted(node)
-    if not names:
-        raise DatasetError(f"dataset {path}: data/{key}/obs holds no observation datasets")
+    if not names or not all(isinstance(node[n], h5py.Dataset) for n in names):
+        raise DatasetError(f"dataset {path}: data/{key}/obs must hold observation datasets only")
     parts = [node[n][()] for n in names]
+    if any(p.ndim == 0 or len(p) != len(parts[0]) for p in parts):
+        raise DatasetError(
+            f"dataset {path}: data/{key}/obs datasets {names} differ in steps "
+            f"({[p.shape for p in parts]})"
+        )
     return np.concatenate([p.reshape(len(p), -1) for p in parts], axis=1)
 
 
@@ -228,8 +242,8 @@ def _demo_attrs(path, attrs, key: str, meta: dict[str, Any]) -> dict[str, Any]:
     missing ones as the module docstring says."""
     tasks = meta["tasks"]
     if "source" not in meta:
-        task, index = _text(attrs["task"]), int(attrs["task_index"])
-        seed, success = int(attrs["seed"]), attrs["success"]
+        task, index = _text(attrs["task"]), _int(path, key, attrs, "task_index")
+        seed, success = _int(path, key, attrs, "seed"), attrs["success"]
     else:
         if "task" in attrs:
             task = _text(attrs["task"])
@@ -242,11 +256,23 @@ def _demo_attrs(path, attrs, key: str, meta: dict[str, Any]) -> dict[str, Any]:
             )
         if task not in tasks:
             raise DatasetError(f"dataset {path}: data/{key} task {task!r} is not in {meta['env']}")
-        index, seed = tasks.index(task), int(attrs.get("seed", UNKNOWN_SEED))
+        index = tasks.index(task)
+        seed = _int(path, key, attrs, "seed") if "seed" in attrs else UNKNOWN_SEED
         success = attrs.get("success", True)  # robomimic's demos are the successful ones
-    if not isinstance(success, (bool, np.bool_)) and success not in (0, 1):
+    if not (isinstance(success, (bool, np.bool_)) or _is_int(success) and success in (0, 1)):
         raise DatasetError(f"dataset {path}: data/{key} success {success!r} is not a boolean")
     return {"task": task, "task_index": index, "seed": seed, "success": bool(success)}
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _int(path, key: str, attrs, name: str) -> int:
+    value = attrs[name]
+    if not _is_int(value):
+        raise DatasetError(f"dataset {path}: data/{key} {name} {value!r} is not an integer")
+    return int(value)
 
 
 def _text(value) -> str:

@@ -307,11 +307,12 @@ def _replace(tmp: Path, path: Path) -> None:
 
 
 # --- reading ---------------------------------------------------------------------------------
-def read_lerobot_meta(path: str | os.PathLike) -> dict[str, Any]:
-    """The dataset's chunkrl `env_args` plus `num_episodes`, from meta/info.json alone."""
+def read_lerobot_meta(path: str | os.PathLike, env: str | None = None) -> dict[str, Any]:
+    """The dataset's chunkrl `env_args` plus `num_episodes`, from meta/info.json alone;
+    `env`: the suite of a dataset chunkrl did not write."""
     root = Path(path)
     info = _load_info(root)
-    return {**_env_args(root, info, None), "num_episodes": int(info.get("total_episodes", 0))}
+    return {**_env_args(root, info, env), "num_episodes": int(info.get("total_episodes", 0))}
 
 
 def read_lerobot(
