@@ -432,6 +432,7 @@ def test_a_robomimic_file_from_elsewhere_is_read_for_a_named_suite(tmp_path, cap
     assert meta["env"] == "metaworld/reach-v3" and meta["tasks"] == ["reach-v3"]
     assert "mask/ filter keys ['train'] not applied" in caplog.text
     assert "groups ['extra_info'] are not demo_<i>" in caplog.text
+    assert "demo members ['states'] are not read" in caplog.text
     with h5py.File(path) as f:
         obs = np.concatenate(
             [f["data/demo_1/obs/goal"][()].reshape(6, 9), f["data/demo_1/obs/robot"]], 1

@@ -38,6 +38,7 @@ FORMAT_VERSION = 2
 OBS_KEY = "state"
 ROBOMIMIC_GYM_TYPE = 2  # robomimic's EnvType.GYM_TYPE
 _DEMO = re.compile(r"demo_(\d+)")
+DEMO_MEMBERS = ("obs", "actions", "rewards", "dones", "executed_actions")
 
 
 def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: dict[str, Any]):
@@ -184,6 +185,9 @@ def _read_hdf5(path, env: str | None) -> tuple[list[Episode], dict[str, Any]]:
         if "mask" in f:
             log.warning("dataset %s: mask/ filter keys %s not applied", path, sorted(f["mask"]))
         episodes = [_read_demo(path, data[k], k, meta) for k in keys]
+        unread = sorted({m for k in keys for m in data[k]} - set(DEMO_MEMBERS))
+    if unread:  # robomimic's states, next_obs, ...: not carried into what chunkrl writes
+        log.warning("dataset %s: demo members %s are not read", path, unread)
     return episodes, meta
 
 
