@@ -77,7 +77,7 @@ def test_an_infinite_gradient_stops_the_run_before_its_step(mt10_demos, tmp_path
     calls, real = {"n": 0}, MLPChunkPolicy.loss
 
     def spiky(self, batch):
-        calls["n"] += 1
+        calls["n"] += torch.is_grad_enabled()  # not the checkpoints' finite-output probes
         loss = real(self, batch)
         w = next(self.parameters())
         return loss + torch.sqrt(w - w.detach()).sum() if calls["n"] == 150 else loss
@@ -88,6 +88,23 @@ def test_an_infinite_gradient_stops_the_run_before_its_step(mt10_demos, tmp_path
     tensors, meta = load_tensors(tmp_path / "g/checkpoints/last_state.safetensors")
     assert meta["step"] == 100
     assert all(torch.isfinite(v).all() for k, v in tensors.items() if k.startswith("module."))
+
+
+def test_weights_that_diverge_with_a_finite_loss_are_never_checkpointed(mt10_demos, tmp_path):
+    """lr 1e30: the first step's loss is finite, the weights after it overflow every output.
+    The run stops in one line before writing them; what it kept predicts finite actions."""
+    from chunkrl.core import TrainingError
+    from chunkrl.policies import load_policy
+
+    cfg = _cfg(mt10_demos, tmp_path / "d", lr=1e30, lr_schedule="constant", checkpoint_every=1)
+    with pytest.raises(
+        TrainingError, match=r"non-finite .* at (update|checkpoint) \d+ .*last good"
+    ):
+        train_bc(cfg)
+    last = tmp_path / "d/checkpoints/last.safetensors"
+    if last.exists():
+        obs = torch.zeros(1, load_policy(last).config.obs_dim).numpy()
+        assert np.isfinite(load_policy(last).predict(obs)).all()
 
 
 def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):

@@ -396,6 +396,34 @@ def test_a_killed_worker_raises_one_clear_error():
     assert time.perf_counter() - t0 < 3 and not any(p.is_alive() for p in venv._groups._procs)
 
 
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (a container's PID 1 may never reap an orphan)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_workers_end_when_their_parent_is_killed():
+    """SIGKILL (the OOM killer) runs no cleanup in the parent: the workers must notice."""
+    code = (
+        f"import os, signal, sys; sys.path.insert(0, {os.path.dirname(__file__)!r})\n"
+        "from test_envs import CountingEnv\n"
+        "from chunkrl.envs import ChunkVecEnv\n"
+        "venv = ChunkVecEnv([CountingEnv] * 4, num_workers=2)\n"
+        "print(venv.worker_pid(0), venv.worker_pid(1), flush=True)\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    pids = [int(x) for x in r.stdout.split()]
+    assert len(pids) == 2, r.stderr
+    deadline = time.perf_counter() + 15
+    while any(_running(p) for p in pids) and time.perf_counter() < deadline:
+        time.sleep(0.1)
+    assert not any(_running(p) for p in pids)
+
+
 def test_render_envs_draw_fast_frames_and_the_same_physics():
     """Rendering switches off only visual settings: the trajectory is bit-identical."""
     actions = np.random.default_rng(0).uniform(-1, 1, (10, 4)).astype(np.float32)

@@ -338,6 +338,16 @@ def test_a_loss_that_blows_up_mid_update_takes_no_step_and_stops_the_run(
     assert meta["iteration"] >= 1 and not (tmp_path / "x/policy.safetensors").exists()
 
 
+def test_weights_that_diverge_stop_the_run_in_one_line_before_the_next_rollout(weak_bc, tmp_path):
+    """actor lr 1e10: finite losses, then weights or outputs overflow; the run stops with the
+    lifecycle's line (not a torch.distributions error in the next rollout)."""
+    cfg = _ppo(
+        weak_bc, tmp_path / "d", ppo={"actor_lr": 1e10, "anneal_lr": False, "warmup_steps": 0}
+    )
+    with pytest.raises(TrainingError, match=r"^non-finite .* at iteration \d+ of .*last good"):
+        finetune(cfg)
+
+
 def _changed(preset) -> dict:
     from dataclasses import asdict
 

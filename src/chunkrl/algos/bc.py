@@ -18,7 +18,7 @@ from typing import Literal
 
 import torch
 
-from chunkrl.algos.lifecycle import RunLifecycle
+from chunkrl.algos.lifecycle import RunLifecycle, finite_output
 from chunkrl.algos.run_dir import RunConfig
 from chunkrl.algos.training_state import adamw, clipped_step
 from chunkrl.core import ConfigError
@@ -289,6 +289,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
             return _evaluate_bc(policy, cfg, meta["env"], episodes, video)
 
     t0, loss_acc = time.perf_counter(), 0.0
+    probe = {"obs": windows.obs[:64], "actions": windows.actions[:64], "mask": windows.mask[:64]}
     policy.train()
     for step in range(start, cfg.optim.steps):
         for g in opt.param_groups:
@@ -310,6 +311,8 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
             curve["eval"].append(eval_point(run_eval(cfg.eval.episodes_during), done))
             run.log({"eval/success": curve["eval"][-1]["success"]}, done)
         if run.checkpoint_due(done) or done == cfg.optim.steps or run.halted(done):
+            if not finite_output(policy.loss, probe):
+                run.stop_non_finite("loss after the update", f"update {done}")
             meta_ = {"step": done, "curve": curve}
             policy_extra = {**data_info, "step": done, "executor": cfg.eval.executor}
             run.save({"policy": policy}, {"opt": opt}, gens, meta_, None, policy, policy_extra)

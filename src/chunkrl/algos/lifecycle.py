@@ -30,6 +30,7 @@ from chunkrl.algos.run_dir import start_run
 from chunkrl.algos.timing import PhaseClock
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
+    NonFiniteError,
     TrainingError,
     WriteBehind,
     atomic_write_json,
@@ -42,6 +43,19 @@ from chunkrl.eval.report import plot_learning_curve, plot_loss_curve
 from chunkrl.policies import save_policy
 
 log = logging.getLogger(__name__)
+
+
+def finite_parameters(module: torch.nn.Module) -> bool:
+    """No NaN/inf in any parameter (an update with a finite loss can still diverge them)."""
+    return all(bool(torch.isfinite(p).all()) for p in module.parameters())
+
+
+def finite_output(forward, *args) -> bool:
+    """`forward(*args)` (a loss or a policy mean on a batch) has no NaN/inf: weights can be
+    finite and still overflow. No gradients, and every global RNG it draws from is put back,
+    so a run's bits are those of a run without the check."""
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        return bool(torch.isfinite(forward(*args)).all())
 
 
 class RunLifecycle:
@@ -112,17 +126,31 @@ class RunLifecycle:
     def log_time(self, step: int) -> None:
         self.log(self.clock.scalars(), step)
 
-    def check_finite(self, losses: dict[str, float], where: str) -> None:
-        """Stop the run on a NaN/inf loss (`where`: e.g. "iteration 3"); the last checkpoint
-        stays the last good one."""
+    def check_finite(self, losses: dict[str, float], where: str, weights=None) -> None:
+        """Stop the run on a NaN/inf loss, or in the parameters of the `weights` module (`where`:
+        e.g. "iteration 3"); the last checkpoint stays the last good one."""
         bad = [name for name, v in losses.items() if not math.isfinite(v)]
+        if weights is not None and not finite_parameters(weights):
+            bad.append("weights")
         if bad:
-            kept = self.state_path if self.state_path.exists() else "none yet"
-            self.close()
-            raise TrainingError(
-                f"non-finite {', '.join(bad)} at {where} of {self.dir}; stopped "
-                f"(last good checkpoint: {kept}) — check the data and the learning rates"
-            )
+            self.stop_non_finite(", ".join(bad), where)
+
+    @contextmanager
+    def stops_on_non_finite(self, where: str) -> Iterator[None]:
+        """A `NonFiniteError` inside (a policy's non-finite output) stops the run the same way."""
+        try:
+            yield
+        except NonFiniteError as e:
+            self.stop_non_finite(str(e), where)
+
+    def stop_non_finite(self, what: str, where: str) -> None:
+        self.writer.flush()  # a checkpoint handed to the writer is one on disk
+        kept = self.state_path if self.state_path.exists() else "none yet"
+        self.close()
+        raise TrainingError(
+            f"non-finite {what} at {where} of {self.dir}; stopped "
+            f"(last good checkpoint: {kept}) — check the data and the learning rates"
+        )
 
     def checkpoint_due(self, i: int) -> bool:
         return i % self.rc.checkpoint_every == 0
@@ -132,12 +160,14 @@ class RunLifecycle:
             self._save(modules, optimizers, generators, meta, extra, policy, policy_extra)
 
     def _save(self, modules, optimizers, generators, meta, extra, policy, policy_extra) -> None:
+        step = meta.get("step", meta.get("iteration"))  # BC updates, PPO iterations
+        if not all(finite_parameters(m) for m in modules.values()):
+            self.stop_non_finite("weights", f"checkpoint {step}")  # never written
         meta = {**meta, "global_rng": rng_state()}
         w = self.writer
         save_training_state(self.state_path, modules, optimizers, generators, meta, extra, w)
         last = self.dir / "checkpoints" / "last.safetensors"
         save_policy(policy, last, extra=policy_extra, writer=w)
-        step = meta.get("step", meta.get("iteration"))  # BC updates, PPO iterations
         if self.rc.keep_checkpoints and step is not None:
             name = f"policy_{int(step):07d}.safetensors"
             save_policy(policy, self.dir / "checkpoints" / name, extra=policy_extra, writer=w)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from chunkrl.algos.advantages import rollout_batch
-from chunkrl.algos.lifecycle import RunLifecycle
+from chunkrl.algos.lifecycle import RunLifecycle, finite_output
 from chunkrl.algos.ppo_config import PPOConfig
 from chunkrl.algos.ppo_setup import PPOInputs, PPOParts, build_parts, load_inputs
 from chunkrl.algos.ppo_update import ppo_update
@@ -114,7 +114,8 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progr
         if cfg.ppo.anneal_lr:
             for group, lr in zip(p.opt.param_groups, (cfg.ppo.actor_lr, cfg.ppo.critic_lr)):
                 group["lr"] = linear(lr, 0.0, s.env_steps, cfg.ppo.steps)
-        with run.clock.phase("rollout"):
+        where = f"iteration {s.iteration + 1}"
+        with run.clock.phase("rollout"), run.stops_on_non_finite(where):
             rollout, ends = p.collector.collect(p.ac, cfg.ppo.rollout_chunks)
         for e in ends:
             if not e.start.from_demo:  # a demo start only teaches its curriculum
@@ -125,9 +126,9 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progr
         s.iteration += 1
 
         beta = ppo_weight(s.env_steps, cfg.ppo.warmup_steps)
-        with run.updating():
+        with run.updating(), run.stops_on_non_finite(where):
             batch, stats = _update(cfg, p, rollout, beta, s.iteration)
-        run.check_finite(stats, f"iteration {s.iteration}")
+        run.check_finite(stats, where, weights=p.ac)
 
         s.sim_ratios.append(rollout.sim_wall / rollout.wall)
         s.sim_seconds += rollout.sim_wall
@@ -149,6 +150,8 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progr
             run.log({"eval/success": point["success"]}, s.env_steps)
             next_eval += every
         if run.checkpoint_due(s.iteration) or s.env_steps >= cfg.ppo.steps:
+            if not finite_output(p.ac.mean, batch["obs"][:64]):
+                run.stop_non_finite("policy mean after the update", where)
             meta, extra = p.state()
             meta.update(iteration=s.iteration, env_steps=s.env_steps, curve=curve)
             policy_extra = {"env_steps": s.env_steps, **_recorded(cfg, inputs)}

@@ -6,6 +6,7 @@ from chunkrl.core.errors import (
     ConfigError,
     DatasetError,
     EnvError,
+    NonFiniteError,
     TrainingError,
     WorkerDiedError,
 )
@@ -19,6 +20,7 @@ __all__ = [
     "ConfigError",
     "DatasetError",
     "EnvError",
+    "NonFiniteError",
     "TrainingError",
     "WorkerDiedError",
     "atomic_write_bytes",

@@ -25,5 +25,10 @@ class TrainingError(ChunkRLError, RuntimeError):
     """A run that cannot go on (e.g. a non-finite loss); its last good checkpoint is kept."""
 
 
+class NonFiniteError(TrainingError):
+    """A NaN/inf in a loss, in weights or in a policy's output: the run stops (its lifecycle
+    names the last good checkpoint)."""
+
+
 class WorkerDiedError(EnvError):
     """An env worker process died (killed, crashed); the run stops, its checkpoint is kept."""

@@ -270,9 +270,12 @@ class _EnvGroup:
             env.close()
 
 
-def _worker(conn, env_fns, gamma, autoreset):
+def _worker(conn, parent_end, env_fns, gamma, autoreset):
     # Ctrl-C reaches the whole process group: the parent handles it and closes the workers
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # the parent's end, inherited by fork: closed, so that a parent that dies (SIGKILL, the
+    # OOM killer) leaves the pipe with no writer and `recv` ends this process
+    parent_end.close()
     try:
         group = _EnvGroup(env_fns, gamma, autoreset)
         conn.send(("ok", None))
@@ -280,7 +283,10 @@ def _worker(conn, env_fns, gamma, autoreset):
         conn.send(("error", f"{type(e).__name__}: {e}"))
         return
     while True:
-        cmd, args = conn.recv()
+        try:
+            cmd, args = conn.recv()
+        except EOFError:  # the parent is gone
+            cmd = "close"
         if cmd == "close":
             group.close()
             conn.close()
@@ -324,7 +330,8 @@ class _ProcessGroups:
         self._conns, self._procs, self._broken = [], [], False
         for fns in fn_groups:
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(child, list(fns), gamma, autoreset), daemon=True)
+            args = (child, parent, list(fns), gamma, autoreset)
+            p = ctx.Process(target=_worker, args=args, daemon=True)
             p.start()
             child.close()
             self._conns.append(parent)

@@ -10,6 +10,8 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
+from chunkrl.core.errors import NonFiniteError
+
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int | None, act=nn.Mish) -> nn.Sequential:
     """Linear + activation per hidden width, then a linear output (`out_dim=None`: none, the
@@ -64,6 +66,8 @@ class GaussianChunkHead(nn.Module):
     def distribution(self, mean: torch.Tensor) -> Normal:
         """`mean` `(B, k, A)`, `k <= h` -> Normal with the same shape."""
         log_std = self.log_std[: mean.shape[1]].clamp(self.min_log_std, self.max_log_std)
+        if not (torch.isfinite(mean).all() and torch.isfinite(log_std).all()):
+            raise NonFiniteError("policy output (chunk mean or log-std)")
         return Normal(mean, log_std.exp().expand_as(mean))
 
     @staticmethod
