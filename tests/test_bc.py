@@ -1,3 +1,6 @@
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -51,14 +54,20 @@ def test_bc_loss_falls_on_real_demos(mt10_demos, tmp_path):
 
 
 def test_resume_continues_identically(mt10_demos, tmp_path):
+    """Halted at update 130, between two log lines (every 50): the weights and the logged
+    losses of the resumed run are the straight run's."""
+    import json
+
     straight = train_bc(_cfg(mt10_demos, tmp_path / "a"))
-    halted = train_bc(_cfg(mt10_demos, tmp_path / "b"), halt_at=150)
-    assert halted["halted_at"] == 150
+    halted = train_bc(_cfg(mt10_demos, tmp_path / "b"), halt_at=130)
+    assert halted["halted_at"] == 130
     resumed = train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))
     ta, _ = load_tensors(straight["policy"])
     tb, _ = load_tensors(resumed["policy"])
     for k in ta:
         torch.testing.assert_close(ta[k], tb[k], rtol=0, atol=0)
+    curves = [json.loads((tmp_path / d / "learning_curve.json").read_text()) for d in "ab"]
+    assert curves[0]["loss"] == curves[1]["loss"]
 
 
 def test_deterministic_for_seed(mt10_demos, tmp_path):
@@ -117,6 +126,8 @@ def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):
         train_bc(_cfg(mt10_demos, tmp_path / "c", lr=0.0))
     with pytest.raises(ConfigError, match="optim.lr must be a finite number > 0, got inf"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", lr=float("inf")))
+    with pytest.raises(ConfigError, match="optim.lr must be a finite number > 0, got 1e"):
+        train_bc(_cfg(mt10_demos, tmp_path / "c", lr=1e39))  # finite, beyond float32
     with pytest.raises(ConfigError, match=r"optim.grad_clip must be a number > 0 \(inf: no"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", grad_clip=float("nan")))
     train_bc(_cfg(mt10_demos, tmp_path / "noclip", steps=5, grad_clip=float("inf")))  # no clip
@@ -278,6 +289,31 @@ def test_resume_refuses_a_changed_config(mt10_demos, tmp_path):
         train_bc(_cfg(mt10_demos, tmp_path / "a", resume=True, lr=5e-4))
     with pytest.raises(ConfigError, match="last_state.safetensors not found"):
         train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))
+
+
+def test_resume_takes_the_same_paths_however_spelled_and_refuses_a_damaged_state(
+    mt10_demos, tmp_path, monkeypatch
+):
+    from chunkrl.core import CheckpointError
+    from chunkrl.core.io import save_tensors
+
+    train_bc(_cfg(mt10_demos, tmp_path / "a", steps=200), halt_at=100)
+    monkeypatch.chdir(tmp_path)
+    relative = Path(os.path.relpath(mt10_demos, tmp_path))  # from the new working folder
+    assert str(relative) != str(mt10_demos)
+    train_bc(_cfg(relative, Path("a"), steps=200, resume=True))  # the same run, spelled anew
+    train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200), halt_at=100)
+    state = tmp_path / "b/checkpoints/last_state.safetensors"
+    tensors, meta = load_tensors(state)
+    save_tensors(state, tensors, {k: v for k, v in meta.items() if k != "curve"})
+    with pytest.raises(CheckpointError, match=r"state.safetensors is incomplete or corrupt \(Key"):
+        train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200, resume=True))
+    save_tensors(state, {k: v for k, v in tensors.items() if not k.startswith("optim.")}, meta)
+    with pytest.raises(CheckpointError, match="holds 0 of its \\d+ optimiser tensors of 'opt'"):
+        train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200, resume=True))
+    (tmp_path / "b/config.json").unlink()
+    with pytest.raises(ConfigError, match="b/config.json not found"):
+        train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200, resume=True))
 
 
 def test_task_heads_train_on_mt10_and_refuse_single_task_data(mt10_demos, tmp_path):

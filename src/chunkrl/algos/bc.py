@@ -18,7 +18,7 @@ from typing import Literal
 
 import torch
 
-from chunkrl.algos.lifecycle import RunLifecycle, finite_output
+from chunkrl.algos.lifecycle import RunLifecycle, finite_output, resumed_curve
 from chunkrl.algos.run_dir import RunConfig
 from chunkrl.algos.training_state import adamw, clipped_step
 from chunkrl.core import ConfigError
@@ -271,10 +271,13 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     policy.normalizer.fit(windows.obs, windows.actions[windows.mask])
     opt = adamw(policy.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     gens = {"batches": torch.Generator().manual_seed(cfg.run.seed)}
-    start, curve = 0, {"train": [], "eval": [], "loss": []}
+    start, curve, loss_acc = 0, {"train": [], "eval": [], "loss": []}, 0.0
     resumed = run.resume({"policy": policy}, {"opt": opt}, gens)
     if resumed is not None:
-        start, curve = int(resumed[0]["step"]), resumed[0]["curve"]
+        with run.reading_state():
+            start, curve = int(resumed[0]["step"]), resumed_curve(resumed[0])
+            # the losses summed since the last log line (a checkpoint between two of them)
+            loss_acc = float(resumed[0].get("loss_acc", 0.0))
     run.open_logs(start)
     # recorded in every policy file so `finetune` can find the same demos for its buffer;
     # absolute, as a finetune may run from another folder
@@ -288,7 +291,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
         with run.clock.phase("eval"):
             return _evaluate_bc(policy, cfg, meta["env"], episodes, video)
 
-    t0, loss_acc = time.perf_counter(), 0.0
+    t0 = time.perf_counter()
     probe = {"obs": windows.obs[:64], "actions": windows.actions[:64], "mask": windows.mask[:64]}
     policy.train()
     for step in range(start, cfg.optim.steps):
@@ -313,7 +316,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
         if run.checkpoint_due(done) or done == cfg.optim.steps or run.halted(done):
             if not finite_output(policy.loss, probe):
                 run.stop_non_finite("loss after the update", f"update {done}")
-            meta_ = {"step": done, "curve": curve}
+            meta_ = {"step": done, "curve": curve, "loss_acc": loss_acc}
             policy_extra = {**data_info, "step": done, "executor": cfg.eval.executor}
             run.save({"policy": policy}, {"opt": opt}, gens, meta_, None, policy, policy_extra)
             if run.halted(done):

@@ -30,6 +30,7 @@ from chunkrl.algos.run_dir import start_run
 from chunkrl.algos.timing import PhaseClock
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
+    CheckpointError,
     NonFiniteError,
     TrainingError,
     WriteBehind,
@@ -48,6 +49,14 @@ log = logging.getLogger(__name__)
 def finite_parameters(module: torch.nn.Module) -> bool:
     """No NaN/inf in any parameter (an update with a finite loss can still diverge them)."""
     return all(bool(torch.isfinite(p).all()) for p in module.parameters())
+
+
+def resumed_curve(meta: dict) -> dict:
+    """The learning curve a resumed run goes on with (KeyError where it is none)."""
+    curve = meta["curve"]
+    if not isinstance(curve, dict) or not {"train", "eval"} <= curve.keys():
+        raise KeyError("curve")
+    return curve
 
 
 def finite_output(forward, *args) -> bool:
@@ -88,9 +97,22 @@ class RunLifecycle:
         if not self.rc.resume:
             return None
         meta, extra = load_training_state(latest_state(self.dir), modules, optimizers, generators)
-        set_rng_state(meta["global_rng"])  # torch, numpy and Python's global generators
+        with self.reading_state():
+            set_rng_state(meta["global_rng"])  # torch, numpy and Python's global generators
         log.info("resumed %s from %s", self.dir, self.state_path)
         return meta, extra
+
+    @contextmanager
+    def reading_state(self) -> Iterator[None]:
+        """Reading a resumed state's metadata: a field that is missing or of the wrong kind (a
+        damaged or hand-edited file) is one line naming the file."""
+        try:
+            yield
+        except (KeyError, TypeError, AttributeError, ValueError, IndexError) as e:
+            raise CheckpointError(
+                f"training state {self.state_path} is incomplete or corrupt ({e!r}); "
+                "start over with --run.overwrite"
+            ) from None
 
     def open_logs(self, step: int) -> None:
         from torch.utils.tensorboard import SummaryWriter

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from chunkrl.algos.advantages import rollout_batch
-from chunkrl.algos.lifecycle import RunLifecycle, finite_output
+from chunkrl.algos.lifecycle import RunLifecycle, finite_output, resumed_curve
 from chunkrl.algos.ppo_config import PPOConfig
 from chunkrl.algos.ppo_setup import PPOInputs, PPOParts, build_parts, load_inputs
 from chunkrl.algos.ppo_update import ppo_update
@@ -51,12 +51,13 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
         progress = _Progress()
         resumed = run.resume({"policy": p.ac}, {"opt": p.opt}, p.gens)
         if resumed is not None:
-            meta = resumed[0]
-            progress.iteration, progress.env_steps = meta["iteration"], meta["env_steps"]
-            progress.curve = meta["curve"]
-            p.load_state(*resumed)
-            if not p.scheduler.boundary(progress.iteration):
-                progress.restore = meta["collector"]
+            with run.reading_state():
+                meta = resumed[0]
+                progress.iteration, progress.env_steps = meta["iteration"], meta["env_steps"]
+                progress.curve = resumed_curve(meta)
+                p.load_state(*resumed)
+                if not p.scheduler.boundary(progress.iteration):
+                    progress.restore = meta["collector"]
         run.open_logs(progress.env_steps)
         with run.clock.phase("probe"):
             # ~2 000 env steps, never more than a quarter of a short run's own budget

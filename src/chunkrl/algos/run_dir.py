@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -61,10 +61,11 @@ class RunConfig:
 
 
 # Fields that may differ between a run and its resumption (dotted paths into config.json):
-# none of them changes what is learned.
+# none of them changes what is learned (run_dir: a run folder may move).
 RUNTIME_FIELDS = {
     f"run.{name}"
     for name in (
+        "run_dir",
         "resume",
         "overwrite",
         "progress",
@@ -86,6 +87,26 @@ def _flatten(d: dict, prefix: str = "") -> dict:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def _path_fields(cfg, prefix: str = "") -> set[str]:
+    """The dotted names of the config's fields that hold paths."""
+    out = set()
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        if is_dataclass(value):
+            out |= _path_fields(value, f"{prefix}{f.name}.")
+        elif isinstance(value, Path):
+            out.add(f"{prefix}{f.name}")
+    return out
+
+
+def _same(before, now, is_path: bool) -> bool:
+    """Equal, or for paths the same file however spelled (relative to the working folder, or
+    absolute)."""
+    if before == now:
+        return True
+    return is_path and isinstance(before, str) and Path(before).resolve() == Path(now).resolve()
 
 
 def _is_run_folder(folder: Path) -> bool:
@@ -132,9 +153,15 @@ def start_run(cfg, inputs: tuple = ()) -> None:
             raise ConfigError(
                 f"--run.resume: {run_dir}/checkpoints/last_state.safetensors not found"
             )
-        saved = read_json(run_dir / "config.json") if (run_dir / "config.json").exists() else {}
-        now, before = _flatten(current), _flatten(saved)
-        changed = sorted(k for k in now if k not in RUNTIME_FIELDS and before.get(k) != now[k])
+        if not (run_dir / "config.json").exists():
+            raise ConfigError(f"--run.resume: {run_dir}/config.json not found")
+        now, before = _flatten(current), _flatten(read_json(run_dir / "config.json"))
+        paths = _path_fields(cfg)
+        changed = sorted(
+            k
+            for k in now
+            if k not in RUNTIME_FIELDS and not _same(before.get(k), now[k], k in paths)
+        )
         if changed:
             raise ConfigError(
                 f"--run.resume with a config that differs from {run_dir}/config.json in: "

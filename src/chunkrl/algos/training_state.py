@@ -67,7 +67,8 @@ def save_training_state(
         tensors[f"generator.{name}"] = g.get_state()
     for k, v in (extra_tensors or {}).items():
         tensors[f"extra.{k}"] = v
-    meta = {"format": "chunkrl.train_state.v1", "optim": opt_meta, **meta}
+    counts = {name: sum(k.startswith(f"optim.{name}.") for k in tensors) for name in optimizers}
+    meta = {"format": "chunkrl.train_state.v1", "optim": opt_meta, "optim_tensors": counts, **meta}
     save_tensors(path, tensors, meta, writer)
 
 
@@ -82,6 +83,12 @@ def load_training_state(
     if meta.get("format") != "chunkrl.train_state.v1":
         raise CheckpointError(f"{path} is not a chunkrl training state")
     require_finite({k: v for k, v in tensors.items() if k.startswith(("module.", "optim."))}, path)
+    for name, want in (meta.get("optim_tensors") or {}).items():  # older states: no count
+        got = sum(k.startswith(f"optim.{name}.") for k in tensors)
+        if got != want:
+            raise CheckpointError(
+                f"training state {path} holds {got} of its {want} optimiser tensors of {name!r}"
+            )
     try:
         for name, m in modules.items():
             p = f"module.{name}."

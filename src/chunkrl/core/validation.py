@@ -36,14 +36,20 @@ def require_at_least(
             raise ConfigError(f"{_name(group, name)} must be >= {minimum}, got {value}")
 
 
+FLOAT32_MAX = 3.4028234663852886e38
+
+
 def require_positive(
     cfg: object, names: tuple[str, ...] | list[str], group: str = "", allow_inf: bool = False
 ) -> None:
-    """Raise ConfigError for the first field in `names` that is not a finite number > 0
-    (`allow_inf`: or inf, for a limit that inf turns off, such as a gradient-norm clip)."""
+    """Raise ConfigError for the first field in `names` that is not a finite number > 0 that
+    float32 holds (the tensors it meets are float32; torch fails on a larger one deep in an
+    optimiser step) (`allow_inf`: or inf, for a limit that inf turns off, such as a
+    gradient-norm clip)."""
     for name in names:
         value = getattr(cfg, name)
-        if not (value > 0 and (_finite(value) or (allow_inf and value == math.inf))):
+        held = _finite(value) and value <= FLOAT32_MAX
+        if not (value > 0 and (held or (allow_inf and value == math.inf))):
             what = "a number > 0 (inf: no limit)" if allow_inf else "a finite number > 0"
             raise ConfigError(f"{_name(group, name)} must be {what}, got {value}")
 
