@@ -301,7 +301,10 @@ def test_resume_takes_the_same_paths_however_spelled_and_refuses_a_damaged_state
     monkeypatch.chdir(tmp_path)
     relative = Path(os.path.relpath(mt10_demos, tmp_path))  # from the new working folder
     assert str(relative) != str(mt10_demos)
+    stale = tmp_path / "a/checkpoints/.last_state.safetensors.x1y2.tmp"  # a write a kill cut
+    stale.write_bytes(b"partial")
     train_bc(_cfg(relative, Path("a"), steps=200, resume=True))  # the same run, spelled anew
+    assert not stale.exists()
     train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200), halt_at=100)
     state = tmp_path / "b/checkpoints/last_state.safetensors"
     tensors, meta = load_tensors(state)
@@ -359,3 +362,13 @@ def test_another_familys_settings_are_said_to_be_unused(mt10_demos, tmp_path, ca
     train_bc(cfg)
     said = [r.getMessage() for r in caplog.records if "not used" in r.getMessage()]
     assert said == ["policy.act settings are not used: policy.family is mlp"]
+
+
+def test_resume_refuses_inputs_whose_contents_changed(mt10_demos, tmp_path):
+    import shutil
+
+    demos = shutil.copy(mt10_demos, tmp_path / "d.h5")
+    train_bc(_cfg(Path(demos), tmp_path / "a", steps=200), halt_at=100)
+    shutil.copy(Path(__file__).parent / "data" / "mt10_2.h5", demos)  # other demos, same path
+    with pytest.raises(ConfigError, match="--run.resume: dataset changed since .*a started"):
+        train_bc(_cfg(Path(demos), tmp_path / "a", steps=200, resume=True))

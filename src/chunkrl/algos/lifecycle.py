@@ -16,6 +16,7 @@ the last good one. `halt_at` (tests) stops after a checkpoint, as if the process
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import os
@@ -26,11 +27,12 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from chunkrl.algos.run_dir import start_run
+from chunkrl.algos.run_dir import path_fields, start_run
 from chunkrl.algos.timing import PhaseClock
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
     CheckpointError,
+    ConfigError,
     NonFiniteError,
     TrainingError,
     WriteBehind,
@@ -49,6 +51,25 @@ log = logging.getLogger(__name__)
 def finite_parameters(module: torch.nn.Module) -> bool:
     """No NaN/inf in any parameter (an update with a finite loss can still diverge them)."""
     return all(bool(torch.isfinite(p).all()) for p in module.parameters())
+
+
+def input_digests(cfg, inputs: tuple = ()) -> dict[str, str]:
+    """SHA-256 of each file a run reads (its config's paths but the run folder, and `inputs`;
+    a folder: its files): a resume checks that they still hold what the run started from."""
+    named = {k: v for k, v in path_fields(cfg).items() if not k.startswith("run.")}
+    named.update({f"input {p}": Path(p) for p in inputs})
+    return {k: _digest(p) for k, p in sorted(named.items()) if p.exists()}
+
+
+def _digest(path: Path) -> str:
+    files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(str(f.relative_to(path) if path.is_dir() else "").encode())
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
 
 
 def resumed_curve(meta: dict) -> dict:
@@ -89,6 +110,7 @@ class RunLifecycle:
         """Create (or check, on resume) the run folder and seed every generator. `inputs`:
         files the run reads beyond its config's paths (--run.overwrite keeps them)."""
         start_run(self.cfg, inputs)
+        self.input_digests = input_digests(self.cfg, inputs)
         torch.set_num_threads(1)  # policy calls beside the env workers; updates: `updating`
         seed_everything(self.rc.seed)
 
@@ -99,6 +121,13 @@ class RunLifecycle:
         meta, extra = load_training_state(latest_state(self.dir), modules, optimizers, generators)
         with self.reading_state():
             set_rng_state(meta["global_rng"])  # torch, numpy and Python's global generators
+        before = meta.get("input_digests") or {}  # older states: none recorded
+        changed = sorted(k for k in before if before[k] != self.input_digests.get(k))
+        if changed:
+            raise ConfigError(
+                f"--run.resume: {', '.join(changed)} changed since {self.dir} started "
+                "(its contents differ); resume with the same files, or --run.overwrite"
+            )
         log.info("resumed %s from %s", self.dir, self.state_path)
         return meta, extra
 
@@ -185,7 +214,7 @@ class RunLifecycle:
         step = meta.get("step", meta.get("iteration"))  # BC updates, PPO iterations
         if not all(finite_parameters(m) for m in modules.values()):
             self.stop_non_finite("weights", f"checkpoint {step}")  # never written
-        meta = {**meta, "global_rng": rng_state()}
+        meta = {**meta, "global_rng": rng_state(), "input_digests": self.input_digests}
         w = self.writer
         save_training_state(self.state_path, modules, optimizers, generators, meta, extra, w)
         last = self.dir / "checkpoints" / "last.safetensors"

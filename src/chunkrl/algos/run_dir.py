@@ -89,15 +89,15 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def _path_fields(cfg, prefix: str = "") -> set[str]:
-    """The dotted names of the config's fields that hold paths."""
-    out = set()
+def path_fields(cfg, prefix: str = "") -> dict[str, Path]:
+    """The config's fields that hold paths, by dotted name."""
+    out = {}
     for f in fields(cfg):
         value = getattr(cfg, f.name)
         if is_dataclass(value):
-            out |= _path_fields(value, f"{prefix}{f.name}.")
+            out |= path_fields(value, f"{prefix}{f.name}.")
         elif isinstance(value, Path):
-            out.add(f"{prefix}{f.name}")
+            out[f"{prefix}{f.name}"] = value
     return out
 
 
@@ -155,8 +155,10 @@ def start_run(cfg, inputs: tuple = ()) -> None:
             )
         if not (run_dir / "config.json").exists():
             raise ConfigError(f"--run.resume: {run_dir}/config.json not found")
+        for tmp in (run_dir / "checkpoints").glob(".*.tmp"):  # a write a kill cut short
+            tmp.unlink()
         now, before = _flatten(current), _flatten(read_json(run_dir / "config.json"))
-        paths = _path_fields(cfg)
+        paths = path_fields(cfg)
         changed = sorted(
             k
             for k in now

@@ -104,6 +104,8 @@ def unknown_env(name: str) -> EnvError:
 
 
 def _family(name: str) -> tuple[SuiteFamily, str]:
+    if not isinstance(name, str):  # e.g. null in a hand-edited file
+        raise EnvError(f"env {name!r} is not an env name (`chunkrl envs` lists them)")
     prefix, _, rest = name.partition("/")
     if prefix not in _FAMILIES or not rest:
         raise unknown_env(name)
