@@ -117,7 +117,7 @@ def _far_task(ep):
     ("env_args", "change", "says"),
     [
         ({"env": "x"}, None, "env_args must name the env and list its tasks"),
-        ({"tasks": ["a"]}, None, "names no chunkrl env in env_args"),
+        ({"tasks": ["a"]}, None, "'s env_args names no chunkrl env"),
         ({"env": "x", "tasks": ["a"]}, _ragged, r"episode 1's obs has shape \(4, 2\); every "),
         ({"env": "x", "tasks": ["a"]}, _flat, r"data/demo_1 obs has shape \(4,\)$"),
         (
@@ -133,7 +133,7 @@ def test_a_dataset_in_another_layout_is_one_line_naming_the_file(tmp_path, env_a
         eps[1] = change(eps[1])
     path = tmp_path / "odd.h5"
     write_episodes(path, eps, env_args)
-    with pytest.raises(DatasetError, match=f"^dataset {path}:? {says}"):
+    with pytest.raises(DatasetError, match=f"^dataset {path}:? ?{says}"):
         read_episodes(path)
 
 
@@ -426,7 +426,7 @@ def test_a_robomimic_file_from_elsewhere_is_read_for_a_named_suite(tmp_path, cap
     from chunkrl.data import UNKNOWN_SEED
 
     path = _robomimic_file(tmp_path / "other.h5")
-    with pytest.raises(DatasetError, match="names no chunkrl env in env_args .* --env <suite>"):
+    with pytest.raises(DatasetError, match="env_args names no chunkrl env .* --env <suite>"):
         read_episodes(path)
     episodes, meta = read_episodes(path, env="metaworld/reach-v3")
     assert meta["env"] == "metaworld/reach-v3" and meta["tasks"] == ["reach-v3"]

@@ -129,23 +129,29 @@ def _env_args(path, data, env: str | None) -> dict[str, Any]:
         raise DatasetError(f"dataset {path}: data/ lacks a valid env_args attribute") from None
     if not isinstance(env_args, dict):
         raise DatasetError(f"dataset {path}: data/ env_args is not a JSON object")
-    if isinstance(env_args.get("env"), str):
-        if not isinstance(env_args.get("tasks"), list):
-            raise DatasetError(f"dataset {path}: env_args must name the env and list its tasks")
-        if env is not None and env != env_args["env"]:
-            raise ConfigError(f"env {env!r}: dataset {path} was collected on {env_args['env']}")
-        return env_args
+    own = isinstance(env_args.get("env"), str)
+    if own and not isinstance(env_args.get("tasks"), list):
+        raise DatasetError(f"dataset {path}: env_args must name the env and list its tasks")
+    label, source = f"dataset {path}'s env_args", f"HDF5 dataset {Path(path).name}"
+    out = suite_env_args(path, env_args if own else None, env, label, source)
+    return out if own else {**out, "source_env_args": env_args}
+
+
+def suite_env_args(dataset, written: dict | None, env: str | None, label: str, source: str):
+    """The env_args chunkrl `written` into a dataset (`env`, if given, must be its env), or
+    for a dataset from elsewhere (None) those of suite `env`, which it then needs."""
+    if written is not None:
+        if env is not None and env != written["env"]:
+            raise ConfigError(f"env {env!r}: dataset {dataset} was collected on {written['env']}")
+        return written
     if env is None:
         raise DatasetError(
-            f"dataset {path} names no chunkrl env in env_args (chunkrl did not write it): "
-            f"convert it with `chunkrl export --dataset {path} --env <suite> --format hdf5 "
-            "--out FILE.h5`"
+            f"{label} names no chunkrl env (chunkrl did not write it): convert it with "
+            f"`chunkrl export --dataset {dataset} --env <suite> --format hdf5 --out FILE.h5`"
         )
     from chunkrl.envs import get_suite  # the suite registry, for a dataset from elsewhere
 
-    tasks = list(get_suite(env).tasks)
-    source = f"HDF5 dataset {Path(path).name}"
-    return {"env": env, "tasks": tasks, "source": source, "source_env_args": env_args}
+    return {"env": env, "tasks": list(get_suite(env).tasks), "source": source}
 
 
 def _demo_keys(path, data, warn: bool = True) -> list[str]:

@@ -46,7 +46,13 @@ import pyarrow.parquet as pq
 from chunkrl.core.errors import ConfigError, DatasetError
 from chunkrl.core.validation import as_paths, check_output_file, check_output_folder
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
-from chunkrl.data.hdf5 import FORMAT_VERSION, _check_finite, read_episodes, write_episodes
+from chunkrl.data.hdf5 import (
+    FORMAT_VERSION,
+    _check_finite,
+    read_episodes,
+    suite_env_args,
+    write_episodes,
+)
 
 log = logging.getLogger(__name__)
 
@@ -375,22 +381,13 @@ def _env_args(root: Path, info: dict, env: str | None) -> dict[str, Any]:
     """chunkrl's env_args in meta/info.json, or for a dataset chunkrl did not write those of
     suite `env` (required then)."""
     file = root / INFO_PATH
+    written = None
     if _written_by_chunkrl(info):
-        env_args = info["chunkrl"].get("env_args")
-        if not isinstance(env_args, dict) or "env" not in env_args:
+        written = info["chunkrl"].get("env_args")
+        if not isinstance(written, dict) or "env" not in written:
             raise DatasetError(f"LeRobot dataset file {file}: chunkrl.env_args names no env")
-        if env is not None and env != env_args["env"]:
-            raise ConfigError(f"env {env!r}: dataset {root} was collected on {env_args['env']}")
-        return env_args
-    if env is None:
-        raise DatasetError(
-            f"LeRobot dataset file {file} names no chunkrl env (chunkrl did not write it): convert "
-            f"it with `chunkrl export --dataset {root} --env <suite> --format hdf5 --out FILE.h5`"
-        )
-    from chunkrl.envs import get_suite  # the suite registry, for a dataset from elsewhere
-
-    suite = get_suite(env)
-    return {"env": env, "tasks": list(suite.tasks), "source": f"LeRobot dataset {root.name}"}
+    label = f"LeRobot dataset file {file}"
+    return suite_env_args(root, written, env, label, f"LeRobot dataset {root.name}")
 
 
 def _foreign_episode_attrs(root: Path, tasks: list[str], name: str, frames, rows) -> dict:
