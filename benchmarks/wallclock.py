@@ -83,7 +83,11 @@ def chunkrl_run(args) -> dict:
     sim_cpu_sps = r["env_steps"] / r["rollout_sim_cpu_seconds"]
     split = r["timing"]
     episodes = cfg.eval.episodes * len(r["report"]["summary"]["tasks"])
-    evals = eval_env_steps(args.run_dir, cfg.eval.max_episode_steps, episodes)
+    # the evaluation limit: the suite's own unless set (the MetaWorld policies this script runs)
+    limit = (
+        cfg.eval.max_episode_steps or get_suite(cfg.env.name or "metaworld/mt10").max_episode_steps
+    )
+    evals = eval_env_steps(args.run_dir, limit, episodes)
     return {
         "eval_env_steps": evals,
         # training and evaluation steps over the wall-clock: the run's simulator work rate

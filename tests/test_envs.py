@@ -3,6 +3,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -329,8 +330,8 @@ def test_suite_registry_takes_a_new_family(monkeypatch):
     """A family registers a prefix, a resolver and an env constructor; nothing else changes."""
     monkeypatch.setattr(env_registry, "_FAMILIES", dict(env_registry._FAMILIES))
 
-    def make(suite, task_index, **kw):
-        return CountingEnv(**kw)
+    def make(suite, task_index, max_episode_steps=100, **kw):
+        return CountingEnv(trunc_at=max_episode_steps, **kw)  # collect, finetune, eval pass it
 
     @env_registry.register_suite("counting", make=make, names=lambda: ["counting/a"])
     def resolve(rest):
@@ -339,7 +340,7 @@ def test_suite_registry_takes_a_new_family(monkeypatch):
         return Suite("counting/a", ("a",), False, 100, obs_slices={"t": (0, 1)})
 
     assert "counting/a" in valid_env_names() and "metaworld/mt10" in valid_env_names()
-    env = make_env("counting/a", task="a", trunc_at=3, reward_scale=2.0)
+    env = make_env("counting/a", task="a", max_episode_steps=3, reward_scale=2.0)
     env.reset()
     assert env.step(np.zeros(2))[1] == 2.0  # CountingEnv pays 1, scaled by the wrapper
     with pytest.raises(EnvError, match="unknown env 'counting/b'"):
@@ -347,10 +348,71 @@ def test_suite_registry_takes_a_new_family(monkeypatch):
     with pytest.raises(EnvError, match="registered twice"):
         env_registry.register_suite("counting", make=make, names=lambda: [])(resolve)
     # and it has a gymnasium id
-    env = gym.make("chunkrl/counting-a", trunc_at=3)
+    env = gym.make("chunkrl/counting-a")
     assert env.reset()[0].shape == (1,)
     env.close()
     del gym.registry["chunkrl/counting-a"]
+
+
+PLUGIN = """
+import gymnasium as gym
+import numpy as np
+from chunkrl.envs import Suite, register_suite
+from chunkrl.policies import MLPChunkPolicy, register_family
+
+
+class Still(gym.Env):
+    observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(2, np.float32), 0.0, False, False, {"success": False}
+
+
+@register_suite("plugged", make=lambda suite, i, **kw: Still(), names=lambda: ["plugged/a"])
+def resolve(rest):
+    return Suite("plugged/a", ("a",), False, 20)
+
+
+@register_family
+class Plugged(MLPChunkPolicy):
+    family = "plugged-mlp"
+"""
+
+
+def test_suites_and_families_from_elsewhere_load_as_plugins(tmp_path):
+    (tmp_path / "my_suites.py").write_text(PLUGIN)
+    env = {**os.environ, "PYTHONPATH": str(tmp_path), "CHUNKRL_PLUGINS": "my_suites"}
+    code = (
+        "import gymnasium as gym; from chunkrl.envs import valid_env_names;"
+        "from chunkrl.policies import FAMILIES;"
+        "print('plugged/a' in valid_env_names(), 'plugged-mlp' in FAMILIES,"
+        " gym.make('chunkrl/plugged-a').reset()[0].shape)"
+    )
+    run = [sys.executable, "-c", code]
+    r = subprocess.run(run, capture_output=True, text=True, env=env, timeout=120)
+    assert r.stdout.split() == ["True", "True", "(2,)"], r.stderr
+    env["CHUNKRL_PLUGINS"] = "my_suites,no_such_module"  # a broken plugin: chunkrl still loads
+    code = "from chunkrl.envs import get_suite; get_suite('other/x')"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert "chunkrl plugin no_such_module failed to import" in r.stderr
+    assert "(plugins: no_such_module failed to import (ModuleNotFoundError" in r.stderr
+
+
+def test_finetune_keeps_to_the_suites_episode_limits():
+    from chunkrl.algos import PPO_PRESETS
+    from chunkrl.algos.ppo_setup import eval_episode_steps, train_episode_steps
+
+    cfg = PPO_PRESETS["mt10-500k"]
+    assert (train_episode_steps(cfg, "metaworld/mt10"), eval_episode_steps(cfg, "pusht/pusht")) == (
+        200,
+        300,
+    )
+    long = replace(cfg, env=replace(cfg.env, episode_steps=2000))
+    assert train_episode_steps(long, "aloha/insertion") == 400  # the suite's own, at most
 
 
 def test_metaworld_suite_declares_its_observation_layout():

@@ -28,7 +28,13 @@ import numpy as np
 from chunkrl.algos.advantages import rollout_batch
 from chunkrl.algos.lifecycle import RunLifecycle, finite_output, resumed_curve
 from chunkrl.algos.ppo_config import PPOConfig
-from chunkrl.algos.ppo_setup import PPOInputs, PPOParts, build_parts, load_inputs
+from chunkrl.algos.ppo_setup import (
+    PPOInputs,
+    PPOParts,
+    build_parts,
+    eval_episode_steps,
+    load_inputs,
+)
 from chunkrl.algos.ppo_update import ppo_update
 from chunkrl.algos.schedules import linear, ppo_weight
 from chunkrl.algos.train_logging import ppo_scalars, throughput_probe
@@ -202,7 +208,7 @@ class _Evaluations:
                 inputs.tasks,
                 1,
                 cfg.run.num_workers,
-                cfg.eval.max_episode_steps,
+                eval_episode_steps(cfg, inputs.env_name),
                 backend=cfg.run.backend,
                 ray_address=cfg.run.ray_address,
             )

@@ -50,8 +50,8 @@ class TrainEnvConfig:
     reschedule_every: int = 10
     """adaptive: iterations between re-divisions (the re-divided envs start fresh episodes)."""
     episode_steps: int = 200
-    """Training episode limit (truncation bootstraps from V): a stuck episode stops costing
-    env steps, so hard tasks get more fresh attempts."""
+    """Training episode limit (truncation bootstraps from V; at most the suite's own limit): a
+    stuck episode stops costing env steps, so hard tasks get more fresh attempts."""
     reward: RewardConfig = field(default_factory=RewardConfig)
 
 
@@ -142,7 +142,8 @@ class PPOEvalConfig:
     episodes: int = 10
     """Episodes per task at each periodic evaluation."""
     final_episodes: int = 50
-    max_episode_steps: int = 500
+    max_episode_steps: int | None = None
+    """An evaluation episode's limit (None: the suite's own: MetaWorld 500, ALOHA 400)."""
 
 
 @dataclass
@@ -182,7 +183,8 @@ class PPOConfig:
         require_positive(e.reward, ("scale",), "env.reward")
         require_at_least(e.reward, ("success_bonus",), "env.reward", minimum=0)
         require_at_least(self.eval, ("every", "episodes", "final_episodes"), "eval", minimum=0)
-        require_at_least(self.eval, ("max_episode_steps",), "eval")
+        if self.eval.max_episode_steps is not None:
+            require_at_least(self.eval, ("max_episode_steps",), "eval")
         if not 0 < p.gamma <= 1 or not 0 <= p.gae_lambda <= 1:
             raise ConfigError("ppo.gamma must be in (0, 1] and ppo.gae_lambda in [0, 1]")
         if p.chunk is not None:

@@ -220,6 +220,16 @@ def _load_demos(cfg: PPOConfig, ac: ActorCritic, tasks: list[str]) -> tuple[list
     return expert, demos_path
 
 
+def train_episode_steps(cfg: PPOConfig, env_name: str) -> int:
+    """A training episode's limit: `env.episode_steps`, at most the suite's own."""
+    return min(cfg.env.episode_steps, get_suite(env_name).max_episode_steps)
+
+
+def eval_episode_steps(cfg: PPOConfig, env_name: str) -> int:
+    """An evaluation episode's limit: `eval.max_episode_steps`, or the suite's own."""
+    return cfg.eval.max_episode_steps or get_suite(env_name).max_episode_steps
+
+
 def _train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
     """Factories of the training envs. Uniform: `envs_per_task` per task, task by task.
     Adaptive: a pool of `max_envs_per_task` per task, copy by copy (task 0 … T-1, then again),
@@ -231,7 +241,7 @@ def _train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
         env_name,
         tasks,
         per_task,
-        max_episode_steps=e.episode_steps,
+        max_episode_steps=train_episode_steps(cfg, env_name),
         reward_mode=e.reward.mode,
         reward_scale=e.reward.scale,
         success_bonus=e.reward.success_bonus,

@@ -37,3 +37,7 @@ __all__ = [
     "task_env_fns",
     "valid_env_names",
 ]
+
+from chunkrl.core.plugins import load_plugins  # noqa: E402  (last: chunkrl's own suites first)
+
+load_plugins()

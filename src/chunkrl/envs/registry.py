@@ -19,6 +19,7 @@ from typing import Any
 import gymnasium as gym
 
 from chunkrl.core.errors import ConfigError, EnvError
+from chunkrl.core.plugins import plugin_hint
 from chunkrl.envs.wrappers import ObsHistory, Perturbation, RewardShaping
 
 
@@ -99,7 +100,7 @@ def unknown_env(name: str) -> EnvError:
     firsts = [family.names()[0] for family in _FAMILIES.values()]
     return EnvError(
         f"unknown env {name!r}; valid names: {', '.join(firsts)}, ... "
-        f"({len(names)} in all: `chunkrl envs` lists them)"
+        f"({len(names)} in all: `chunkrl envs` lists them){plugin_hint()}"
     )
 
 

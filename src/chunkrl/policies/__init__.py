@@ -34,3 +34,7 @@ __all__ = [
     "register_family",
     "save_policy",
 ]
+
+from chunkrl.core.plugins import load_plugins  # noqa: E402  (last: chunkrl's own families first)
+
+load_plugins()

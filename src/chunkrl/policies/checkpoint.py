@@ -23,6 +23,7 @@ from chunkrl.core.io import (
     require_finite,
     save_tensors,
 )
+from chunkrl.core.plugins import plugin_hint
 from chunkrl.policies.actor_critic import ActorCritic
 from chunkrl.policies.base import ChunkPolicy
 
@@ -45,7 +46,9 @@ def register_family(cls: P) -> P:
 def build_policy(family: str, config: dict[str, Any]) -> ChunkPolicy:
     """A fresh policy of a registered family from its config as saved (JSON lists -> tuples)."""
     if family not in FAMILIES:
-        raise CheckpointError(f"unknown policy family {family!r}; known: {', '.join(FAMILIES)}")
+        raise CheckpointError(
+            f"unknown policy family {family!r}; known: {', '.join(FAMILIES)}{plugin_hint()}"
+        )
     cls = FAMILIES[family]
     unknown = set(config) - set(cls.config_cls.__dataclass_fields__)
     if unknown:
