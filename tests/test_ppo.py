@@ -3,7 +3,9 @@ bad inputs, a non-finite loss, presets. The parts on their own: tests/test_rl_pa
 for bit against the pre-refactor code: tests/test_invariance.py."""
 
 import json
+import os
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -112,6 +114,14 @@ def test_how_often_a_run_checkpoints_does_not_change_what_it_learns(weak_bc, tmp
     often = finetune(_ppo(weak_bc, tmp_path / "a", run={"checkpoint_every": 1}, **kw))
     rarely = finetune(_ppo(weak_bc, tmp_path / "b", run={"checkpoint_every": 5}, **kw))
     _same_weights(often["policy"], rarely["policy"])
+
+
+def test_resume_takes_the_demos_however_spelled(weak_bc, mt10_demos, tmp_path, monkeypatch):
+    finetune(_ppo(weak_bc, tmp_path / "a", bc={"demos": mt10_demos}), halt_at=2)
+    monkeypatch.chdir(tmp_path)
+    relative = Path(os.path.relpath(mt10_demos, tmp_path))
+    resumed = _ppo(weak_bc, Path("a"), bc={"demos": relative}, run={"resume": True})
+    assert finetune(resumed)["env_steps"] >= 1_000
 
 
 def test_resume_between_re_divisions_restarts_the_interrupted_episodes(

@@ -55,14 +55,21 @@ def finite_parameters(module: torch.nn.Module) -> bool:
 
 def input_digests(cfg, inputs: tuple = ()) -> dict[str, str]:
     """SHA-256 of each file a run reads (its config's paths but the run folder, and `inputs`;
-    a folder: its files): a resume checks that they still hold what the run started from."""
+    a folder: its files but hidden ones, such as .git/ and .cache/): a resume checks that they
+    still hold what the run started from."""
     named = {k: v for k, v in path_fields(cfg).items() if not k.startswith("run.")}
-    named.update({f"input {p}": Path(p) for p in inputs})
+    named.update({f"input {Path(p).resolve()}": Path(p) for p in inputs})
     return {k: _digest(p) for k, p in sorted(named.items()) if p.exists()}
 
 
 def _digest(path: Path) -> str:
-    files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path]
+    files = [path]
+    if path.is_dir():
+        files = sorted(
+            f
+            for f in path.rglob("*")
+            if f.is_file() and not any(p.startswith(".") for p in f.relative_to(path).parts)
+        )
     h = hashlib.sha256()
     for f in files:
         h.update(str(f.relative_to(path) if path.is_dir() else "").encode())
@@ -106,11 +113,12 @@ class RunLifecycle:
     def state_path(self) -> Path:
         return self.dir / "checkpoints" / "last_state.safetensors"
 
-    def start(self, inputs: tuple = ()) -> None:
+    def start(self, inputs: tuple = (), reads: tuple = ()) -> None:
         """Create (or check, on resume) the run folder and seed every generator. `inputs`:
-        files the run reads beyond its config's paths (--run.overwrite keeps them)."""
+        files beyond its config's paths that --run.overwrite keeps; `reads`: those of them the
+        run reads (a resume checks their contents)."""
         start_run(self.cfg, inputs)
-        self.input_digests = input_digests(self.cfg, inputs)
+        self.input_digests = input_digests(self.cfg, reads)
         torch.set_num_threads(1)  # policy calls beside the env workers; updates: `updating`
         seed_everything(self.rc.seed)
 

@@ -50,7 +50,9 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
     inputs = load_inputs(cfg)  # a bad input fails here, before anything is written
     k = cfg.ppo.chunk or inputs.ac.chunk_size
     run = RunLifecycle(cfg, cfg.ppo.steps, f"ppo k={k}", halt_at=halt_at)
-    run.start(inputs=(inputs.demos_path,) if inputs.demos_path else ())  # e.g. the init's demos
+    demos = (inputs.demos_path,) if inputs.demos_path else ()  # e.g. the init's demos
+    reads = demos if cfg.bc.enabled or cfg.starts.demo_starts > 0 else ()
+    run.start(inputs=demos, reads=reads)
     p = build_parts(cfg, inputs, k)
     evals = _Evaluations(cfg, inputs)
     try:
@@ -65,7 +67,7 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
                 if not p.scheduler.boundary(progress.iteration):
                     progress.restore = meta["collector"]
         run.open_logs(progress.env_steps)
-        with run.clock.phase("probe"):
+        with run.clock.phase("probe"), run.stops_on_non_finite("the throughput probe"):
             # ~2 000 env steps, never more than a quarter of a short run's own budget
             progress.raw_sps = throughput_probe(p.venv, p.ac, k, min(2_000, cfg.ppo.steps // 4))
         halted = _train(cfg, run, p, inputs, evals, progress)

@@ -155,8 +155,6 @@ def start_run(cfg, inputs: tuple = ()) -> None:
             )
         if not (run_dir / "config.json").exists():
             raise ConfigError(f"--run.resume: {run_dir}/config.json not found")
-        for tmp in (run_dir / "checkpoints").glob(".*.tmp"):  # a write a kill cut short
-            tmp.unlink()
         now, before = _flatten(current), _flatten(read_json(run_dir / "config.json"))
         paths = path_fields(cfg)
         changed = sorted(
@@ -169,6 +167,8 @@ def start_run(cfg, inputs: tuple = ()) -> None:
                 f"--run.resume with a config that differs from {run_dir}/config.json in: "
                 f"{', '.join(changed)}"
             )
+        for tmp in (run_dir / "checkpoints").glob(".*.tmp"):  # a write a kill cut short
+            tmp.unlink()
     elif run_dir.exists() and any(run_dir.iterdir()):
         if not cfg.run.overwrite:
             raise ConfigError(

@@ -26,8 +26,8 @@ class TrainingError(ChunkRLError, RuntimeError):
 
 
 class NonFiniteError(TrainingError):
-    """A NaN/inf in a loss, in weights or in a policy's output: the run stops (its lifecycle
-    names the last good checkpoint)."""
+    """A NaN/inf where it is found (a policy's output); a trainer's lifecycle turns it into
+    the TrainingError that stops the run and names its last good checkpoint."""
 
 
 class WorkerDiedError(EnvError):

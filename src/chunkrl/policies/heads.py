@@ -67,7 +67,7 @@ class GaussianChunkHead(nn.Module):
         """`mean` `(B, k, A)`, `k <= h` -> Normal with the same shape."""
         log_std = self.log_std[: mean.shape[1]].clamp(self.min_log_std, self.max_log_std)
         if not (torch.isfinite(mean).all() and torch.isfinite(log_std).all()):
-            raise NonFiniteError("policy output (chunk mean or log-std)")
+            raise NonFiniteError("policy output (chunk mean or log-std: weights or observations)")
         return Normal(mean, log_std.exp().expand_as(mean))
 
     @staticmethod
