@@ -2,7 +2,7 @@
 budget, same machine, one script.
 
     .venv/bin/python benchmarks/sb3_compare.py --init runs/bench/sft_mt10_seed0/policy.safetensors \
-        --task reach-v3 --steps 100000 --out benchmarks/results/sb3_compare_mt10-500k.json
+        --task reach-v3 --steps 100000 --seeds 0 1 --out benchmarks/results/sb3_compare_mt10-500k.json
 
 SB3 is used as users use it: MlpPolicy, default hyper-parameters, one env, MetaWorld's dense
 reward, from scratch (SB3 has no chunked-BC start). chunkrl runs `chunkrl finetune --preset
@@ -81,25 +81,21 @@ def main() -> None:
     ap.add_argument("--task", default="reach-v3")
     ap.add_argument("--steps", type=int, default=100_000)
     ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--run-dir", type=Path, default=Path("runs/bench/sb3_compare/chunkrl"))
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args()
-    out = {
-        "chunkrl": chunkrl_run(
-            args.init,
-            args.task,
-            args.steps,
-            args.episodes,
-            args.seed,
-            args.run_dir,
-        ),
-        "sb3": sb3_run(args.task, args.steps, args.episodes, args.seed),
-    }
+    runs = []
+    for seed in args.seeds:  # one after the other: the throughputs are measured alone
+        run_dir = args.run_dir.with_name(f"{args.run_dir.name}_seed{seed}")
+        chunkrl = chunkrl_run(args.init, args.task, args.steps, args.episodes, seed, run_dir)
+        sb3 = sb3_run(args.task, args.steps, args.episodes, seed)
+        runs.append({"seed": seed, "chunkrl": chunkrl, "sb3": sb3})
+        print(f"seed {seed}: chunkrl {chunkrl}\n        SB3 {sb3}", flush=True)
     record = {
         "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "chunkrl_preset": PRESET,
-        **out,
+        "runs": runs,
         "date": str(date.today()),
         "machine": f"{platform.node()} {platform.processor()}, 2 cores",
     }
