@@ -372,3 +372,19 @@ def test_resume_refuses_inputs_whose_contents_changed(mt10_demos, tmp_path):
     shutil.copy(Path(__file__).parent / "data" / "mt10_2.h5", demos)  # other demos, same path
     with pytest.raises(ConfigError, match="--run.resume: dataset changed since .*a started"):
         train_bc(_cfg(Path(demos), tmp_path / "a", steps=200, resume=True))
+
+
+def test_resume_from_another_folder_reads_the_relative_paths_the_run_started_with(
+    mt10_demos, tmp_path, monkeypatch
+):
+    import shutil
+
+    (tmp_path / "start").mkdir()
+    shutil.copy(mt10_demos, tmp_path / "start" / "d.h5")
+    monkeypatch.chdir(tmp_path / "start")
+    train_bc(_cfg(Path("d.h5"), Path("run"), steps=200), halt_at=100)
+    monkeypatch.chdir(tmp_path)  # elsewhere: the same files by other spellings
+    train_bc(_cfg(tmp_path / "start" / "d.h5", Path("start/run"), steps=200, resume=True))
+    shutil.copy(mt10_demos, tmp_path / "d.h5")  # another file of the same name, here
+    with pytest.raises(ConfigError, match="differs from .* in: dataset"):
+        train_bc(_cfg(Path("d.h5"), Path("start/run"), steps=200, resume=True))

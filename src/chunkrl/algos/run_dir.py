@@ -60,6 +60,9 @@ class RunConfig:
             raise ConfigError("run.backend ray needs run.num_workers >= 1 (one Ray actor each)")
 
 
+# config.json's record of the folder a run started in: its relative paths are relative to it
+WORKING_DIR = "working_dir"
+
 # Fields that may differ between a run and its resumption (dotted paths into config.json):
 # none of them changes what is learned (run_dir: a run folder may move).
 RUNTIME_FIELDS = {
@@ -101,12 +104,12 @@ def path_fields(cfg, prefix: str = "") -> dict[str, Path]:
     return out
 
 
-def _same(before, now, is_path: bool) -> bool:
-    """Equal, or for paths the same file however spelled (relative to the working folder, or
-    absolute)."""
+def _same(before, now, is_path: bool, base: Path) -> bool:
+    """Equal, or for paths the same file however spelled: relative (`before` to the folder
+    the run started in, `base`; `now` to this one) or absolute."""
     if before == now:
         return True
-    return is_path and isinstance(before, str) and Path(before).resolve() == Path(now).resolve()
+    return is_path and isinstance(before, str) and (base / before).resolve() == Path(now).resolve()
 
 
 def _is_run_folder(folder: Path) -> bool:
@@ -155,12 +158,13 @@ def start_run(cfg, inputs: tuple = ()) -> None:
             )
         if not (run_dir / "config.json").exists():
             raise ConfigError(f"--run.resume: {run_dir}/config.json not found")
-        now, before = _flatten(current), _flatten(read_json(run_dir / "config.json"))
-        paths = path_fields(cfg)
+        saved = read_json(run_dir / "config.json")
+        now, before = _flatten(current), _flatten(saved)
+        paths, base = path_fields(cfg), Path(saved.get(WORKING_DIR, Path.cwd()))
         changed = sorted(
             k
             for k in now
-            if k not in RUNTIME_FIELDS and not _same(before.get(k), now[k], k in paths)
+            if k not in RUNTIME_FIELDS and not _same(before.get(k), now[k], k in paths, base)
         )
         if changed:
             raise ConfigError(
@@ -177,4 +181,4 @@ def start_run(cfg, inputs: tuple = ()) -> None:
         check_deletable(run_dir, current, inputs)
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / "config.json", current)
+    atomic_write_json(run_dir / "config.json", {**current, WORKING_DIR: str(Path.cwd())})
