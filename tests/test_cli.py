@@ -1,5 +1,6 @@
 """The CLI end to end on a tiny budget, and its one-line errors for bad input."""
 
+import json
 import subprocess
 import sys
 
@@ -122,7 +123,7 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
     assert "max_attempts_factor must be >= 1, got 0" in _one_line_error(capsys, rc)
     for flag, value, says in (
         ("--envs-per-task", "0", "envs_per_task must be >= 1"),
-        ("--ensemble-m", "nan", "ensemble_m must be a finite number"),
+        ("--ensemble-m", "nan", "--ensemble-m must be a finite number"),
         ("--n-exec", "0", "n_exec must be >= 1"),
     ):
         rc = main(["eval", "--checkpoint", str(tmp_path / "none.safetensors"), flag, value])
@@ -154,6 +155,61 @@ def test_cli_checkpoint_obs_mismatch_and_corrupt(mt10_demos, tmp_path, capsys):
     rc = main(["eval", "--checkpoint", str(bad)])
     assert "bad.safetensors is corrupt" in _one_line_error(capsys, rc)
     assert not (tmp_path / "eval_open_loop").exists()
+
+
+def test_cli_eval_keeps_an_earlier_evaluation_and_refuses_bad_settings(
+    mt10_demos, tmp_path, capsys
+):
+    import imageio.v2 as imageio
+
+    run = tmp_path / "r"
+    args = ["train", "--dataset", str(mt10_demos), "--run.run-dir", str(run), "--optim.steps", "10"]
+    assert main([*args, "--eval.episodes", "0", "--run.no-progress"]) == 0
+    ev = ["eval", "--checkpoint", str(run / "policy.safetensors"), "--tasks", "reach-v3"]
+    ev += [
+        "--max-episode-steps",
+        "30",
+        "--no-progress",
+        "--num-workers",
+        "0",
+        "--out",
+        str(tmp_path / "e"),
+    ]
+    assert main([*ev, "--episodes", "2", "--video", "2"]) == 0
+    videos = sorted((tmp_path / "e" / "videos").glob("*.mp4"))
+    assert len(videos) == 2 and imageio.get_reader(videos[0]).get_meta_data()["fps"] == 80
+    capsys.readouterr()
+    rc = main([*ev, "--episodes", "1"])
+    assert "holds an evaluation (results.json); pass --overwrite" in _one_line_error(capsys, rc)
+    assert main([*ev, "--episodes", "1", "--overwrite"]) == 0
+    assert not list((tmp_path / "e" / "videos").glob("*.mp4"))  # no stale video beside it
+    meta = json.loads((tmp_path / "e" / "results.json").read_text())["meta"]
+    assert (meta["max_episode_steps"], meta["tasks"], meta["executor_kwargs"]["n_exec"]) == (
+        30,
+        ["reach-v3"],
+        4,
+    )
+    capsys.readouterr()
+    for bad, says in [
+        (["--ensemble-m", "nan"], "--ensemble-m must be a finite number >= 0, got nan"),
+        (["--perturb", "inf"], "--perturb must be a finite number >= 0, got inf"),
+        (["--tasks", "reach-v3", "reach-v3"], "--tasks names a task twice"),
+        (["--sample-steps", "0"], "sample_steps must be >= 1"),
+    ]:
+        assert says in _one_line_error(capsys, main([*ev, "--episodes", "1", *bad]))
+    rc = main(
+        [
+            *ev[:4],
+            "button-press-topdown-v3",
+            *ev[5:],
+            "--episodes",
+            "1",
+            "--perturb",
+            "1",
+            "--overwrite",
+        ]
+    )
+    assert "is not a free body: --perturb cannot move it" in _one_line_error(capsys, rc)
 
 
 def test_cli_refuses_overwrite_of_existing_demos(tmp_path, capsys):

@@ -46,6 +46,17 @@ def test_temporal_ensemble_weights():
     assert ex.plan()[0][0, 0, 0] == pytest.approx((w @ [12, 21, 30]) / w.sum())
 
 
+def test_temporal_ensemble_of_equal_predictions_is_that_prediction_for_any_m():
+    """The weights count from the oldest prediction held: with a short history and a large m
+    they used to underflow (counted from slot h - 1) and pull the action towards 0."""
+    for m in (0.01, 2.0, 10.0):
+        ex = TemporalEnsemble(1, chunk_size=20, action_dim=1, m=m)
+        for _ in range(8):
+            ex.update(np.array([0]), np.ones((1, 20, 1)))
+            assert ex.plan()[0][0, 0, 0] == pytest.approx(1.0)
+            ex.advance(np.array([1]))
+
+
 def test_make_executor_errors():
     with pytest.raises(ConfigError, match="unknown executor"):
         make_executor("nope", 1, 4, 2)

@@ -64,6 +64,8 @@ class EvalConfig(SteeringConfig):
     """--steer bid: the weaker checkpoint forward contrast pushes away from."""
     video: int = 0
     """Write MP4s of the first K episodes of each task."""
+    overwrite: bool = False
+    """Replace an earlier evaluation in the output folder (its results and videos)."""
     out: Path | None = None
     """Output folder (default: eval_<method>[_<what differs>] in the checkpoint's run folder,
     e.g. eval_sg_ac_P1: one folder per checkpoint, env, tasks, n_exec, perturbation and
@@ -77,9 +79,10 @@ class EvalConfig(SteeringConfig):
         if self.video < 0:
             raise ConfigError(f"video must be >= 0, got {self.video}")
         require_at_least(self, ("envs_per_task",))
-        if not math.isfinite(self.ensemble_m):
-            raise ConfigError(f"ensemble_m must be a finite number, got {self.ensemble_m}")
-        for name in ("n_exec", "max_episode_steps"):
+        self._validate_numbers()
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ConfigError(f"--tasks names a task twice: {' '.join(self.tasks)}")
+        for name in ("n_exec", "max_episode_steps", "sample_steps"):
             if getattr(self, name) is not None:
                 require_at_least(self, (name,))
         if self.expert == (self.checkpoint is not None):
@@ -93,6 +96,22 @@ class EvalConfig(SteeringConfig):
         require_at_least(self, ("num_workers",), minimum=0)
         if self.out is not None:
             check_output_dir(self.out)
+
+    def _validate_numbers(self) -> None:
+        """The steering settings as flags (a NaN weight used to reach the simulator as NaN
+        actions, scored as a plain failure)."""
+        checks = [
+            ("--sg-weight", self.sg_weight, self.sg_weight >= 0, ">= 0"),
+            ("--ac-tau", self.ac_tau, -1 <= self.ac_tau <= 1, "in [-1, 1]"),
+            ("--ema-lambda", self.ema_lambda, 0 < self.ema_lambda <= 1, "in (0, 1]"),
+            ("--ensemble-m", self.ensemble_m, self.ensemble_m >= 0, ">= 0"),
+            ("--bid-rho", self.bid_rho, 0 < self.bid_rho <= 1, "in (0, 1]"),
+            ("--perturb", self.perturb, self.perturb >= 0, ">= 0"),
+        ]
+        for flag, value, ok, want in checks:
+            if not (math.isfinite(value) and ok):
+                raise ConfigError(f"{flag} must be a finite number {want}, got {value}")
+        require_at_least(self, ("bid_samples",))
 
 
 def _recorded_eval(cfg: EvalConfig) -> dict:
@@ -199,6 +218,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     executor, kwargs = _executor_settings(cfg, steering, _recorded_eval(cfg))
     out = _eval_folder(cfg, policy, trained_on, executor, kwargs, steering.executor is not None)
     check_output_dir(out)
+    _claim_eval_folder(out, cfg.overwrite)
     if not cfg.expert and trained_on and env != trained_on:  # allowed: zero-shot rows do it
         log.warning("%s was trained on %s; evaluating it on %s", cfg.checkpoint, trained_on, env)
     if cfg.sampler or cfg.sample_steps:
@@ -234,22 +254,52 @@ def run_eval(cfg: EvalConfig) -> dict:
         video_episodes=cfg.video,
         progress=cfg.progress,
     )
+    return write_report(results, out, _eval_meta(cfg, policy, env, executor, kwargs))
+
+
+def _claim_eval_folder(out: Path, overwrite: bool) -> None:
+    """An earlier evaluation in `out` is replaced only with --overwrite, and then wholly: no
+    video of an episode this one does not run is left beside its results."""
+    if not (out / "results.json").exists():
+        return
+    if not overwrite:
+        raise ConfigError(
+            f"{out} holds an evaluation (results.json); pass --overwrite to replace it, "
+            "or --out another folder"
+        )
+    for name in ("results.json", "results.md", "success.png"):
+        (out / name).unlink(missing_ok=True)
+    for video in (out / "videos").glob("*.mp4"):
+        video.unlink()
+
+
+def _eval_meta(cfg: EvalConfig, policy, env: str, executor: str, kwargs: dict) -> dict:
+    """What results.json records of how the evaluation ran."""
+    from chunkrl.core import EVAL_SEED_BASE
+    from chunkrl.envs import get_suite
+
     method = cfg.steer or executor
-    return write_report(
-        results,
-        out,
-        {
-            "title": f"{'scripted expert' if cfg.expert else cfg.checkpoint} on {env} ({method})",
-            "checkpoint": str(cfg.checkpoint),
-            "env": env,
-            "executor": executor,
-            "executor_kwargs": kwargs,
-            "steer": cfg.steer,
-            "sampling": getattr(policy, "sampling", None),
-            "perturb": cfg.perturb,
-            "episodes_per_task": cfg.episodes,
-        },
-    )
+    bid = {"weak": str(cfg.bid_weak), "samples": cfg.bid_samples, "rho": cfg.bid_rho}
+    return {
+        "title": f"{'scripted expert' if cfg.expert else cfg.checkpoint} on {env} ({method})",
+        "checkpoint": str(cfg.checkpoint),
+        "env": env,
+        "tasks": list(cfg.tasks) or list(get_suite(env).tasks),
+        "executor": executor,
+        "executor_kwargs": {**kwargs, "n_exec": kwargs.get("n_exec") or policy.chunk_size}
+        if executor == "open_loop"
+        else kwargs,
+        "steer": cfg.steer,
+        "sampling": getattr(policy, "sampling", None),
+        "bid": bid if "bid" in cfg.steer else None,
+        "perturb": cfg.perturb,
+        "episodes_per_task": cfg.episodes,
+        "max_episode_steps": cfg.max_episode_steps or get_suite(env).max_episode_steps,
+        "envs_per_task": cfg.envs_per_task,
+        "num_workers": cfg.num_workers,
+        "seed_base": EVAL_SEED_BASE,
+        "video_episodes": cfg.video,
+    }
 
 
 @dataclass

@@ -324,6 +324,7 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     results = run_eval(cfg.eval.episodes, cfg.eval.video) if cfg.eval.episodes > 0 else None
     title = f"BC h={cfg.policy.chunk_size} on {cfg.dataset.name}, seed {cfg.run.seed}"
     meta_out = {"executor": cfg.eval.executor, "episodes_per_task": cfg.eval.episodes}
+    meta_out["env"] = meta["env"]
     extra = {**data_info, "step": cfg.optim.steps, "executor": cfg.eval.executor}
     return run.finish(policy, extra, results, title, meta_out, curve, cfg.optim.steps)
 

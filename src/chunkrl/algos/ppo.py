@@ -252,7 +252,11 @@ def _finish(cfg, run, p: PPOParts, inputs: PPOInputs, evals, k: int, env_steps: 
         {"env_steps": env_steps, **_recorded(cfg, inputs)},
         results,
         f"{title}, seed {cfg.run.seed}",
-        {"env_steps": env_steps, "episodes_per_task": cfg.eval.final_episodes},
+        {
+            "env_steps": env_steps,
+            "episodes_per_task": cfg.eval.final_episodes,
+            "env": inputs.env_name,
+        },
         curve,
         env_steps,
     )

@@ -353,4 +353,5 @@ def aloha_suite(rest: str) -> Suite:
         obs_slices=dict(OBS_SLICES),
         obs_groups=dict(OBS_GROUPS),
         reward_stages=4,
+        control_fps=50,
     )

@@ -203,7 +203,12 @@ class MetaWorldEnv(gym.Env):
             raise EnvError(f"MetaWorld {self.task} cannot move its object: no perturbation")
         pos = np.array(env._get_pos_objects()[:3], np.float64)
         pos[:2] += p / 1000.0
-        env._set_obj_xyz(pos)
+        try:
+            env._set_obj_xyz(pos)
+        except ValueError:  # its object is on a joint (a button, a drawer), not a free body
+            raise EnvError(
+                f"MetaWorld {self.task}: its object is not a free body: --perturb cannot move it"
+            ) from None
 
     def render(self):
         # MuJoCo's offscreen buffer is bottom-up; MetaWorld returns it unflipped.
@@ -296,4 +301,5 @@ def metaworld_suite(rest: str) -> Suite:
         obs_slices=dict(POSITION_SLICES),
         obs_features={"metaworld_relative": RELATIVE_FEATURES},
         demo_max_steps=200,  # the scripts succeed well within it; a slower attempt is dropped
+        control_fps=80,
     )

@@ -131,4 +131,5 @@ def pusht_suite(rest: str) -> Suite:
         MAX_EPISODE_STEPS,
         obs_slices=dict(OBS_SLICES),
         obs_groups=dict(OBS_GROUPS),
+        control_fps=10,
     )

@@ -44,6 +44,9 @@ class Suite:
     demo_max_steps: int = 0
     """Steps a scripted demo may take before `chunkrl collect` discards it (0: the episode
     limit)."""
+    control_fps: int = 10
+    """Control steps a second (MetaWorld 80, ALOHA 50, Push-T 10): evaluation videos play at
+    this rate, real time."""
     reward_stages: int = 0
     """The highest stage of a staged reward (ALOHA: 4, reported per step as `info["stage"]`);
     0: the suite's reward has no stages (training then logs none)."""

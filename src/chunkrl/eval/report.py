@@ -77,9 +77,10 @@ def _f(x: float, nd: int = 3) -> str:
 
 
 def write_report(
-    results: list[EpisodeResult], out_dir: str | Path, meta: dict, fps: int = 40
+    results: list[EpisodeResult], out_dir: str | Path, meta: dict, fps: int | None = None
 ) -> dict:
-    """Write `results.json`, `results.md`, `success.png` and `videos/*.mp4` into `out_dir`."""
+    """Write `results.json`, `results.md`, `success.png` and `videos/*.mp4` into `out_dir`;
+    videos at `fps` (default: the control rate of `meta["env"]`'s suite, real time)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize_results(results)
@@ -105,7 +106,7 @@ def write_report(
     table = markdown_table(summary, meta.get("title"))
     (out / "results.md").write_text(table + "\n")
     plot_success(summary, out / "success.png", meta.get("title", ""))
-    videos = []
+    videos, fps = [], fps or _control_fps(meta.get("env"))
     for r in results:
         if r.frames:
             path = out / "videos" / f"{r.task}_seed{r.seed}.mp4"
@@ -157,6 +158,16 @@ def plot_success(summary: dict, path: Path, title: str = "") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _control_fps(env: str | None) -> int:
+    from chunkrl.core import EnvError
+    from chunkrl.envs import get_suite
+
+    try:
+        return get_suite(env).control_fps if env else 40
+    except EnvError:
+        return 40
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 40) -> None:

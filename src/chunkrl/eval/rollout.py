@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
-from chunkrl.core.errors import EnvError
+from chunkrl.core.errors import EnvError, NonFiniteError
 from chunkrl.core.seeding import EVAL_SEED_BASE, torch_threads
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
 from chunkrl.experts import ScriptedPolicy
@@ -140,6 +140,11 @@ def _run_episodes(venv, ex, book, chunk_source, counter, bar) -> list[EpisodeRes
             spent = getattr(counter, "evaluations", 0) - before
             book.charge(ids, time.perf_counter() - t0, spent)
         plan, lengths = ex.plan()
+        if not np.isfinite(plan[book.active]).all():  # would reach the simulator as NaN
+            raise NonFiniteError(
+                "evaluation: the policy's actions are not finite (NaN/inf); check the "
+                "checkpoint and the steering settings"
+            )
         render = np.nonzero(book.active & book.recording)[0].tolist()
         out = venv.step(plan, lengths=lengths, active=book.active, render=render)
         finished = book.advance(out)

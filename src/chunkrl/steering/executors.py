@@ -102,8 +102,11 @@ class TemporalEnsemble(Executor):
     def plan(self):
         h = self.chunk_size
         current = self.preds[:, np.arange(h), np.arange(h)]  # (N, h, A), j = age
-        # age j = h-1 is the oldest; weight exp(-m * i) with i counted from the oldest.
-        w = np.exp(-self.m * (h - 1 - np.arange(h)))[None] * self.valid
+        # weight exp(-m * i), i counted from the oldest prediction held (i = 0: weight 1, as
+        # in ACT): counted from slot h-1 instead, a short history underflowed to 0 for large m
+        age = np.arange(h)[None]
+        oldest = np.where(self.valid, age, -1).max(1, keepdims=True)
+        w = np.exp(-self.m * np.clip(oldest - age, 0, None)) * self.valid
         w = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
         action = (current * w[..., None]).sum(1)
         out = np.zeros((self.num_envs, h, self.action_dim), np.float32)
