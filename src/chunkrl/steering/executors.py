@@ -102,11 +102,16 @@ class TemporalEnsemble(Executor):
     def plan(self):
         h = self.chunk_size
         current = self.preds[:, np.arange(h), np.arange(h)]  # (N, h, A), j = age
-        # weight exp(-m * i), i counted from the oldest prediction held (i = 0: weight 1, as
-        # in ACT): counted from slot h-1 instead, a short history underflowed to 0 for large m
+        # weight exp(-m * i), i counted from the oldest slot (h - 1); the normalisation makes
+        # that the same as counting from the oldest prediction held (ACT's i = 0), but for a
+        # short history under a large m, whose weights underflow: those count from there
         age = np.arange(h)[None]
-        oldest = np.where(self.valid, age, -1).max(1, keepdims=True)
-        w = np.exp(-self.m * np.clip(oldest - age, 0, None)) * self.valid
+        w = np.exp(-self.m * (h - 1 - age)) * self.valid
+        short = w.sum(1) < 1e-12
+        if short.any():
+            oldest = np.where(self.valid, age, -1).max(1, keepdims=True)
+            held = np.exp(-self.m * np.clip(oldest - age, 0, None)) * self.valid
+            w[short] = held[short]
         w = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
         action = (current * w[..., None]).sum(1)
         out = np.zeros((self.num_envs, h, self.action_dim), np.float32)
