@@ -59,10 +59,10 @@ def input_digests(cfg, inputs: tuple = ()) -> dict[str, str]:
     still hold what the run started from."""
     named = {k: v for k, v in path_fields(cfg).items() if not k.startswith("run.")}
     named.update({f"input {Path(p).resolve()}": Path(p) for p in inputs})
-    return {k: _digest(p) for k, p in sorted(named.items()) if p.exists()}
+    return {k: _file_digest(p) for k, p in sorted(named.items()) if p.exists()}
 
 
-def _digest(path: Path) -> str:
+def _file_digest(path: Path) -> str:
     files = [path]
     if path.is_dir():
         files = sorted(
