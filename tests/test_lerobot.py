@@ -358,3 +358,10 @@ def test_export_refuses_to_overwrite_and_replaces_with_overwrite(exported, tmp_p
     back, meta = read_lerobot(folder)
     assert len(back) == 2 and meta["env"] == "pusht/pusht"
     assert not list(tmp_path.glob(".lr.*"))  # no temp folder left behind
+
+
+def test_a_lerobot_to_lerobot_export_keeps_the_frame_rate(tmp_path):
+    first, again = tmp_path / "a", tmp_path / "b"
+    assert main(["export", "--dataset", str(DEMOS), "--out", str(first), "--fps", "7"]) == 0
+    assert main(["export", "--dataset", str(first), "--out", str(again)]) == 0
+    assert json.loads((again / "meta/info.json").read_text())["fps"] == 7

@@ -596,7 +596,9 @@ def export_dataset(cfg: ExportConfig) -> dict[str, Any]:
     # read_meta adds the episode count; it is not part of the env_args the dataset was made with
     env_args = {k: v for k, v in meta.items() if k != "num_episodes"}
     if cfg.format == "lerobot":
-        write_lerobot(cfg.out, episodes, env_args, cfg.fps)
+        # a LeRobot folder keeps its own rate unless told otherwise
+        fps = cfg.fps or (_load_info(cfg.dataset).get("fps") if cfg.dataset.is_dir() else None)
+        write_lerobot(cfg.out, episodes, env_args, fps)
     else:
         write_episodes(cfg.out, episodes, env_args)
     frames = sum(e.length for e in episodes)
