@@ -191,8 +191,9 @@ def test_cli_eval_keeps_an_earlier_evaluation_and_refuses_bad_settings(
     )
     capsys.readouterr()
     for bad, says in [
-        (["--ensemble-m", "nan"], "--ensemble-m must be a finite number >= 0, got nan"),
-        (["--perturb", "inf"], "--perturb must be a finite number >= 0, got inf"),
+        (["--ensemble-m", "nan"], "--ensemble-m must be a finite number, got nan"),
+        (["--perturb", "inf"], "--perturb must be a finite number (negative: pushed along"),
+        (["--steer", "bid", "--bid-weak", "w.safetensors", "--bid-samples", "1"], "bid_samples"),
         (["--tasks", "reach-v3", "reach-v3"], "--tasks names a task twice"),
         (["--sample-steps", "0"], "sample_steps must be >= 1"),
     ]:
@@ -209,7 +210,8 @@ def test_cli_eval_keeps_an_earlier_evaluation_and_refuses_bad_settings(
             "--overwrite",
         ]
     )
-    assert "is not a free body: --perturb cannot move it" in _one_line_error(capsys, rc)
+    assert "is not a free body placed where it is observed" in _one_line_error(capsys, rc)
+    assert (tmp_path / "e" / "results.json").exists()  # a failed --overwrite keeps the earlier one
 
 
 def test_cli_refuses_overwrite_of_existing_demos(tmp_path, capsys):

@@ -523,3 +523,24 @@ def test_importing_envs_sets_no_gl_environment_and_imports_no_torch():
     )
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "EGL_PLATFORM")}
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
+
+
+@pytest.mark.parametrize("task", ["push-v3", "assembly-v3", "coffee-button-v3"])
+def test_metaworld_perturb_moves_a_free_object_by_p_mm_or_refuses(task):
+    """assembly-v3 observes a site beside its body (a push moved it 131 mm), coffee-button-v3
+    writes the arm's joints: both refuse rather than push something else."""
+    env = make_env("metaworld/mt50", task=task, perturb=1.0)
+    env.reset(seed=1_000_000)
+    inner = env.unwrapped._env
+    before = inner._get_pos_objects()[:3].copy()
+    try:
+        if task != "push-v3":
+            with pytest.raises(EnvError, match="not a free body placed where it is observed"):
+                env.step(np.zeros(4, np.float32))
+            np.testing.assert_array_equal(inner._get_pos_objects()[:3], before)  # left as it was
+        else:
+            env.step(np.zeros(4, np.float32))
+            moved = (inner._get_pos_objects()[:3] - before) * 1000
+            np.testing.assert_allclose(moved[:2], [1.0, 1.0], atol=0.05)
+    finally:
+        env.close()

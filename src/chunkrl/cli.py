@@ -104,14 +104,15 @@ class EvalConfig(SteeringConfig):
             ("--sg-weight", self.sg_weight, self.sg_weight >= 0, ">= 0"),
             ("--ac-tau", self.ac_tau, -1 <= self.ac_tau <= 1, "in [-1, 1]"),
             ("--ema-lambda", self.ema_lambda, 0 < self.ema_lambda <= 1, "in (0, 1]"),
-            ("--ensemble-m", self.ensemble_m, self.ensemble_m >= 0, ">= 0"),
-            ("--bid-rho", self.bid_rho, 0 < self.bid_rho <= 1, "in (0, 1]"),
-            ("--perturb", self.perturb, self.perturb >= 0, ">= 0"),
+            ("--ensemble-m", self.ensemble_m, True, ""),
+            ("--bid-rho", self.bid_rho, self.bid_rho >= 0, ">= 0"),
+            ("--perturb", self.perturb, True, "(negative: pushed along -x, -y)"),
         ]
         for flag, value, ok, want in checks:
             if not (math.isfinite(value) and ok):
-                raise ConfigError(f"{flag} must be a finite number {want}, got {value}")
-        require_at_least(self, ("bid_samples",))
+                want = f" {want}" if want else ""
+                raise ConfigError(f"{flag} must be a finite number{want}, got {value}")
+        require_at_least(self, ("bid_samples",), minimum=2)
 
 
 def _recorded_eval(cfg: EvalConfig) -> dict:
@@ -218,7 +219,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     executor, kwargs = _executor_settings(cfg, steering, _recorded_eval(cfg))
     out = _eval_folder(cfg, policy, trained_on, executor, kwargs, steering.executor is not None)
     check_output_dir(out)
-    _claim_eval_folder(out, cfg.overwrite)
+    _check_eval_folder(out, cfg.overwrite)
     if not cfg.expert and trained_on and env != trained_on:  # allowed: zero-shot rows do it
         log.warning("%s was trained on %s; evaluating it on %s", cfg.checkpoint, trained_on, env)
     if cfg.sampler or cfg.sample_steps:
@@ -254,19 +255,22 @@ def run_eval(cfg: EvalConfig) -> dict:
         video_episodes=cfg.video,
         progress=cfg.progress,
     )
+    _clear_eval_folder(out)  # only now: an evaluation that fails leaves the earlier one
     return write_report(results, out, _eval_meta(cfg, policy, env, executor, kwargs))
 
 
-def _claim_eval_folder(out: Path, overwrite: bool) -> None:
-    """An earlier evaluation in `out` is replaced only with --overwrite, and then wholly: no
-    video of an episode this one does not run is left beside its results."""
-    if not (out / "results.json").exists():
-        return
-    if not overwrite:
+def _check_eval_folder(out: Path, overwrite: bool) -> None:
+    """An earlier evaluation in `out` is replaced only with --overwrite."""
+    if (out / "results.json").exists() and not overwrite:
         raise ConfigError(
             f"{out} holds an evaluation (results.json); pass --overwrite to replace it, "
             "or --out another folder"
         )
+
+
+def _clear_eval_folder(out: Path) -> None:
+    """An earlier evaluation's files, so that no video of an episode the new one did not run
+    is left beside its results."""
     for name in ("results.json", "results.md", "success.png"):
         (out / name).unlink(missing_ok=True)
     for video in (out / "videos").glob("*.mp4"):
@@ -295,8 +299,7 @@ def _eval_meta(cfg: EvalConfig, policy, env: str, executor: str, kwargs: dict) -
         "perturb": cfg.perturb,
         "episodes_per_task": cfg.episodes,
         "max_episode_steps": cfg.max_episode_steps or get_suite(env).max_episode_steps,
-        "envs_per_task": cfg.envs_per_task,
-        "num_workers": cfg.num_workers,
+        "envs_per_task": min(cfg.envs_per_task, cfg.episodes),  # as evaluate() builds them
         "seed_base": EVAL_SEED_BASE,
         "video_episodes": cfg.video,
     }

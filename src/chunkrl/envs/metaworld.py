@@ -117,6 +117,7 @@ class MetaWorldEnv(gym.Env):
         self.task_index = task_index
         self.num_tasks = num_tasks
         self.max_episode_steps = int(max_episode_steps)
+        self._pushable: bool | None = None  # `perturb`: whether the object moves as asked
         self.terminate_on_success = terminate_on_success
         self.render_mode = render_mode
         kwargs: dict[str, Any] = {}
@@ -197,18 +198,32 @@ class MetaWorldEnv(gym.Env):
 
     def perturb(self, p: float) -> None:
         """Move the task's object by `(p, p)` millimetres in x, y (envs/wrappers.py
-        `Perturbation`); tasks whose object MetaWorld cannot place refuse."""
+        `Perturbation`). Only a task whose object is a free body that MetaWorld's
+        `_set_obj_xyz` places where `_get_pos_objects` reads it can be pushed: the first push
+        checks that it moved by exactly that, and the others refuse (a button's joint, a
+        site beside the body, or qpos that are the arm's)."""
         env = self._env
         if not hasattr(env, "_set_obj_xyz"):
             raise EnvError(f"MetaWorld {self.task} cannot move its object: no perturbation")
         pos = np.array(env._get_pos_objects()[:3], np.float64)
-        pos[:2] += p / 1000.0
-        try:
-            env._set_obj_xyz(pos)
-        except ValueError:  # its object is on a joint (a button, a drawer), not a free body
+        target = pos.copy()
+        target[:2] += p / 1000.0
+        if self._pushable is None:
+            state = (env.data.qpos.copy(), env.data.qvel.copy())
+            try:
+                env._set_obj_xyz(target)
+                moved = np.array(env._get_pos_objects()[:3], np.float64)
+                self._pushable = bool(np.allclose(moved, target, atol=1e-6))
+            except ValueError:  # its object is on a joint (a button, a drawer)
+                self._pushable = False
+            if not self._pushable:
+                env.set_state(*state)
+        if not self._pushable:
             raise EnvError(
-                f"MetaWorld {self.task}: its object is not a free body: --perturb cannot move it"
-            ) from None
+                f"MetaWorld {self.task}: its object is not a free body placed where it is "
+                "observed: --perturb cannot move it"
+            )
+        env._set_obj_xyz(target)
 
     def render(self):
         # MuJoCo's offscreen buffer is bottom-up; MetaWorld returns it unflipped.

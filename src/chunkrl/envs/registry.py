@@ -44,7 +44,7 @@ class Suite:
     demo_max_steps: int = 0
     """Steps a scripted demo may take before `chunkrl collect` discards it (0: the episode
     limit)."""
-    control_fps: int = 10
+    control_fps: int = 40
     """Control steps a second (MetaWorld 80, ALOHA 50, Push-T 10): evaluation videos play at
     this rate, real time."""
     reward_stages: int = 0
