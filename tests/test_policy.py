@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -431,3 +432,25 @@ def test_calling_a_policy_gives_its_env_space_chunk_with_gradients():
     assert torch.equal(chunk.detach(), torch.as_tensor(policy.predict(obs.numpy())))
     chunk.sum().backward()
     assert any(p.grad is not None for p in policy.parameters())
+
+
+def test_every_family_counts_its_network_evaluations():
+    """Compute accounting for the non-diffusion families too: one evaluation a row, so open
+    loop over 4-action chunks spends 0.25 a step and closed loop 1 (a fine-tune's ActorCritic
+    counts through its policy)."""
+    from chunkrl.eval import evaluate, summarize_results
+    from chunkrl.policies import load_actor_critic
+
+    path = Path(__file__).parent / "data" / "bc_tiny.safetensors"
+    for policy in (load_policy(path), load_actor_critic(path)):
+        for executor, per_step in (("open_loop", 0.25), ("closed_loop", 1.0)):
+            runs = evaluate(
+                policy,
+                "metaworld/mt10",
+                1,
+                tasks=["reach-v3"],
+                executor=executor,
+                progress=False,
+                max_episode_steps=20,
+            )
+            assert summarize_results(runs)["mean"]["evaluations_per_step"] == per_step

@@ -163,11 +163,17 @@ class ActorCritic(nn.Module):
         task = obs[:, -len(self.config.tasks) :] if self.value_task_heads else None
         return self.value_head(self.policy.encode_obs(obs), task)
 
+    @property
+    def evaluations(self) -> int:
+        """The wrapped policy's network evaluations (compute accounting)."""
+        return self.policy.evaluations
+
     @torch.no_grad()
     def predict(self, obs: np.ndarray | torch.Tensor, deterministic: bool = True) -> np.ndarray:
         """Env-space chunks `(B, h, A)`: the policy's own, or (`deterministic=False`) a
         sample from the Gaussian around it."""
         obs_t = self.policy.obs_tensor(obs)
+        self.policy.evaluations += len(obs_t)  # one network evaluation a row
         if deterministic:
             return self.normalizer.unnormalize_actions(self.mean(obs_t)).numpy()
         chunk = self.gaussian.distribution(self.mean(obs_t)).sample()
