@@ -544,3 +544,24 @@ def test_metaworld_perturb_moves_a_free_object_by_p_mm_or_refuses(task):
             np.testing.assert_allclose(moved[:2], [1.0, 1.0], atol=0.05)
     finally:
         env.close()
+
+
+def test_metaworld_perturb_is_one_placing_a_step_bit_for_bit():
+    """The first push's check places the object once, as every later push does: the same
+    physics as one `_set_obj_xyz` a step (a second placing changed MuJoCo's warm start)."""
+    pushed = make_env("metaworld/mt50", task="pick-place-v3", perturb=1.0)
+    plain = make_env("metaworld/mt50", task="pick-place-v3")
+    rng = np.random.default_rng(0)
+    try:
+        a, b = pushed.reset(seed=3)[0], plain.reset(seed=3)[0]
+        inner = plain.unwrapped._env
+        for _ in range(20):
+            action = rng.uniform(-1, 1, 4).astype(np.float32)
+            pos = np.array(inner._get_pos_objects()[:3], np.float64)
+            pos[:2] += 1.0 / 1000.0
+            inner._set_obj_xyz(pos)
+            a, b = pushed.step(action)[0], plain.step(action)[0]
+            np.testing.assert_array_equal(a, b)
+    finally:
+        pushed.close()
+        plain.close()

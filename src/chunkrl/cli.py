@@ -269,8 +269,10 @@ def _check_eval_folder(out: Path, overwrite: bool) -> None:
 
 
 def _clear_eval_folder(out: Path) -> None:
-    """An earlier evaluation's files, so that no video of an episode the new one did not run
-    is left beside its results."""
+    """An earlier evaluation's files (--overwrite), so that no video of an episode the new one
+    did not run is left beside its results."""
+    if not (out / "results.json").exists():
+        return
     for name in ("results.json", "results.md", "success.png"):
         (out / name).unlink(missing_ok=True)
     for video in (out / "videos").glob("*.mp4"):

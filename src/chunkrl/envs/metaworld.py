@@ -216,8 +216,9 @@ class MetaWorldEnv(gym.Env):
                 self._pushable = bool(np.allclose(moved, target, atol=1e-6))
             except ValueError:  # its object is on a joint (a button, a drawer)
                 self._pushable = False
-            if not self._pushable:
-                env.set_state(*state)
+            if self._pushable:
+                return  # placed: a second placing would change MuJoCo's warm start, and the bits
+            env.set_state(*state)
         if not self._pushable:
             raise EnvError(
                 f"MetaWorld {self.task}: its object is not a free body placed where it is "

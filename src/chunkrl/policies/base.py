@@ -80,12 +80,12 @@ class ChunkPolicy(nn.Module):
         self.normalizer = Normalizer(config.obs_dim, config.action_dim)
         self.features = ObsFeatures(config.obs_features, config.obs_feature_spec, config.obs_dim)
         self.input_dim = config.obs_dim + self.features.dim
-        self.evaluations = 0
-        """Network evaluations `predict` has spent (one a row: compute accounting; a diffusion
-        policy counts each denoising pass)."""
         """Width of what the networks see: the normalised observation plus its features."""
         self.num_tasks = len(config.tasks) if config.task_heads else 0
         """Actor task heads: how many (0: one output layer for all tasks)."""
+        self.evaluations = 0
+        """Network evaluations `predict` has spent (one a row: compute accounting; a diffusion
+        policy counts each denoising pass)."""
 
     @property
     def chunk_size(self) -> int:
