@@ -101,19 +101,14 @@ def test_an_infinite_gradient_stops_the_run_before_its_step(mt10_demos, tmp_path
 
 def test_weights_that_diverge_with_a_finite_loss_are_never_checkpointed(mt10_demos, tmp_path):
     """lr 1e30: the first step's loss is finite, the weights after it overflow every output.
-    The run stops in one line before writing them; what it kept predicts finite actions."""
+    The run stops in one line before writing them."""
     from chunkrl.core import TrainingError
-    from chunkrl.policies import load_policy
 
     cfg = _cfg(mt10_demos, tmp_path / "d", lr=1e30, lr_schedule="constant", checkpoint_every=1)
-    with pytest.raises(
-        TrainingError, match=r"non-finite .* at (update|checkpoint) \d+ .*last good"
-    ):
+    with pytest.raises(TrainingError, match=r"non-finite loss after the update at update 1 .*none"):
         train_bc(cfg)
-    last = tmp_path / "d/checkpoints/last.safetensors"
-    if last.exists():
-        obs = torch.zeros(1, load_policy(last).config.obs_dim).numpy()
-        assert np.isfinite(load_policy(last).predict(obs)).all()
+    # the first step's weights were finite and their actions not: no checkpoint holds them
+    assert not (tmp_path / "d/checkpoints/last.safetensors").exists()
 
 
 def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):

@@ -58,7 +58,10 @@ def input_digests(cfg, inputs: tuple = ()) -> dict[str, str]:
     a folder: its files but hidden ones, such as .git/ and .cache/): a resume checks that they
     still hold what the run started from."""
     named = {k: v for k, v in path_fields(cfg).items() if not k.startswith("run.")}
-    named.update({f"input {Path(p).resolve()}": Path(p) for p in inputs})
+    known = {p.resolve() for p in named.values()}  # a file named twice is hashed once
+    named.update(
+        {f"input {Path(p).resolve()}": Path(p) for p in inputs if Path(p).resolve() not in known}
+    )
     return {k: _file_digest(p) for k, p in sorted(named.items()) if p.exists()}
 
 

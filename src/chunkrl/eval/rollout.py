@@ -136,15 +136,16 @@ def _run_episodes(venv, ex, book, chunk_source, counter, bar) -> list[EpisodeRes
         if ask.any():
             ids = np.nonzero(ask)[0]
             before, t0 = getattr(counter, "evaluations", 0), time.perf_counter()
-            ex.update(ids, chunk_source(book.obs[ids], ids, ex))
+            chunks = chunk_source(book.obs[ids], ids, ex)
+            ex.update(ids, chunks)
             spent = getattr(counter, "evaluations", 0) - before
             book.charge(ids, time.perf_counter() - t0, spent)
+            if not np.isfinite(chunks).all():  # would reach the simulator as NaN actions
+                raise NonFiniteError(
+                    "evaluation: the policy's actions are not finite (NaN/inf); check the "
+                    "checkpoint and the steering settings"
+                )
         plan, lengths = ex.plan()
-        if not np.isfinite(plan[book.active]).all():  # would reach the simulator as NaN
-            raise NonFiniteError(
-                "evaluation: the policy's actions are not finite (NaN/inf); check the "
-                "checkpoint and the steering settings"
-            )
         render = np.nonzero(book.active & book.recording)[0].tolist()
         out = venv.step(plan, lengths=lengths, active=book.active, render=render)
         finished = book.advance(out)

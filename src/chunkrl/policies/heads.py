@@ -66,9 +66,11 @@ class GaussianChunkHead(nn.Module):
     def distribution(self, mean: torch.Tensor) -> Normal:
         """`mean` `(B, k, A)`, `k <= h` -> Normal with the same shape."""
         log_std = self.log_std[: mean.shape[1]].clamp(self.min_log_std, self.max_log_std)
+        # this check instead of torch's own validation (which would raise a ValueError deep in
+        # torch.distributions), so a rollout pays for one check, not two
         if not (torch.isfinite(mean).all() and torch.isfinite(log_std).all()):
             raise NonFiniteError("policy output (chunk mean or log-std: weights or observations)")
-        return Normal(mean, log_std.exp().expand_as(mean))
+        return Normal(mean, log_std.exp().expand_as(mean), validate_args=False)
 
     @staticmethod
     def log_prob(dist: Normal, chunk: torch.Tensor, mask: torch.Tensor | None = None):
