@@ -130,6 +130,20 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
         assert says in _one_line_error(capsys, rc)
 
 
+def test_cli_flag_parse_errors_are_one_line(capsys):
+    rc = main(["train", "--optim.steps", "abc"])
+    assert "Error parsing --optim.steps: invalid literal" in _one_line_error(capsys, rc)
+    rc = main(["finetune", "--ppo.stepz", "3"])
+    err = _one_line_error(capsys, rc)
+    assert "--ppo.stepz" in err and "did you mean --ppo.steps?" in err
+    assert err.endswith("see chunkrl finetune --help")
+    rc = main(["eval", "--episodes"])
+    assert "Missing value for argument '--episodes'" in _one_line_error(capsys, rc)
+    with pytest.raises(SystemExit) as help_exit:
+        main(["train", "--help"])
+    assert help_exit.value.code == 0 and "--optim.steps" in capsys.readouterr().out
+
+
 def test_cli_checkpoint_obs_mismatch_and_corrupt(mt10_demos, tmp_path, capsys):
     rc = main(
         [

@@ -5,9 +5,12 @@ Every user-facing error is a `ChunkRLError`: printed as one line, exit status 2.
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import io
 import logging
 import math
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -440,7 +443,44 @@ def _parse(name: str, cls, presets: dict, args: list[str]):
     doc = (cls.__doc__ or "").strip()
     if presets:
         doc += f"\n\nPresets (--preset NAME, then any flag on top): {', '.join(presets)}."
-    return tyro.cli(cls, args=args, prog=f"chunkrl {name}", default=default, description=doc)
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(
+                cls, args=args, prog=f"chunkrl {name}", default=default, description=doc
+            )
+    except SystemExit as e:
+        if e.code in (0, None):  # --help
+            sys.stderr.write(captured.getvalue())
+            raise
+        raise ConfigError(f"{_one_line(captured.getvalue())}; see chunkrl {name} --help") from None
+
+
+def _one_line(report: str) -> str:
+    """tyro's parse error as one line: its message, and any flag it suggests.
+
+    tyro draws a box on a terminal and plain text elsewhere: a title, then sections between
+    rules; the title is the box's top border or the first section."""
+    sections, lines = [], []
+    for row in report.strip().splitlines():
+        text = row.strip().strip("│").strip()
+        if row.lstrip().startswith(("╭", "╰")):
+            continue
+        if len(text) >= 3 and set(text) <= {"─", "-"}:  # a rule between sections
+            sections.append(" ".join(lines))
+            lines = []
+        elif text:
+            lines.append(text)
+    sections.append(" ".join(lines))
+    if not report.lstrip().startswith("╭"):
+        sections = sections[1:]
+    sections = [s for s in sections if s and not s.startswith("For full helptext")]
+    message = (sections[0] if sections else "invalid arguments").rstrip(".")
+    suggestions = [s for s in sections if s.startswith("Perhaps you meant")]
+    if suggestions:
+        flags = re.findall(r"(--[\w.-]+)", suggestions[0])
+        message += f" (did you mean {' or '.join(dict.fromkeys(flags))}?)"
+    return message
 
 
 def main(argv: list[str] | None = None) -> int:
