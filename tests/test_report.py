@@ -211,3 +211,16 @@ def test_results_json_of_an_evaluation_without_successes_is_strict_json(tmp_path
     mean = json.loads(text, parse_constant=refuse)["summary"]["mean"]
     assert mean["success"] == 0.0 and mean["length_success"] is None
     assert "| — |" in (tmp_path / "eval" / "results.md").read_text()
+
+
+def test_results_md_shows_the_compute_per_control_step(tmp_path):
+    from chunkrl.eval import markdown_table, summarize_results
+
+    episodes = _episodes({"pusht": [True, False]})  # 40 + 50 control steps
+    for r, evaluations, seconds in zip(episodes, (1200, 1500), (0.09, 0.0)):
+        r.evaluations, r.policy_seconds = evaluations, seconds
+    table = markdown_table(summarize_results(episodes))
+    assert "| evaluations / step | policy ms / step |" in table.splitlines()[0]
+    assert table.splitlines()[2].endswith("| 30.00 | 1.00 |")  # 2700 / 90, 90 ms / 90
+    no_count = markdown_table(summarize_results(_episodes({"reach-v3": [True]})))
+    assert no_count.splitlines()[2].endswith("| — | 0.00 |")

@@ -49,7 +49,8 @@ def _summ(rs: list[EpisodeResult]) -> dict:
 
 
 def markdown_table(summary: dict, title: str | None = None) -> str:
-    """Per-task rows and the mean; a score column where the suite grades episodes (Push-T)."""
+    """Per-task rows and the mean; a score column where the suite grades episodes (Push-T);
+    the compute per control step: network evaluations and the policy's wall-clock."""
     rows = list(summary["tasks"].items()) + [("**mean**", summary["mean"])]
     # per task: score and success average the same episodes, so they are equal to the bit
     # where scores are 0 / 1 (the mean row averages tasks, not episodes, for success)
@@ -58,8 +59,8 @@ def markdown_table(summary: dict, title: str | None = None) -> str:
     lines = [f"### {title}", ""] if title else []
     lines += [
         f"| task | episodes | success | 95 % CI |{score_head} return | len (succ.) | len p10 "
-        "| shortest-10 % |",
-        f"|---|---|---|---|{score_rule}---|---|---|---|",
+        "| shortest-10 % | evaluations / step | policy ms / step |",
+        f"|---|---|---|---|{score_rule}---|---|---|---|---|---|",
     ]
     for name, m in rows:
         lo, hi = m["success_ci95"]
@@ -67,7 +68,8 @@ def markdown_table(summary: dict, title: str | None = None) -> str:
         lines.append(
             f"| {name} | {m['episodes']} | {m['success']:.3f} | {_f(lo)}–{_f(hi)} |{score} "
             f"{m['return']:.1f} | {_f(m['length_success'], 1)} | {_f(m['length_p10'], 1)} | "
-            f"{_f(m['length_shortest10_mean'], 1)} |"
+            f"{_f(m['length_shortest10_mean'], 1)} | {_f(m.get('evaluations_per_step'), 2)} | "
+            f"{_f(m.get('policy_ms_per_step'), 2)} |"
         )
     return "\n".join(lines)
 
