@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import platform
 from dataclasses import replace
 from datetime import date
@@ -42,9 +43,22 @@ def steal_share(before: tuple[int, int] | None, after: tuple[int, int] | None) -
     return (after[0] - before[0]) / max(after[1] - before[1], 1)
 
 
+def machine() -> str:
+    """The CPU's model name (from /proc/cpuinfo on Linux) and how many cores this process sees."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {len(os.sched_getaffinity(0))} cores"
+
+
 def write_record(record: dict, out: Path | None) -> None:
     """Add the date and machine, then write `out` (nothing when None)."""
-    record.update(date=str(date.today()), machine=f"{platform.node()}, 2 cores")
+    record.update(date=str(date.today()), machine=machine())
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(record, indent=2) + "\n")

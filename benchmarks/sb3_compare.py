@@ -15,13 +15,14 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import platform
 import time
 from dataclasses import replace
 from datetime import date
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
+from bench_setup import machine
 
 from chunkrl.algos import PPO_PRESETS, finetune
 from chunkrl.core import EVAL_SEED_BASE
@@ -30,6 +31,7 @@ from chunkrl.eval import evaluate
 from chunkrl.policies import load_policy
 
 PRESET = "mt10-500k"
+CHUNKRL_ENVS = 8  # envs of the one task, as many as the preset gives each MT10 task at most
 
 
 def sb3_run(task: str, steps: int, episodes: int, seed: int) -> dict:
@@ -58,7 +60,9 @@ def chunkrl_run(init: str, task: str, steps: int, episodes: int, seed: int, run_
     cfg = copy.deepcopy(PPO_PRESETS[PRESET])
     cfg = replace(cfg, init=Path(init))
     cfg.run = replace(cfg.run, run_dir=run_dir, seed=seed, overwrite=True, progress=False)
-    cfg.env = replace(cfg.env, tasks=(task,), envs_per_task=8, max_envs_per_task=8)
+    cfg.env = replace(
+        cfg.env, tasks=(task,), envs_per_task=CHUNKRL_ENVS, max_envs_per_task=CHUNKRL_ENVS
+    )
     cfg.ppo = replace(cfg.ppo, steps=steps)
     cfg.eval = replace(cfg.eval, every=0, final_episodes=0)  # evaluated below, like SB3
     t0 = time.perf_counter()
@@ -97,7 +101,13 @@ def main() -> None:
         "chunkrl_preset": PRESET,
         "runs": runs,
         "date": str(date.today()),
-        "machine": f"{platform.node()} {platform.processor()}, 2 cores",
+        "machine": machine(),
+        "versions": {
+            "stable_baselines3": version("stable_baselines3"),
+            "chunkrl": version("chunkrl"),
+        },
+        "chunkrl_envs": CHUNKRL_ENVS,
+        "chunkrl_workers": PPO_PRESETS[PRESET].run.num_workers,
     }
     text = json.dumps(record, indent=2)
     print(text)

@@ -4,6 +4,7 @@ for bit against the pre-refactor code: tests/test_invariance.py."""
 
 import json
 import os
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -122,6 +123,22 @@ def test_resume_takes_the_demos_however_spelled(weak_bc, mt10_demos, tmp_path, m
     relative = Path(os.path.relpath(mt10_demos, tmp_path))
     resumed = _ppo(weak_bc, Path("a"), bc={"demos": relative}, run={"resume": True})
     assert finetune(resumed)["env_steps"] >= 1_000
+
+
+def test_resume_checks_the_demos_only_where_the_run_reads_them(weak_bc, mt10_demos, tmp_path):
+    demos = tmp_path / "demos.h5"
+    for bc_on, run_dir in ((True, "on"), (False, "off")):
+        shutil.copy(mt10_demos, demos)
+        bc = {"demos": demos, "enabled": bc_on}
+        finetune(_ppo(weak_bc, tmp_path / run_dir, bc=bc), halt_at=2)
+        with open(demos, "ab") as f:  # the demos change under the halted run
+            f.write(b"\0")
+        resumed = _ppo(weak_bc, tmp_path / run_dir, bc=bc, run={"resume": True})
+        if bc_on:
+            with pytest.raises(ConfigError, match="--run.resume: bc.demos changed since"):
+                finetune(resumed)
+        else:  # neither self-BC nor demo starts: the file is never read
+            assert finetune(resumed)["env_steps"] >= 1_000
 
 
 def test_resume_between_re_divisions_restarts_the_interrupted_episodes(

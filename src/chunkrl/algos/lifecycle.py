@@ -53,11 +53,13 @@ def finite_parameters(module: torch.nn.Module) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in module.parameters())
 
 
-def input_digests(cfg, inputs: tuple = ()) -> dict[str, str]:
-    """SHA-256 of each file a run reads (its config's paths but the run folder, and `inputs`;
-    a folder: its files but hidden ones, such as .git/ and .cache/): a resume checks that they
-    still hold what the run started from."""
-    named = {k: v for k, v in path_fields(cfg).items() if not k.startswith("run.")}
+def input_digests(cfg, inputs: tuple = (), unread: tuple = ()) -> dict[str, str]:
+    """SHA-256 of each file a run reads (its config's paths but the run folder and the fields
+    named in `unread`, and `inputs`; a folder: its files but hidden ones, such as .git/ and
+    .cache/): a resume checks that they still hold what the run started from."""
+    named = {
+        k: v for k, v in path_fields(cfg).items() if not k.startswith("run.") and k not in unread
+    }
     known = {p.resolve() for p in named.values()}  # a file named twice is hashed once
     named.update(
         {f"input {Path(p).resolve()}": Path(p) for p in inputs if Path(p).resolve() not in known}
@@ -116,12 +118,13 @@ class RunLifecycle:
     def state_path(self) -> Path:
         return self.dir / "checkpoints" / "last_state.safetensors"
 
-    def start(self, inputs: tuple = (), reads: tuple = ()) -> None:
+    def start(self, inputs: tuple = (), reads: tuple = (), unread: tuple = ()) -> None:
         """Create (or check, on resume) the run folder and seed every generator. `inputs`:
         files beyond its config's paths that --run.overwrite keeps; `reads`: those of them the
-        run reads (a resume checks their contents)."""
+        run reads (a resume checks their contents); `unread`: config path fields it does not
+        read in this configuration (not checked)."""
         start_run(self.cfg, inputs)
-        self.input_digests = input_digests(self.cfg, reads)
+        self.input_digests = input_digests(self.cfg, reads, unread)
         torch.set_num_threads(1)  # policy calls beside the env workers; updates: `updating`
         seed_everything(self.rc.seed)
 

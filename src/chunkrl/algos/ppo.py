@@ -52,7 +52,7 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
     run = RunLifecycle(cfg, cfg.ppo.steps, f"ppo k={k}", halt_at=halt_at)
     demos = (inputs.demos_path,) if inputs.demos_path else ()  # e.g. the init's demos
     reads = demos if cfg.bc.enabled or cfg.starts.demo_starts > 0 else ()
-    run.start(inputs=demos, reads=reads)
+    run.start(inputs=demos, reads=reads, unread=() if reads else ("bc.demos",))
     p = build_parts(cfg, inputs, k)
     evals = _Evaluations(cfg, inputs)
     try:
