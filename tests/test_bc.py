@@ -1,4 +1,5 @@
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -129,6 +130,19 @@ def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):
     with pytest.raises(ConfigError, match="loss must be mse or l1, got 'nll'"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", loss="nll"))
     assert not (tmp_path / "c").exists()
+
+
+def test_a_run_that_stopped_before_its_first_checkpoint_says_how_to_rerun(mt10_demos, tmp_path):
+    from chunkrl.algos.run_dir import start_run
+
+    cfg = _cfg(mt10_demos, tmp_path / "a", steps=50)
+    start_run(cfg)  # what a run that then failed (a NaN, a dead worker) leaves: config.json
+    with pytest.raises(ConfigError, match="without a checkpoint to resume from; pass --run.ov"):
+        train_bc(cfg)
+    resumed = replace(cfg, run=replace(cfg.run, resume=True))
+    with pytest.raises(ConfigError, match="before its first checkpoint: rerun with --run.overw"):
+        train_bc(resumed)
+    train_bc(replace(cfg, run=replace(cfg.run, overwrite=True)))
 
 
 @pytest.mark.parametrize(

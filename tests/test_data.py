@@ -448,6 +448,11 @@ def test_a_robomimic_file_from_elsewhere_is_read_for_a_named_suite(tmp_path, cap
         env_args = json.loads(f["data"].attrs["env_args"])
     assert (env_args["env_name"], env_args["env_kwargs"]) == ("chunkrl/metaworld-reach-v3", {})
     assert env_args["source_env_args"]["env_name"] == "Reach"  # the file's own, kept aside
+    with h5py.File(path, "r+") as f:  # a file that records no env_args at all: the same
+        del f["data"].attrs["env_args"]
+    with pytest.raises(DatasetError, match=r"other.h5 \(no env_args\) names no chunkrl env"):
+        read_episodes(path)
+    np.testing.assert_array_equal(read_episodes(path, env="metaworld/reach-v3")[0][1].obs, obs)
     with h5py.File(path, "r+") as f:
         del f["data/demo_1/obs/goal"]
         f["data/demo_1/obs/goal"] = np.zeros((5, 9))

@@ -1,3 +1,4 @@
+import contextlib
 import os
 import signal
 import subprocess
@@ -30,6 +31,7 @@ class CountingEnv(gym.Env):
     """Reward i+1 at step i; terminates after `term_at` steps, truncates after `trunc_at`."""
 
     def __init__(self, term_at=None, trunc_at=100):
+        self.task, self.task_index = "a", 0  # step 3: which task of the suite this env is
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
         self.action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
         self.term_at, self.trunc_at = term_at, trunc_at
@@ -103,6 +105,52 @@ def test_metaworld_seeded_goals_and_onehot():
     single = make_env("metaworld/push-v3")
     assert single.reset(seed=7)[0].shape == (39,)
     np.testing.assert_array_equal(single.reset(seed=7)[0], o1[:39])
+
+
+@pytest.mark.parametrize("task", get_suite("metaworld/mt10").tasks)
+def test_metaworld_fast_paths_give_metaworlds_own_bits(task):
+    """The expert with noise (grasps, contacts, the object turning) on the sped-up env and on
+    MetaWorld's own code: every observation, reward and info the same."""
+    from chunkrl.envs.metaworld_speed import as_shipped
+    from chunkrl.experts.metaworld import MetaWorldExpert
+
+    def trajectory(shipped: bool) -> list:
+        env, expert = make_env("metaworld/mt10", task=task), MetaWorldExpert(task)
+        rng, steps, mw = np.random.default_rng(0), [], env.unwrapped._env
+        with as_shipped(mw) if shipped else contextlib.nullcontext():
+            obs, _ = env.reset(seed=7)
+            for i in range(240):
+                noise = rng.normal(0.0, 0.3, 4) if i % 120 < 90 else rng.uniform(-1, 1, 4)
+                obs, reward, term, trunc, info = env.step(expert.act(obs) + noise)
+                grasped = mw.touching_main_object if task in ("push-v3", "pick-place-v3") else 0
+                steps.append((obs, reward, type(reward), info, grasped))
+                if term or trunc or i % 120 == 119:
+                    obs, _ = env.reset(seed=8 + i)
+        return steps
+
+    fast, shipped = trajectory(False), trajectory(True)
+    for (o1, *rest1), (o2, *rest2) in zip(fast, shipped, strict=True):
+        assert np.array_equal(o1, o2) and rest1 == rest2
+    if task in ("push-v3", "pick-place-v3"):  # the contact path ran both ways
+        assert 0 < sum(step[-1] for step in fast) < len(fast)
+
+
+def test_fast_quaternion_is_scipys_and_leaves_the_rest_to_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from chunkrl.envs.metaworld_speed import ROTATION, quaternion_of_rotation
+
+    for m in Rotation.random(2000, random_state=0).as_matrix():  # every branch of the method
+        assert np.array_equal(ROTATION.from_matrix(m).as_quat(), Rotation.from_matrix(m).as_quat())
+    skewed = np.diag([1.0, 1.0, 1.0 + 1e-9])  # scipy orthogonalises it; so do we, through scipy
+    assert quaternion_of_rotation(skewed) is None
+    assert np.array_equal(
+        ROTATION.from_matrix(skewed).as_quat(), Rotation.from_matrix(skewed).as_quat()
+    )
+    assert quaternion_of_rotation(np.full((3, 3), np.nan)) is None
+    assert quaternion_of_rotation(-np.eye(3)) is None  # scipy refuses it, and says why
+    with pytest.raises(ValueError, match="determinant"):
+        ROTATION.from_matrix(-np.eye(3))
 
 
 def test_metaworld_multitask_env_picks_task():
@@ -297,7 +345,9 @@ def test_reward_wrapper_forwards_what_the_vector_env_reads():
     env.reset(seed=11)
     assert (env.task, env.task_index, env.goal_seed) == ("push-v3", 1, 11)
     env.close()
-    assert getattr(RewardShaping(CountingEnv()), "task", None) is None  # getattr still works
+    bare = CountingEnv()
+    del bare.task, bare.task_index  # an env without them: getattr's default still works
+    assert getattr(RewardShaping(bare), "task", None) is None
     fns = task_env_fns("metaworld/mt10", ["window-close-v3", "push-v3"], reward_scale=0.5)
     with ChunkVecEnv(fns) as venv:
         assert venv.tasks == ["window-close-v3", "push-v3"]

@@ -141,6 +141,31 @@ def test_resume_checks_the_demos_only_where_the_run_reads_them(weak_bc, mt10_dem
             assert finetune(resumed)["env_steps"] >= 1_000
 
 
+def test_value_task_heads_need_a_task_one_hot(tmp_path):
+    from chunkrl.policies import save_policy
+    from chunkrl.policies.mlp import MLPChunkPolicy, MLPPolicyConfig
+
+    single = MLPPolicyConfig(
+        obs_dim=39,
+        action_dim=4,
+        chunk_size=4,
+        hidden=(16,),
+        tasks=("reach-v3",),
+        env="metaworld/reach-v3",
+    )  # a one-task suite: 39-d observations, no one-hot
+    save_policy(MLPChunkPolicy(single), tmp_path / "single.safetensors")
+    off = {"enabled": False}
+    cfg = _ppo(tmp_path / "single.safetensors", tmp_path / "a", bc=off, env={"name": ""})
+    cfg = replace(cfg, env=replace(cfg.env, tasks=()))
+    assert finetune(cfg)["env_steps"] >= 1_000  # one task: one value head, not one per task
+    assert not load_policy(tmp_path / "a/policy.safetensors").value_task_heads
+    two = replace(single, tasks=("reach-v3", "push-v3"))  # on the suite's 39-d observations
+    save_policy(MLPChunkPolicy(two), tmp_path / "two.safetensors")
+    bare = _ppo(tmp_path / "two.safetensors", tmp_path / "b", bc=off)
+    with pytest.raises(ConfigError, match="do not end with a one-hot .* --ppo.no-value-task"):
+        finetune(bare)
+
+
 def test_resume_between_re_divisions_restarts_the_interrupted_episodes(
     weak_bc, tmp_path, monkeypatch
 ):

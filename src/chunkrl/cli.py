@@ -476,6 +476,9 @@ def _one_line(report: str) -> str:
         sections = sections[1:]
     sections = [s for s in sections if s and not s.startswith("For full helptext")]
     message = (sections[0] if sections else "invalid arguments").rstrip(".")
+    if message.startswith("Unrecognized options: "):  # tyro lists a misspelt flag's value too
+        flags = [a for a in message.split(": ", 1)[1].split(", ") if a.startswith("-")]
+        message = f"Unrecognized options: {', '.join(flags) or message.split(': ', 1)[1]}"
     suggestions = [s for s in sections if s.startswith("Perhaps you meant")]
     if suggestions:
         flags = re.findall(r"(--[\w.-]+)", suggestions[0])

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from chunkrl.algos.bc import subsample_demos
+from chunkrl.algos.bc import ends_with_onehot, subsample_demos
 from chunkrl.algos.demo_buffer import DemoBuffer
 from chunkrl.algos.demo_starts import DemoStartCurriculum
 from chunkrl.algos.env_scheduler import AdaptiveTasks, AllEnvs
@@ -150,6 +150,8 @@ def load_inputs(cfg: PPOConfig) -> PPOInputs:
     """(actor-critic, env name, tasks, expert demos, demos path), checked before any write."""
     ac = _load_actor_critic(cfg)
     env_name = cfg.env.name or ac.config.env
+    if not env_name:
+        raise ConfigError(f"{cfg.init} records no env: pass --env.name")
     suite = get_suite(env_name)
     tasks = list(cfg.env.tasks) or list(suite.tasks)
     unknown = [t for t in tasks if t not in suite.tasks]
@@ -161,11 +163,21 @@ def load_inputs(cfg: PPOConfig) -> PPOInputs:
         )
     env = task_env_fns(env_name, tasks[:1], 1)[0]()
     obs_dim = env.observation_space.shape[0]
+    first_obs = (
+        env.reset(seed=0)[0] if ac.value_task_heads and obs_dim == ac.config.obs_dim else None
+    )
     env.close()
     if obs_dim != ac.config.obs_dim:
         raise ConfigError(
             f"policy {cfg.init} takes {ac.config.obs_dim}-d observations but {env_name} gives "
-            f"{obs_dim}-d: fine-tune it on the env it was trained for ({ac.config.env})"
+            f"{obs_dim}-d: fine-tune it on the env it was trained for"
+            + (f" ({ac.config.env})" if ac.config.env else "")
+        )
+    n = len(ac.config.tasks)
+    if first_obs is not None and not ends_with_onehot(torch.as_tensor(first_obs[None]), n):
+        raise ConfigError(
+            f"ppo.value_task_heads: {env_name}'s observations do not end with a one-hot over "
+            f"the policy's {n} tasks; pass --ppo.no-value-task-heads"
         )
     expert, demos_path = _load_demos(cfg, ac, tasks)
     return PPOInputs(ac, env_name, tasks, expert, demos_path)
@@ -175,7 +187,10 @@ def _load_actor_critic(cfg: PPOConfig) -> ActorCritic:
     """The init checkpoint as an actor-critic: a fine-tuned one keeps its heads, a plain
     policy gets fresh ones (seeded apart from the run's stream)."""
     ac = load_policy(cfg.init)
-    settings = {"value_task_heads": cfg.ppo.value_task_heads, "trainable": cfg.ppo.trainable}
+    policy = ac.policy if isinstance(ac, ActorCritic) else ac
+    # one task: one value head, and no one-hot in the observation to pick it by
+    heads = cfg.ppo.value_task_heads and len(policy.config.tasks) > 1
+    settings = {"value_task_heads": heads, "trainable": cfg.ppo.trainable}
     if isinstance(ac, ActorCritic):
         return load_actor_critic(cfg.init, **settings)
     with torch.random.fork_rng():

@@ -153,8 +153,14 @@ def start_run(cfg, inputs: tuple = ()) -> None:
     check_output_dir(run_dir, "run_dir")
     if cfg.run.resume:
         if latest_state(run_dir) is None:
+            started = (run_dir / "config.json").exists()
             raise ConfigError(
                 f"--run.resume: {run_dir}/checkpoints/last_state.safetensors not found"
+                + (
+                    "; the run stopped before its first checkpoint: rerun with --run.overwrite"
+                    if started
+                    else ""
+                )
             )
         if not (run_dir / "config.json").exists():
             raise ConfigError(f"--run.resume: {run_dir}/config.json not found")
@@ -175,6 +181,11 @@ def start_run(cfg, inputs: tuple = ()) -> None:
             tmp.unlink()
     elif run_dir.exists() and any(run_dir.iterdir()):
         if not cfg.run.overwrite:
+            if latest_state(run_dir) is None:
+                raise ConfigError(
+                    f"run_dir {run_dir} exists, without a checkpoint to resume from; pass "
+                    "--run.overwrite to start it again (or pick another --run.run-dir)"
+                )
             raise ConfigError(
                 f"run_dir {run_dir} exists; pass --run.resume to continue or --run.overwrite"
             )

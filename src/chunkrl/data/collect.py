@@ -118,6 +118,12 @@ class _Job:
         return f"{self.task}_{self.shard}"
 
 
+def _task_index(env, job: _Job) -> int:
+    """The env's own `task_index` (docs/adding.md, step 3), else the task's place in its suite."""
+    index = getattr(env, "task_index", None)
+    return get_suite(job.env).tasks.index(job.task) if index is None else index
+
+
 def _collect_task(job: _Job) -> tuple[list[Episode], int]:
     """Attempts until `job.n` successes or `job.max_attempts`, from where a killed collect
     left the job (its saved demos, attempt count and noise stream), saving as it goes."""
@@ -126,7 +132,7 @@ def _collect_task(job: _Job) -> tuple[list[Episode], int]:
     # one noise stream per (seed, task), independent of worker scheduling; a task split
     # into shards gets one per shard (one stream for all would repeat its noise per shard)
     shard = [job.shard] if job.shards > 1 else []
-    rng = np.random.default_rng([job.seed, env.task_index, *shard])
+    rng = np.random.default_rng([job.seed, _task_index(env, job), *shard])
     kept, attempts, done = _load_job(job, rng)
     saved = time.perf_counter()
     while not done and len(kept) < job.n and attempts < job.max_attempts:
@@ -177,7 +183,7 @@ def _attempt(env, expert, job: _Job, goal_seed: int, rng) -> Episode | None:
         rewards=np.asarray(rew_l, np.float32),
         dones=np.asarray(done_l),
         task=job.task,
-        task_index=env.task_index,
+        task_index=_task_index(env, job),
         seed=goal_seed,
         success=True,
         executed_actions=np.stack(exe_l) if job.noise > 0 else None,
@@ -326,7 +332,8 @@ def _collect(cfg: CollectConfig, suite, max_steps: int, jobs: list[_Job]) -> dic
     partial = jobs[0].partial
     t0 = time.perf_counter()
     results = []
-    bar = tqdm(total=len(jobs), desc=f"collect {cfg.env}", unit="task")
+    unit = "shard" if len(jobs) > len(suite.tasks) else "task"  # one task split per worker
+    bar = tqdm(total=len(jobs), desc=f"collect {cfg.env}", unit=unit)
     if cfg.num_workers > 0 and len(jobs) > 1:
         with mp.get_context("fork").Pool(
             min(cfg.num_workers, len(jobs)), initializer=_ignore_interrupts

@@ -123,16 +123,18 @@ def read_meta(path: str | os.PathLike, env: str | None = None) -> dict[str, Any]
 
 
 def _env_args(path, data, env: str | None) -> dict[str, Any]:
+    label, source = f"dataset {path}'s env_args", f"HDF5 dataset {Path(path).name}"
+    if "env_args" not in data.attrs:  # a file from elsewhere that records no env at all
+        return suite_env_args(path, None, env, f"dataset {path} (no env_args)", source)
     try:
         env_args = json.loads(data.attrs["env_args"])
-    except (KeyError, TypeError, ValueError):  # ValueError: bad JSON, bytes that are no text
+    except (TypeError, ValueError):  # ValueError: bad JSON, bytes that are no text
         raise DatasetError(f"dataset {path}: data/ lacks a valid env_args attribute") from None
     if not isinstance(env_args, dict):
         raise DatasetError(f"dataset {path}: data/ env_args is not a JSON object")
     own = isinstance(env_args.get("env"), str)
     if own and not isinstance(env_args.get("tasks"), list):
         raise DatasetError(f"dataset {path}: env_args must name the env and list its tasks")
-    label, source = f"dataset {path}'s env_args", f"HDF5 dataset {Path(path).name}"
     out = suite_env_args(path, env_args if own else None, env, label, source)
     return out if own else {**out, "source_env_args": env_args}
 

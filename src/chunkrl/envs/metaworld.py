@@ -19,6 +19,7 @@ import numpy as np
 
 from chunkrl.core.errors import EnvError
 from chunkrl.core.seeding import EVAL_SEED_BASE, episode_seed
+from chunkrl.envs.metaworld_speed import speed_up
 from chunkrl.envs.registry import Suite, offscreen_gl_defaults, register_suite, unknown_env
 
 STATE_DIM = 39
@@ -137,6 +138,7 @@ class MetaWorldEnv(gym.Env):
         self._env.seeded_rand_vec = True
         self._env._set_task_inner(**inner)
         self._env.max_path_length = max(self.max_episode_steps, 1)
+        speed_up(self._env)  # the same bits, ~1.4x the steps/s on MT10
         if render_mode is not None:
             _fast_visuals(self._env.model)  # before the first render creates the GL context
 
