@@ -33,7 +33,7 @@ import torch
 from bench_setup import steal_share, steal_ticks, write_record
 
 from chunkrl.algos import PPO_PRESETS, finetune
-from chunkrl.envs import get_suite, make_env
+from chunkrl.envs import get_suite, make_env, metaworld
 
 PRESET = "mt10-500k"
 
@@ -141,8 +141,15 @@ def main() -> None:
     ap.add_argument("--sb3-steps", type=int, default=50_000, help="0: no SB3 run")
     ap.add_argument("--sb3-envs", type=int, default=4)
     ap.add_argument("--run-dir", type=Path, default=Path("runs/bench/wallclock"))
+    ap.add_argument(
+        "--metaworld-as-shipped",
+        action="store_true",
+        help="MetaWorld's own step code, without chunkrl's fast paths (the same bits, slower)",
+    )
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    if args.metaworld_as_shipped:  # before the env workers fork: they inherit it
+        metaworld.speed_up = lambda env: False
     torch.set_num_threads(1)
     record = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
     record["chunkrl"] = chunkrl_run(args)

@@ -109,8 +109,8 @@ def test_metaworld_seeded_goals_and_onehot():
 
 @pytest.mark.parametrize("task", get_suite("metaworld/mt10").tasks)
 def test_metaworld_fast_paths_give_metaworlds_own_bits(task):
-    """The expert with noise (grasps, contacts, the object turning) on the sped-up env and on
-    MetaWorld's own code: every observation, reward and info the same."""
+    """The expert with noise (grasps, contacts, the object turning, resets) on the sped-up env
+    and on MetaWorld's own code: every observation, reward and info the same."""
     from chunkrl.envs.metaworld_speed import as_shipped
     from chunkrl.experts.metaworld import MetaWorldExpert
 
@@ -120,12 +120,13 @@ def test_metaworld_fast_paths_give_metaworlds_own_bits(task):
         with as_shipped(mw) if shipped else contextlib.nullcontext():
             obs, _ = env.reset(seed=7)
             for i in range(240):
-                noise = rng.normal(0.0, 0.3, 4) if i % 120 < 90 else rng.uniform(-1, 1, 4)
+                noise = rng.normal(0.0, 0.3, 4) if i % 60 < 45 else rng.uniform(-1, 1, 4)
                 obs, reward, term, trunc, info = env.step(expert.act(obs) + noise)
                 grasped = mw.touching_main_object if task in ("push-v3", "pick-place-v3") else 0
                 steps.append((obs, reward, type(reward), info, grasped))
-                if term or trunc or i % 120 == 119:
-                    obs, _ = env.reset(seed=8 + i)
+                if term or trunc or i % 60 == 59:  # resets: MetaWorld's and ours
+                    obs, info = env.reset(seed=8 + i)
+                    steps.append((obs, 0.0, float, info, 0))
         return steps
 
     fast, shipped = trajectory(False), trajectory(True)

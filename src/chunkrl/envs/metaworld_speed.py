@@ -22,7 +22,7 @@ from types import MethodType
 import numpy as np
 
 CHECKED_VERSION = "3.1.1"
-PATCHED_METHODS = ("touching_object", "_get_curr_obs_combined_no_goal")
+PATCHED_METHODS = ("touching_object", "_get_curr_obs_combined_no_goal", "reset", "reset_model")
 
 
 def speed_up(env) -> bool:
@@ -36,7 +36,36 @@ def speed_up(env) -> bool:
     pads = (env.data.geom("leftpad_geom").id, env.data.geom("rightpad_geom").id)
     env.touching_object = MethodType(_touching_object(pads), env)
     env._get_curr_obs_combined_no_goal = MethodType(_curr_obs_no_goal, env)
+    env.reset = MethodType(_reset, env)
+    env.reset_model = MethodType(_reset_model, env)
+    env._first_of_two = False
     return True
+
+
+def _reset(self, seed=None, options=None):
+    """MetaWorld's reset, which runs `reset_model` twice: itself, then gymnasium's MuJoCo reset
+    after `mj_resetData`. The reset data wipes the first run's physics (50 steps of moving the
+    hand home), so that run skips them; its draws of the task's random vector stay."""
+    self._first_of_two = True
+    try:
+        return type(self).reset(self, seed=seed, options=options)
+    finally:
+        self._first_of_two = False
+
+
+def _reset_model(self):
+    if not self._first_of_two:
+        return type(self).reset_model(self)
+    self._first_of_two = False
+    self._reset_hand = MethodType(_hand_home_without_physics, self)
+    try:
+        return type(self).reset_model(self)
+    finally:
+        del self._reset_hand
+
+
+def _hand_home_without_physics(self, steps: int = 50) -> None:
+    self.init_tcp = self.tcp_center  # as MetaWorld's `_reset_hand` ends (overwritten next run)
 
 
 def _touching_object(pads: tuple[int, int]):
