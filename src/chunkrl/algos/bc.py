@@ -198,7 +198,7 @@ def subsample_demos(episodes: list[Episode], per_task: int | None) -> list[Episo
     return out
 
 
-def ends_with_onehot(obs: torch.Tensor, num_tasks: int) -> bool:
+def _ends_with_onehot(obs: torch.Tensor, num_tasks: int) -> bool:
     """Whether the last `num_tasks` observation columns are a task one-hot."""
     onehot = obs[:, -num_tasks:]
     return bool(((onehot == 0) | (onehot == 1)).all() and (onehot.sum(1) == 1).all())
@@ -217,7 +217,7 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
     if p.family not in FAMILIES:
         raise ConfigError(f"policy.family {p.family!r} unknown; registered: {', '.join(FAMILIES)}")
     spec = get_suite(meta["env"]).feature_spec(p.obs_features) if p.obs_features else {}
-    if p.task_heads and not ends_with_onehot(windows.obs, len(tasks)):
+    if p.task_heads and not _ends_with_onehot(windows.obs, len(tasks)):
         raise ConfigError(
             f"policy.task_heads: the observations in {cfg.dataset} do not end with a one-hot "
             f"over its {len(tasks)} tasks (a multi-task env such as metaworld/mt10 has one)"

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from chunkrl.algos.bc import ends_with_onehot, subsample_demos
+from chunkrl.algos.bc import subsample_demos
 from chunkrl.algos.demo_buffer import DemoBuffer
 from chunkrl.algos.demo_starts import DemoStartCurriculum
 from chunkrl.algos.env_scheduler import AdaptiveTasks, AllEnvs
@@ -163,9 +163,6 @@ def load_inputs(cfg: PPOConfig) -> PPOInputs:
         )
     env = task_env_fns(env_name, tasks[:1], 1)[0]()
     obs_dim = env.observation_space.shape[0]
-    first_obs = (
-        env.reset(seed=0)[0] if ac.value_task_heads and obs_dim == ac.config.obs_dim else None
-    )
     env.close()
     if obs_dim != ac.config.obs_dim:
         raise ConfigError(
@@ -173,11 +170,10 @@ def load_inputs(cfg: PPOConfig) -> PPOInputs:
             f"{obs_dim}-d: fine-tune it on the env it was trained for"
             + (f" ({ac.config.env})" if ac.config.env else "")
         )
-    n = len(ac.config.tasks)
-    if first_obs is not None and not ends_with_onehot(torch.as_tensor(first_obs[None]), n):
+    if ac.value_task_heads and not suite.multitask:  # a suite says where its one-hot is
         raise ConfigError(
             f"ppo.value_task_heads: {env_name}'s observations do not end with a one-hot over "
-            f"the policy's {n} tasks; pass --ppo.no-value-task-heads"
+            f"the policy's {len(ac.config.tasks)} tasks; pass --ppo.no-value-task-heads"
         )
     expert, demos_path = _load_demos(cfg, ac, tasks)
     return PPOInputs(ac, env_name, tasks, expert, demos_path)
