@@ -42,9 +42,10 @@ def trajectory(task: str, shipped: bool, steps: int) -> list:
 
 
 def same(a: list, b: list) -> bool:
-    return len(a) == len(b) and all(
-        np.array_equal(x[0], y[0]) and x[1:] == y[1:] for x, y in zip(a, b)
-    )
+    def raw(step) -> tuple:  # bytes: -0.0 is not 0.0, and NaN equals NaN
+        return step[0].tobytes(), np.float64(step[1]).tobytes(), step[2]
+
+    return len(a) == len(b) and all(raw(x) == raw(y) for x, y in zip(a, b))
 
 
 def ms_per_step(env, actions: np.ndarray, shipped: bool) -> float:

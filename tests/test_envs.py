@@ -130,10 +130,40 @@ def test_metaworld_fast_paths_give_metaworlds_own_bits(task):
         return steps
 
     fast, shipped = trajectory(False), trajectory(True)
-    for (o1, *rest1), (o2, *rest2) in zip(fast, shipped, strict=True):
-        assert np.array_equal(o1, o2) and rest1 == rest2
+    for (o1, r1, *rest1), (o2, r2, *rest2) in zip(fast, shipped, strict=True):  # bytes: -0.0, NaN
+        assert o1.tobytes() == o2.tobytes() and np.float64(r1).tobytes() == np.float64(r2).tobytes()
+        assert rest1 == rest2
     if task in ("push-v3", "pick-place-v3"):  # the contact path ran both ways
         assert 0 < sum(step[-1] for step in fast) < len(fast)
+
+
+def test_a_sped_up_metaworld_env_pickles_copies_and_is_freed_as_metaworlds_is():
+    import copy
+    import gc
+    import pickle
+    import weakref
+
+    from chunkrl.envs.metaworld_speed import FAST_PATHS, as_shipped
+
+    mw = make_env("metaworld/mt10", task="push-v3").unwrapped._env
+    for clone in (pickle.loads(pickle.dumps(mw)), copy.deepcopy(mw)):
+        assert all(getattr(clone, name).__reduce__()[1][0] is clone for name in FAST_PATHS)
+        clone.reset()
+        assert clone.step(np.zeros(4))[0].shape == (39,)
+    with as_shipped(mw):  # an env built inside stays as MetaWorld ships it
+        from scipy.spatial.transform import Rotation
+
+        inner = make_env("metaworld/mt10", task="reach-v3").unwrapped._env
+        assert not any(name in inner.__dict__ for name in FAST_PATHS)
+        assert sys.modules["metaworld.envs.sawyer_reach_v3"].Rotation is Rotation
+    gc.disable()  # no cycle through the fast paths: the env goes when its last user does
+    try:
+        env = make_env("metaworld/mt10", task="pick-place-v3")
+        alive = weakref.ref(env.unwrapped._env)
+        del env
+        assert alive() is None
+    finally:
+        gc.enable()
 
 
 def test_fast_quaternion_is_scipys_and_leaves_the_rest_to_scipy():

@@ -1,20 +1,22 @@
-"""MetaWorld 3.1.1's step, faster and bit for bit the same.
+"""MetaWorld 3.1.1's step and reset, faster and bit for bit the same.
 
-Of a MetaWorld step (0.3-0.8 ms here) MuJoCo's physics is a fifth; the rest is Python, and
-three pieces of it take about half: the contact scan behind `touching_object` (a Python
+Of a MetaWorld step (0.2-1.3 ms here) MuJoCo's physics is about a fifth; the rest is Python,
+and three pieces of it take about half: the contact scan behind `touching_object` (a Python
 object per contact, twice), scipy's `Rotation.from_matrix` for the object's quaternion
 (argument checks, a Gram matrix, an SVD guard) and the `np.split` / `np.hstack` that lay out
-the observation. `speed_up` replaces them with code that computes the same numbers in the
-same order: the same floating-point operations, so the same bits (tests/test_envs.py steps
-every MT10 task with MetaWorld's own code beside these and compares every observation,
-reward and info). Only for the MetaWorld version it was checked against; any other is left
-as it is.
+the observation. A reset runs the task's `reset_model` twice, and `mj_resetData` between the
+two wipes the first run's physics. `speed_up` computes the three pieces with the same
+floating-point operations in the same order and skips the wiped physics, so every
+observation, reward and info keeps its bits (tests/test_envs.py compares every MT10 task with
+MetaWorld's own code; benchmarks/metaworld_step_speed.py all 50). Only for the MetaWorld
+version this was checked against; any other is left as it is.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from types import MethodType
@@ -22,24 +24,50 @@ from types import MethodType
 import numpy as np
 
 CHECKED_VERSION = "3.1.1"
-PATCHED_METHODS = ("touching_object", "_get_curr_obs_combined_no_goal", "reset", "reset_model")
+_shipped_blocks = 0  # `as_shipped` blocks open: envs built inside one stay as MetaWorld ships
 
 
 def speed_up(env) -> bool:
     """Put the fast paths on one MetaWorld env (an `ALL_V3_ENVIRONMENTS` instance); False
-    where this MetaWorld is not the checked version (nothing changed)."""
+    where this MetaWorld is not the checked version, or inside `as_shipped` (nothing changed)."""
     from importlib.metadata import version
 
-    if version("metaworld") != CHECKED_VERSION:
+    if version("metaworld") != CHECKED_VERSION or _shipped_blocks:
         return False
     _install_rotation()
-    pads = (env.data.geom("leftpad_geom").id, env.data.geom("rightpad_geom").id)
-    env.touching_object = MethodType(_touching_object(pads), env)
-    env._get_curr_obs_combined_no_goal = MethodType(_curr_obs_no_goal, env)
-    env.reset = MethodType(_reset, env)
-    env.reset_model = MethodType(_reset_model, env)
+    env._pad_geoms = (env.data.geom("leftpad_geom").id, env.data.geom("rightpad_geom").id)
     env._first_of_two = False
+    for name in FAST_PATHS:
+        setattr(env, name, _FastPath(env, name))
     return True
+
+
+class _FastPath:
+    """`FAST_PATHS[name]` bound to one env, as a method would be, without the reference cycle
+    of a bound method (the env is held weakly: it is freed when its last user drops it) and
+    picklable and deep-copyable with the env (rebound to the copy by name)."""
+
+    def __init__(self, env, name: str):
+        self._env, self._name = weakref.ref(env), name
+
+    def __call__(self, *args, **kwargs):
+        return FAST_PATHS[self._name](self._env(), *args, **kwargs)
+
+    def __reduce__(self):
+        return _FastPath, (self._env(), self._name)
+
+
+def _touching_object(self, object_geom_id: int) -> bool:
+    """Both pads touch the object with a positive normal force (MetaWorld's rule; its force
+    sums over the same contacts in the same order)."""
+    contact = self.data.contact
+    g1, g2 = contact.geom1, contact.geom2
+    on_object = (g1 == object_geom_id) | (g2 == object_geom_id)
+    forces = []
+    for pad in self._pad_geoms:
+        rows = on_object & ((g1 == pad) | (g2 == pad))
+        forces.append(sum(self.data.efc_force[a] for a in contact.efc_address[rows].tolist()))
+    return 0 < forces[0] and 0 < forces[1]
 
 
 def _reset(self, seed=None, options=None):
@@ -66,22 +94,6 @@ def _reset_model(self):
 
 def _hand_home_without_physics(self, steps: int = 50) -> None:
     self.init_tcp = self.tcp_center  # as MetaWorld's `_reset_hand` ends (overwritten next run)
-
-
-def _touching_object(pads: tuple[int, int]):
-    def touching_object(self, object_geom_id: int) -> bool:
-        """Both pads touch the object with a positive normal force (MetaWorld's rule; its
-        force sums over the same contacts in the same order)."""
-        contact = self.data.contact
-        g1, g2 = contact.geom1, contact.geom2
-        on_object = (g1 == object_geom_id) | (g2 == object_geom_id)
-        forces = []
-        for pad in pads:
-            rows = on_object & ((g1 == pad) | (g2 == pad))
-            forces.append(sum(self.data.efc_force[a] for a in contact.efc_address[rows].tolist()))
-        return 0 < forces[0] and 0 < forces[1]
-
-    return touching_object
 
 
 def _curr_obs_no_goal(self) -> np.ndarray:
@@ -186,14 +198,24 @@ class _Rotation:
 
 ROTATION = _Rotation()
 
+FAST_PATHS = {
+    "touching_object": _touching_object,
+    "_get_curr_obs_combined_no_goal": _curr_obs_no_goal,
+    "reset": _reset,
+    "reset_model": _reset_model,
+}
+"""The env methods `speed_up` replaces, by name."""
+
 
 @contextmanager
 def as_shipped(env) -> Iterator[None]:
-    """MetaWorld's own code inside (for `env` and every task module's quaternions): what the
-    test and the benchmark compare the fast paths with."""
+    """MetaWorld's own code inside, for `env`, for every task module's quaternions and for
+    any env built inside (it stays as shipped): what the test and the benchmark compare the
+    fast paths with."""
+    global _shipped_blocks
     from scipy.spatial.transform import Rotation
 
-    saved = {name: env.__dict__.pop(name) for name in PATCHED_METHODS if name in env.__dict__}
+    saved = {name: env.__dict__.pop(name) for name in FAST_PATHS if name in env.__dict__}
     modules = [
         m
         for n, m in list(sys.modules.items())
@@ -201,9 +223,11 @@ def as_shipped(env) -> Iterator[None]:
     ]
     for module in modules:
         module.Rotation = Rotation
+    _shipped_blocks += 1
     try:
         yield
     finally:
+        _shipped_blocks -= 1
         env.__dict__.update(saved)
         for module in modules:
             module.Rotation = ROTATION
