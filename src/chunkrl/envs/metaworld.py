@@ -138,7 +138,7 @@ class MetaWorldEnv(gym.Env):
         self._env.seeded_rand_vec = True
         self._env._set_task_inner(**inner)
         self._env.max_path_length = max(self.max_episode_steps, 1)
-        speed_up(self._env)  # the same bits; over MT50 a step 1.7x, a reset 1.9x as fast
+        speed_up(self._env)  # the same bits; over MT50 a step 1.65x, a reset 1.95x as fast
         if render_mode is not None:
             _fast_visuals(self._env.model)  # before the first render creates the GL context
 
