@@ -142,7 +142,14 @@ def test_a_run_that_stopped_before_its_first_checkpoint_says_how_to_rerun(mt10_d
     resumed = replace(cfg, run=replace(cfg.run, resume=True))
     with pytest.raises(ConfigError, match="before its first checkpoint: rerun with --run.overw"):
         train_bc(resumed)
+    with pytest.raises(ConfigError, match="rerun with --run.overwrite instead of --run.resume"):
+        train_bc(replace(resumed, run=replace(resumed.run, overwrite=True)))  # resume first: said
     train_bc(replace(cfg, run=replace(cfg.run, overwrite=True)))
+    other = tmp_path / "notes"  # a folder that is no run: nothing to start again there
+    other.mkdir()
+    (other / "todo.txt").write_text("x")
+    with pytest.raises(ConfigError, match="notes exists and is not a chunkrl run folder; pick"):
+        train_bc(_cfg(mt10_demos, other, steps=50))
 
 
 @pytest.mark.parametrize(

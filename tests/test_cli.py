@@ -139,9 +139,27 @@ def test_cli_flag_parse_errors_are_one_line(capsys):
     assert err.endswith("see chunkrl finetune --help")
     rc = main(["eval", "--episodes"])
     assert "Missing value for argument '--episodes'" in _one_line_error(capsys, rc)
+    rc = main(["train", "--optim.lrr", "-1e-3", "--run.resume", "maybe"])  # values, a stray word
+    assert "Unrecognized options: --optim.lrr, maybe (did you mean --optim.lr?)" in (
+        _one_line_error(capsys, rc)
+    )
     with pytest.raises(SystemExit) as help_exit:
         main(["train", "--help"])
     assert help_exit.value.code == 0 and "--optim.steps" in capsys.readouterr().out
+
+
+def test_tyros_plain_text_errors_condense_the_same_way():
+    """tyro prints plain text where the output cannot encode its box (PYTHONIOENCODING=latin-1)."""
+    from chunkrl.cli import _one_line
+
+    plain = (
+        "Unrecognized options\n----------\nUnrecognized options: --optim.stepz, 3\n----------\n"
+        "Perhaps you meant:\n    --optim.steps INT\n        (default: 20000)\n----------\n"
+        "For full helptext, run chunkrl train --help\n"
+    )
+    args = ["--optim.stepz", "3"]
+    want = "Unrecognized options: --optim.stepz (did you mean --optim.steps?)"
+    assert _one_line(plain, args) == want
 
 
 def test_cli_checkpoint_obs_mismatch_and_corrupt(mt10_demos, tmp_path, capsys):

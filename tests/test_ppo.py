@@ -23,9 +23,9 @@ from chunkrl.algos.ppo_config import (
 )
 from chunkrl.algos.ppo_setup import _train_env_fns
 from chunkrl.core import ConfigError, TrainingError
-from chunkrl.core.io import load_tensors
+from chunkrl.core.io import load_tensors, save_tensors
 from chunkrl.eval import evaluate
-from chunkrl.policies import load_policy
+from chunkrl.policies import ActorCritic, load_policy
 
 
 def _bc(demos, run_dir, steps=150):
@@ -138,6 +138,9 @@ def test_resume_checks_the_demos_only_where_the_run_reads_them(weak_bc, mt10_dem
             with pytest.raises(ConfigError, match="--run.resume: bc.demos changed since"):
                 finetune(resumed)
         else:  # neither self-BC nor demo starts: the file is never read
+            state = tmp_path / run_dir / "checkpoints/last_state.safetensors"
+            tensors, meta = load_tensors(state)  # as a run of older code hashed it anyway
+            save_tensors(state, tensors, {**meta, "input_digests": {"bc.demos": "0" * 64}})
             assert finetune(resumed)["env_steps"] >= 1_000
 
 
@@ -159,6 +162,16 @@ def test_value_task_heads_need_a_task_one_hot(tmp_path):
     cfg = replace(cfg, env=replace(cfg.env, tasks=()))
     assert finetune(cfg)["env_steps"] >= 1_000  # one task: one value head, not one per task
     assert not load_policy(tmp_path / "a/policy.safetensors").value_task_heads
+    again = replace(
+        cfg, init=tmp_path / "a/policy.safetensors", run=replace(cfg.run, run_dir=tmp_path / "a2")
+    )
+    assert finetune(again)["env_steps"] >= 1_000  # from the fine-tuned file, flags as they were
+    older = ActorCritic(MLPChunkPolicy(single), value_task_heads=True)  # files before the change
+    save_policy(older, tmp_path / "older.safetensors")
+    from_older = replace(
+        again, init=tmp_path / "older.safetensors", run=replace(cfg.run, run_dir=tmp_path / "a3")
+    )
+    assert finetune(from_older)["env_steps"] >= 1_000
     two = replace(single, tasks=("reach-v3", "push-v3"))  # on the suite's 39-d observations
     save_policy(MLPChunkPolicy(two), tmp_path / "two.safetensors")
     bare = _ppo(tmp_path / "two.safetensors", tmp_path / "b", bc=off)

@@ -10,6 +10,7 @@ import copy
 import io
 import logging
 import math
+import os
 import re
 import sys
 from dataclasses import dataclass
@@ -444,8 +445,9 @@ def _parse(name: str, cls, presets: dict, args: list[str]):
     if presets:
         doc += f"\n\nPresets (--preset NAME, then any flag on top): {', '.join(presets)}."
     captured = io.StringIO()
+    wide = {"COLUMNS": "100000"}  # tyro's error box unwrapped: long values stay whole
     try:
-        with contextlib.redirect_stderr(captured):
+        with contextlib.redirect_stderr(captured), _environ(wide if "-h" not in args else {}):
             return tyro.cli(
                 cls, args=args, prog=f"chunkrl {name}", default=default, description=doc
             )
@@ -453,14 +455,29 @@ def _parse(name: str, cls, presets: dict, args: list[str]):
         if e.code in (0, None):  # --help
             sys.stderr.write(captured.getvalue())
             raise
-        raise ConfigError(f"{_one_line(captured.getvalue())}; see chunkrl {name} --help") from None
+        message = _one_line(captured.getvalue(), args)
+        raise ConfigError(f"{message}; see chunkrl {name} --help") from None
 
 
-def _one_line(report: str) -> str:
-    """tyro's parse error as one line: its message, and any flag it suggests.
+@contextlib.contextmanager
+def _environ(values: dict):
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
-    tyro draws a box on a terminal and plain text elsewhere: a title, then sections between
-    rules; the title is the box's top border or the first section."""
+
+def _one_line(report: str, args: list[str]) -> str:
+    """tyro's parse error as one line: its message, and the flags it suggests.
+
+    tyro prints a box or (for an output that cannot encode one) plain text: a title, then
+    sections between rules; the title is the box's top border or the first section."""
     sections, lines = [], []
     for row in report.strip().splitlines():
         text = row.strip().strip("│").strip()
@@ -476,14 +493,28 @@ def _one_line(report: str) -> str:
         sections = sections[1:]
     sections = [s for s in sections if s and not s.startswith("For full helptext")]
     message = (sections[0] if sections else "invalid arguments").rstrip(".")
-    if message.startswith("Unrecognized options: "):  # tyro lists a misspelt flag's value too
-        flags = [a for a in message.split(": ", 1)[1].split(", ") if a.startswith("-")]
-        message = f"Unrecognized options: {', '.join(flags) or message.split(': ', 1)[1]}"
-    suggestions = [s for s in sections if s.startswith("Perhaps you meant")]
-    if suggestions:
-        flags = re.findall(r"(--[\w.-]+)", suggestions[0])
-        message += f" (did you mean {' or '.join(dict.fromkeys(flags))}?)"
+    listed = ""
+    if message.startswith("Unrecognized options:"):
+        listed = message.split(":", 1)[1].strip()
+        message = "Unrecognized options: " + (
+            _unrecognized(listed, args) if listed else "none named (a flag written --name=?)"
+        )
+    hints = [s for s in sections if s.startswith(("Perhaps you meant", "Arguments similar to"))]
+    wrong = set(listed.split(", "))
+    flags = [f for hint in hints for f in re.findall(r"(--[\w.-]+)", hint) if f not in wrong]
+    flags = list(dict.fromkeys(flags))
+    if flags:
+        message += f" (did you mean {' or '.join(flags)}?)"
     return message
+
+
+def _unrecognized(listed: str, args: list[str]) -> str:
+    """tyro's list of unrecognized arguments without the values of unrecognized flags."""
+    tokens = listed.split(", ")
+    flags = {t for t in tokens if t.startswith("--")}
+    after_flag = {args[i + 1] for i, a in enumerate(args[:-1]) if a in flags}
+    kept = [t for t in tokens if t in flags or t not in after_flag]
+    return ", ".join(kept) or listed
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -125,6 +125,7 @@ class RunLifecycle:
         read in this configuration (not checked)."""
         start_run(self.cfg, inputs)
         self.input_digests = input_digests(self.cfg, reads, unread)
+        self.unread = unread  # a run started by older code may have hashed them: not compared
         torch.set_num_threads(1)  # policy calls beside the env workers; updates: `updating`
         seed_everything(self.rc.seed)
 
@@ -136,7 +137,9 @@ class RunLifecycle:
         with self.reading_state():
             set_rng_state(meta["global_rng"])  # torch, numpy and Python's global generators
         before = meta.get("input_digests") or {}  # older states: none recorded
-        changed = sorted(k for k in before if before[k] != self.input_digests.get(k))
+        changed = sorted(
+            k for k in before if k not in self.unread and before[k] != self.input_digests.get(k)
+        )
         if changed:
             raise ConfigError(
                 f"--run.resume: {', '.join(changed)} changed since {self.dir} started "

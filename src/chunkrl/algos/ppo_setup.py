@@ -170,7 +170,7 @@ def load_inputs(cfg: PPOConfig) -> PPOInputs:
             f"{obs_dim}-d: fine-tune it on the env it was trained for"
             + (f" ({ac.config.env})" if ac.config.env else "")
         )
-    if ac.value_task_heads and not suite.multitask:  # a suite says where its one-hot is
+    if ac.value_task_heads and len(ac.config.tasks) > 1 and not suite.multitask:
         raise ConfigError(
             f"ppo.value_task_heads: {env_name}'s observations do not end with a one-hot over "
             f"the policy's {len(ac.config.tasks)} tasks; pass --ppo.no-value-task-heads"
@@ -183,12 +183,14 @@ def _load_actor_critic(cfg: PPOConfig) -> ActorCritic:
     """The init checkpoint as an actor-critic: a fine-tuned one keeps its heads, a plain
     policy gets fresh ones (seeded apart from the run's stream)."""
     ac = load_policy(cfg.init)
-    policy = ac.policy if isinstance(ac, ActorCritic) else ac
-    # one task: one value head, and no one-hot in the observation to pick it by
-    heads = cfg.ppo.value_task_heads and len(policy.config.tasks) > 1
-    settings = {"value_task_heads": heads, "trainable": cfg.ppo.trainable}
+    settings = {"value_task_heads": cfg.ppo.value_task_heads, "trainable": cfg.ppo.trainable}
+    one_task = len((ac.policy if isinstance(ac, ActorCritic) else ac).config.tasks) == 1
     if isinstance(ac, ActorCritic):
+        if one_task:  # its value head as trained (per task in files before 2026-12-21)
+            settings.pop("value_task_heads")
         return load_actor_critic(cfg.init, **settings)
+    if one_task:  # one value output, and no one-hot in the observation to pick it by
+        settings["value_task_heads"] = False
     with torch.random.fork_rng():
         torch.manual_seed(cfg.run.seed)
         return ActorCritic(ac, init_log_std=cfg.ppo.init_log_std, **settings)

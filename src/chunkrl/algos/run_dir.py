@@ -153,12 +153,12 @@ def start_run(cfg, inputs: tuple = ()) -> None:
     check_output_dir(run_dir, "run_dir")
     if cfg.run.resume:
         if latest_state(run_dir) is None:
-            started = (run_dir / "config.json").exists()
             raise ConfigError(
                 f"--run.resume: {run_dir}/checkpoints/last_state.safetensors not found"
                 + (
-                    "; the run stopped before its first checkpoint: rerun with --run.overwrite"
-                    if started
+                    "; the run stopped before its first checkpoint: rerun with --run.overwrite "
+                    "instead of --run.resume"
+                    if _is_run_folder(run_dir)
                     else ""
                 )
             )
@@ -181,6 +181,11 @@ def start_run(cfg, inputs: tuple = ()) -> None:
             tmp.unlink()
     elif run_dir.exists() and any(run_dir.iterdir()):
         if not cfg.run.overwrite:
+            if not _is_run_folder(run_dir):
+                raise ConfigError(
+                    f"run_dir {run_dir} exists and is not a chunkrl run folder; pick another "
+                    "--run.run-dir"
+                )
             if latest_state(run_dir) is None:
                 raise ConfigError(
                     f"run_dir {run_dir} exists, without a checkpoint to resume from; pass "

@@ -105,7 +105,7 @@ def load_training_state(
             g.set_state(tensors[f"generator.{name}"])
     except (KeyError, RuntimeError, ValueError) as e:
         raise CheckpointError(
-            f"training state {path} does not match this run: {str(e).splitlines()[0]}"
+            f"training state {path} does not match this run: {' '.join(str(e).split())[:300]}"
         ) from None
     extra = {k[6:]: v for k, v in tensors.items() if k.startswith("extra.")}
     return meta, extra

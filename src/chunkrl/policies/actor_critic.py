@@ -60,10 +60,10 @@ class ActorCritic(nn.Module):
             )
         if not value_hidden or any(w < 1 for w in value_hidden):
             raise ConfigError(f"value_hidden must be positive widths, got {value_hidden}")
-        if value_task_heads and not 1 < len(cfg.tasks) < cfg.obs_dim:
+        if value_task_heads and not 0 < len(cfg.tasks) < cfg.obs_dim:
             raise ConfigError(
-                "value_task_heads needs an observation ending with a one-hot over two or more "
-                f"tasks; got {len(cfg.tasks)} tasks for obs_dim {cfg.obs_dim}"
+                "value_task_heads needs an observation ending with a one-hot over the tasks; "
+                f"got {len(cfg.tasks)} tasks for obs_dim {cfg.obs_dim}"
             )
         self.init_log_std = float(init_log_std)
         self.value_hidden = tuple(value_hidden)
