@@ -199,6 +199,13 @@ def test_results_md_has_a_score_column_only_where_episodes_are_graded(tmp_path):
     table = markdown_table(summarize_results(graded))
     assert "| 95 % CI | score | return |" in table
     assert "| pusht | 2 | 0.500 | " in table and "| 0.750 | 5.0 |" in table
+    zero = _episodes({"pusht": [False, False]})  # no coverage at all: score = success = 0
+    write_report(zero, tmp_path / "eval", {"title": "t", "env": "pusht/pusht"})
+    assert "| 95 % CI | score | return |" in (tmp_path / "eval/results.md").read_text()
+    from chunkrl.eval.html_report import results_table
+
+    page = results_table(json.loads((tmp_path / "eval/results.json").read_text()))
+    assert "<th>score</th>" in page  # the suite's own metric, shown where it equals success
 
 
 def test_results_json_of_an_evaluation_without_successes_is_strict_json(tmp_path):

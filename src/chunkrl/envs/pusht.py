@@ -132,4 +132,5 @@ def pusht_suite(rest: str) -> Suite:
         obs_slices=dict(OBS_SLICES),
         obs_groups=dict(OBS_GROUPS),
         control_fps=10,
+        graded=True,
     )

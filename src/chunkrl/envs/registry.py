@@ -47,6 +47,9 @@ class Suite:
     control_fps: int = 40
     """Control steps a second (MetaWorld 80, ALOHA 50, Push-T 10): evaluation videos play at
     this rate, real time."""
+    graded: bool = False
+    """Episodes are graded beyond success (`info["score"]`: Push-T's coverage); evaluation
+    reports show the score even where it equals success."""
     reward_stages: int = 0
     """The highest stage of a staged reward (ALOHA: 4, reported per step as `info["stage"]`);
     0: the suite's reward has no stages (training then logs none)."""

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from chunkrl.core import ConfigError, atomic_write_bytes, read_json
-from chunkrl.eval.report import plot_learning_curve, plot_loss_curve, plot_success
+from chunkrl.eval.report import plot_learning_curve, plot_loss_curve, plot_success, suite_grades
 
 log = logging.getLogger(__name__)
 
@@ -240,7 +240,9 @@ def results_table(results: dict) -> str:
     summary = results["summary"]
     rows = list(summary["tasks"].items()) + [(MEAN_ROW, summary["mean"])]
     # MetaWorld and ALOHA record score = success; a column that repeats success says nothing
-    show_score = any("score" in m and not math.isclose(m["score"], m["success"]) for _, m in rows)
+    show_score = suite_grades((results.get("meta") or {}).get("env")) or any(
+        "score" in m and not math.isclose(m["score"], m["success"]) for _, m in rows
+    )
     show_stage = any("stage4" in m for _, m in rows)
     lengths = _mean_lengths(results.get("episodes") or [])
     head = ["task", "episodes", "success", "95 % CI"]

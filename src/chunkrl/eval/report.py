@@ -48,13 +48,15 @@ def _summ(rs: list[EpisodeResult]) -> dict:
     )
 
 
-def markdown_table(summary: dict, title: str | None = None) -> str:
+def markdown_table(summary: dict, title: str | None = None, graded: bool = False) -> str:
     """Per-task rows and the mean; a score column where the suite grades episodes (Push-T);
     the compute per control step: network evaluations and the policy's wall-clock."""
     rows = list(summary["tasks"].items()) + [("**mean**", summary["mean"])]
     # per task: score and success average the same episodes, so they are equal to the bit
     # where scores are 0 / 1 (the mean row averages tasks, not episodes, for success)
-    graded = any(m.get("score", m["success"]) != m["success"] for m in summary["tasks"].values())
+    graded = graded or any(
+        m.get("score", m["success"]) != m["success"] for m in summary["tasks"].values()
+    )
     score_head, score_rule = (" score |", "---|") if graded else ("", "")
     lines = [f"### {title}", ""] if title else []
     lines += [
@@ -105,7 +107,7 @@ def write_report(
     atomic_write_json(
         out / "results.json", {"meta": meta, "summary": summary, "episodes": episodes}
     )
-    table = markdown_table(summary, meta.get("title"))
+    table = markdown_table(summary, meta.get("title"), graded=suite_grades(meta.get("env")))
     (out / "results.md").write_text(table + "\n")
     plot_success(summary, out / "success.png", meta.get("title", ""))
     videos, fps = [], fps or _control_fps(meta.get("env"))
@@ -160,6 +162,17 @@ def plot_success(summary: dict, path: Path, title: str = "") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def suite_grades(env: str | None) -> bool:
+    """Whether suite `env` grades episodes beyond success (`Suite.graded`)."""
+    from chunkrl.core import EnvError
+    from chunkrl.envs import get_suite
+
+    try:
+        return bool(env) and get_suite(env).graded
+    except EnvError:
+        return False
 
 
 def _control_fps(env: str | None) -> int:
