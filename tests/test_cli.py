@@ -145,7 +145,9 @@ def test_cli_flag_parse_errors_are_one_line(capsys):
     )
     with pytest.raises(SystemExit) as help_exit:
         main(["train", "--help"])
-    assert help_exit.value.code == 0 and "--optim.steps" in capsys.readouterr().out
+    help_text = capsys.readouterr().out
+    assert help_exit.value.code == 0 and "--optim.steps" in help_text
+    assert max(map(len, help_text.splitlines())) < 300  # wrapped as tyro wraps it
 
 
 def test_tyros_plain_text_errors_condense_the_same_way():

@@ -445,9 +445,10 @@ def _parse(name: str, cls, presets: dict, args: list[str]):
     if presets:
         doc += f"\n\nPresets (--preset NAME, then any flag on top): {', '.join(presets)}."
     captured = io.StringIO()
-    wide = {"COLUMNS": "100000"}  # tyro's error box unwrapped: long values stay whole
+    # an error box unwrapped, so long values stay whole (help keeps the terminal's width)
+    wide = {} if {"-h", "--help"} & set(args) else {"COLUMNS": "100000"}
     try:
-        with contextlib.redirect_stderr(captured), _environ(wide if "-h" not in args else {}):
+        with contextlib.redirect_stderr(captured), _environ(wide):
             return tyro.cli(
                 cls, args=args, prog=f"chunkrl {name}", default=default, description=doc
             )

@@ -14,6 +14,7 @@ version this was checked against; any other is left as it is.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import weakref
@@ -30,9 +31,7 @@ _shipped_blocks = 0  # `as_shipped` blocks open: envs built inside one stay as M
 def speed_up(env) -> bool:
     """Put the fast paths on one MetaWorld env (an `ALL_V3_ENVIRONMENTS` instance); False
     where this MetaWorld is not the checked version, or inside `as_shipped` (nothing changed)."""
-    from importlib.metadata import version
-
-    if version("metaworld") != CHECKED_VERSION or _shipped_blocks:
+    if not _checked_version() or _shipped_blocks:
         return False
     _install_rotation()
     env._pad_geoms = (env.data.geom("leftpad_geom").id, env.data.geom("rightpad_geom").id)
@@ -40,6 +39,13 @@ def speed_up(env) -> bool:
     for name in FAST_PATHS:
         setattr(env, name, _FastPath(env, name))
     return True
+
+
+@functools.cache
+def _checked_version() -> bool:
+    from importlib.metadata import version
+
+    return version("metaworld") == CHECKED_VERSION
 
 
 class _FastPath:
@@ -105,11 +111,11 @@ def _curr_obs_no_goal(self) -> np.ndarray:
     gripper_distance_apart = np.clip(gripper_distance_apart / 0.1, 0.0, 1.0)
     obj_pos, obj_quat = self._get_pos_objects(), self._get_quat_objects()
     assert len(obj_pos) % 3 == 0 and len(obj_quat) % 4 == 0
+    if len(obj_pos) // 3 != len(obj_quat) // 4:  # MetaWorld's own layout fails: let it say so
+        return type(self)._get_curr_obs_combined_no_goal(self)
     out = np.zeros(4 + self._obs_obj_max_len)
     out[:3] = pos_hand
     out[3] = gripper_distance_apart
-    if len(obj_pos) // 3 != len(obj_quat) // 4:  # MetaWorld's own layout fails: let it say so
-        return type(self)._get_curr_obs_combined_no_goal(self)
     for i in range(len(obj_pos) // 3):
         out[4 + 7 * i : 7 + 7 * i] = obj_pos[3 * i : 3 * i + 3]
         out[7 + 7 * i : 11 + 7 * i] = obj_quat[4 * i : 4 * i + 4]

@@ -164,25 +164,26 @@ def plot_success(summary: dict, path: Path, title: str = "") -> None:
     plt.close(fig)
 
 
-def suite_grades(env: str | None) -> bool:
-    """Whether suite `env` grades episodes beyond success (`Suite.graded`)."""
+def _suite(env: str | None):
+    """The registered suite named `env` (None: unnamed or unknown here)."""
     from chunkrl.core import EnvError
     from chunkrl.envs import get_suite
 
     try:
-        return bool(env) and get_suite(env).graded
+        return get_suite(env) if env else None
     except EnvError:
-        return False
+        return None
+
+
+def suite_grades(env: str | None) -> bool:
+    """Whether suite `env` grades episodes beyond success (`Suite.graded`)."""
+    suite = _suite(env)
+    return suite is not None and suite.graded
 
 
 def _control_fps(env: str | None) -> int:
-    from chunkrl.core import EnvError
-    from chunkrl.envs import get_suite
-
-    try:
-        return get_suite(env).control_fps if env else 40
-    except EnvError:
-        return 40
+    suite = _suite(env)
+    return suite.control_fps if suite is not None else 40
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 40) -> None:
