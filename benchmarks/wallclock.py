@@ -5,9 +5,13 @@ simulator on the same envs, and Stable-Baselines3's PPO on the same task, in one
         --steps 200000 --sb3-steps 50000 --out benchmarks/results/wallclock_reach.json
     .venv/bin/python benchmarks/wallclock.py --tasks all --steps 500000 --sb3-steps 0 \
         --out benchmarks/results/wallclock_mt10.json
+    .venv/bin/python benchmarks/wallclock.py --preset aloha-residual --env aloha/insertion \
+        --init runs/bench/aloha/act_insertion_seed0/policy.safetensors --steps 300000 \
+        --sb3-steps 0 --out benchmarks/results/wallclock_aloha.json
 
 chunkrl runs the `mt10-500k` preset (its evaluation schedule included) from the SFT10
-checkpoint on the given tasks. Two raw-simulator baselines, both from the same run:
+checkpoint on the given tasks, or `--preset` on the suite `--env` names (its own envs and
+tasks) from `--init`. Two raw-simulator baselines, both from the same run:
   probe    : the start-of-run probe, the run's envs replaying chunks the policy sent, from
              fresh goals (no resets inside it)
   sim-time : the workers' own simulator time over every training rollout (steps and
@@ -35,8 +39,6 @@ from bench_setup import steal_share, steal_ticks, write_record
 from chunkrl.algos import PPO_PRESETS, finetune
 from chunkrl.envs import get_suite, make_env, metaworld
 
-PRESET = "mt10-500k"
-
 
 def eval_env_steps(run_dir: Path, max_steps: int, episodes_per_eval: int) -> int:
     """Env steps the run's evaluations simulated, from its own records: the final one's
@@ -54,8 +56,10 @@ def eval_env_steps(run_dir: Path, max_steps: int, episodes_per_eval: int) -> int
 
 
 def chunkrl_run(args) -> dict:
-    cfg = copy.deepcopy(PPO_PRESETS[PRESET])
+    cfg = copy.deepcopy(PPO_PRESETS[args.preset])
     cfg = replace(cfg, init=Path(args.init))
+    if args.env:
+        cfg.env = replace(cfg.env, name=args.env)
     cfg.run = replace(
         cfg.run,
         run_dir=args.run_dir,
@@ -65,7 +69,7 @@ def chunkrl_run(args) -> dict:
         backend=args.backend,
         num_threads=args.num_threads,
     )
-    if args.tasks != ["all"]:
+    if not args.env and args.tasks != ["all"]:
         cfg.env = replace(
             cfg.env,
             tasks=tuple(args.tasks),
@@ -133,6 +137,8 @@ def sb3_run(task: str, steps: int, n_envs: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--init", default="runs/bench/sft_mt10_seed0/policy.safetensors")
+    ap.add_argument("--preset", default="mt10-500k", choices=sorted(PPO_PRESETS))
+    ap.add_argument("--env", help="a suite for --preset (its own envs); --tasks: MetaWorld only")
     ap.add_argument("--tasks", nargs="+", default=["reach-v3"], help="MT10 tasks, or all")
     ap.add_argument("--envs-per-task", type=int, default=16)
     ap.add_argument("--steps", type=int, default=200_000)
@@ -148,6 +154,8 @@ def main() -> None:
     )
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    if args.sb3_steps and args.env:
+        ap.error("--sb3-steps: SB3 runs on MetaWorld tasks only (give --sb3-steps 0 with --env)")
     if args.metaworld_as_shipped:  # before the env workers fork: they inherit it
         metaworld.speed_up = lambda env: False
     torch.set_num_threads(1)

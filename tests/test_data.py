@@ -113,6 +113,16 @@ def _far_task(ep):
     return ep
 
 
+def _misnamed_task(ep):
+    ep.task = "nonsense"
+    return ep
+
+
+def _wide_executed(ep):
+    ep.executed_actions = np.zeros((ep.length, 5), np.float32)
+    return ep
+
+
 @pytest.mark.parametrize(
     ("env_args", "change", "says"),
     [
@@ -124,6 +134,16 @@ def _far_task(ep):
             {"env": "x", "tasks": ["a"]},
             _far_task,
             "episode 1 has task_index 5, outside its 1 tasks",
+        ),
+        (
+            {"env": "x", "tasks": ["a"]},
+            _misnamed_task,
+            "episode 1 is of task 'nonsense' but its task_index 0 is 'a'",
+        ),
+        (
+            {"env": "x", "tasks": ["a"]},
+            _wide_executed,
+            r"episode 1's executed_actions have shape \(4, 5\), its actions \(4, 2\)",
         ),
     ],
 )
@@ -370,6 +390,30 @@ def test_the_shards_of_a_single_task_collect_draw_their_own_noise(tmp_path):
     assert np.isclose(noise_a, noise_b, atol=1e-4)[free].mean() < 0.05  # one stream: all
 
 
+def test_a_single_task_collect_gives_the_same_demos_on_any_worker_count(tmp_path):
+    """The shards, not the workers, fix a single-task suite's seeds and noise streams."""
+    from chunkrl.data.collect import CollectConfig, collect_demos
+
+    runs = []
+    for workers in (0, 2):
+        out = tmp_path / f"w{workers}.h5"
+        collect_demos(
+            CollectConfig(
+                env="metaworld/reach-v3",
+                out=out,
+                episodes_per_task=3,
+                num_workers=workers,
+                action_noise=0.1,
+            )
+        )
+        runs.append(read_episodes(out))
+    (a, meta), (b, _) = runs
+    assert meta["shards"] == 2 and [e.seed for e in a] == [e.seed for e in b]
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.executed_actions, y.executed_actions)
+        np.testing.assert_array_equal(x.obs, y.obs)
+
+
 def test_collect_if_missing_collects_once(tmp_path):
     from chunkrl.data.collect import collect_if_missing
 
@@ -457,6 +501,10 @@ def test_a_robomimic_file_from_elsewhere_is_read_for_a_named_suite(tmp_path, cap
         del f["data/demo_1/obs/goal"]
         f["data/demo_1/obs/goal"] = np.zeros((5, 9))
     with pytest.raises(DatasetError, match=r"data/demo_1/obs datasets \['goal', 'robot'\] differ"):
+        read_episodes(path, env="metaworld/reach-v3")
+    with h5py.File(path, "r+") as f:  # a camera: named, not flattened into the state
+        f["data/demo_0/obs/agentview_image"] = np.zeros((6, 8, 8, 3), np.uint8)
+    with pytest.raises(DatasetError, match="obs/agentview_image holds image frames .* not supp"):
         read_episodes(path, env="metaworld/reach-v3")
 
 

@@ -83,6 +83,23 @@ def test_self_guidance_weight_zero_is_vanilla_and_batched_pass_equals_two_passes
     assert not torch.allclose(policy.sample(obs, noise), vanilla)
 
 
+def test_the_past_condition_is_in_the_newest_slots_units():
+    """Each slot of the stacked frames has its own statistics; with all frames equal the two
+    conditions are equal, so self-guidance at any weight samples what vanilla does."""
+    policy = _dp()
+    n = policy.normalizer
+    n.obs_mean.copy_(torch.tensor([0.0, 1, 2, 3, 0.5, 1.5, 2.5, 3.5, 1, 2, 3, 4]))
+    n.obs_std.copy_(torch.tensor([1.0, 2, 3, 4, 1.5, 2.5, 3.5, 4.5, 2, 3, 4, 5]))
+    frame = torch.randn(6, 4)
+    obs_in = policy.encode_obs(frame.repeat(1, 3))
+    cond, past = policy.conditions(obs_in)
+    torch.testing.assert_close(past, cond)
+    noise = torch.randn(6, 8, 2)
+    vanilla = policy.sample(obs_in, noise)
+    policy.set_sampling(sg_weight=2.0)
+    torch.testing.assert_close(policy.sample(obs_in, noise), vanilla, rtol=1e-4, atol=1e-4)
+
+
 def test_sampling_settings_are_checked():
     from chunkrl.policies import ActorCritic
 

@@ -627,6 +627,23 @@ def test_metaworld_perturb_moves_a_free_object_by_p_mm_or_refuses(task):
         env.close()
 
 
+def test_metaworld_perturb_moves_the_object_and_keeps_its_velocity():
+    """MetaWorld's `_set_obj_xyz` zeroes the object's velocity: a push of almost nothing
+    stopped a carried object every step (pick-place 1.00 -> 0.00 under a 1e-9 mm push)."""
+    env = make_env("metaworld/mt50", task="pick-place-v3")
+    try:
+        env.reset(seed=4)
+        inner = env.unwrapped._env
+        inner.data.qvel[9:15] = [0.1, -0.2, 0.3, 1.0, 0.5, -0.5]
+        before, vel = inner._get_pos_objects()[:3].copy(), inner.data.qvel.copy()
+        for _ in range(2):  # the first push (which checks the object moved) and a later one
+            env.unwrapped.perturb(1e-9)
+            np.testing.assert_array_equal(inner.data.qvel, vel)
+        np.testing.assert_allclose(inner._get_pos_objects()[:3], before, atol=1e-9)
+    finally:
+        env.close()
+
+
 def test_metaworld_perturb_is_one_placing_a_step_bit_for_bit():
     """The first push's check places the object once, as every later push does: the same
     physics as one `_set_obj_xyz` a step (a second placing changed MuJoCo's warm start)."""
@@ -640,7 +657,9 @@ def test_metaworld_perturb_is_one_placing_a_step_bit_for_bit():
             action = rng.uniform(-1, 1, 4).astype(np.float32)
             pos = np.array(inner._get_pos_objects()[:3], np.float64)
             pos[:2] += 1.0 / 1000.0
+            qvel = inner.data.qvel.copy()
             inner._set_obj_xyz(pos)
+            inner.data.qvel[:] = qvel
             a, b = pushed.step(action)[0], plain.step(action)[0]
             np.testing.assert_array_equal(a, b)
     finally:

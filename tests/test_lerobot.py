@@ -365,3 +365,102 @@ def test_a_lerobot_to_lerobot_export_keeps_the_frame_rate(tmp_path):
     assert main(["export", "--dataset", str(DEMOS), "--out", str(first), "--fps", "7"]) == 0
     assert main(["export", "--dataset", str(first), "--out", str(again)]) == 0
     assert json.loads((again / "meta/info.json").read_text())["fps"] == 7
+
+
+EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"
+DATA_FILE = "data/chunk-000/file-000.parquet"
+
+
+def _rewrite(path: Path, change) -> None:
+    import pyarrow.parquet as pq
+
+    pq.write_table(change(pq.read_table(path)), path)
+
+
+def _set_column(table, name: str, values, type_=None):
+    import pyarrow as pa
+
+    return table.set_column(table.column_names.index(name), name, pa.array(values, type_))
+
+
+def _drop_episode_row(t):
+    import pyarrow as pa
+
+    return pa.concat_tables([t.slice(0, 4), t.slice(5)])
+
+
+def _double_episode_row(t):
+    import pyarrow as pa
+
+    return pa.concat_tables([t, t.slice(0, 1)])
+
+
+def _success_as_text(t):
+    return _set_column(t, "chunkrl/success", ["no"] * len(t))
+
+
+def _task_index_as_float(t):
+    return _set_column(t, "chunkrl/task_index", [0.7] * len(t))
+
+
+def _state_as_text(t):
+    return _set_column(t, "observation.state", [str(v) for v in t.column("observation.state")])
+
+
+@pytest.mark.parametrize(
+    "file, change, message",
+    [
+        (EPISODES_FILE, _drop_episode_row, "total_episodes is 20, meta/episodes/ holds 19"),
+        (EPISODES_FILE, _double_episode_row, "episode_index 0 has two rows"),
+        (EPISODES_FILE, _success_as_text, "chunkrl/success holds 'no' .*not a boolean"),
+        (EPISODES_FILE, _task_index_as_float, "chunkrl/task_index holds 0.7 .*not an integer"),
+        (DATA_FILE, _state_as_text, "column observation.state holds .* not numbers"),
+    ],
+)
+def test_inconsistent_episode_rows_and_columns_are_refused(
+    exported, tmp_path, file, change, message
+):
+    """Rows lost or doubled, and values a bare int() / bool() would coerce ("no" -> True)."""
+    folder = _copy(exported, tmp_path / "bad")
+    _rewrite(folder / file, change)
+    with pytest.raises(DatasetError, match=message):
+        read_lerobot(folder)
+
+
+def test_other_writers_list_kinds_and_one_value_lists_read_the_same(exported, tmp_path):
+    """Polars writes large_list columns; some writers store a scalar feature as [x]."""
+    import pyarrow as pa
+
+    folder = _copy(exported, tmp_path / "lists")
+
+    def other_kinds(t):
+        state = [list(v) for v in t.column("observation.state").to_pylist()]
+        t = _set_column(t, "observation.state", state, pa.large_list(pa.float32()))
+        rewards = [[r] for r in t.column("next.reward").to_pylist()]
+        return _set_column(t, "next.reward", rewards, pa.list_(pa.float32()))
+
+    _rewrite(folder / DATA_FILE, other_kinds)
+    want, got = read_lerobot(exported)[0], read_lerobot(folder)[0]
+    for a, b in zip(want, got):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+
+
+def test_a_bad_data_path_and_repeated_task_indices_are_refused(exported, tmp_path):
+    folder = _copy(exported, tmp_path / "path")
+    info = json.loads((folder / "meta/info.json").read_text())
+    info["data_path"] = "data/{episode_chunk:03d}/x.parquet"
+    (folder / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match="data_path .* is not a pattern of chunk_index"):
+        read_lerobot(folder)
+    folder = _copy(exported, tmp_path / "tasks")
+    _rewrite(folder / "meta/tasks.parquet", lambda t: _set_column(t, "task_index", [0] * len(t)))
+    with pytest.raises(DatasetError, match="task_index must be distinct integers"):
+        read_lerobot(folder)
+
+
+def test_writers_of_one_path_never_share_a_temp_folder(tmp_path):
+    from chunkrl.core.io import temp_beside
+
+    a, b = temp_beside(tmp_path / "out", folder=True), temp_beside(tmp_path / "out", folder=True)
+    assert a != b and a.is_dir() and b.is_dir() and a.name.startswith(".out.")

@@ -35,6 +35,39 @@ def _umask() -> int:
     return _UMASK
 
 
+def temp_beside(path: str | os.PathLike, folder: bool = False) -> Path:
+    """A new, empty file (or `folder`) of its own beside `path` (`.<name>.<random>.tmp`, the
+    mode open() or mkdir would give), for a writer that renames it over `path` when done: two
+    writers of one path never share a temp file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    prefix, where = f".{path.name}.", path.parent
+    if folder:
+        tmp = tempfile.mkdtemp(dir=where, prefix=prefix, suffix=".tmp")
+        os.chmod(tmp, 0o777 & ~_umask())
+        return Path(tmp)
+    fd, tmp = tempfile.mkstemp(dir=where, prefix=prefix, suffix=".tmp")
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
+    except OSError:  # a filesystem without modes: whatever it gives
+        pass
+    os.close(fd)
+    return Path(tmp)
+
+
+def fsync_tree(path: str | os.PathLike) -> None:
+    """Flush a written file, or every file and folder under a written folder, to disk (before
+    the rename that publishes it, so a crash cannot leave a renamed but empty dataset)."""
+    path = Path(path)
+    todo = [path, *path.rglob("*")] if path.is_dir() else [path]
+    for p in todo:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write `data` to `path` via a temp file in the same folder and `os.replace`."""
     path = Path(path)

@@ -45,7 +45,12 @@ class CollectConfig:
     max_attempts_factor: int = 4
     """Give up on a task after `factor * episodes_per_task` attempts."""
     num_workers: int = 2
-    """Processes collecting tasks in parallel (0 = in-process)."""
+    """Processes collecting tasks in parallel (0 = in-process); the demos do not depend on it."""
+    shards: int = 2
+    """A single-task suite (Push-T, ALOHA, one MetaWorld task): its attempts are split into
+    this many shards of goal seeds, each with its own noise stream, run in parallel on up to
+    `num_workers` processes. The demos depend on it (recorded in the dataset), not on
+    `num_workers`; set it to the cores of the biggest machine that will collect."""
     expert_fixes: bool = True
     """Correct known flaws of the shipped scripts (MetaWorld reach: aim the TCP, not the
     hand, at the goal; experts/metaworld.py). --no-expert-fixes: the scripts as shipped."""
@@ -72,6 +77,7 @@ class CollectConfig:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
         require_at_least(self, ("max_attempts_factor",))
         require_at_least(self, ("num_workers",), minimum=0)
+        require_at_least(self, ("shards",))
         if not 0.0 <= self.action_noise <= 1.0:
             raise ConfigError(f"action_noise must be in [0, 1], got {self.action_noise}")
         last = self.seed + self.max_attempts_factor * self.episodes_per_task
@@ -230,6 +236,7 @@ def _open_partial(cfg: CollectConfig, max_steps: int, shards: int):
         "max_attempts_factor": cfg.max_attempts_factor,
         "expert_fixes": cfg.expert_fixes,
         "action_noise": cfg.action_noise,
+        "shards": shards,
     }
     shutil.rmtree(_done_dir(partial), ignore_errors=True)
     lock = _lock(partial)
@@ -249,7 +256,7 @@ def _open_partial(cfg: CollectConfig, max_steps: int, shards: int):
             shutil.rmtree(old)
         elif old.name != LOCK:
             old.unlink()
-    atomic_write_json(partial / "settings.json", {**settings, "shards": shards})
+    atomic_write_json(partial / "settings.json", settings)
     return partial, shards, lock
 
 
@@ -320,8 +327,8 @@ def collect_demos(cfg: CollectConfig) -> dict:
     cfg.validate()
     suite = get_suite(cfg.env)
     max_steps = cfg.max_steps or suite.demo_max_steps or suite.max_episode_steps
-    # one job per task; a single-task suite splits its task into one shard per worker
-    shards = max(1, cfg.num_workers) if len(suite.tasks) == 1 else 1
+    # one job per task; a single-task suite splits its task into `shards` jobs
+    shards = cfg.shards if len(suite.tasks) == 1 else 1
     partial, shards, lock = _open_partial(cfg, max_steps, shards)
     with lock:
         return _collect(cfg, suite, max_steps, _jobs(cfg, suite.tasks, max_steps, shards, partial))
@@ -376,6 +383,7 @@ def _collect(cfg: CollectConfig, suite, max_steps: int, jobs: list[_Job]) -> dic
         "episodes_per_task": cfg.episodes_per_task,
         "expert_fixes": cfg.expert_fixes,
         "action_noise": cfg.action_noise,
+        "shards": jobs[0].shards,
         "expert": per_task,
         "collect_seconds": seconds,
     }

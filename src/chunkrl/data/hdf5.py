@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from chunkrl.core.errors import ConfigError, DatasetError, EnvError
+from chunkrl.core.io import fsync_tree, temp_beside
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 
 log = logging.getLogger(__name__)
@@ -47,7 +48,7 @@ def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: d
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = temp_beside(path)
     try:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
@@ -56,6 +57,7 @@ def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: d
             data.attrs["chunkrl_version"] = FORMAT_VERSION
             for i, ep in enumerate(episodes):
                 _write_demo(data.create_group(f"demo_{i}"), ep)
+        fsync_tree(tmp)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -184,6 +186,17 @@ def read_episodes(
 
 
 def _read_hdf5(path, env: str | None) -> tuple[list[Episode], dict[str, Any]]:
+    try:
+        return _read_hdf5_file(path, env)
+    except DatasetError:
+        raise
+    except (KeyError, OSError, RuntimeError, TypeError, ValueError) as e:
+        # a damaged object header or link table (h5py raises these outside a demo's arrays)
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise DatasetError(f"dataset {path} is corrupt ({reason})") from None
+
+
+def _read_hdf5_file(path, env: str | None) -> tuple[list[Episode], dict[str, Any]]:
     with _open(path) as f:
         data = f["data"]
         meta = _env_args(path, data, env)
@@ -240,6 +253,14 @@ def _obs(path, g, key: str, foreign: bool) -> np.ndarray:
     names = sorted(node)
     if not names or not all(isinstance(node[n], h5py.Dataset) for n in names):
         raise DatasetError(f"dataset {path}: data/{key}/obs must hold observation datasets only")
+    # robomimic's camera keys (agentview_image, ..._depth) hold (T, H, W, C) frames
+    images = [n for n in names if node[n].ndim >= 4 or n.endswith(("image", "rgb", "depth"))]
+    if images:
+        raise DatasetError(
+            f"dataset {path}: data/{key}/obs/{images[0]} holds image frames "
+            f"{node[images[0]].shape}; image observations are not supported yet (chunkrl "
+            "reads low-dimensional obs/<key> datasets)"
+        )
     parts = [node[n][()] for n in names]
     if any(p.ndim == 0 or len(p) != len(parts[0]) for p in parts):
         raise DatasetError(
@@ -299,18 +320,43 @@ def _check_layout(path, episodes: list[Episode], meta: dict[str, Any]) -> None:
         raise DatasetError(f"dataset {path}: env_args must name the env and list its tasks")
     first = episodes[0]
     for i, ep in enumerate(episodes):
-        for name in ("obs", "actions"):
-            arr, ref = getattr(ep, name), getattr(first, name)
-            if arr.ndim != 2 or arr.shape[1] != ref.shape[1]:
-                raise DatasetError(
-                    f"dataset {path}: episode {i}'s {name} has shape {arr.shape}; every "
-                    f"episode's must be (steps, {ref.shape[1] if ref.ndim == 2 else 'width'})"
-                )
+        _check_shapes(path, i, ep, first)
         if not 0 <= ep.task_index < len(meta["tasks"]):
             raise DatasetError(
                 f"dataset {path}: episode {i} has task_index {ep.task_index}, outside its "
                 f"{len(meta['tasks'])} tasks"
             )
+        if ep.task != meta["tasks"][ep.task_index]:  # demo filters read names, windows indices
+            raise DatasetError(
+                f"dataset {path}: episode {i} is of task {ep.task!r} but its task_index "
+                f"{ep.task_index} is {meta['tasks'][ep.task_index]!r} in the dataset's task list"
+            )
+
+
+def _check_shapes(path, i: int, ep: Episode, first: Episode) -> None:
+    """`(T, width)` obs and actions of one non-zero width across episodes, `(T,)` rewards and
+    dones, executed actions shaped like the actions."""
+    for name in ("obs", "actions"):
+        arr, ref = getattr(ep, name), getattr(first, name)
+        if arr.ndim != 2 or arr.shape[1] != ref.shape[1] or arr.shape[1] == 0:
+            width = ref.shape[1] if ref.ndim == 2 and ref.shape[1] else "width > 0"
+            raise DatasetError(
+                f"dataset {path}: episode {i}'s {name} has shape {arr.shape}; every "
+                f"episode's must be (steps, {width})"
+            )
+    for name in ("rewards", "dones"):
+        arr = getattr(ep, name)
+        if arr.shape != (len(ep.obs),):
+            raise DatasetError(
+                f"dataset {path}: episode {i}'s {name} has shape {arr.shape}, not "
+                f"({len(ep.obs)},): one value a step"
+            )
+    exe = ep.executed_actions
+    if exe is not None and exe.shape != ep.actions.shape:
+        raise DatasetError(
+            f"dataset {path}: episode {i}'s executed_actions have shape {exe.shape}, its "
+            f"actions {ep.actions.shape}"
+        )
 
 
 def check_suite_sizes(path, env: str, episode: Episode) -> None:

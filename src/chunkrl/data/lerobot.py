@@ -44,6 +44,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from chunkrl.core.errors import ConfigError, DatasetError
+from chunkrl.core.io import fsync_tree, temp_beside
 from chunkrl.core.validation import as_paths, check_output_file, check_output_folder
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 from chunkrl.data.hdf5 import (
@@ -115,8 +116,7 @@ def write_lerobot(
     lengths = [e.length for e in episodes]
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     file_numbers = _file_numbers(lengths, sum(v[0].nbytes for v in cols.values()))
-    tmp = path.with_name(f".{path.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = temp_beside(path, folder=True)  # its own: exports to one path never share one
     try:
         _write_data_files(tmp, cols, features, offsets, file_numbers)
         episodes_table = _episodes_table(episodes, cols, offsets, file_numbers)
@@ -127,6 +127,7 @@ def write_lerobot(
         info = _info(features, lengths, len(tasks), fps, ROBOT_TYPES.get(family))
         info["chunkrl"] = {"format_version": FORMAT_VERSION, "env_args": env_args}
         _write_json(tmp / INFO_PATH, info)
+        fsync_tree(tmp)
         _replace(tmp, path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -298,13 +299,18 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 def _replace(tmp: Path, path: Path) -> None:
-    """Move the finished folder `tmp` to `path`, replacing what is there."""
+    """Move the finished folder `tmp` to `path`, replacing what is there: the old folder is
+    moved aside first (a folder cannot be renamed over a full one) and put back if the new
+    one does not take its place."""
     if path.is_dir():
-        old = path.with_name(f".{path.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(path, old)
-        os.replace(tmp, path)
-        shutil.rmtree(old)
+        aside = temp_beside(path, folder=True)
+        os.replace(path, aside / "dataset")
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            os.replace(aside / "dataset", path)  # the old dataset back where it was
+            raise
+        shutil.rmtree(aside, ignore_errors=True)
         return
     if path.exists():
         path.unlink()
@@ -349,17 +355,39 @@ def read_lerobot(
         episode = _episode(frames, rows, ep, task)
         _check_finite(root, f"episode {i}", episode)
         episodes.append(episode)
+    _check_totals(root, info, episodes, len(frames["index"]))
     if not own:
         _check_sizes(root, env_args["env"], episodes[0])
     return episodes, {**env_args, "num_episodes": len(episodes)}
+
+
+def _check_totals(root: Path, info: dict, episodes: list[Episode], frames_read: int) -> None:
+    """The episodes read against meta/info.json's totals and the data files' frames: a lost
+    or doubled episode row would otherwise go unnoticed."""
+    claimed = sum(e.length for e in episodes)
+    counts = {
+        "total_episodes": (info.get("total_episodes"), len(episodes), "episodes"),
+        "total_frames": (info.get("total_frames"), claimed, "frames"),
+    }
+    for key, (want, got, what) in counts.items():
+        if type(want) is int and want != got:
+            raise DatasetError(
+                f"LeRobot dataset {root}: meta/info.json's {key} is {want}, meta/episodes/ "
+                f"holds {got} {what}"
+            )
+    if frames_read != claimed:
+        raise DatasetError(
+            f"LeRobot dataset {root}: the data files hold {frames_read} frames, its episodes "
+            f"claim {claimed} (meta/episodes/ has lost or doubled rows)"
+        )
 
 
 def _episode(frames: dict, rows: slice, ep: dict, task: str) -> Episode:
     """One episode's frames and attrs; missing reward / done columns: 0 / the last frame."""
     n = rows.stop - rows.start
     own = bool(ep["chunkrl/executed_actions"]) and EXECUTED in frames
-    rewards = frames[REWARD][rows] if REWARD in frames else np.zeros(n)
-    dones = frames[DONE][rows] if DONE in frames else np.arange(n) == n - 1
+    rewards = _scalars(frames[REWARD][rows]) if REWARD in frames else np.zeros(n)
+    dones = _scalars(frames[DONE][rows]) if DONE in frames else np.arange(n) == n - 1
     return Episode(
         obs=frames[STATE][rows].astype(np.float32, copy=False),
         actions=frames[ACTION][rows].astype(np.float32, copy=False),
@@ -371,6 +399,12 @@ def _episode(frames: dict, rows: slice, ep: dict, task: str) -> Episode:
         success=bool(ep["chunkrl/success"]),
         executed_actions=frames[EXECUTED][rows].astype(np.float32, copy=False) if own else None,
     )
+
+
+def _scalars(values: np.ndarray) -> np.ndarray:
+    """A scalar column stored as one-value lists (shape `(N, 1)`) as `(N,)`; any other shape
+    is left for the layout check to name."""
+    return values[:, 0] if values.ndim == 2 and values.shape[1] == 1 else values
 
 
 def _written_by_chunkrl(info: dict) -> bool:
@@ -491,10 +525,36 @@ def _read_episodes_meta(root: Path, own: bool) -> list[dict]:
         raise DatasetError(f"LeRobot dataset file {first} is missing")
     columns = [*LEROBOT_EPISODE_COLUMNS, *(CHUNKRL_EPISODE_COLUMNS if own else ())]
     tables = [_read_parquet(f, columns) for f in files]
-    rows = pa.concat_tables(tables).to_pylist()
+    try:
+        rows = pa.concat_tables(tables).to_pylist()
+    except pa.ArrowException as e:  # files of other schemas
+        raise DatasetError(f"LeRobot dataset {root}: meta/episodes/ files differ ({e})") from None
     if not rows:
         raise DatasetError(f"LeRobot dataset {root} holds no episodes ({files[0]} is empty)")
-    return sorted(rows, key=lambda r: r["episode_index"])
+    for row in rows:
+        _check_episode_row(root, row)
+    rows.sort(key=lambda r: r["episode_index"])
+    for a, b in zip(rows, rows[1:]):
+        if a["episode_index"] == b["episode_index"]:
+            raise DatasetError(
+                f"LeRobot dataset {root}: episode_index {a['episode_index']} has two rows in "
+                "meta/episodes/"
+            )
+    return rows
+
+
+def _check_episode_row(root: Path, row: dict) -> None:
+    """Integers where LeRobot and chunkrl store indices and seeds, booleans for chunkrl's
+    flags: a bare int() or bool() would turn 0.7 into 0 and "no" into True."""
+    for name, value in row.items():
+        flag = name in ("chunkrl/success", "chunkrl/executed_actions")
+        ok = isinstance(value, bool) if flag else type(value) is int
+        if not ok:
+            raise DatasetError(
+                f"LeRobot dataset {root}: meta/episodes/ column {name} holds {value!r} "
+                f"(episode_index {row.get('episode_index')!r}), not "
+                f"{'a boolean' if flag else 'an integer'}"
+            )
 
 
 def _read_task_names(root: Path) -> dict[int, str]:
@@ -506,7 +566,12 @@ def _read_task_names(root: Path) -> dict[int, str]:
     if not isinstance(index, str) or {index, "task_index"} - set(table.column_names):
         raise DatasetError(f"LeRobot dataset file {file} has no task names and task_index")
     d = table.to_pydict()
-    return {int(i): str(name) for i, name in zip(d["task_index"], d[index])}
+    ids = d["task_index"]
+    if any(type(i) is not int for i in ids) or len(set(ids)) != len(ids):
+        raise DatasetError(
+            f"LeRobot dataset file {file}: task_index must be distinct integers, got {ids}"
+        )
+    return {i: str(name) for i, name in zip(ids, d[index])}
 
 
 def _read_frames(root: Path, info: dict, eps: list[dict], columns: list[str]) -> dict:
@@ -515,9 +580,23 @@ def _read_frames(root: Path, info: dict, eps: list[dict], columns: list[str]) ->
     files = dict.fromkeys((int(e["data/chunk_index"]), int(e["data/file_index"])) for e in eps)
     tables = []
     for chunk, file in files:
-        path = root / pattern.format(chunk_index=chunk, file_index=file)
+        try:
+            path = root / pattern.format(chunk_index=chunk, file_index=file)
+        except (KeyError, IndexError, ValueError) as e:
+            raise DatasetError(
+                f"LeRobot dataset file {root / INFO_PATH}: data_path {pattern!r} is not a "
+                f"pattern of chunk_index and file_index ({type(e).__name__}: {e})"
+            ) from None
         tables.append((path, _read_parquet(path, columns)))
-    frames = {c: np.concatenate([_numpy_column(p, t, c) for p, t in tables]) for c in columns}
+    frames = {}
+    for c in columns:
+        parts = [_numpy_column(p, t, c) for p, t in tables]
+        if len({part.shape[1:] for part in parts}) > 1:
+            raise DatasetError(
+                f"LeRobot dataset {root}: column {c} has other widths in other data files "
+                f"({', '.join(str(part.shape[1:]) for part in parts)})"
+            )
+        frames[c] = np.concatenate(parts)
     order = np.argsort(frames["index"], kind="stable")
     return {c: v[order] for c, v in frames.items()}
 
@@ -527,14 +606,23 @@ def _numpy_column(file: Path, table: pa.Table, name: str) -> np.ndarray:
     col = table.column(name).combine_chunks()
     if col.null_count:
         raise DatasetError(f"LeRobot dataset file {file}: column {name} has null values")
-    if not (pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type)):
-        return col.to_numpy(zero_copy_only=False)
+    t = col.type
+    if not (pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t)):
+        return _numbers(file, name, col.to_numpy(zero_copy_only=False))
     flat = col.flatten()
     if len(col) and (flat.null_count or len(flat) % len(col)):
         raise DatasetError(f"LeRobot dataset file {file}: column {name} is ragged or has nulls")
     values = flat.to_numpy(zero_copy_only=False).reshape(len(col), -1)
-    if not pa.types.is_fixed_size_list(col.type) and len(set(col.value_lengths().to_pylist())) > 1:
+    if not pa.types.is_fixed_size_list(t) and len(set(col.value_lengths().to_pylist())) > 1:
         raise DatasetError(f"LeRobot dataset file {file}: column {name} is ragged")
+    return _numbers(file, name, values)
+
+
+def _numbers(file: Path, name: str, values: np.ndarray) -> np.ndarray:
+    if values.dtype.kind not in "biuf":
+        raise DatasetError(
+            f"LeRobot dataset file {file}: column {name} holds {values.dtype} values, not numbers"
+        )
     return values
 
 

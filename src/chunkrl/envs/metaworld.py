@@ -203,30 +203,35 @@ class MetaWorldEnv(gym.Env):
         `Perturbation`). Only a task whose object is a free body that MetaWorld's
         `_set_obj_xyz` places where `_get_pos_objects` reads it can be pushed: the first push
         checks that it moved by exactly that, and the others refuse (a button's joint, a
-        site beside the body, or qpos that are the arm's)."""
+        site beside the body, or qpos that are the arm's). The object keeps its velocity, as
+        BID's push on Push-T does (`_set_obj_xyz` zeroes it: a push of nothing would stop a
+        carried or sliding object every step)."""
         env = self._env
         if not hasattr(env, "_set_obj_xyz"):
             raise EnvError(f"MetaWorld {self.task} cannot move its object: no perturbation")
         pos = np.array(env._get_pos_objects()[:3], np.float64)
         target = pos.copy()
         target[:2] += p / 1000.0
+        qvel = env.data.qvel.copy()
         if self._pushable is None:
-            state = (env.data.qpos.copy(), env.data.qvel.copy())
+            qpos = env.data.qpos.copy()
             try:
                 env._set_obj_xyz(target)
                 moved = np.array(env._get_pos_objects()[:3], np.float64)
                 self._pushable = bool(np.allclose(moved, target, atol=1e-6))
             except ValueError:  # its object is on a joint (a button, a drawer)
                 self._pushable = False
-            if self._pushable:
-                return  # placed: a second placing would change MuJoCo's warm start, and the bits
-            env.set_state(*state)
+            if self._pushable:  # placed: a second placing would change MuJoCo's warm start
+                env.data.qvel[:] = qvel
+                return
+            env.set_state(qpos, qvel)
         if not self._pushable:
             raise EnvError(
                 f"MetaWorld {self.task}: its object is not a free body placed where it is "
                 "observed: --perturb cannot move it"
             )
         env._set_obj_xyz(target)
+        env.data.qvel[:] = qvel  # the next physics step reads it; nothing derived is stale
 
     def render(self):
         # MuJoCo's offscreen buffer is bottom-up; MetaWorld returns it unflipped.

@@ -71,7 +71,8 @@ def evaluate(
     The first `video_episodes` episodes of each task keep their rendered frames. `perturb`
     pushes each env's object every step (envs/wrappers.py `Perturbation`). `chunk_source`
     replaces `policy.predict` as the source of chunks: `chunk_source(obs, env_ids,
-    executor)` (BID, steering/bid.py). A policy with `reseed` is reseeded with `seed_base`.
+    executor)` (BID, steering/bid.py). A policy with `reseed` is reseeded with `seed_base` (a
+    `chunk_source` with `reseed` instead: it reseeds what it samples from).
     `backend`, `ray_address`: where the env workers run (`ChunkVecEnv`). `venv`: envs made
     by `eval_venv` for the same tasks, left open for the next evaluation (a trainer that
     evaluates often saves building them each time); then the envs, not the arguments, decide
@@ -100,7 +101,9 @@ def evaluate(
         _check_obs_size(policy, venv, env_name)
         ex = _executor(policy, executor, executor_kwargs, venv.num_envs)
         book = _Episodes(venv, ex, envs_per_task, episodes_per_task, seed_base, video_episodes)
-        if hasattr(policy, "reseed"):
+        if hasattr(chunk_source, "reseed"):  # BID: the policy and its weak one
+            chunk_source.reseed(seed_base)
+        elif hasattr(policy, "reseed"):
             policy.reseed(seed_base)
         counter = chunk_source if hasattr(chunk_source, "evaluations") else policy
         if chunk_source is None:

@@ -269,9 +269,13 @@ class DiffusionPolicy(ChunkPolicy):
     # --- conditions ---------------------------------------------------------------------
     def conditions(self, obs_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised stacked frames -> (c_t, c_{t-1}): the newest and the oldest
-        `obs_history` frames."""
+        `obs_history` frames, both in the newest slots' units. Each slot of the stack has
+        its own statistics, and the network only ever sees c_t's, so the oldest frames are
+        taken back to env units and normalised as c_t's frames are."""
         width = self.config.obs_history * self.config.raw_obs_dim
-        return obs_in[:, -width:], obs_in[:, :width]
+        mean, std = self.normalizer.obs_mean, self.normalizer.obs_std
+        past_raw = obs_in[:, :width] * std[:width] + mean[:width]
+        return obs_in[:, -width:], (past_raw - mean[-width:]) / std[-width:]
 
     # --- training -----------------------------------------------------------------------
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:

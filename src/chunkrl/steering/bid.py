@@ -23,6 +23,8 @@ import torch
 
 from chunkrl.core.errors import ConfigError
 
+WEAK_SEED = 0  # a loaded diffusion policy's own generator seed
+
 
 class BIDSource:
     """`chunk_source` for `evaluate`: `(obs, env_ids, executor) -> chunks (len(ids), h, A)`."""
@@ -46,11 +48,21 @@ class BIDSource:
         """Network evaluations of both policies (what `evaluate` charges a BID step)."""
         return getattr(self.policy, "evaluations", 0) + getattr(self.weak, "evaluations", 0)
 
+    def reseed(self, seed: int) -> None:
+        """What `evaluate` calls with its seed base: the policy's noise from `seed`, the weak
+        policy's from its start (seed 0, as a freshly loaded one), so each evaluation
+        repeats."""
+        for policy, value in ((self.policy, seed), (self.weak, WEAK_SEED)):
+            if hasattr(policy, "reseed"):
+                policy.reseed(value)
+
     def _samples(self, policy, obs: np.ndarray) -> torch.Tensor:
-        """`n` normalised chunks per observation: `(B, n, h, A)`."""
+        """`n` chunks per observation `(B, n, h, A)`, both policies' in the policy's own
+        normalised units (a weak checkpoint of another dataset normalises differently)."""
         rep = np.repeat(obs, self.n, axis=0)
         chunks = torch.as_tensor(policy.predict(rep))
-        return policy.normalizer.normalize_actions(chunks).view(len(obs), self.n, *chunks.shape[1:])
+        normalised = self.policy.normalizer.normalize_actions(chunks)
+        return normalised.view(len(obs), self.n, *chunks.shape[1:])
 
     def __call__(self, obs: np.ndarray, env_ids: np.ndarray, executor) -> np.ndarray:
         strong = self._samples(self.policy, obs)
