@@ -10,6 +10,7 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen ac-motion --updates 240000 \
         --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen ddim30 --updates 240000 --seeds S
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-past --updates 240000 --seeds 0 1
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
@@ -30,6 +31,10 @@ ac-motion: under DDPM-30 on the `--updates` policies, SG 0.1 with adaptive chunk
 ddim30:   the paper's sampler (DDIM-30, eta 0) on the `--updates` policies: DP, SG+AC at the
           table's w 0.1 / tau 0.99 and at w 0.25 / tau 0.97, and BID (weak policy sampled
           the same way), at P = 0, then the three cheap methods at P = 1
+sg-past:  SG+AC (w 0.1, tau 0.99, DDPM-30) at P = 0 and 1 on the `--updates` policies again,
+          once self-guidance's past condition c_{t-1} is normalised with c_t's slot statistics
+          (it had its own slots'), and DP at P = 0 on the first seed (what the change leaves
+          alone: it must repeat the updates screen's cell)
 Policies missing under runs/bench/pusht/ are trained first (pusht_sg_ac.py's `train`).
 100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
 are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune: its own file).
@@ -71,6 +76,9 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     "SG 0.1+AC-motion 0.9": (0.1, "adaptive_motion", {"tau": 0.9}),
     "SG 0.1+AC-motion 0.97": (0.1, "adaptive_motion", {"tau": 0.97}),
     "SG 0.1+AC-motion 0.99": (0.1, "adaptive_motion", {"tau": 0.99}),
+    # the sg-past screen: the same settings, measured again after a change of the code
+    "DP, rerun": (0.0, "closed_loop", {}),
+    "SG 0.1+AC 0.99, c_t-1 in c_t's units": (0.1, "adaptive", {"tau": 0.99}),
 }
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
@@ -136,6 +144,10 @@ def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
         run, sg_ac = f"dp{updates // 1000}k", ("DP", "SG 0.1+AC 0.99", "SG 0.25+AC 0.97")
         first = [(s, m, "ddim", 30, run, 0.0) for s in seeds for m in (*sg_ac, "BID")]
         return first + [(s, m, "ddim", 30, run, 1.0) for s in seeds for m in sg_ac]
+    if screen == "sg-past":
+        run, sg = f"dp{updates // 1000}k", "SG 0.1+AC 0.99, c_t-1 in c_t's units"
+        cells = [(s, sg, "ddpm", 30, run, p) for s in seeds for p in (0.0, 1.0)]
+        return [(seeds[0], "DP, rerun", "ddpm", 30, run, 0.0), *cells]
     if screen == "ac-motion":
         run = f"dp{updates // 1000}k"
         return [(s, m, "ddpm", 30, run, p) for s in seeds for m, p in AC_MOTION]
@@ -223,7 +235,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument(
         "--screen",
-        choices=["sampler", "steering", "updates", "retune", "ac-motion", "ddim30"],
+        choices=["sampler", "steering", "updates", "retune", "ac-motion", "ddim30", "sg-past"],
         required=True,
     )
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])

@@ -89,9 +89,9 @@ def diffusion_on_push() -> Path:
     return run_dir / "policy.safetensors"
 
 
-def run_part(part: str) -> list[dict]:
+def run_part(part: str, mlp: Path = MLP) -> list[dict]:
     env, tasks, episodes, envs, perturbs, executors = PARTS[part]
-    path = {"mlp": MLP, "act": ACT}.get(part) or diffusion_on_push()
+    path = {"mlp": mlp, "act": ACT}.get(part) or diffusion_on_push()
     policy = load_policy(path).eval()
     rows = []
     for perturb in perturbs:
@@ -133,9 +133,15 @@ def main() -> None:
     torch.set_num_threads(1)  # the env workers use the cores
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--parts", nargs="+", choices=list(PARTS), default=list(PARTS))
+    ap.add_argument(
+        "--mlp",
+        type=Path,
+        default=MLP,
+        help="the mlp part's policy: an `mt10-500k` run of seed 0 from the SFT10 policy of seed 0",
+    )
     args = ap.parse_args()
     for part in args.parts:
-        rows = run_part(part)
+        rows = run_part(part, args.mlp)
         old = json.loads(OUT.read_text()) if OUT.exists() else []
         OUT.write_text(json.dumps([r for r in old if r["part"] != part] + rows, indent=1) + "\n")
 

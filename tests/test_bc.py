@@ -71,6 +71,30 @@ def test_resume_continues_identically(mt10_demos, tmp_path):
     assert curves[0]["loss"] == curves[1]["loss"]
 
 
+def test_a_resumed_runs_logs_and_timing_cover_the_whole_run(mt10_demos, tmp_path):
+    """Halted at a step that logs and checkpoints: TensorBoard keeps that step's scalars (a
+    resume purged them and never logged them again), and timing.json counts the time before
+    the halt too."""
+    import json
+
+    train_bc(_cfg(mt10_demos, tmp_path / "a", steps=200))
+    train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200), halt_at=100)
+    before = load_tensors(tmp_path / "b/checkpoints/last_state.safetensors")[1]["clock"]
+    train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200, resume=True))
+    steps = [_tb_steps(tmp_path / d / "tb", "bc/loss") for d in "ab"]
+    assert steps[0] == steps[1] == [50, 100, 150, 200]
+    timing = json.loads((tmp_path / "b" / "timing.json").read_text())
+    assert timing["update"] > before["update"] > 0 and timing["total"] > before["total"]
+
+
+def _tb_steps(folder, tag: str) -> list[int]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(folder))
+    acc.Reload()
+    return [e.step for e in acc.Scalars(tag)]
+
+
 def test_deterministic_for_seed(mt10_demos, tmp_path):
     a = train_bc(_cfg(mt10_demos, tmp_path / "a", steps=100))
     b = train_bc(_cfg(mt10_demos, tmp_path / "b", steps=100))
@@ -378,6 +402,23 @@ def test_another_familys_settings_are_said_to_be_unused(mt10_demos, tmp_path, ca
     train_bc(cfg)
     said = [r.getMessage() for r in caplog.records if "not used" in r.getMessage()]
     assert said == ["policy.act settings are not used: policy.family is mlp"]
+
+
+def test_shared_settings_a_family_lacks_are_said_to_be_unused(caplog):
+    """ACT brings its own loss and sizes: `--policy.loss l1 --policy.hidden 8` did nothing,
+    silently."""
+    from chunkrl.algos.bc import BCPolicyConfig, _warn_unused_shared
+    from chunkrl.policies import FAMILIES
+
+    p = BCPolicyConfig(family="act", loss="l1", hidden=(8,))
+    _warn_unused_shared(p, FAMILIES["act"].config_cls.__dataclass_fields__)
+    said = [r.getMessage() for r in caplog.records if "not used" in r.getMessage()]
+    assert said == ["policy.hidden, policy.loss not used: the act family has no such setting"]
+    caplog.clear()
+    _warn_unused_shared(
+        BCPolicyConfig(family="act"), FAMILIES["act"].config_cls.__dataclass_fields__
+    )
+    assert not caplog.records
 
 
 def test_resume_refuses_inputs_whose_contents_changed(mt10_demos, tmp_path):

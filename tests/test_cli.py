@@ -117,6 +117,13 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
         ]
     )
     assert "optim.batch_size must be >= 1" in _one_line_error(capsys, rc)
+    for seed in ("-1", str(2**64)):  # numpy and torch raised tracebacks after config.json
+        rc = main(
+            ["train", "--dataset", str(mt10_demos), "--run.run-dir", str(tmp_path / "s")]
+            + ["--run.seed", seed]
+        )
+        assert "run.seed must be in [0, 2**63)" in _one_line_error(capsys, rc)
+        assert not (tmp_path / "s").exists()
     rc = main(["collect", "--episodes-per-task", "0", "--out", str(tmp_path / "y.h5")])
     assert "episodes_per_task" in _one_line_error(capsys, rc)
     rc = main(["collect", "--max-attempts-factor", "0", "--out", str(tmp_path / "y.h5")])
@@ -230,6 +237,8 @@ def test_cli_eval_keeps_an_earlier_evaluation_and_refuses_bad_settings(
         (["--steer", "bid", "--bid-weak", "w.safetensors", "--bid-samples", "1"], "bid_samples"),
         (["--tasks", "reach-v3", "reach-v3"], "--tasks names a task twice"),
         (["--sample-steps", "0"], "sample_steps must be >= 1"),
+        (["--steer", "ac", "--executor", "closed_loop"], "--steer ac runs the adaptive executor"),
+        (["--ray-address", "auto"], "--ray-address is used only with --backend ray"),
     ]:
         assert says in _one_line_error(capsys, main([*ev, "--episodes", "1", *bad]))
     rc = main(

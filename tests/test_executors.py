@@ -57,6 +57,16 @@ def test_temporal_ensemble_of_equal_predictions_is_that_prediction_for_any_m():
             ex.advance(np.array([1]))
 
 
+def test_temporal_ensemble_with_a_large_negative_m_stays_finite():
+    """m < 0 weighs newer predictions more (LeRobot allows it); exp(-m i) overflowed to inf
+    and the ensemble sent NaN actions to the simulator."""
+    ex = TemporalEnsemble(1, chunk_size=20, action_dim=1, m=-200.0)
+    for step in range(8):
+        ex.update(np.array([0]), np.full((1, 20, 1), float(step)))
+        assert ex.plan()[0][0, 0, 0] == pytest.approx(step)  # all weight on the newest
+        ex.advance(np.array([1]))
+
+
 def test_make_executor_errors():
     with pytest.raises(ConfigError, match="unknown executor"):
         make_executor("nope", 1, 4, 2)

@@ -538,3 +538,50 @@ def test_the_update_thread_count_changes_no_bits_at_small_minibatches(weak_bc, t
     two = finetune(_ppo(weak_bc, tmp_path / "two", run={"num_threads": 2}))
     _same_weights(one["policy"], two["policy"])
     assert torch.get_num_threads() == 1  # back to one thread for the policy calls
+
+
+def test_a_resumed_runs_probe_leaves_the_restored_generators_alone(weak_bc, tmp_path, monkeypatch):
+    """The throughput probe of an ACT in train mode draws dropout masks from torch's global
+    generator; after a resume it ran on the restored one and moved it (48 of 73 tensors of a
+    resumed `--ppo.trainable all` run differed). A probe that draws stands in for it here."""
+    import base64
+
+    import numpy as np
+
+    from chunkrl.algos import ppo
+
+    real = ppo.throughput_probe
+
+    def drawing(*args, **kwargs):
+        torch.rand(8)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ppo, "throughput_probe", drawing)
+    assert finetune(_ppo(weak_bc, tmp_path / "r"), halt_at=2)["halted_at"] == 2
+    saved = load_tensors(tmp_path / "r/checkpoints/last_state.safetensors")[1]["global_rng"]
+    seen = {}
+
+    def first_iteration(*args, **kwargs):
+        seen["torch"] = torch.get_rng_state()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ppo, "_train", first_iteration)
+    with pytest.raises(KeyboardInterrupt):
+        finetune(_ppo(weak_bc, tmp_path / "r", run={"num_workers": 0, "resume": True}))
+    raw = np.frombuffer(base64.b64decode(saved["torch"]), dtype=np.uint8)
+    assert torch.equal(seen["torch"], torch.from_numpy(raw.copy()))
+
+
+def test_a_second_run_into_a_running_runs_folder_stops_before_touching_it(weak_bc, tmp_path):
+    from chunkrl.algos.run_dir import _lock
+    from chunkrl.core import ConfigError
+
+    folder = tmp_path / "busy"
+    assert finetune(_ppo(weak_bc, folder), halt_at=2)["halted_at"] == 2
+    before = sorted(p.name for p in folder.rglob("*"))
+    with _lock(folder):  # as the run that is still writing into it
+        for run in ({"resume": True}, {"overwrite": True}):
+            with pytest.raises(ConfigError, match="another chunkrl run is writing into"):
+                finetune(_ppo(weak_bc, folder, run={"num_workers": 0, **run}))
+    assert sorted(p.name for p in folder.rglob("*")) == before
+    assert finetune(_ppo(weak_bc, folder, run={"num_workers": 0, "resume": True}))["env_steps"]

@@ -13,7 +13,7 @@ import math
 import os
 import re
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -51,7 +51,9 @@ class EvalConfig(SteeringConfig):
     """Temporal ensembling weight decay m."""
     envs_per_task: int = 2
     """Envs per task. A run's own evaluations use 1 (and one torch thread): with 2 the
-    policy's batches differ, and so can the last bits of its actions."""
+    policy's batches differ, and so can the last bits of its actions. A diffusion policy draws
+    its noise for the whole batch, so its episodes also depend on which envs share a batch
+    (--envs-per-task, --episodes, --tasks): compare its evaluations at the same settings."""
     num_workers: int = 2
     backend: Literal["process", "ray"] = "process"
     """Env workers: processes on this machine, or Ray actors (docs/ray.md)."""
@@ -98,6 +100,8 @@ class EvalConfig(SteeringConfig):
         if self.bid_weak is not None and "bid" not in self.steer:
             raise ConfigError("--bid-weak is used only with --steer bid")
         require_at_least(self, ("num_workers",), minimum=0)
+        if self.ray_address is not None and self.backend != "ray":
+            raise ConfigError("--ray-address is used only with --backend ray")
         if self.out is not None:
             check_output_dir(self.out)
 
@@ -148,6 +152,11 @@ def _executor_settings(cfg: EvalConfig, steering, recorded: dict) -> tuple[str, 
     """The executor and its settings: --steer's, else --executor (--n-exec: open loop),
     else what the checkpoint's run evaluated with (a fine-tune's k), else whole chunks open
     loop."""
+    if steering.executor and cfg.executor and cfg.executor != steering.executor:
+        raise ConfigError(
+            f"--executor {cfg.executor}: --steer {cfg.steer} runs the {steering.executor} "
+            "executor; drop one"
+        )
     executor = steering.executor or cfg.executor
     if cfg.n_exec is not None:
         if executor not in (None, "open_loop"):
@@ -217,6 +226,7 @@ def run_eval(cfg: EvalConfig) -> dict:
     policy = (
         ScriptedPolicy(cfg.env, cfg.expert_fixes) if cfg.expert else load_policy(cfg.checkpoint)
     )
+    cfg = _with_checkpoint_guidance(cfg, policy)
     env = cfg.env or policy.config.env
     trained_on = getattr(policy.config, "env", "")
     steering = plan_steering(cfg)
@@ -261,6 +271,20 @@ def run_eval(cfg: EvalConfig) -> dict:
     )
     _clear_eval_folder(out)  # only now: an evaluation that fails leaves the earlier one
     return write_report(results, out, _eval_meta(cfg, policy, env, executor, kwargs))
+
+
+def _with_checkpoint_guidance(cfg: EvalConfig, policy) -> EvalConfig:
+    """A diffusion policy trained with a self-guidance weight samples with it unless --steer
+    says sg: such an evaluation is an sg one, at the checkpoint's weight, and is named and
+    recorded so (it was labelled as the bare executor)."""
+    from chunkrl.steering.methods import parse_methods
+
+    weight = float((getattr(policy, "sampling", None) or {}).get("sg_weight", 0.0))
+    methods = parse_methods(cfg.steer)
+    if weight <= 0 or "sg" in methods:
+        return cfg
+    log.info("%s samples with self-guidance w = %g (its own setting)", cfg.checkpoint, weight)
+    return replace(cfg, steer="+".join(["sg", *methods]), sg_weight=weight)
 
 
 def _check_eval_folder(out: Path, overwrite: bool) -> None:

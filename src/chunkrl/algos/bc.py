@@ -225,6 +225,7 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
     config_cls = FAMILIES[p.family].config_cls
     fields = config_cls.__dataclass_fields__
     own = {k: v for k, v in p.family_settings().items() if k in fields}
+    _warn_unused_shared(p, fields)
     if "raw_obs_dim" in fields:
         own["raw_obs_dim"] = windows.obs.shape[1] // p.obs_frames()
     if "token_slices" in fields:  # one token per observation group of the suite
@@ -291,25 +292,25 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
         with run.clock.phase("eval"):
             return _evaluate_bc(policy, cfg, meta["env"], episodes, video)
 
-    t0 = time.perf_counter()
     probe = {"obs": windows.obs[:64], "actions": windows.actions[:64], "mask": windows.mask[:64]}
     policy.train()
+    timed = _UpdateRate()
     for step in range(start, cfg.optim.steps):
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg.optim)
-        with run.updating():
+        with run.updating(), timed:
             loss = _bc_update(policy, opt, windows, cfg, gens["batches"], run, step)
         loss_acc += loss
         done = step + 1
         run.bar.update()
         if done % cfg.log_every == 0:
-            sps = cfg.log_every / (time.perf_counter() - t0)
-            scalars = {"bc/loss": loss_acc / cfg.log_every, "perf/updates_per_s": sps}
+            scalars = {"bc/loss": loss_acc / cfg.log_every, "perf/updates_per_s": timed.rate()}
             run.log({**scalars, "bc/lr": opt.param_groups[0]["lr"]}, done)
-            run.log_time(done)
+            if done < cfg.optim.steps:  # the last step's split: `finish`, after the evaluation
+                run.log_time(done)
             run.bar.set_postfix(loss=f"{loss_acc / cfg.log_every:.4f}")
             curve.setdefault("loss", []).append([done, loss_acc / cfg.log_every])
-            t0, loss_acc = time.perf_counter(), 0.0
+            loss_acc = 0.0
         if cfg.eval.every and done % cfg.eval.every == 0 and done < cfg.optim.steps:
             curve["eval"].append(eval_point(run_eval(cfg.eval.episodes_during), done))
             run.log({"eval/success": curve["eval"][-1]["success"]}, done)
@@ -322,11 +323,51 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
             if run.halted(done):
                 return run.halt(done)
     results = run_eval(cfg.eval.episodes, cfg.eval.video) if cfg.eval.episodes > 0 else None
+    if results:  # the curve ends where TensorBoard's eval/success does
+        curve["eval"].append(eval_point(results, cfg.optim.steps))
     title = f"BC h={cfg.policy.chunk_size} on {cfg.dataset.name}, seed {cfg.run.seed}"
     meta_out = {"executor": cfg.eval.executor, "episodes_per_task": cfg.eval.episodes}
     meta_out["env"] = meta["env"]
     extra = {**data_info, "step": cfg.optim.steps, "executor": cfg.eval.executor}
     return run.finish(policy, extra, results, title, meta_out, curve, cfg.optim.steps)
+
+
+class _UpdateRate:
+    """Updates a second over the update steps since the last `rate()` (evaluations and
+    checkpoints between them do not count)."""
+
+    def __init__(self) -> None:
+        self.seconds, self.updates = 0.0, 0
+
+    def __enter__(self) -> None:
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc) -> None:
+        self.seconds += time.perf_counter() - self.t0
+        self.updates += 1
+
+    def rate(self) -> float:
+        rate = self.updates / max(self.seconds, 1e-9)
+        self.seconds, self.updates = 0.0, 0
+        return rate
+
+
+def _warn_unused_shared(p: BCPolicyConfig, fields) -> None:
+    """A shared `policy.*` setting the family has no field for (e.g. `--policy.loss` for
+    ACT, which brings its own), changed from its default, is not used: say so."""
+    defaults = BCPolicyConfig()
+    unused = [
+        k
+        for k, v in asdict(p).items()
+        if k not in _FAMILY_GROUPS and k not in fields and v != getattr(defaults, k)
+    ]
+    unused = [k for k in unused if k not in ("family", "obs_features", "task_heads")]
+    if unused:
+        log.warning(
+            "policy.%s not used: the %s family has no such setting",
+            ", policy.".join(unused),
+            p.family,
+        )
 
 
 def _bc_update(policy, opt, windows, cfg: BCConfig, gen, run, step: int) -> float:

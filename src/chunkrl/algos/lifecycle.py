@@ -107,6 +107,8 @@ class RunLifecycle:
         self.total, self.desc, self.unit, self.halt_at = total, desc, unit, halt_at
         self.tb = None
         self.bar = None
+        self.lock = None
+        """The run folder's lock (run_dir.py `_lock`), held from `start` to `close`."""
         self.writer = WriteBehind()
         """Checkpoints go to disk in the background: the trainer goes on while they are
         fsynced; `close` (every way a run ends) waits for them."""
@@ -123,7 +125,7 @@ class RunLifecycle:
         files beyond its config's paths that --run.overwrite keeps; `reads`: those of them the
         run reads (a resume checks their contents); `unread`: config path fields it does not
         read in this configuration (not checked)."""
-        start_run(self.cfg, inputs)
+        self.lock = start_run(self.cfg, inputs)
         self.input_digests = input_digests(self.cfg, reads, unread)
         self.unread = unread  # a run started by older code may have hashed them: not compared
         torch.set_num_threads(1)  # policy calls beside the env workers; updates: `updating`
@@ -145,8 +147,24 @@ class RunLifecycle:
                 f"--run.resume: {', '.join(changed)} changed since {self.dir} started "
                 "(its contents differ); resume with the same files, or --run.overwrite"
             )
+        with self.reading_state():
+            self.clock.restore(meta.get("clock") or {})  # older states: from the resume on
+        threads, now = meta.get("threads"), self.update_threads()
+        if threads is not None and threads != now:
+            log.warning(
+                "%s ran its updates on %s threads and resumes on %d: sums may add up in another "
+                "order, so the rest of the run can differ from an uninterrupted one in the last "
+                "bits (--run.num-threads %s repeats them)",
+                self.dir,
+                threads,
+                now,
+                threads,
+            )
         log.info("resumed %s from %s", self.dir, self.state_path)
         return meta, extra
+
+    def update_threads(self) -> int:
+        return self.rc.num_threads or usable_cores()
 
     @contextmanager
     def reading_state(self) -> Iterator[None]:
@@ -163,7 +181,9 @@ class RunLifecycle:
     def open_logs(self, step: int) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
-        self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=step or None)
+        # a resumed run drops what was logged after its checkpoint at `step`: the scalars of
+        # that step itself were logged before the checkpoint and are not logged again
+        self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=step + 1 if step else None)
         self.bar = tqdm(
             total=self.total,
             initial=step,
@@ -183,7 +203,7 @@ class RunLifecycle:
         same bits (tested; the mt10-500k preset reproduces exactly); larger batches, and the ACT
         transformer at any batch, split their reductions over threads and differ in the last
         bits (a different run of the same seed; `num_threads=1` reproduces one-thread runs)."""
-        threads = self.rc.num_threads or usable_cores()
+        threads = self.update_threads()
         with self.clock.phase("update"):
             torch.set_num_threads(threads)
             try:
@@ -231,7 +251,13 @@ class RunLifecycle:
         step = meta.get("step", meta.get("iteration"))  # BC updates, PPO iterations
         if not all(finite_parameters(m) for m in modules.values()):
             self.stop_non_finite("weights", f"checkpoint {step}")  # never written
-        meta = {**meta, "global_rng": rng_state(), "input_digests": self.input_digests}
+        meta = {
+            **meta,
+            "global_rng": rng_state(),
+            "input_digests": self.input_digests,
+            "threads": self.update_threads(),
+            "clock": self.clock.split(),
+        }
         w = self.writer
         save_training_state(self.state_path, modules, optimizers, generators, meta, extra, w)
         last = self.dir / "checkpoints" / "last.safetensors"
@@ -276,6 +302,9 @@ class RunLifecycle:
         if self.tb is not None:
             self.tb.close()
         self.writer.flush()  # the checkpoints handed over are on disk before the run returns
+        if self.lock is not None:
+            self.lock.close()
+            self.lock = None
 
 
 def usable_cores() -> int:

@@ -24,6 +24,7 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from chunkrl.algos.advantages import rollout_batch
 from chunkrl.algos.lifecycle import RunLifecycle, finite_output, resumed_curve
@@ -67,7 +68,10 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
                 if not p.scheduler.boundary(progress.iteration):
                     progress.restore = meta["collector"]
         run.open_logs(progress.env_steps)
-        with run.clock.phase("probe"), run.stops_on_non_finite("the throughput probe"):
+        # a resumed run's generators are where the checkpoint left them: the probe (an ACT in
+        # train mode draws dropout masks) must not move them
+        keep_rng = torch.random.fork_rng(devices=[], enabled=resumed is not None)
+        with run.clock.phase("probe"), run.stops_on_non_finite("the throughput probe"), keep_rng:
             # ~2 000 env steps, never more than a quarter of a short run's own budget
             progress.raw_sps = throughput_probe(p.venv, p.ac, k, min(2_000, cfg.ppo.steps // 4))
         halted = _train(cfg, run, p, inputs, evals, progress)

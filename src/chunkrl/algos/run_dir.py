@@ -3,11 +3,12 @@ config, save config.json."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import shutil
 from dataclasses import asdict, dataclass, fields, is_dataclass
 from pathlib import Path
-from typing import Literal
+from typing import IO, Literal
 
 from chunkrl.algos.training_state import latest_state
 from chunkrl.core import ConfigError, atomic_write_json, read_json
@@ -58,6 +59,8 @@ class RunConfig:
             raise ConfigError(f"run.backend must be 'process' or 'ray', got {self.backend!r}")
         if self.backend == "ray" and self.num_workers < 1:
             raise ConfigError("run.backend ray needs run.num_workers >= 1 (one Ray actor each)")
+        if not 0 <= self.seed < 2**63:  # what torch, numpy and Python's generators all take
+            raise ConfigError(f"run.seed must be in [0, 2**63), got {self.seed}")
 
 
 # config.json's record of the folder a run started in: its relative paths are relative to it
@@ -146,8 +149,29 @@ def check_deletable(run_dir: Path, config: dict, inputs: tuple = ()) -> None:
             )
 
 
-def start_run(cfg, inputs: tuple = ()) -> None:
-    """Prepare `cfg.run.run_dir` for a new or resumed run and write `config.json` into it."""
+LOCK = ".lock"
+
+
+def _lock(run_dir: Path) -> IO:
+    """An exclusive lock on the run folder, held until the returned file is closed (the run's
+    end): a second run into the folder (a --run.resume or --run.overwrite while it runs) stops
+    before it touches anything."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    f = open(run_dir / LOCK, "a")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise ConfigError(
+            f"another chunkrl run is writing into {run_dir}; wait for it to end, or pick "
+            "another --run.run-dir"
+        ) from None
+    return f
+
+
+def start_run(cfg, inputs: tuple = ()) -> IO:
+    """Prepare `cfg.run.run_dir` for a new or resumed run and write `config.json` into it;
+    the folder's lock (close it when the run ends)."""
     run_dir: Path = cfg.run.run_dir
     current = json.loads(json.dumps(asdict(cfg), default=str))
     check_output_dir(run_dir, "run_dir")
@@ -177,9 +201,10 @@ def start_run(cfg, inputs: tuple = ()) -> None:
                 f"--run.resume with a config that differs from {run_dir}/config.json in: "
                 f"{', '.join(changed)}"
             )
+        lock = _lock(run_dir)
         for tmp in (run_dir / "checkpoints").glob(".*.tmp"):  # a write a kill cut short
             tmp.unlink()
-    elif run_dir.exists() and any(run_dir.iterdir()):
+    elif run_dir.exists() and any(p.name != LOCK for p in run_dir.iterdir()):
         if not cfg.run.overwrite:
             if not _is_run_folder(run_dir):
                 raise ConfigError(
@@ -195,6 +220,17 @@ def start_run(cfg, inputs: tuple = ()) -> None:
                 f"run_dir {run_dir} exists; pass --run.resume to continue or --run.overwrite"
             )
         check_deletable(run_dir, current, inputs)
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / "config.json", {**current, WORKING_DIR: str(Path.cwd())})
+        lock = _lock(run_dir)
+        for old in run_dir.iterdir():  # all but the lock this run now holds
+            if old.is_dir() and not old.is_symlink():
+                shutil.rmtree(old)
+            elif old.name != LOCK:
+                old.unlink()
+    else:
+        lock = _lock(run_dir)
+    try:
+        atomic_write_json(run_dir / "config.json", {**current, WORKING_DIR: str(Path.cwd())})
+    except BaseException:
+        lock.close()
+        raise
+    return lock

@@ -28,6 +28,12 @@ class PhaseClock:
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
 
+    def restore(self, split: dict[str, float]) -> None:
+        """Go on from a checkpoint's `split()`: a resumed run's timing covers the whole run
+        (the time between the checkpoint and the kill is lost)."""
+        self.seconds = {k: float(v) for k, v in split.items() if k not in ("other", "total")}
+        self.started = time.perf_counter() - float(split.get("total", 0.0))
+
     def split(self) -> dict[str, float]:
         total = time.perf_counter() - self.started
         timed = sum(self.seconds.values())

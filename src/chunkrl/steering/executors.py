@@ -106,7 +106,11 @@ class TemporalEnsemble(Executor):
         # that the same as counting from the oldest prediction held (ACT's i = 0), but for a
         # short history under a large m, whose weights underflow: those count from there
         age = np.arange(h)[None]
-        w = np.exp(-self.m * (h - 1 - age)) * self.valid
+        exponent = np.broadcast_to(-self.m * (h - 1 - age), self.valid.shape)
+        if self.m < 0:  # newer predictions weigh more: from the newest held one, no overflow
+            newest = np.where(self.valid, exponent, -np.inf).max(1, keepdims=True)
+            exponent = exponent - np.where(np.isfinite(newest), newest, 0.0)
+        w = np.exp(exponent) * self.valid
         short = w.sum(1) < 1e-12
         if short.any():
             oldest = np.where(self.valid, age, -1).max(1, keepdims=True)
