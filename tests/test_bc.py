@@ -78,12 +78,13 @@ def test_a_resumed_runs_logs_and_timing_cover_the_whole_run(mt10_demos, tmp_path
     import json
 
     train_bc(_cfg(mt10_demos, tmp_path / "a", steps=200))
-    train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200), halt_at=100)
+    train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200), halt_at=150)
     before = load_tensors(tmp_path / "b/checkpoints/last_state.safetensors")[1]["clock"]
     train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200, resume=True))
     steps = [_tb_steps(tmp_path / d / "tb", "bc/loss") for d in "ab"]
     assert steps[0] == steps[1] == [50, 100, 150, 200]
     timing = json.loads((tmp_path / "b" / "timing.json").read_text())
+    # 150 updates before the halt, 50 after: the resumed part alone would be a third of them
     assert timing["update"] > before["update"] > 0 and timing["total"] > before["total"]
 
 

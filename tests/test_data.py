@@ -305,7 +305,9 @@ def test_a_killed_collect_resumes_to_the_demos_an_uninterrupted_one_writes(tmp_p
     monkeypatch.setattr(collect, "_attempt", real)
     with pytest.raises(ConfigError, match="was interrupted .* pass --resume"):
         collect_demos(replace(cfg, out=out))
-    with pytest.raises(ConfigError, match="other settings .*: action_noise, seed$"):
+    with pytest.raises(
+        ConfigError, match=r"other settings .*: action_noise \(it had 0.1\), seed \(it had 0\)$"
+    ):
         collect_demos(replace(cfg, out=out, resume=True, seed=7, action_noise=0.2))
     collect_demos(replace(cfg, out=out, resume=True))
     resumed, _ = read_episodes(out)
@@ -412,6 +414,29 @@ def test_a_single_task_collect_gives_the_same_demos_on_any_worker_count(tmp_path
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x.executed_actions, y.executed_actions)
         np.testing.assert_array_equal(x.obs, y.obs)
+
+
+def test_a_dataset_read_for_another_suite_stays_a_config_error(mt10_demos):
+    """The reader's catch-all for damaged files must not relabel a user's mistake as one."""
+    from chunkrl.core import ConfigError
+
+    with pytest.raises(ConfigError, match="collected on metaworld/mt10") as err:
+        read_episodes(mt10_demos, env="pusht/pusht")
+    assert "corrupt" not in str(err.value)
+
+
+def test_a_filesystem_without_locks_runs_unlocked(tmp_path, monkeypatch, caplog):
+    import errno
+    import fcntl
+
+    from chunkrl.core.io import lock_folder
+
+    def no_locks(*args):
+        raise OSError(errno.ENOSYS, "Function not implemented")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    lock_folder(tmp_path / "f", "busy").close()
+    assert "takes no locks" in caplog.text
 
 
 def test_collect_if_missing_collects_once(tmp_path):

@@ -442,3 +442,21 @@ def test_diffusion_trains_and_evaluates_on_metaworld(mt10_demos, tmp_path):
         perturb=1.0,
     )
     assert res[0].length == 5 and res[0].queries == 5
+
+
+def test_bid_reads_both_policies_samples_in_the_policys_units_and_reseeds_both():
+    """A weak checkpoint of other demos normalises actions differently: its samples are
+    compared in the policy's units. `evaluate` reseeds the policy with its seed base and the
+    weak one from its start, so an evaluation repeats."""
+    policy, weak = _dp(seed=0), _dp(seed=1)
+    weak.normalizer.act_mean.fill_(3.0)
+    weak.normalizer.act_std.fill_(0.5)
+    source = BIDSource(policy, weak, samples=3)
+    obs = np.random.default_rng(0).standard_normal((2, 12)).astype(np.float32)
+    weak.reseed(0)
+    want = policy.normalizer.normalize_actions(torch.as_tensor(weak.predict(np.repeat(obs, 3, 0))))
+    weak.reseed(0)
+    torch.testing.assert_close(source._samples(weak, obs), want.view(2, 3, 8, 2))
+    source.reseed(7)
+    for p, seed in ((policy, 7), (weak, 0)):
+        assert torch.equal(p.generator.get_state(), torch.Generator().manual_seed(seed).get_state())

@@ -60,11 +60,14 @@ def test_temporal_ensemble_of_equal_predictions_is_that_prediction_for_any_m():
 def test_temporal_ensemble_with_a_large_negative_m_stays_finite():
     """m < 0 weighs newer predictions more (LeRobot allows it); exp(-m i) overflowed to inf
     and the ensemble sent NaN actions to the simulator."""
-    ex = TemporalEnsemble(1, chunk_size=20, action_dim=1, m=-200.0)
-    for step in range(8):
-        ex.update(np.array([0]), np.full((1, 20, 1), float(step)))
-        assert ex.plan()[0][0, 0, 0] == pytest.approx(step)  # all weight on the newest
-        ex.advance(np.array([1]))
+    ex = TemporalEnsemble(2, chunk_size=20, action_dim=1, m=-200.0)
+    with np.errstate(over="raise", invalid="raise"):  # not even env 1, which holds nothing
+        for step in range(8):
+            ex.update(np.array([0]), np.full((1, 20, 1), float(step)))
+            plan = ex.plan()[0]
+            assert plan[0, 0, 0] == pytest.approx(step)  # all weight on the newest
+            assert np.isfinite(plan).all()
+            ex.advance(np.array([1, 0]))
 
 
 def test_make_executor_errors():

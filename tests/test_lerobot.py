@@ -427,6 +427,36 @@ def test_inconsistent_episode_rows_and_columns_are_refused(
         read_lerobot(folder)
 
 
+def test_frames_no_episode_claims_are_refused_when_the_totals_agree(exported, tmp_path):
+    folder = _copy(exported, tmp_path / "unclaimed")
+    _rewrite(folder / EPISODES_FILE, _drop_episode_row)
+    info = json.loads((folder / "meta/info.json").read_text())
+    lost = read_lerobot(exported)[0][4].length
+    info["total_episodes"], info["total_frames"] = 19, info["total_frames"] - lost
+    (folder / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=f"data files hold {info['total_frames'] + lost} frames"):
+        read_lerobot(folder)
+
+
+def test_a_killed_writers_temp_files_are_removed_and_a_moved_dataset_put_back(tmp_path):
+    import os
+    import subprocess
+
+    from chunkrl.core.io import remove_stale_temps
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()  # its pid names no live process
+    out = tmp_path / "lr"
+    stale = tmp_path / f".lr.{dead.pid}.abc.tmp"  # a temp folder whose writer is gone
+    (stale / "dataset" / "meta").mkdir(parents=True)
+    remove_stale_temps(out)
+    assert (out / "meta").is_dir() and not stale.exists()  # the moved-aside dataset is back
+    mine = tmp_path / f".lr.{os.getpid()}.x.tmp"  # a live writer's: kept
+    mine.write_text("")
+    remove_stale_temps(out)
+    assert mine.exists()
+
+
 def test_other_writers_list_kinds_and_one_value_lists_read_the_same(exported, tmp_path):
     """Polars writes large_list columns; some writers store a scalar feature as [x]."""
     import pyarrow as pa

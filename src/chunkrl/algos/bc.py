@@ -268,6 +268,15 @@ def train_bc(cfg: BCConfig, halt_at: int | None = None) -> dict:
     pcfg = _policy_config(cfg, windows, meta)
     run = RunLifecycle(cfg, cfg.optim.steps, "bc", halt_at=halt_at)
     run.start()
+    try:
+        return _train(cfg, run, pcfg, windows, episodes, meta)
+    except BaseException:
+        run.close()  # logs flushed, the folder's lock let go; the last checkpoint stays
+        raise
+
+
+def _train(cfg: BCConfig, run: RunLifecycle, pcfg, windows, episodes, meta) -> dict:
+    """The run itself, from a started `run`: updates, evaluations, checkpoints, the end."""
     policy = FAMILIES[cfg.policy.family](pcfg)  # after seeding: weights follow the seed
     policy.normalizer.fit(windows.obs, windows.actions[windows.mask])
     opt = adamw(policy.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)

@@ -126,7 +126,11 @@ class RunLifecycle:
         run reads (a resume checks their contents); `unread`: config path fields it does not
         read in this configuration (not checked)."""
         self.lock = start_run(self.cfg, inputs)
-        self.input_digests = input_digests(self.cfg, reads, unread)
+        try:
+            self.input_digests = input_digests(self.cfg, reads, unread)
+        except BaseException:
+            self.close()
+            raise
         self.unread = unread  # a run started by older code may have hashed them: not compared
         torch.set_num_threads(1)  # policy calls beside the env workers; updates: `updating`
         seed_everything(self.rc.seed)

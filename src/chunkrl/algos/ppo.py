@@ -54,9 +54,10 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
     demos = (inputs.demos_path,) if inputs.demos_path else ()  # e.g. the init's demos
     reads = demos if cfg.bc.enabled or cfg.starts.demo_starts > 0 else ()
     run.start(inputs=demos, reads=reads, unread=() if reads else ("bc.demos",))
-    p = build_parts(cfg, inputs, k)
-    evals = _Evaluations(cfg, inputs)
+    p = evals = None
     try:
+        p = build_parts(cfg, inputs, k)
+        evals = _Evaluations(cfg, inputs)
         progress = _Progress()
         resumed = run.resume({"policy": p.ac}, {"opt": p.opt}, p.gens)
         if resumed is not None:
@@ -83,8 +84,10 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
         run.close()  # logs flushed; the last checkpoint on disk is the last good state
         raise
     finally:
-        p.venv.close()
-        evals.close()
+        if p is not None:
+            p.venv.close()
+        if evals is not None:
+            evals.close()
     ratio = float(np.median(progress.sim_ratios)) if progress.sim_ratios else None
     return {
         **out,

@@ -3,7 +3,6 @@ config, save config.json."""
 
 from __future__ import annotations
 
-import fcntl
 import json
 import shutil
 from dataclasses import asdict, dataclass, fields, is_dataclass
@@ -12,6 +11,7 @@ from typing import IO, Literal
 
 from chunkrl.algos.training_state import latest_state
 from chunkrl.core import ConfigError, atomic_write_json, read_json
+from chunkrl.core.io import LOCK, lock_folder
 from chunkrl.core.validation import as_paths, check_output_dir, require_at_least
 
 
@@ -149,24 +149,12 @@ def check_deletable(run_dir: Path, config: dict, inputs: tuple = ()) -> None:
             )
 
 
-LOCK = ".lock"
-
-
 def _lock(run_dir: Path) -> IO:
-    """An exclusive lock on the run folder, held until the returned file is closed (the run's
-    end): a second run into the folder (a --run.resume or --run.overwrite while it runs) stops
-    before it touches anything."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    f = open(run_dir / LOCK, "a")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.close()
-        raise ConfigError(
-            f"another chunkrl run is writing into {run_dir}; wait for it to end, or pick "
-            "another --run.run-dir"
-        ) from None
-    return f
+    """The run folder's lock, held until the returned file is closed (the run's end): a second
+    run into the folder (a --run.resume or --run.overwrite while it runs) stops before it
+    touches anything."""
+    busy = f"another chunkrl run is writing into {run_dir}; wait for it to end, or pick another "
+    return lock_folder(run_dir, busy + "--run.run-dir")
 
 
 def start_run(cfg, inputs: tuple = ()) -> IO:

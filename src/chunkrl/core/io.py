@@ -3,19 +3,26 @@ Tensors go to safetensors files with JSON metadata inside them; never pickle."""
 
 from __future__ import annotations
 
+import errno
+import fcntl
+import glob
 import json
+import logging
 import math
 import os
+import shutil
 import tempfile
 import threading
 from collections import deque
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any
 
-from chunkrl.core.errors import CheckpointError
+from chunkrl.core.errors import CheckpointError, ConfigError
 
 if TYPE_CHECKING:
     import torch
+
+log = logging.getLogger(__name__)
 
 # mkstemp makes 0600 files; written files get the mode open() would give them. os.umask can
 # only read the mask by setting it, which could race other threads: Linux shows it in
@@ -36,12 +43,13 @@ def _umask() -> int:
 
 
 def temp_beside(path: str | os.PathLike, folder: bool = False) -> Path:
-    """A new, empty file (or `folder`) of its own beside `path` (`.<name>.<random>.tmp`, the
-    mode open() or mkdir would give), for a writer that renames it over `path` when done: two
-    writers of one path never share a temp file."""
+    """A new, empty file (or `folder`) of its own beside `path`, `.<name>.<pid>.<random>.tmp`
+    with the mode open() or mkdir would give, for a writer that renames it over `path` when
+    done: two writers of one path never share a temp file, and what a killed writer left is
+    recognised by its pid (`remove_stale_temps`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    prefix, where = f".{path.name}.", path.parent
+    prefix, where = f".{path.name}.{os.getpid()}.", path.parent
     if folder:
         tmp = tempfile.mkdtemp(dir=where, prefix=prefix, suffix=".tmp")
         os.chmod(tmp, 0o777 & ~_umask())
@@ -55,6 +63,60 @@ def temp_beside(path: str | os.PathLike, folder: bool = False) -> Path:
     return Path(tmp)
 
 
+def remove_stale_temps(path: str | os.PathLike) -> None:
+    """What writers of `path` that were killed left beside it (`temp_beside`'s names, their
+    process gone): removed, except that a folder holding the `dataset` a replace had moved
+    aside goes back to `path` when nothing took its place."""
+    path = Path(path)
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        pid = tmp.name[len(path.name) + 2 :].partition(".")[0]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        if (tmp / "dataset").is_dir() and not path.exists():
+            os.replace(tmp / "dataset", path)
+            log.warning("%s: put back the dataset an interrupted replace had moved aside", path)
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+LOCK = ".lock"
+
+
+def lock_folder(folder: Path, busy: str) -> IO:
+    """An exclusive lock on `folder` (its `.lock` file), held until the returned file is
+    closed; forked workers share it, so it holds until the last of them is gone. `busy`: the
+    one-line error when another process holds it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    f = open(folder / LOCK, "a")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise ConfigError(busy) from None
+    except OSError as e:
+        if e.errno not in _NO_LOCKS:
+            f.close()
+            raise
+        log.warning("%s: this filesystem takes no locks (%s); going on unlocked", folder, e)
+    return f
+
+
+# what flock raises on a filesystem without locks (Lustre without -o flock, some FUSE mounts)
+_NO_LOCKS = {errno.ENOSYS, errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP}
+
+
 def fsync_tree(path: str | os.PathLike) -> None:
     """Flush a written file, or every file and folder under a written folder, to disk (before
     the rename that publishes it, so a crash cannot leave a renamed but empty dataset)."""
@@ -64,6 +126,9 @@ def fsync_tree(path: str | os.PathLike) -> None:
         fd = os.open(p, os.O_RDONLY)
         try:
             os.fsync(fd)
+        except OSError as e:  # some filesystems cannot fsync a folder: its files still are
+            if not p.is_dir() or e.errno not in (errno.EINVAL, errno.EBADF, *_NO_LOCKS):
+                raise
         finally:
             os.close(fd)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import fcntl
 import logging
 import multiprocessing as mp
 import os
@@ -16,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from chunkrl.core.errors import ConfigError, DatasetError
-from chunkrl.core.io import atomic_write_json, read_json
+from chunkrl.core.io import LOCK, atomic_write_json, lock_folder, read_json
 from chunkrl.core.seeding import EVAL_SEED_BASE
 from chunkrl.core.validation import as_paths, check_output_file, require_at_least
 from chunkrl.data.episodes import Episode
@@ -245,9 +244,9 @@ def _open_partial(cfg: CollectConfig, max_steps: int, shards: int):
         changed = sorted(k for k in settings if saved.get(k) != settings[k])
         if changed:
             lock.close()
+            was = ", ".join(f"{k} (it had {saved.get(k)!r})" for k in changed)
             raise ConfigError(
-                f"--resume with other settings than the interrupted collect into {cfg.out}: "
-                f"{', '.join(changed)}"
+                f"--resume with other settings than the interrupted collect into {cfg.out}: {was}"
             )
         log.info("resuming the collect into %s from %s", cfg.out, partial)
         return partial, int(saved["shards"]), lock
@@ -260,20 +259,9 @@ def _open_partial(cfg: CollectConfig, max_steps: int, shards: int):
     return partial, shards, lock
 
 
-LOCK = ".lock"
-
-
 def _lock(partial: Path):
-    """An exclusive lock on the partial folder (forked workers share it: it holds until the
-    last of them is gone), so two collects never write into one folder."""
-    partial.mkdir(parents=True, exist_ok=True)
-    f = open(partial / LOCK, "a")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.close()
-        raise ConfigError(f"another collect is writing into {partial}; wait for it") from None
-    return f
+    """The partial folder's lock, so two collects never write into one folder."""
+    return lock_folder(partial, f"another collect is writing into {partial}; wait for it")
 
 
 def _done_dir(partial: Path) -> Path:
@@ -329,6 +317,16 @@ def collect_demos(cfg: CollectConfig) -> dict:
     max_steps = cfg.max_steps or suite.demo_max_steps or suite.max_episode_steps
     # one job per task; a single-task suite splits its task into `shards` jobs
     shards = cfg.shards if len(suite.tasks) == 1 else 1
+    if len(suite.tasks) == 1 and cfg.num_workers > shards:
+        log.warning(
+            "collect %s: --shards %d keeps %d of the --num-workers %d busy; --shards %d "
+            "uses them all (and collects other demos: the shards fix the seeds)",
+            cfg.env,
+            shards,
+            shards,
+            cfg.num_workers,
+            cfg.num_workers,
+        )
     partial, shards, lock = _open_partial(cfg, max_steps, shards)
     with lock:
         return _collect(cfg, suite, max_steps, _jobs(cfg, suite.tasks, max_steps, shards, partial))

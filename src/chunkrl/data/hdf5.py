@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from chunkrl.core.errors import ConfigError, DatasetError, EnvError
-from chunkrl.core.io import fsync_tree, temp_beside
+from chunkrl.core.errors import ChunkRLError, ConfigError, DatasetError, EnvError
+from chunkrl.core.io import fsync_tree, remove_stale_temps, temp_beside
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 
 log = logging.getLogger(__name__)
@@ -48,6 +48,7 @@ def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: d
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(path)
     tmp = temp_beside(path)
     try:
         with h5py.File(tmp, "w") as f:
@@ -188,7 +189,7 @@ def read_episodes(
 def _read_hdf5(path, env: str | None) -> tuple[list[Episode], dict[str, Any]]:
     try:
         return _read_hdf5_file(path, env)
-    except DatasetError:
+    except ChunkRLError:  # the file's own errors, and a suite it was not collected on
         raise
     except (KeyError, OSError, RuntimeError, TypeError, ValueError) as e:
         # a damaged object header or link table (h5py raises these outside a demo's arrays)

@@ -44,7 +44,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from chunkrl.core.errors import ConfigError, DatasetError
-from chunkrl.core.io import fsync_tree, temp_beside
+from chunkrl.core.io import fsync_tree, remove_stale_temps, temp_beside
 from chunkrl.core.validation import as_paths, check_output_file, check_output_folder
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 from chunkrl.data.hdf5 import (
@@ -116,6 +116,7 @@ def write_lerobot(
     lengths = [e.length for e in episodes]
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     file_numbers = _file_numbers(lengths, sum(v[0].nbytes for v in cols.values()))
+    remove_stale_temps(path)
     tmp = temp_beside(path, folder=True)  # its own: exports to one path never share one
     try:
         _write_data_files(tmp, cols, features, offsets, file_numbers)

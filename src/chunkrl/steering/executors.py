@@ -108,14 +108,15 @@ class TemporalEnsemble(Executor):
         age = np.arange(h)[None]
         exponent = np.broadcast_to(-self.m * (h - 1 - age), self.valid.shape)
         if self.m < 0:  # newer predictions weigh more: from the newest held one, no overflow
-            newest = np.where(self.valid, exponent, -np.inf).max(1, keepdims=True)
-            exponent = exponent - np.where(np.isfinite(newest), newest, 0.0)
+            held = np.where(self.valid, exponent, -np.inf)  # an env holding none: all zero
+            newest = held.max(1, keepdims=True)
+            exponent = held - np.where(np.isfinite(newest), newest, 0.0)
         w = np.exp(exponent) * self.valid
         short = w.sum(1) < 1e-12
-        if short.any():
-            oldest = np.where(self.valid, age, -1).max(1, keepdims=True)
-            held = np.exp(-self.m * np.clip(oldest - age, 0, None)) * self.valid
-            w[short] = held[short]
+        if short.any():  # only those rows: the others' weights could overflow here
+            valid = self.valid[short]
+            oldest = np.where(valid, age, -1).max(1, keepdims=True)
+            w[short] = np.exp(-self.m * np.clip(oldest - age, 0, None)) * valid
         w = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
         action = (current * w[..., None]).sum(1)
         out = np.zeros((self.num_envs, h, self.action_dim), np.float32)
