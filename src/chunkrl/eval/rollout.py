@@ -101,16 +101,7 @@ def evaluate(
         _check_obs_size(policy, venv, env_name)
         ex = _executor(policy, executor, executor_kwargs, venv.num_envs)
         book = _Episodes(venv, ex, envs_per_task, episodes_per_task, seed_base, video_episodes)
-        if hasattr(chunk_source, "reseed"):  # BID: the policy and its weak one
-            chunk_source.reseed(seed_base)
-        elif hasattr(policy, "reseed"):
-            policy.reseed(seed_base)
-        counter = chunk_source if hasattr(chunk_source, "evaluations") else policy
-        if chunk_source is None:
-
-            def chunk_source(obs, ids, ex):
-                return policy.predict(obs, deterministic=deterministic)
-
+        chunk_source, counter = _seeded_source(policy, chunk_source, seed_base, deterministic)
         bar = tqdm(
             total=len(tasks) * episodes_per_task,
             desc=f"eval {env_name}",
@@ -128,6 +119,23 @@ def evaluate(
     order = {t: j for j, t in enumerate(tasks)}
     results.sort(key=lambda r: (order[r.task], r.seed))
     return results
+
+
+def _seeded_source(policy, chunk_source, seed_base: int, deterministic: bool):
+    """(where chunks come from, what counts their network evaluations), reseeded with
+    `seed_base`: a `chunk_source` with `reseed` (BID: the policy and its weak one), else the
+    policy."""
+    if hasattr(chunk_source, "reseed"):
+        chunk_source.reseed(seed_base)
+    elif hasattr(policy, "reseed"):
+        policy.reseed(seed_base)
+    counter = chunk_source if hasattr(chunk_source, "evaluations") else policy
+    if chunk_source is None:
+
+        def chunk_source(obs, ids, ex):
+            return policy.predict(obs, deterministic=deterministic)
+
+    return chunk_source, counter
 
 
 def _run_episodes(venv, ex, book, chunk_source, counter, bar) -> list[EpisodeResult]:
