@@ -324,3 +324,22 @@ def test_act_refuses_task_heads_and_a_negative_kl_weight():
     for bad in (-1.0, float("nan")):
         with pytest.raises(ConfigError, match="policy.kl_weight must be >= 0"):
             _act(kl_weight=bad)
+
+
+def test_an_act_trained_whole_by_ppo_runs_without_dropout():
+    """Two dropout masks (collection, update) made PPO's ratio noise before any step: clip
+    fraction 1.0 for an ACT with `trainable all`. The family now runs as at inference."""
+    from chunkrl.algos.ppo_update import ppo_losses
+    from chunkrl.policies import GaussianChunkHead
+
+    act = _act(dropout=0.5)
+    ac = ActorCritic(act, init_log_std=-4.0, trainable="all").train()
+    assert ac.value_head.training and not act.training
+    obs = torch.randn(16, 51)
+    with torch.no_grad():
+        dist = ac.distribution(obs, 5)
+        chunks = dist.sample()
+        logp, values = GaussianChunkHead.log_prob(dist, chunks), ac.value(obs)
+    out = ppo_losses(ac, obs, chunks, logp, values, torch.randn(16), values, 0.2, None)
+    assert out["clipfrac"] == 0.0 and abs(out["approx_kl"]) < 1e-6
+    assert any(p.requires_grad for p in act.parameters())  # still trained, just no dropout

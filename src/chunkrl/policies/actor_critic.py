@@ -108,9 +108,12 @@ class ActorCritic(nn.Module):
         }
 
     def train(self, mode: bool = True) -> ActorCritic:
+        """Heads in `mode`; the family always as at inference (no dropout), trained or frozen:
+        PPO's likelihood ratio compares the policy's log-probs at collection and at update, and
+        two dropout masks made it noise from the first step (an ACT trained whole: clip fraction
+        1.0 before any update)."""
         super().train(mode)
-        if self.trainable != "all":
-            self.policy.eval()  # frozen: it runs as at inference (no dropout) while heads train
+        self.policy.eval()
         return self
 
     def frozen_output(self, obs: torch.Tensor) -> torch.Tensor | None:
