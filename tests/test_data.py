@@ -439,6 +439,17 @@ def test_a_filesystem_without_locks_runs_unlocked(tmp_path, monkeypatch, caplog)
     assert "takes no locks" in caplog.text
 
 
+def test_collect_seeds_stay_below_the_evaluation_seeds_with_shards(tmp_path):
+    """Shard 0 of 2 tries seeds seed, seed + 2, ...: 3 episodes x 4 attempts reach seed + 22."""
+    from chunkrl.core import ConfigError
+    from chunkrl.data.collect import CollectConfig
+
+    cfg = dict(env="pusht/pusht", out=tmp_path / "d.h5", episodes_per_task=5, shards=2)
+    CollectConfig(**cfg, seed=999_977).validate()  # up to 999 999
+    with pytest.raises(ConfigError, match="seed range up to 1000001 overlaps evaluation seeds"):
+        CollectConfig(**cfg, seed=999_979).validate()
+
+
 def test_collect_if_missing_collects_once(tmp_path):
     from chunkrl.data.collect import collect_if_missing
 

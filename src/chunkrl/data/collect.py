@@ -64,6 +64,13 @@ class CollectConfig:
     """Continue an interrupted collect into `out` (the same flags; the demos it had are kept
     in `.<out name>.partial/` beside it)."""
 
+    def _last_goal_seed(self) -> int:
+        """The highest goal seed any attempt can draw: shard w of s (a single-task suite) tries
+        seeds `seed + w + s j`, up to `factor * quota_w` of them."""
+        n, s, f = self.episodes_per_task, self.shards, self.max_attempts_factor
+        quotas = [n // s + (w < n % s) for w in range(s)]
+        return max(self.seed + w + s * (f * q - 1) for w, q in enumerate(quotas) if q)
+
     def validate(self) -> None:
         as_paths(self, ("out",))
         if self.episodes_per_task < 1:
@@ -79,8 +86,7 @@ class CollectConfig:
         require_at_least(self, ("shards",))
         if not 0.0 <= self.action_noise <= 1.0:
             raise ConfigError(f"action_noise must be in [0, 1], got {self.action_noise}")
-        last = self.seed + self.max_attempts_factor * self.episodes_per_task
-        if last >= EVAL_SEED_BASE:
+        if (last := self._last_goal_seed()) >= EVAL_SEED_BASE:
             raise ConfigError(
                 f"seed range up to {last} overlaps evaluation seeds (>= {EVAL_SEED_BASE})"
             )

@@ -2,7 +2,8 @@
 
 Suite `pusht/pusht`: one task, 300-step episodes, 10 Hz control. Observation (22-d):
 agent position (0:2), block position (2:4), block angle as cos, sin (4:6; the raw angle jumps
-at 2 pi), and the block's 8 keypoints (6:22) as diffusion_policy's low-dim Push-T uses.
+at 2 pi), and the 8 corners of the block's T polygon (6:22; diffusion_policy's low-dim Push-T
+samples 9 keypoints instead).
 Positions are pixels of the 512 x 512 arena. Action: the agent's target position, clipped to
 [0, 512]^2 (a PD controller moves the agent there).
 
