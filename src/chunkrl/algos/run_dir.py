@@ -153,8 +153,11 @@ def _lock(run_dir: Path) -> IO:
     """The run folder's lock, held until the returned file is closed (the run's end): a second
     run into the folder (a --run.resume or --run.overwrite while it runs) stops before it
     touches anything."""
-    busy = f"another chunkrl run is writing into {run_dir}; wait for it to end, or pick another "
-    return lock_folder(run_dir, busy + "--run.run-dir")
+    return lock_folder(
+        run_dir,
+        f"another chunkrl run is writing into {run_dir}; wait for it to end, or pick another "
+        "--run.run-dir",
+    )
 
 
 def start_run(cfg, inputs: tuple = ()) -> IO:
