@@ -25,9 +25,9 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from chunkrl.algos.run_dir import path_fields, start_run
+from chunkrl.algos.tensorboard_log import TensorBoardLog
 from chunkrl.algos.timing import PhaseClock
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
@@ -41,6 +41,7 @@ from chunkrl.core import (
     seed_everything,
     set_rng_state,
 )
+from chunkrl.core.progress import ProgressBar
 from chunkrl.eval import write_report
 from chunkrl.eval.report import plot_learning_curve, plot_loss_curve
 from chunkrl.policies import save_policy
@@ -183,12 +184,10 @@ class RunLifecycle:
             ) from None
 
     def open_logs(self, step: int) -> None:
-        from torch.utils.tensorboard import SummaryWriter
-
         # a resumed run drops what was logged after its checkpoint at `step`: the scalars of
         # that step itself were logged before the checkpoint and are not logged again
-        self.tb = SummaryWriter(str(self.dir / "tb"), purge_step=step + 1 if step else None)
-        self.bar = tqdm(
+        self.tb = TensorBoardLog(self.dir / "tb", purge_step=step + 1 if step else None)
+        self.bar = ProgressBar(
             total=self.total,
             initial=step,
             desc=self.desc,
@@ -199,6 +198,7 @@ class RunLifecycle:
     def log(self, scalars: dict[str, float], step: int) -> None:
         for name, value in scalars.items():
             self.tb.add_scalar(name, value, step)
+        self.tb.flush()
 
     @contextmanager
     def updating(self) -> Iterator[None]:

@@ -31,4 +31,5 @@ class NonFiniteError(TrainingError):
 
 
 class WorkerDiedError(EnvError):
-    """An env worker process died (killed, crashed); the run stops, its checkpoint is kept."""
+    """A worker process (envs, or a collect's jobs) died (killed, crashed); a run stops with
+    its checkpoint kept."""

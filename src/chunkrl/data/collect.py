@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import os
 import shutil
-import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from chunkrl.core.errors import ConfigError, DatasetError
 from chunkrl.core.io import LOCK, atomic_write_json, lock_folder, read_json
+from chunkrl.core.jobs import run_jobs
+from chunkrl.core.progress import ProgressBar
 from chunkrl.core.seeding import EVAL_SEED_BASE
 from chunkrl.core.validation import as_paths, check_output_file, require_at_least
 from chunkrl.data.episodes import Episode
@@ -281,12 +280,6 @@ def _remove_partial(partial: Path) -> None:
     shutil.rmtree(_done_dir(partial))
 
 
-def _ignore_interrupts() -> None:
-    """In a collecting worker: Ctrl-C is the parent's to handle (one line, not a traceback
-    per worker)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def _jobs(cfg: CollectConfig, tasks, max_steps: int, shards: int, partial: Path) -> list[_Job]:
     n, f = cfg.episodes_per_task, cfg.max_attempts_factor
     quota = [n // shards + (w < n % shards) for w in range(shards)]
@@ -342,17 +335,12 @@ def _collect(cfg: CollectConfig, suite, max_steps: int, jobs: list[_Job]) -> dic
     """The jobs in the worker pool (or here), then the dataset from their demos."""
     partial = jobs[0].partial
     t0 = time.perf_counter()
-    results = []
     unit = "shard" if len(jobs) > len(suite.tasks) else "task"  # one task split per worker
-    bar = tqdm(total=len(jobs), desc=f"collect {cfg.env}", unit=unit)
+    bar = ProgressBar(total=len(jobs), desc=f"collect {cfg.env}", unit=unit)
     if cfg.num_workers > 0 and len(jobs) > 1:
-        with mp.get_context("fork").Pool(
-            min(cfg.num_workers, len(jobs)), initializer=_ignore_interrupts
-        ) as pool:
-            for r in pool.imap(_collect_task, jobs):
-                results.append(r)
-                bar.update()
+        results = run_jobs(_collect_task, jobs, cfg.num_workers, on_done=bar.update)
     else:
+        results = []
         for job in jobs:
             results.append(_collect_task(job))
             bar.update()

@@ -22,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from chunkrl.core.errors import EnvError, WorkerDiedError
+from chunkrl.core.jobs import exit_status
 from chunkrl.envs.chunked import discounted_sum
 
 log = logging.getLogger(__name__)
@@ -371,18 +372,7 @@ class _ProcessGroups:
         """The one-line error for a worker that vanished (killed, out of memory, crashed)."""
         self._broken = True
         p = self._procs[g]
-        p.join(timeout=1)  # its pipe closes a moment before it can be reaped
-        code = p.exitcode
-        if code is None:
-            how = "its pipe closed"
-        elif code < 0:
-            try:
-                how = signal.Signals(-code).name
-            except ValueError:
-                how = f"signal {-code}"
-        else:
-            how = f"exit code {code}"
-        return WorkerDiedError(f"vector env worker {g} (pid {p.pid}) died ({how})")
+        return WorkerDiedError(f"vector env worker {g} (pid {p.pid}) died ({exit_status(p)})")
 
     def close(self) -> None:
         for conn, p in zip(self._conns, self._procs):

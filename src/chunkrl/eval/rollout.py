@@ -11,9 +11,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from tqdm import tqdm
 
 from chunkrl.core.errors import EnvError, NonFiniteError
+from chunkrl.core.progress import ProgressBar
 from chunkrl.core.seeding import EVAL_SEED_BASE, torch_threads
 from chunkrl.envs import ChunkVecEnv, get_suite, task_env_fns
 from chunkrl.experts import ScriptedPolicy
@@ -102,7 +102,7 @@ def evaluate(
         ex = _executor(policy, executor, executor_kwargs, venv.num_envs)
         book = _Episodes(venv, ex, envs_per_task, episodes_per_task, seed_base, video_episodes)
         chunk_source, counter = _seeded_source(policy, chunk_source, seed_base, deterministic)
-        bar = tqdm(
+        bar = ProgressBar(
             total=len(tasks) * episodes_per_task,
             desc=f"eval {env_name}",
             unit="ep",
