@@ -1,4 +1,6 @@
 import json
+import os
+import re
 
 import h5py
 import numpy as np
@@ -609,3 +611,34 @@ def test_bc_on_a_dataset_of_an_unknown_suite_names_the_file_and_field(tmp_path):
     cfg = BCConfig(dataset=path, run=RunConfig(run_dir=tmp_path / "run", progress=False))
     with pytest.raises(DatasetError, match=f"^dataset {path}: env_args.env 'robosuite/Lift' is"):
         train_bc(cfg)
+
+
+def test_a_collect_worker_that_dies_is_one_line_that_says_how_to_resume(
+    tmp_path, monkeypatch, capsys
+):
+    """A worker killed (SIGKILL: out of memory, say) mid-collect: one line naming it, and the
+    demos saved so far are what `--resume` starts from."""
+    import signal
+
+    from chunkrl.cli import main
+    from chunkrl.data import collect
+
+    monkeypatch.setattr(collect, "SAVE_EVERY_S", 0.0)
+    real, calls = collect._attempt, []
+
+    def killed_at_the_third(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(*args)
+
+    monkeypatch.setattr(collect, "_attempt", killed_at_the_third)
+    out = tmp_path / "d.h5"
+    args = ["collect", "--env", "metaworld/reach-v3", "--episodes-per-task", "6"]
+    assert main([*args, "--num-workers", "2", "--out", str(out)]) == 2
+    errors = [x for x in capsys.readouterr().err.splitlines() if x.startswith("error:")]
+    died = r"error: job worker \(pid \d+\) died \(SIGKILL\); .* rerun with --resume"
+    assert len(errors) == 1 and re.fullmatch(died, errors[0])
+    monkeypatch.setattr(collect, "_attempt", real)
+    assert main([*args, "--num-workers", "0", "--out", str(out), "--resume"]) == 0
+    assert [e.seed for e in read_episodes(out)[0]] == list(range(6))

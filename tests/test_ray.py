@@ -20,6 +20,10 @@ from chunkrl.core import EnvError, WorkerDiedError
 from chunkrl.core.io import load_tensors
 from chunkrl.envs import ChunkVecEnv, ResetSpec, task_env_fns
 
+# every test here runs in the first block (`slow` first): the Ray tests run together, and a
+# pytest worker starts Ray for the ones it gets and stops it after them
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module", autouse=True)
 def local_ray():
@@ -50,7 +54,6 @@ def _sigkill(g):
     return kill
 
 
-@pytest.mark.slow
 def test_ray_actors_give_the_process_pools_trajectories_even_when_one_is_killed(caplog):
     fns = task_env_fns("metaworld/mt10", ["reach-v3", "push-v3"], 2, max_episode_steps=30)
     with ChunkVecEnv(fns, num_workers=2) as pool:
@@ -64,7 +67,6 @@ def test_ray_actors_give_the_process_pools_trajectories_even_when_one_is_killed(
     assert any("worker 1" in r.message and "replacing it" in r.message for r in caplog.records)
 
 
-@pytest.mark.slow
 def test_a_finetune_run_on_ray_survives_a_killed_actor(
     weak_bc,  # noqa: F811
     tmp_path,
@@ -97,7 +99,6 @@ def test_a_finetune_run_on_ray_survives_a_killed_actor(
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
 
 
-@pytest.mark.slow
 def test_cli_eval_and_finetune_take_the_ray_backend(weak_bc, tmp_path):  # noqa: F811
     from chunkrl.cli import main
 

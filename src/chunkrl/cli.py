@@ -353,7 +353,10 @@ class ReportConfig:
 def _cmd_collect(cfg):
     from chunkrl.data.collect import collect_demos
 
-    s = collect_demos(cfg)
+    try:
+        s = collect_demos(cfg)
+    except WorkerDiedError as e:  # the demos saved so far are kept: say how to go on
+        raise WorkerDiedError(f"{e}{_resume_hint(cfg)}") from None
     for task, v in s["per_task"].items():
         print(
             f"{task:28s} kept {v['kept']:3d}/{v['attempts']:3d} attempts  "

@@ -13,6 +13,7 @@ import os
 import shutil
 import tempfile
 import threading
+import weakref
 from collections import deque
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
@@ -194,6 +195,7 @@ class WriteBehind:
         self._done = threading.Condition()
         self._running = False
         self._error: BaseException | None = None
+        _writers.add(self)
 
     def write(self, path: str | os.PathLike, data: bytes) -> None:
         self._raise()
@@ -205,9 +207,13 @@ class WriteBehind:
 
     def flush(self) -> None:
         """Block until every write handed over so far is on disk (or failed: raised here)."""
+        self.wait_idle()
+        self._raise()
+
+    def wait_idle(self) -> None:
+        """Block until no write is pending (errors stay for the next `write` or `flush`)."""
         with self._done:
             self._done.wait_for(lambda: not self._running)
-        self._raise()
 
     def _drain(self) -> None:
         while True:
@@ -227,6 +233,19 @@ class WriteBehind:
         if self._error is not None:
             error, self._error = self._error, None
             raise CheckpointError(f"a background write failed: {error}") from error
+
+
+_writers: weakref.WeakSet[WriteBehind] = weakref.WeakSet()
+
+
+def _finish_writes_before_fork() -> None:
+    """A fork (env or collect workers) waits for the pending writes: the process it copies
+    then has no writer thread beside the forking one (and the child no half-held lock)."""
+    for writer in list(_writers):
+        writer.wait_idle()
+
+
+os.register_at_fork(before=_finish_writes_before_fork)
 
 
 def read_json(path: str | os.PathLike) -> Any:

@@ -3,12 +3,14 @@
 `multiprocessing.Pool` runs three threads in the parent (task, result and worker handlers)
 beside whatever threads the caller has, and forks replacement workers from one of them. Here
 the parent's own thread sends each job over a pipe and waits on the pipes; a worker that
-raises stops the whole map with its exception, one that dies with a one-line error.
+raises stops the whole map with its exception, one that dies with a one-line error, and a
+worker whose parent is gone stops.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import pickle
 import signal
 import traceback
 from collections.abc import Callable, Sequence
@@ -39,21 +41,41 @@ def exit_status(proc) -> str:
         return f"signal {-code}"
 
 
-def _job_loop(conn, parent_end, fn: Callable) -> None:
-    """A worker: run each job it is sent until it is sent None. Ctrl-C is the parent's."""
+def _job_loop(conn, parent_ends: list, fn: Callable, jobs: Sequence[Any]) -> None:
+    """A worker: run each job whose index it is sent until it is sent None (or its parent
+    is gone). Ctrl-C is the parent's."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    parent_end.close()
-    while (job := conn.recv()) is not None:
+    for end in parent_ends:  # the parent's ends of every pipe so far, inherited by fork:
+        end.close()  # closed, so that this worker sees EOF when the parent dies
+    while True:
         try:
-            reply = ("ok", fn(job))
-        except BaseException as e:
-            reply = ("error", (e, traceback.format_exc()))
-        try:
-            conn.send(reply)
-        except Exception as e:  # the result or the exception does not pickle
-            what = "result" if reply[0] == "ok" else "exception"
-            error = RuntimeError(f"a job's {what} could not be sent back: {type(e).__name__}: {e}")
-            conn.send(("error", (error, traceback.format_exc())))
+            i = conn.recv()
+        except EOFError:
+            return
+        if i is None:
+            return
+        conn.send_bytes(_run_one(fn, jobs[i]))
+
+
+def _run_one(fn: Callable, job: Any) -> bytes:
+    """("ok", result) or ("error", (exception, traceback text)), pickled and checked to
+    unpickle: what cannot be rebuilt in the parent comes back as a RuntimeError naming it."""
+    try:
+        reply = ("ok", fn(job))
+    except Exception as e:
+        reply = ("error", (e, traceback.format_exc()))
+    except BaseException as e:  # SystemExit, KeyboardInterrupt: not the parent's to re-raise
+        error = RuntimeError(f"a job ended its worker: {type(e).__name__}: {e}")
+        reply = ("error", (error, traceback.format_exc()))
+    try:
+        data = pickle.dumps(reply)
+        pickle.loads(data)
+        return data
+    except Exception as e:
+        what = repr(reply[1][0]) if reply[0] == "error" else "result"
+        error = RuntimeError(f"a job's {what} could not be sent back: {type(e).__name__}: {e}")
+        text = reply[1][1] if reply[0] == "error" else traceback.format_exc()
+        return pickle.dumps(("error", (error, text)))
 
 
 def run_jobs(
@@ -62,46 +84,66 @@ def run_jobs(
     num_workers: int,
     on_done: Callable[[], None] | None = None,
 ) -> list[Any]:
-    """`[fn(job) for job in jobs]`, computed in `num_workers` forked processes (fork: `fn`
-    and the jobs need not pickle, only the results). `on_done` is called after each job."""
+    """`[fn(job) for job in jobs]`, computed in `num_workers` forked processes (here when
+    `num_workers` < 1). Fork hands each worker `fn` and the jobs: only the results need to
+    pickle. `on_done` is called after each job."""
+    if num_workers < 1:
+        return [_here(fn, job, on_done) for job in jobs]
     ctx = mp.get_context("fork")
-    todo = list(enumerate(jobs))[::-1]  # popped from the end: first job first
+    todo = list(range(len(jobs)))[::-1]  # popped from the end: first job first
     results: list[Any] = [None] * len(jobs)
     busy: dict[Any, int] = {}  # a worker's pipe -> the index of the job it runs
-    procs = []
+    procs: list = []
     finished = False
     try:
         for _ in range(min(num_workers, len(jobs))):
             conn, child = ctx.Pipe()
-            proc = ctx.Process(target=_job_loop, args=(child, conn, fn), daemon=True)
+            ends = [c for c, _ in procs] + [conn]
+            proc = ctx.Process(target=_job_loop, args=(child, ends, fn, jobs), daemon=True)
             proc.start()
             child.close()
             procs.append((conn, proc))
-            i, job = todo.pop()
-            conn.send(job)
-            busy[conn] = i
+            _send(conn, todo.pop(), busy, procs)
         while busy:
             for conn in wait_for_replies(list(busy)):
                 results[busy.pop(conn)] = _reply(conn, procs)
                 if on_done is not None:
                     on_done()
                 if todo:
-                    i, job = todo.pop()
-                    conn.send(job)
-                    busy[conn] = i
+                    _send(conn, todo.pop(), busy, procs)
         finished = True
     finally:
         _stop(procs, graceful=finished)
     return results
 
 
-def _reply(conn, procs):
+def _here(fn: Callable, job: Any, on_done: Callable[[], None] | None) -> Any:
+    result = fn(job)
+    if on_done is not None:
+        on_done()
+    return result
+
+
+def _send(conn, i: int, busy: dict, procs: list) -> None:
+    """Job `i` to the worker on `conn`; one that died just after its last reply is one line."""
+    try:
+        conn.send(i)
+    except OSError:  # BrokenPipeError / ConnectionResetError
+        raise _died(conn, procs) from None
+    busy[conn] = i
+
+
+def _died(conn, procs: list) -> WorkerDiedError:
+    proc = next(p for c, p in procs if c is conn)
+    return WorkerDiedError(f"job worker (pid {proc.pid}) died ({exit_status(proc)})")
+
+
+def _reply(conn, procs: list):
     """A worker's result, or what it raised raised here, or a one-line error if it died."""
     try:
-        status, payload = conn.recv()
+        status, payload = pickle.loads(conn.recv_bytes())
     except (EOFError, OSError):
-        proc = next(p for c, p in procs if c is conn)
-        raise WorkerDiedError(f"job worker (pid {proc.pid}) died ({exit_status(proc)})") from None
+        raise _died(conn, procs) from None
     if status == "error":
         error, text = payload
         raise error from RemoteTraceback(text)

@@ -336,15 +336,9 @@ def _collect(cfg: CollectConfig, suite, max_steps: int, jobs: list[_Job]) -> dic
     partial = jobs[0].partial
     t0 = time.perf_counter()
     unit = "shard" if len(jobs) > len(suite.tasks) else "task"  # one task split per worker
-    bar = ProgressBar(total=len(jobs), desc=f"collect {cfg.env}", unit=unit)
-    if cfg.num_workers > 0 and len(jobs) > 1:
-        results = run_jobs(_collect_task, jobs, cfg.num_workers, on_done=bar.update)
-    else:
-        results = []
-        for job in jobs:
-            results.append(_collect_task(job))
-            bar.update()
-    bar.close()
+    workers = cfg.num_workers if len(jobs) > 1 else 0  # 0: here
+    with ProgressBar(total=len(jobs), desc=f"collect {cfg.env}", unit=unit) as bar:
+        results = run_jobs(_collect_task, jobs, workers, on_done=bar.update)
     seconds = time.perf_counter() - t0
     episodes, per_task = [], {}
     for task in suite.tasks:
