@@ -271,12 +271,14 @@ class _EnvGroup:
             env.close()
 
 
-def _worker(conn, parent_end, env_fns, gamma, autoreset):
+def _worker(conn, parent_ends, env_fns, gamma, autoreset):
     # Ctrl-C reaches the whole process group: the parent handles it and closes the workers
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # the parent's end, inherited by fork: closed, so that a parent that dies (SIGKILL, the
-    # OOM killer) leaves the pipe with no writer and `recv` ends this process
-    parent_end.close()
+    # the parent's ends of this pipe and of the earlier workers', inherited by fork: closed,
+    # so that a parent that dies (SIGKILL, the OOM killer) leaves each pipe with no writer
+    # and `recv` ends every worker at once
+    for end in parent_ends:
+        end.close()
     try:
         group = _EnvGroup(env_fns, gamma, autoreset)
         conn.send(("ok", None))
@@ -331,7 +333,7 @@ class _ProcessGroups:
         self._conns, self._procs, self._broken = [], [], False
         for fns in fn_groups:
             parent, child = ctx.Pipe()
-            args = (child, parent, list(fns), gamma, autoreset)
+            args = (child, [*self._conns, parent], list(fns), gamma, autoreset)
             p = ctx.Process(target=_worker, args=args, daemon=True)
             p.start()
             child.close()
