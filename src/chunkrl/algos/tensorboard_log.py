@@ -13,6 +13,10 @@ import socket
 import time
 from pathlib import Path
 
+from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+from tensorboard.compat.proto.summary_pb2 import Summary
+from tensorboard.summary.writer.record_writer import RecordWriter
+
 _files = itertools.count()
 
 
@@ -21,28 +25,20 @@ class TensorBoardLog:
     (a resumed run): TensorBoard hides the events an earlier file logged from that step on."""
 
     def __init__(self, folder: Path, purge_step: int | None = None):
-        from tensorboard.summary.writer.record_writer import RecordWriter
-
         folder.mkdir(parents=True, exist_ok=True)
         name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}"
         self.path = folder / f"{name}.{os.getpid()}.{next(_files)}"
         self._records = RecordWriter(open(self.path, "wb"))
         self._write(file_version="brain.Event:2", step=purge_step or 0)
         if purge_step is not None:
-            from tensorboard.compat.proto.event_pb2 import SessionLog
-
             self._write(step=purge_step, session_log=SessionLog(status=SessionLog.START))
         self.flush()
 
     def add_scalar(self, tag: str, value: float, step: int) -> None:
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
         value = Summary.Value(tag=tag, simple_value=float(value))
         self._write(step=int(step), summary=Summary(value=[value]))
 
     def _write(self, **fields) -> None:
-        from tensorboard.compat.proto.event_pb2 import Event
-
         event = Event(wall_time=time.time(), **fields)
         self._records.write(event.SerializeToString())
 
