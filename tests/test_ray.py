@@ -7,6 +7,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -18,7 +19,7 @@ from test_ppo import _ppo, weak_bc  # noqa: F401  (weak_bc: the fixture)
 from chunkrl.algos import finetune
 from chunkrl.core import EnvError, WorkerDiedError
 from chunkrl.core.io import load_tensors
-from chunkrl.envs import ChunkVecEnv, ResetSpec, task_env_fns
+from chunkrl.envs import ChunkVecEnv, ResetSpec, ray_backend, task_env_fns
 
 # every test here runs in the first block (`slow` first): the Ray tests run together, and a
 # pytest worker starts Ray for the ones it gets and stops it after them
@@ -145,6 +146,33 @@ def test_an_actor_that_dies_on_every_try_stops_the_run():
             assert venv.restarts == 3
     finally:
         ray.cloudpickle.unregister_pickle_by_value(module)
+
+
+class _HangingEnv(_CrashingEnv):
+    """Hangs at the 3rd step of every episode (a deadlocked simulator, a frozen node)."""
+
+    def step(self, action):
+        self.t += 1
+        if self.t == 3:
+            time.sleep(3600)
+        return np.zeros(1, np.float32), 0.0, False, False, {}
+
+
+def test_an_actor_that_stops_answering_is_replaced_then_stops_the_run(monkeypatch, caplog):
+    monkeypatch.setattr(ray_backend, "REPLY_TIMEOUT_S", 1.0)
+    module = sys.modules[__name__]
+    ray.cloudpickle.register_pickle_by_value(module)
+    try:
+        with ChunkVecEnv([_HangingEnv] * 2, num_workers=1, backend="ray") as venv:
+            venv.reset_envs([0, 1], [ResetSpec(0), ResetSpec(1)])
+            venv.step(np.zeros((2, 2, 1), np.float32))
+            with caplog.at_level(logging.WARNING, logger="chunkrl.envs.vector"):
+                with pytest.raises(WorkerDiedError, match="no reply in 1 s, the same call 4"):
+                    venv.step(np.zeros((2, 2, 1), np.float32))
+            assert venv.restarts == 3
+    finally:
+        ray.cloudpickle.unregister_pickle_by_value(module)
+    assert any("sent no reply in 1 s: replacing it" in r.message for r in caplog.records)
 
 
 def test_an_actor_that_cannot_start_says_why_in_one_line():

@@ -15,7 +15,7 @@ from chunkrl.algos.advantages import explained_variance
 from chunkrl.algos.demo_starts import DemoStartCurriculum
 from chunkrl.algos.env_scheduler import AdaptiveTasks, AllEnvs
 from chunkrl.algos.goal_replay import FailedGoalReplay
-from chunkrl.algos.ppo_update import KLAnchor, ppo_losses
+from chunkrl.algos.ppo_update import KLAnchor, ppo_losses, ppo_update
 from chunkrl.algos.rollout import ChunkRolloutCollector
 from chunkrl.algos.starts import Chain, FreshGoals, Start
 from chunkrl.core import EVAL_SEED_BASE, ConfigError
@@ -129,6 +129,30 @@ def test_first_minibatch_ratio_is_one_and_kl_anchor_zero_at_init():
     anchor.set_iteration(2)  # beta_KL decays per iteration; 0 turns the term off
     assert anchor.beta == pytest.approx(0.5 * 0.81)
     assert KLAnchor(None, 0.0, 1.0).loss(p, obs, None) is None
+
+
+def test_target_kl_ends_the_update_before_the_step_of_a_minibatch_past_it():
+    p = _ac(h=2)
+    obs, chunks = torch.randn(32, 6), torch.randn(32, 2, 2)
+    with torch.no_grad():
+        logp = GaussianChunkHead.log_prob(p.distribution(obs, 2), chunks)
+        values = p.value(obs)
+    batch = {"obs": obs, "chunks": chunks, "logp": logp - 1.0, "values": values}
+    batch |= {"adv": torch.randn(32), "ret": torch.randn(32)}  # logp 1 nat off: KL ~0.72
+    opt = torch.optim.Adam(p.parameters(), lr=1e-2)
+    before = [q.detach().clone() for q in p.parameters()]
+
+    class Cfg:
+        epochs, minibatch_size, clip, value_clip, ent_coef, vf_coef = 2, 8, 0.2, None, 0.0, 0.5
+        max_grad_norm, target_kl = 0.5, 0.5
+
+    stats = ppo_update(p, opt, batch, Cfg, 1.0, [], torch.Generator().manual_seed(0))
+    assert stats["ppo/stopped_early"] == 1.0 and stats["ppo/approx_kl"] > 0.5
+    assert all(torch.equal(a, b) for a, b in zip(before, p.parameters()))  # no step taken
+    Cfg.target_kl = None
+    stats = ppo_update(p, opt, batch, Cfg, 1.0, [], torch.Generator().manual_seed(0))
+    assert "ppo/stopped_early" not in stats and math.isfinite(stats["loss/policy"])
+    assert not all(torch.equal(a, b) for a, b in zip(before, p.parameters()))
 
 
 def test_ppo_losses_normalise_advantages_per_minibatch():

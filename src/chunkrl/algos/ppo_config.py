@@ -81,7 +81,8 @@ class PPOCoreConfig:
     ent_coef: float = 0.0
     max_grad_norm: float = 0.5
     target_kl: float | None = None
-    """Stop an iteration's epochs early once approx-KL exceeds this."""
+    """End an iteration's update at the first minibatch whose approx-KL to the rollout's
+    policy exceeds this, before that minibatch's step (SB3 checks 1.5 x its target_kl)."""
     warmup_steps: float = 40_000
     """T_warmup of beta_t = tanh(t / T_warmup), t in env steps (0: beta = 1)."""
     init_log_std: float = -1.0

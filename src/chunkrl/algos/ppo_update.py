@@ -147,16 +147,18 @@ def ppo_update(ac, opt, batch: dict, cfg, beta: float, aux: list, gen: torch.Gen
                 if got is not None:
                     loss = loss + got[0]
                     stats.setdefault(term.name, []).append(got[1])
+            for name in ("approx_kl", "clipfrac"):
+                stats.setdefault(f"ppo/{name}", []).append(out[name])
+            # as SB3: a minibatch already past target_kl ends the update before its step
+            if cfg.target_kl is not None and out["approx_kl"] > cfg.target_kl:
+                stats["ppo/stopped_early"] = [1.0]
+                return _means(stats)
             bad = clipped_step(ac, opt, loss, cfg.max_grad_norm)
             if bad is not None:  # the caller stops the run on it
                 stats.setdefault(bad[0], []).append(bad[1])
                 return _means(stats)
             for name in ("policy", "value", "entropy"):
                 stats.setdefault(f"loss/{name}", []).append(out[name].item())
-            for name in ("approx_kl", "clipfrac"):
-                stats.setdefault(f"ppo/{name}", []).append(out[name])
-            if cfg.target_kl is not None and out["approx_kl"] > cfg.target_kl:
-                return _means(stats)
     return _means(stats)
 
 

@@ -29,6 +29,10 @@ def _ray():
 READY_TIMEOUT_S = 300.0
 """How long an actor may take to be placed and build its envs before the run gives up."""
 
+REPLY_TIMEOUT_S = 600.0
+"""How long a chunk call may run before its actor counts as dead: a hung env, or a node
+that stopped answering, is replaced like a killed actor instead of stalling the run."""
+
 
 def _check_reachable(address: str) -> None:
     """A `host:port` (or `ray://host:port`) address answers a TCP connect within a few
@@ -116,7 +120,11 @@ class RayGroups:
     def result(self, g: int):
         ray = _ray()
         try:
-            return ray.get(self._refs.pop(g))
+            return ray.get(self._refs.pop(g), timeout=REPLY_TIMEOUT_S)
+        except ray.exceptions.GetTimeoutError:
+            raise WorkerDiedError(
+                f"vector env worker {g} (Ray actor) sent no reply in {REPLY_TIMEOUT_S:.0f} s"
+            ) from None
         except ray.exceptions.RayActorError as e:
             lines = [x.strip() for x in str(e).strip().splitlines() if x.strip()]
             if getattr(e, "actor_init_failed", False):  # e.g. chunkrl missing on a node
