@@ -10,7 +10,8 @@ Demos: 500 scripted episodes (`chunkrl collect --env pusht/pusht`). Policy: `chu
 Rows (Push-T score = max over the episode of min(coverage / 0.95, 1), and success, over
 `--episodes` held-out starts per cell; the perturbation moves the block (P, P) px a step):
   table:    closed loop (a new chunk every step), P = 0..3, methods vanilla DP, EMA
-            (lambda 0.5), BID (N = 15 and 15 weak samples), SG (w 0.1), AC (tau 0.99),
+            (lambda 0.5), BID (N = 15 and 15 weak samples, 3 modes, decay 0.5: the reference's
+            Push-T settings), SG (w 0.1), AC (tau 0.99),
             SG+AC — So et al.'s stochastic setting; every method samples with DDPM-30
   static:   open loop, 8 of the 16 actions per chunk, P = 0: DP vs SG+AC (w 0.1, tau 0.99)
   compute:  network evaluations and policy latency per control step at batch 1

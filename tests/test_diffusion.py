@@ -70,6 +70,7 @@ def test_self_guidance_weight_zero_is_vanilla_and_batched_pass_equals_two_passes
     policy, obs = _dp(), torch.randn(4, 12)
     noise = torch.randn(4, 8, 2)
     vanilla = policy.sample(obs, noise)
+    policy.set_sampling(sg_weight=0.5)
     policy.set_sampling(sg_weight=0.0)
     assert torch.equal(policy.sample(obs, noise), vanilla)
     x, cond, past, w = torch.randn(4, 8, 2), obs[:, 4:], obs[:, :8], 2.2
@@ -98,6 +99,44 @@ def test_the_past_condition_is_in_the_newest_slots_units():
     vanilla = policy.sample(obs_in, noise)
     policy.set_sampling(sg_weight=2.0)
     torch.testing.assert_close(policy.sample(obs_in, noise), vanilla, rtol=1e-4, atol=1e-4)
+
+
+def test_self_guidance_negates_the_oldest_frames_and_samples_from_the_ema_weights():
+    policy = _dp()  # identity statistics: the conditions are the frames themselves
+    obs = torch.randn(3, 12)  # frames t-2, t-1, t
+    cond, past = policy.conditions(obs)
+    assert torch.equal(cond, obs[:, 4:]) and torch.equal(past, obs[:, :8])
+    seen = []
+    guided = policy.guided_eps
+    policy.guided_eps = lambda x, k, c, p, w: seen.append((c, p, w)) or guided(x, k, c, p, w)
+    policy.set_sampling(sg_weight=0.5)
+    policy.sample(obs, torch.randn(3, 8, 2))
+    assert all(torch.equal(c, cond) and torch.equal(p, past) and w == 0.5 for c, p, w in seen)
+    noise = torch.randn(3, 8, 2)
+    before = policy.sample(obs, noise)
+    with torch.no_grad():
+        next(policy.net.parameters()).add_(1.0)  # the trained weights: not what samples
+        assert torch.equal(policy.sample(obs, noise), before)
+        next(policy.ema_net.parameters()).add_(1.0)
+        assert not torch.allclose(policy.sample(obs, noise), before)
+
+
+def test_the_ema_weights_follow_the_trained_ones_with_a_warmed_up_decay():
+    policy = _dp(ema_decay=0.9)
+    ema0 = [q.detach().clone() for q in policy.ema_net.parameters()]
+    with torch.no_grad():
+        for q in policy.net.parameters():
+            q.add_(1.0)
+    policy.ema_updates.fill_(1000)  # past the warm-up: decay = min(0.9, 1001 / 1010)
+    policy.after_update()
+    for e0, e, q in zip(ema0, policy.ema_net.parameters(), policy.net.parameters()):
+        torch.testing.assert_close(e, e0 + 0.1 * (q - e0))
+    ema1 = [q.detach().clone() for q in policy.ema_net.parameters()]
+    policy.ema_updates.fill_(0)  # the first update: decay (1 + 0) / (10 + 0) = 0.1
+    policy.after_update()
+    for e1, e, q in zip(ema1, policy.ema_net.parameters(), policy.net.parameters()):
+        torch.testing.assert_close(e, e1 + 0.9 * (q - e1))
+    assert int(policy.ema_updates) == 1
 
 
 def test_sampling_settings_are_checked():
@@ -187,7 +226,7 @@ def test_bid_keeps_the_chunks_coherent_with_the_plan_then_contrasts_with_the_wea
     levels = [1.0, 1.05, -1.0, -1.05]
     strong = np.stack([np.full((8, 2), v) for v in levels]).astype(np.float32)
     weak = np.stack([np.full((8, 2), v) for v in (3.0, 3.0, -3.0, -3.0)]).astype(np.float32)
-    bid = BIDSource(_FixedSampler(strong, cfg), _FixedSampler(weak, cfg), samples=4)
+    bid = BIDSource(_FixedSampler(strong, cfg), _FixedSampler(weak, cfg), samples=4, modes=2)
     for sign in (1.0, -1.0):
         plan = Replan(1, 8, 2)
         plan.reset([0])
@@ -199,6 +238,61 @@ def test_bid_keeps_the_chunks_coherent_with_the_plan_then_contrasts_with_the_wea
     weak = np.full((3, 8, 2), -3.0)
     cost = BIDSource.forward_contrast(torch.tensor(strong)[None], torch.tensor(weak)[None])
     assert cost.argmax().item() == 2
+
+
+def _bid_by_hand(strong, weak, plan, valid, rho=0.5, modes=3) -> np.ndarray:
+    """The reference's bidirectional_sampler for one env, written out with loops."""
+
+    def dist(a, b):  # the mean over steps of the per-step distance
+        return np.linalg.norm(a - b, axis=-1).mean()
+
+    n = len(strong)
+    cost = np.zeros(n)
+    if valid:
+        w = np.array([rho**t if t < valid else 0.0 for t in range(strong.shape[1])])
+        w /= w.sum()
+        cost = np.array([(w * np.linalg.norm(c - plan, axis=-1)).sum() for c in strong])
+        wcost = [(w * np.linalg.norm(c - plan, axis=-1)).sum() for c in weak]
+        keep, wkeep = np.argsort(cost)[: n // modes], np.argsort(wcost)[: n // modes]
+        strong, weak, cost = strong[keep], weak[wkeep], cost[keep]
+    k = len(strong) // 2
+    score = []
+    for i, c in enumerate(strong):
+        pos = sorted(dist(c, o) for j, o in enumerate(strong) if j != i)[:k]
+        neg = sorted(dist(c, o) for o in weak)[:k]
+        score.append(cost[i] + np.mean(pos) - np.mean(neg))
+    return strong[int(np.argmin(score))]
+
+
+def test_bid_picks_the_reference_samplers_chunk_with_and_without_a_plan():
+    """15 samples, 3 modes, decay 0.5 (the reference's Push-T settings): the pick minimises
+    backward cost + forward contrast over the 5 most coherent samples where a plan exists,
+    and forward contrast over all 15 at an episode's first step."""
+    cfg = _dp().config
+    rng = np.random.default_rng(0)
+    strong = rng.standard_normal((3 * 15, 8, 2)).astype(np.float32)
+    weak = rng.standard_normal((3 * 15, 8, 2)).astype(np.float32)
+    bid = BIDSource(_FixedSampler(strong, cfg), _FixedSampler(weak, cfg), samples=15)
+    plans = rng.standard_normal((2, 8, 2)).astype(np.float32)
+    executor = Replan(3, 8, 2)
+    executor.reset([0, 1, 2])
+    executor.update(np.array([0, 2]), plans)  # env 1 has just started: no plan
+    executor.advance(np.array([1, 0, 1]))  # 7 planned steps left for envs 0 and 2
+    chosen = bid(np.zeros((3, 12), np.float32), np.arange(3), executor)
+    plan, valid = executor.planned(np.arange(3))
+    for e in range(3):
+        rows = slice(15 * e, 15 * (e + 1))
+        want = _bid_by_hand(strong[rows], weak[rows], plan[e], int(valid[e]))
+        np.testing.assert_allclose(chosen[e], want, rtol=0, atol=1e-6)
+    spike, offset = np.zeros((1, 1, 8, 2)), np.zeros((1, 1, 8, 2))
+    spike[..., 3, 0], offset[..., 0] = 5.0, 1.1
+    contrast = BIDSource.forward_contrast  # a spike of 5 on one step of 8 is nearer than 1.1 on all
+    assert (
+        contrast(torch.tensor(np.concatenate([spike, offset], 1)), torch.zeros(1, 2, 8, 2)).argmax()
+        == 0
+    )
+    with pytest.raises(ConfigError, match="modes must be in"):
+        BIDSource(_FixedSampler(strong, cfg), _FixedSampler(weak, cfg), samples=15, modes=8)
 
 
 def test_pusht_perturbation_moves_the_block_by_p_pixels_a_step():
@@ -451,7 +545,7 @@ def test_bid_reads_both_policies_samples_in_the_policys_units_and_reseeds_both()
     policy, weak = _dp(seed=0), _dp(seed=1)
     weak.normalizer.act_mean.fill_(3.0)
     weak.normalizer.act_std.fill_(0.5)
-    source = BIDSource(policy, weak, samples=3)
+    source = BIDSource(policy, weak, samples=3, modes=1)
     obs = np.random.default_rng(0).standard_normal((2, 12)).astype(np.float32)
     weak.reseed(0)
     want = policy.normalizer.normalize_actions(torch.as_tensor(weak.predict(np.repeat(obs, 3, 0))))

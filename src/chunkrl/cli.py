@@ -121,6 +121,11 @@ class EvalConfig(SteeringConfig):
                 want = f" {want}" if want else ""
                 raise ConfigError(f"{flag} must be a finite number{want}, got {value}")
         require_at_least(self, ("bid_samples",), minimum=2)
+        if not 1 <= self.bid_modes <= self.bid_samples // 2:
+            raise ConfigError(
+                f"--bid-modes must be in [1, --bid-samples // 2 = {self.bid_samples // 2}], "
+                f"got {self.bid_modes}"
+            )
 
 
 def _recorded_eval(cfg: EvalConfig) -> dict:
@@ -251,7 +256,7 @@ def run_eval(cfg: EvalConfig) -> dict:
             SteeringPlan(None, sampling=dict(getattr(policy, "sampling", {}), sg_weight=0.0)),
             asked_by="--steer bid (--bid-weak)",
         )
-        source = BIDSource(policy, weak, cfg.bid_samples, cfg.bid_rho)
+        source = BIDSource(policy, weak, cfg.bid_samples, cfg.bid_rho, cfg.bid_modes)
     results = evaluate(
         policy,
         env,
@@ -314,6 +319,7 @@ def _eval_meta(cfg: EvalConfig, policy, env: str, executor: str, kwargs: dict) -
 
     method = cfg.steer or executor
     bid = {"weak": str(cfg.bid_weak), "samples": cfg.bid_samples, "rho": cfg.bid_rho}
+    bid["modes"] = cfg.bid_modes
     return {
         "title": f"{'scripted expert' if cfg.expert else cfg.checkpoint} on {env} ({method})",
         "checkpoint": str(cfg.checkpoint),

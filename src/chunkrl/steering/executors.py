@@ -202,7 +202,8 @@ class Replan(_QueryEveryStep):
 
 class ChunkEMA(_QueryEveryStep):
     """EMA of consecutive chunks: the queued plan becomes `lam * new + (1 - lam) * queued`
-    where the queue still has actions, the new chunk beyond them."""
+    where the queue still has actions, the new chunk beyond them (BID's `ema_sampler` weighs
+    the queued plan by its `decay`: `decay = 1 - lam`, the same at 0.5)."""
 
     def __init__(self, num_envs, chunk_size, action_dim, lam: float = 0.5):
         super().__init__(num_envs, chunk_size, action_dim)

@@ -30,8 +30,10 @@ class SteeringConfig:
     ema_lambda: float = 0.5
     bid_samples: int = 15
     """BID: chunks sampled from the policy (and as many from the weak one) per step."""
-    bid_rho: float = 0.9
-    """BID: decay of backward coherence over the planned steps."""
+    bid_rho: float = 0.5
+    """BID: decay of backward coherence over the planned steps (the reference's `decay`)."""
+    bid_modes: int = 3
+    """BID: with a plan, the `bid_samples // bid_modes` most coherent samples stay."""
 
 
 @dataclass
