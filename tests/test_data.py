@@ -73,6 +73,33 @@ def test_corrupt_dataset(tmp_path):
         read_episodes(q)
 
 
+def test_a_flipped_bit_in_a_demo_is_an_error_not_other_numbers(tmp_path):
+    path = tmp_path / "d.h5"
+    write_episodes(path, [_ep(5), _ep(4, seed=1)], {"env": "x", "tasks": ["a"]})
+    with h5py.File(path) as f:
+        offset = f["data/demo_1/actions"].id.get_chunk_info(0).byte_offset
+    raw = bytearray(path.read_bytes())
+    raw[offset + 3] ^= 0x10  # one bit of the first action
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match="data/demo_1 is incomplete or corrupt"):
+        read_episodes(path)
+
+
+def test_malformed_demos_name_their_fields(tmp_path):
+    path = tmp_path / "d.h5"
+    write_episodes(path, [_ep(5)], {"env": "x", "tasks": ["a"]})
+    with h5py.File(path, "r+") as f:
+        del f["data/demo_0/rewards"]
+        f["data/demo_0/rewards"] = np.ones(4, np.float32)
+    with pytest.raises(DatasetError, match=r"differ in steps \(actions 5, rewards 4, dones 5"):
+        read_episodes(path)
+    with h5py.File(path, "r+") as f:
+        del f["data/demo_0/actions"]
+        f.create_group("data/demo_0/actions")
+    with pytest.raises(DatasetError, match="data/demo_0/actions is a group, not a dataset"):
+        read_episodes(path)
+
+
 def _poisoned(tmp_path, field="actions", value=np.nan):
     """A valid dataset of three demos with one bad value in demo_1's `field` at step 2."""
     path = tmp_path / "bad.h5"

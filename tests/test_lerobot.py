@@ -322,10 +322,26 @@ def _drop_reward_column(path: Path) -> None:
     pq.write_table(table.drop_columns(["next.reward"]), path)
 
 
+def _fps_as_text(path: Path) -> None:
+    info = json.loads(path.read_text())
+    info["fps"] = "30"
+    path.write_text(json.dumps(info))
+
+
+def _bad_pandas_metadata(path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    meta = {**(table.schema.metadata or {}), b"pandas": b"{not json"}
+    pq.write_table(table.replace_schema_metadata(meta), path)
+
+
 @pytest.mark.parametrize(
     "file, damage, message",
     [
         ("data/chunk-000/file-000.parquet", _drop_reward_column, "has no column next.reward$"),
+        ("meta/info.json", _fps_as_text, "fps must be a positive integer, got '30'"),
+        ("meta/tasks.parquet", _bad_pandas_metadata, "pandas metadata is not JSON"),
         ("meta/info.json", _remove, "is missing"),
         ("meta/info.json", _garble, "is not valid JSON"),
         ("meta/info.json", _drop_chunkrl_entry, "names no chunkrl env"),

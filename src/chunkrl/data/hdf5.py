@@ -20,6 +20,7 @@ filter keys are not applied (a warning says so).
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -66,12 +67,14 @@ def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: d
 
 
 def _write_demo(g, ep: Episode) -> None:
-    g.create_dataset(f"obs/{OBS_KEY}", data=ep.obs.astype(np.float32), compression="gzip")
-    g.create_dataset("actions", data=ep.actions.astype(np.float32))
-    g.create_dataset("rewards", data=ep.rewards.astype(np.float32))
-    g.create_dataset("dones", data=ep.dones.astype(np.uint8))
+    # fletcher32: h5py checks each chunk's checksum on reading, so a flipped bit is an error
+    put = functools.partial(g.create_dataset, fletcher32=True)
+    put(f"obs/{OBS_KEY}", data=ep.obs.astype(np.float32), compression="gzip")
+    put("actions", data=ep.actions.astype(np.float32))
+    put("rewards", data=ep.rewards.astype(np.float32))
+    put("dones", data=ep.dones.astype(np.uint8))
     if ep.executed_actions is not None:
-        g.create_dataset("executed_actions", data=ep.executed_actions.astype(np.float32))
+        put("executed_actions", data=ep.executed_actions.astype(np.float32))
     g.attrs.update(
         num_samples=ep.length,
         task=ep.task,
@@ -218,6 +221,9 @@ def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
 
     if not isinstance(g, h5py.Group):
         raise DatasetError(f"dataset {path}: data/{key} is not a group")
+    for name in ("actions", "rewards", "dones"):
+        if name in g and not isinstance(g[name], h5py.Dataset):
+            raise DatasetError(f"dataset {path}: data/{key}/{name} is a group, not a dataset")
     try:
         arrays = {name: g[name][()] for name in ("actions", "rewards", "dones")}
         arrays["obs"] = _obs(path, g, key, foreign="source" in meta)
@@ -233,7 +239,8 @@ def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
             raise DatasetError(f"dataset {path}: data/{key} {name} has shape {arr.shape}")
     lengths = {len(a) for a in arrays.values()}
     if len(lengths) != 1:
-        raise DatasetError(f"dataset {path}: data/{key} arrays differ in length")
+        steps = ", ".join(f"{name} {len(a)}" for name, a in arrays.items())
+        raise DatasetError(f"dataset {path}: data/{key} arrays differ in steps ({steps})")
     if lengths == {0}:
         raise DatasetError(f"dataset {path}: data/{key} has no steps")
     _check_finite(path, key, arrays)

@@ -486,6 +486,11 @@ def _load_info(root: Path) -> dict:
                 f"LeRobot dataset {root}: feature {key!r} holds {ft['dtype']} frames; "
                 f"image observations are not supported yet (chunkrl reads {STATE})"
             )
+    fps = info.get("fps")
+    if fps is not None and (type(fps) is not int or fps <= 0):  # LeRobot's rate is an int
+        raise DatasetError(
+            f"LeRobot dataset file {file}: fps must be a positive integer, got {fps!r}"
+        )
     # a dataset from elsewhere may lack rewards and dones; chunkrl's own always has them
     needed = FRAME_COLUMNS if _written_by_chunkrl(info) else REQUIRED_FRAME_COLUMNS
     missing = [k for k in needed if k not in info["features"]]
@@ -502,14 +507,14 @@ def _read_parquet(file: Path, columns: list[str] | None = None) -> pa.Table:
         raise DatasetError(f"LeRobot dataset file {file} is missing")
     try:  # the schema first: pyarrow's error for a missing column lists the whole schema
         names = pq.read_schema(file).names
-    except (OSError, pa.ArrowException) as e:
+    except (OSError, ValueError, pa.ArrowException) as e:  # ValueError: e.g. bad UTF-8
         raise _unreadable(file, e) from None
     missing = [c for c in columns or [] if c not in names]
     if missing:
         raise DatasetError(f"LeRobot dataset file {file} has no column {', '.join(missing)}")
     try:
         return pq.read_table(file, columns=columns)
-    except (OSError, pa.ArrowException) as e:
+    except (OSError, ValueError, pa.ArrowException) as e:
         raise _unreadable(file, e) from None
 
 
@@ -562,7 +567,14 @@ def _read_task_names(root: Path) -> dict[int, str]:
     """task_index -> task name; the name is the pandas index LeRobot stores."""
     file = root / TASKS_PATH
     table = _read_parquet(file)
-    pandas_meta = json.loads((table.schema.metadata or {}).get(b"pandas", b"{}"))
+    try:
+        pandas_meta = json.loads((table.schema.metadata or {}).get(b"pandas", b"{}"))
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+        raise DatasetError(
+            f"LeRobot dataset file {file}: its pandas metadata is not JSON ({e})"
+        ) from None
+    if not isinstance(pandas_meta, dict):
+        raise DatasetError(f"LeRobot dataset file {file}: its pandas metadata is not a JSON object")
     index = (pandas_meta.get("index_columns") or ["task"])[0]
     if not isinstance(index, str) or {index, "task_index"} - set(table.column_names):
         raise DatasetError(f"LeRobot dataset file {file} has no task names and task_index")
