@@ -218,6 +218,11 @@ def test_overwrite_deletes_only_a_run_folder_without_the_runs_inputs(mt10_demos,
     assert demos.exists()
     train_bc(_cfg(mt10_demos, inside, steps=5, overwrite=True))  # a plain run folder: replaced
     assert not demos.exists() and (inside / "policy.safetensors").exists()
+    # a run folder holding another run (a fine-tune beside its BC start, say)
+    train_bc(_cfg(mt10_demos, inside / "ft", steps=5))
+    with pytest.raises(ConfigError, match=r"which holds another run \(.*ft\)"):
+        train_bc(_cfg(mt10_demos, inside, steps=5, overwrite=True))
+    assert (inside / "ft" / "policy.safetensors").exists()
 
 
 def test_eval_rejects_mismatched_env(mt10_demos, tmp_path):

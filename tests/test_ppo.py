@@ -98,6 +98,8 @@ def test_resumed_run_is_bit_identical_when_halted_at_a_re_division(weak_bc, tmp_
     )
     assert a["env_steps"] == b["env_steps"]
     _same_weights(a["policy"], b["policy"])
+    resumed = load_tensors(tmp_path / "b/checkpoints/last_state.safetensors")[1]
+    assert len(resumed["sim"]["ratios"]) == b["iterations"] == a["iterations"]  # the whole run's
     meta = load_tensors(tmp_path / "a/checkpoints/last_state.safetensors")[1]
     assert all(x is not None for x in meta["scheduler"]["success"])  # both tasks measured
     assert meta["starts"]["FailedGoalReplay"]["counters"][0] >= 1  # failed goals replayed

@@ -65,6 +65,10 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
                 meta = resumed[0]
                 progress.iteration, progress.env_steps = meta["iteration"], meta["env_steps"]
                 progress.curve = resumed_curve(meta)
+                sim = meta.get("sim", {})  # the simulator's time before the resumption
+                progress.sim_ratios = list(sim.get("ratios", []))
+                progress.sim_seconds = float(sim.get("seconds", 0.0))
+                progress.sim_cpu_seconds = float(sim.get("cpu_seconds", 0.0))
                 p.load_state(*resumed)
                 if not p.scheduler.boundary(progress.iteration):
                     progress.restore = meta["collector"]
@@ -164,12 +168,17 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progr
                 point = eval_point(evals(p.ac, cfg.eval.episodes), s.env_steps)
             curve["eval"].append(point)
             run.log({"eval/success": point["success"]}, s.env_steps)
-            next_eval += every
+            next_eval = (s.env_steps // every + 1) * every  # as a resumed run computes it
         if run.checkpoint_due(s.iteration) or s.env_steps >= cfg.ppo.steps:
             if not finite_output(p.ac.mean, batch["obs"][:64]):
                 run.stop_non_finite("policy mean after the update", where)
             meta, extra = p.state()
             meta.update(iteration=s.iteration, env_steps=s.env_steps, curve=curve)
+            meta["sim"] = {
+                "ratios": s.sim_ratios,
+                "seconds": s.sim_seconds,
+                "cpu_seconds": s.sim_cpu_seconds,
+            }
             policy_extra = {"env_steps": s.env_steps, **_recorded(cfg, inputs)}
             run.save({"policy": p.ac}, {"opt": p.opt}, p.gens, meta, extra, p.ac, policy_extra)
             if run.halted(s.iteration):

@@ -4,6 +4,7 @@ config, save config.json."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import asdict, dataclass, fields, is_dataclass
 from pathlib import Path
@@ -141,12 +142,24 @@ def check_deletable(run_dir: Path, config: dict, inputs: tuple = ()) -> None:
         if key != "run.run_dir" and isinstance(value, str) and value and Path(value).exists()
     ]
     held += [(f"an input ({path})", Path(path)) for path in inputs]
+    held += [(f"another run ({folder})", folder) for folder in _nested_runs(run_dir)]
     for what, path in held:
         if path.resolve().is_relative_to(root):
             raise ConfigError(
                 f"--run.overwrite would delete {run_dir}, which holds {what}; "
                 "pick another --run.run-dir"
             )
+
+
+def _nested_runs(run_dir: Path) -> list[Path]:
+    """Run folders (a run's config.json, or a run's lock) anywhere below `run_dir`."""
+    found = []
+    for folder, subfolders, files in os.walk(run_dir):  # does not follow symlinks
+        here = Path(folder)
+        if here != run_dir and (LOCK in files or _is_run_folder(here)):
+            found.append(here)
+            subfolders.clear()
+    return found
 
 
 def _lock(run_dir: Path) -> IO:
@@ -212,7 +225,9 @@ def start_run(cfg, inputs: tuple = ()) -> IO:
             )
         check_deletable(run_dir, current, inputs)
         lock = _lock(run_dir)
-        for old in run_dir.iterdir():  # all but the lock this run now holds
+        # all but the lock this run now holds, config.json last: a killed overwrite leaves
+        # a folder that is still a run's, which the next --run.overwrite takes
+        for old in sorted(run_dir.iterdir(), key=lambda p: p.name == "config.json"):
             if old.is_dir() and not old.is_symlink():
                 shutil.rmtree(old)
             elif old.name != LOCK:

@@ -122,16 +122,19 @@ def fsync_tree(path: str | os.PathLike) -> None:
     """Flush a written file, or every file and folder under a written folder, to disk (before
     the rename that publishes it, so a crash cannot leave a renamed but empty dataset)."""
     path = Path(path)
-    todo = [path, *path.rglob("*")] if path.is_dir() else [path]
-    for p in todo:
-        fd = os.open(p, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        except OSError as e:  # some filesystems cannot fsync a folder: its files still are
-            if not p.is_dir() or e.errno not in (errno.EINVAL, errno.EBADF, *_NO_LOCKS):
-                raise
-        finally:
-            os.close(fd)
+    for p in [path, *path.rglob("*")] if path.is_dir() else [path]:
+        _fsync(p)
+
+
+def _fsync(p: Path) -> None:
+    fd = os.open(p, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError as e:  # some filesystems cannot fsync a folder: its files still are
+        if not p.is_dir() or e.errno not in (errno.EINVAL, errno.EBADF, *_NO_LOCKS):
+            raise
+    finally:
+        os.close(fd)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -149,6 +152,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        _fsync(path.parent)  # the rename itself: else a power cut can bring back the old file
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
