@@ -282,7 +282,7 @@ def test_checkpoints_written_in_the_background_are_the_tensors_at_hand_over(tmp_
     )
     (tmp_path / "file").write_text("")
     save_tensors(tmp_path / "file" / "x.safetensors", {"x": torch.zeros(1)}, {}, writer)
-    with pytest.raises(CheckpointError, match="a background write failed"):
+    with pytest.raises(CheckpointError, match=r"writing .*file/x.safetensors failed"):
         writer.flush()
     writer.flush()  # raised once; the writer goes on
 

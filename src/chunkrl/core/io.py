@@ -199,6 +199,7 @@ class WriteBehind:
         self._done = threading.Condition()
         self._running = False
         self._error: BaseException | None = None
+        self._failed: str | os.PathLike = ""
         _writers.add(self)
 
     def write(self, path: str | os.PathLike, data: bytes) -> None:
@@ -231,12 +232,12 @@ class WriteBehind:
                 if self._error is None:
                     atomic_write_bytes(path, data)
             except BaseException as e:
-                self._error = e
+                self._error, self._failed = e, path
 
     def _raise(self) -> None:
         if self._error is not None:
             error, self._error = self._error, None
-            raise CheckpointError(f"a background write failed: {error}") from error
+            raise CheckpointError(f"writing {self._failed} failed: {error}") from error
 
 
 _writers: weakref.WeakSet[WriteBehind] = weakref.WeakSet()
