@@ -227,7 +227,7 @@ def test_results_md_shows_the_compute_per_control_step(tmp_path):
     for r, evaluations, seconds in zip(episodes, (1200, 1500), (0.09, 0.0)):
         r.evaluations, r.policy_seconds = evaluations, seconds
     table = markdown_table(summarize_results(episodes))
-    assert "| evaluations / step | policy ms / step |" in table.splitlines()[0]
+    assert "| evaluations / step | policy ms / env step (batched) |" in table.splitlines()[0]
     assert table.splitlines()[2].endswith("| 30.00 | 1.00 |")  # 2700 / 90, 90 ms / 90
     no_count = markdown_table(summarize_results(_episodes({"reach-v3": [True]})))
     assert no_count.splitlines()[2].endswith("| — | 0.00 |")

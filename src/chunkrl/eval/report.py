@@ -52,6 +52,8 @@ def markdown_table(summary: dict, title: str | None = None, graded: bool = False
     """Per-task rows and the mean; a score column where the suite grades episodes (Push-T);
     the compute per control step: network evaluations and the policy's wall-clock."""
     rows = list(summary["tasks"].items()) + [("**mean**", summary["mean"])]
+    # policy ms: a batched call's time shared by the envs that asked (not one call's latency:
+    # that is batch 1, `benchmarks/pusht_sg_ac.py --rows compute`)
     # per task: score and success average the same episodes, so they are equal to the bit
     # where scores are 0 / 1 (the mean row averages tasks, not episodes, for success)
     graded = graded or any(
@@ -61,7 +63,7 @@ def markdown_table(summary: dict, title: str | None = None, graded: bool = False
     lines = [f"### {title}", ""] if title else []
     lines += [
         f"| task | episodes | success | 95 % CI |{score_head} return | len (succ.) | len p10 "
-        "| shortest-10 % | evaluations / step | policy ms / step |",
+        "| shortest-10 % | evaluations / step | policy ms / env step (batched) |",
         f"|---|---|---|---|{score_rule}---|---|---|---|---|---|",
     ]
     for name, m in rows:
