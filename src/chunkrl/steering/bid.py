@@ -15,6 +15,11 @@ for every env, in the policy's normalised action units, then, as the reference c
 3. the strong sample with the lowest backward cost plus forward contrast is the chunk: in
    a dense mode of the strong policy, away from the weak policy's, close to the plan.
 
+One departure: the reference's negative distances come out as a (weak, strong) matrix
+reduced over the strong samples, so strong sample i is charged weak sample i's distance to
+the strong set, an unrelated sample's; here each strong sample is charged its own distance
+to the weak set, as the paper describes.
+
 Run it with the `replan` executor (closed loop that keeps the chosen chunk as the plan the
 next step is coherent with). Its cost is `2n` sampled chunks a step: that is the point of
 the comparison with self-guidance.
