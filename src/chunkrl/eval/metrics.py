@@ -81,7 +81,7 @@ def summarize(
     s = np.asarray(successes, bool)
     lengths = np.asarray(lengths, dtype=np.float64)
     ok = lengths[s]
-    lo, hi = bootstrap_ci(s.astype(float))
+    lo, hi = success_ci(int(s.sum()), len(s))  # the bootstrap's, exactly: as BENCHMARKS'
     out = {
         "episodes": int(len(s)),
         "success": float(s.mean()) if len(s) else math.nan,
