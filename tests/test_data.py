@@ -96,7 +96,7 @@ def test_malformed_demos_name_their_fields(tmp_path):
     with h5py.File(path, "r+") as f:
         del f["data/demo_0/actions"]
         f.create_group("data/demo_0/actions")
-    with pytest.raises(DatasetError, match="data/demo_0/actions is a group, not a dataset"):
+    with pytest.raises(DatasetError, match="data/demo_0/actions is not a dataset"):
         read_episodes(path)
 
 

@@ -479,7 +479,11 @@ def test_cli_eval_steers_a_diffusion_checkpoint(pusht_demos, tmp_path):
             "1",
             "--steer",
             steer,
-            *(["--bid-weak", str(weak), "--bid-samples", "3"] if steer == "bid" else []),
+            *(
+                ["--bid-weak", str(weak), "--bid-samples", "3", "--bid-modes", "1"]
+                if steer == "bid"
+                else []
+            ),
             "--perturb",
             "1",
             "--max-episode-steps",

@@ -16,7 +16,8 @@ def test_summarize_hand_computed():
     # numpy linear percentile over [10, 20, 40]: 10 + 0.2 * (20 - 10)
     assert m["length_p10"] == pytest.approx(12.0)
     assert m["length_shortest10_mean"] == 10.0  # ceil(0.1 * 3) = 1 episode
-    assert tuple(m["success_ci95"]) == success_ci(3, 4)  # the tables' interval, exactly
+    eight = summarize([1, 1, 1, 0, 0, 0, 0, 0], [0.0] * 8, [10] * 8)
+    assert tuple(eight["success_ci95"]) == success_ci(3, 8) == (0.125, 0.75)  # the tables'
 
 
 def test_shortest_fraction():

@@ -121,7 +121,7 @@ class EvalConfig(SteeringConfig):
                 want = f" {want}" if want else ""
                 raise ConfigError(f"{flag} must be a finite number{want}, got {value}")
         require_at_least(self, ("bid_samples",), minimum=2)
-        if not 1 <= self.bid_modes <= self.bid_samples // 2:
+        if "bid" in self.steer and not 1 <= self.bid_modes <= self.bid_samples // 2:
             raise ConfigError(
                 f"--bid-modes must be in [1, --bid-samples // 2 = {self.bid_samples // 2}], "
                 f"got {self.bid_modes}"

@@ -152,11 +152,11 @@ def check_deletable(run_dir: Path, config: dict, inputs: tuple = ()) -> None:
 
 
 def _nested_runs(run_dir: Path) -> list[Path]:
-    """Run folders (a run's config.json, or a run's lock) anywhere below `run_dir`."""
+    """Run folders (a run's config.json: a run writes it as it starts) below `run_dir`."""
     found = []
-    for folder, subfolders, files in os.walk(run_dir):  # does not follow symlinks
+    for folder, subfolders, _ in os.walk(run_dir):  # does not follow symlinks
         here = Path(folder)
-        if here != run_dir and (LOCK in files or _is_run_folder(here)):
+        if here != run_dir and _is_run_folder(here):
             found.append(here)
             subfolders.clear()
     return found

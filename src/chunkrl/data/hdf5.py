@@ -223,7 +223,7 @@ def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
         raise DatasetError(f"dataset {path}: data/{key} is not a group")
     for name in ("actions", "rewards", "dones"):
         if name in g and not isinstance(g[name], h5py.Dataset):
-            raise DatasetError(f"dataset {path}: data/{key}/{name} is a group, not a dataset")
+            raise DatasetError(f"dataset {path}: data/{key}/{name} is not a dataset")
     try:
         arrays = {name: g[name][()] for name in ("actions", "rewards", "dones")}
         arrays["obs"] = _obs(path, g, key, foreign="source" in meta)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import shutil
 from dataclasses import dataclass
@@ -487,7 +488,9 @@ def _load_info(root: Path) -> dict:
                 f"image observations are not supported yet (chunkrl reads {STATE})"
             )
     fps = info.get("fps")
-    if fps is not None and (type(fps) is not int or fps <= 0):  # LeRobot's rate is an int
+    if fps is not None and not (  # LeRobot writes an int; 30.0 means the same
+        type(fps) in (int, float) and math.isfinite(fps) and fps > 0 and float(fps).is_integer()
+    ):
         raise DatasetError(
             f"LeRobot dataset file {file}: fps must be a positive integer, got {fps!r}"
         )
@@ -699,6 +702,7 @@ def export_dataset(cfg: ExportConfig) -> dict[str, Any]:
     if cfg.format == "lerobot":
         # a LeRobot folder keeps its own rate unless told otherwise
         fps = cfg.fps or (_load_info(cfg.dataset).get("fps") if cfg.dataset.is_dir() else None)
+        fps = int(fps) if fps is not None else None
         write_lerobot(cfg.out, episodes, env_args, fps)
     else:
         write_episodes(cfg.out, episodes, env_args)
