@@ -246,6 +246,9 @@ def main() -> None:
     ap.add_argument("--bid-episodes", type=int, default=50, help="BID costs 30x: fewer episodes")
     ap.add_argument("--perturb", nargs="*", type=float, default=[0, 1, 2, 3])
     ap.add_argument("--methods", nargs="*", default=list(METHODS))
+    ap.add_argument(
+        "--train-threads", type=int, default=0, help="--run.num-threads of `train` (0: every core)"
+    )
     ap.add_argument("--table", action="store_true")
     ap.add_argument("--redo", action="store_true", help="rerun cells already stored")
     args = ap.parse_args()
@@ -259,7 +262,7 @@ def main() -> None:
     )
     for seed in args.seeds:
         if "train" in args.rows:
-            train(seed)
+            train(seed, threads=args.train_threads)
         if "table" in args.rows:
             for p in args.perturb:
                 for m in args.methods:
