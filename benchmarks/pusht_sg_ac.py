@@ -179,7 +179,8 @@ def table() -> str:
                     out.append("—")
                     continue
                 sc, su = np.array([r["score"] for r in rs]), np.array([r["success"] for r in rs])
-                out.append(f"{sc.mean():.3f} ± {sc.std():.3f} ({su.mean():.2f}; {len(rs)} seeds)")
+                n = f"{len(rs)} seed{'s' if len(rs) > 1 else ''}"
+                out.append(f"{sc.mean():.3f} ± {sc.std():.3f} ({su.mean():.2f}; {n})")
             lines.append(f"| {m} | " + " | ".join(out) + " |")
     lines += ["\nSG+AC minus DP / minus BID, closed loop, per seed (score)", ""]
     closed = [r for r in rows if r["setting"] == "closed" and r["batch_envs"] > 1]
@@ -214,9 +215,9 @@ def plot_curves() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = sorted(ROOT.glob("dp_seed*"))
-    if not runs:  # a fresh clone: keep the stored PNG rather than overwrite it with axes
-        print(f"no training runs under {ROOT}: {CURVES} left as it is")
+    runs = [r for r in sorted(ROOT.glob("dp_seed*")) if (r / "learning_curve.json").exists()]
+    if len(runs) < 3:  # a fresh clone, or some seeds only: keep the stored PNG of all three
+        print(f"{len(runs)} finished training runs under {ROOT}: {CURVES} left as it is")
         return
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
     for run in runs:
