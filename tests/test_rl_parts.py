@@ -107,6 +107,15 @@ def _ac(h=4, obs_dim=6, **kw):
     return ActorCritic(MLPChunkPolicy(cfg), **kw)
 
 
+def _scored(p, n: int, h: int = 2):
+    """`n` random observations and chunks, with the policy's log-probs and values of them."""
+    obs, chunks = torch.randn(n, 6), torch.randn(n, h, 2)
+    with torch.no_grad():
+        logp = GaussianChunkHead.log_prob(p.distribution(obs, h), chunks)
+        values = p.value(obs)
+    return obs, chunks, logp, values
+
+
 def test_first_minibatch_ratio_is_one_and_kl_anchor_zero_at_init():
     p = _ac()
     import copy
@@ -133,10 +142,7 @@ def test_first_minibatch_ratio_is_one_and_kl_anchor_zero_at_init():
 
 def test_target_kl_ends_the_update_before_the_step_of_a_minibatch_past_it():
     p = _ac(h=2)
-    obs, chunks = torch.randn(32, 6), torch.randn(32, 2, 2)
-    with torch.no_grad():
-        logp = GaussianChunkHead.log_prob(p.distribution(obs, 2), chunks)
-        values = p.value(obs)
+    obs, chunks, logp, values = _scored(p, 32)
     batch = {"obs": obs, "chunks": chunks, "logp": logp - 1.0, "values": values}
     batch |= {"adv": torch.randn(32), "ret": torch.randn(32)}  # logp 1 nat off: KL ~0.72
     opt = torch.optim.Adam(p.parameters(), lr=1e-2)
@@ -157,10 +163,7 @@ def test_target_kl_ends_the_update_before_the_step_of_a_minibatch_past_it():
 
 def test_ppo_losses_normalise_advantages_per_minibatch():
     p = _ac(h=2)
-    obs, chunks = torch.randn(4, 6), torch.randn(4, 2, 2)
-    with torch.no_grad():
-        logp = GaussianChunkHead.log_prob(p.distribution(obs, 2), chunks)
-        values = p.value(obs)
+    obs, chunks, logp, values = _scored(p, 4)
     a = torch.tensor([1.0, 2.0, 3.0, 4.0])
     out = ppo_losses(p, obs, chunks, logp, values, a, a, 0.2, None)
     assert out["policy"].item() == pytest.approx(0.0, abs=1e-6)  # ratio 1, mean-0 advantages
@@ -170,10 +173,7 @@ def test_an_overflowing_likelihood_ratio_gives_a_finite_loss_and_gradient():
     """A chunk whose log-ratio is far past exp's range (old log-prob 1000 nats lower) with a
     negative advantage: the loss and every gradient stay finite, and that sample passes none."""
     p = _ac(h=2)
-    obs, chunks = torch.randn(4, 6), torch.randn(4, 2, 2)
-    with torch.no_grad():
-        logp = GaussianChunkHead.log_prob(p.distribution(obs, 2), chunks)
-        values = p.value(obs)
+    obs, chunks, logp, values = _scored(p, 4)
     logp[0] -= 1000.0
     adv = torch.tensor([-1.0, 0.5, 0.2, 0.3])
     out = ppo_losses(p, obs, chunks, logp, values, adv, adv, 0.2, None)
