@@ -318,8 +318,8 @@ def _eval_meta(cfg: EvalConfig, policy, env: str, executor: str, kwargs: dict) -
     from chunkrl.envs import get_suite
 
     method = cfg.steer or executor
-    bid = {"weak": str(cfg.bid_weak), "samples": cfg.bid_samples, "rho": cfg.bid_rho}
-    bid["modes"] = cfg.bid_modes
+    bid = {"weak": str(cfg.bid_weak), "samples": cfg.bid_samples}
+    bid |= {"rho": cfg.bid_rho, "modes": cfg.bid_modes}
     return {
         "title": f"{'scripted expert' if cfg.expert else cfg.checkpoint} on {env} ({method})",
         "checkpoint": str(cfg.checkpoint),
