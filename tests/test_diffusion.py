@@ -506,7 +506,7 @@ def test_cli_eval_steers_a_diffusion_checkpoint(pusht_demos, tmp_path):
     assert main([*args[:4], str(guided), *args[5:], "--policy.diffusion.sg-weight", "0.5"]) == 0
     ev = ["eval", "--checkpoint", str(guided / "policy.safetensors"), "--episodes", "1"]
     assert main([*ev, "--max-episode-steps", "4", "--num-workers", "0", "--no-progress"]) == 0
-    res = json.loads((guided / "eval_sg_open_loop" / "results.json").read_text())
+    res = json.loads((guided / "eval_sg_open_loop_w0.5" / "results.json").read_text())
     assert res["meta"]["steer"] == "sg" and res["meta"]["sampling"]["sg_weight"] == 0.5
     assert res["summary"]["mean"]["evaluations_per_step"] == 2 * 10 / 4  # 2 passes, 4 steps
 

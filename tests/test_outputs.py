@@ -47,6 +47,13 @@ def test_eval_writes_each_checkpoint_of_a_run_to_its_own_folder(tmp_path, caplog
     assert (run / "eval_open_loop_metaworld-mt10_reach-v3" / "results.json").exists()
     assert (run / "eval_open_loop_policy_0000010_reach-v3" / "results.json").exists()
     assert (run / "eval_open_loop_policy_0000010_reach-v3_P0.5" / "results.json").exists()
+    # a sweep of a steering setting: each value its own folder, the default's unnamed
+    for tau in ("0.99", "0.9"):
+        assert (
+            main(["eval", "--checkpoint", str(early), *args, "--steer", "ac", "--ac-tau", tau]) == 0
+        )
+    assert (run / "eval_ac_policy_0000010_reach-v3" / "results.json").exists()
+    assert (run / "eval_ac_tau0.9_policy_0000010_reach-v3" / "results.json").exists()
     # evaluating a policy on another env than its own is allowed (zero-shot rows), and said
     said = [r.getMessage() for r in caplog.records if "was trained on" in r.getMessage()]
     assert len(said) == 1, said  # the early checkpoint is the policy's own, on its own env

@@ -13,7 +13,7 @@ import math
 import os
 import re
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -74,8 +74,8 @@ class EvalConfig(SteeringConfig):
     """Replace an earlier evaluation in the output folder (its results and videos)."""
     out: Path | None = None
     """Output folder (default: eval_<method>[_<what differs>] in the checkpoint's run folder,
-    e.g. eval_sg_ac_P1: one folder per checkpoint, env, tasks, n_exec, perturbation and
-    sampler)."""
+    e.g. eval_sg_ac_w0.3_P1: one folder per checkpoint, env, tasks, n_exec, steering setting
+    other than its default, perturbation and sampler)."""
     progress: bool = True
 
     def validate(self) -> None:
@@ -185,8 +185,9 @@ def _eval_folder(
     cfg: EvalConfig, policy, trained_on: str, executor: str, kwargs: dict, steered: bool
 ) -> Path:
     """--out, or in the checkpoint's run folder eval_<method>, then what sets this
-    evaluation apart: another checkpoint of the run, another env than the policy's, a task
-    subset, k other than the chunk, a perturbation, a sampler. `steered`: --steer picked
+    evaluation apart: a steering setting other than its default, another checkpoint of the
+    run, another env than the policy's, a task subset, k other than the chunk, a perturbation,
+    a sampler. `steered`: --steer picked
     the executor (ac, ema, bid), so its name says it."""
     from chunkrl.envs import get_suite
 
@@ -197,6 +198,7 @@ def _eval_folder(
     parts = [cfg.steer.replace("+", "_")] if cfg.steer else []
     if not steered:
         parts.append(executor)
+    parts += _non_default_settings(cfg, executor)
     if ckpt.name != "policy.safetensors":  # e.g. checkpoints/policy_<step>
         parts.append(ckpt.stem)
     if env != trained_on:
@@ -212,6 +214,30 @@ def _eval_folder(
     if cfg.sampler or cfg.sample_steps:
         parts.append(f"{cfg.sampler or ''}{cfg.sample_steps or ''}")
     return _run_folder(ckpt) / f"eval_{'_'.join(parts)}"
+
+
+_NAMED_SETTINGS = {  # a method or executor -> its settings, by the letters a folder names them
+    "sg": (("sg_weight", "w"),),
+    "ac": (("ac_tau", "tau"),),
+    "ema": (("ema_lambda", "lam"),),
+    "bid": (("bid_samples", "N"), ("bid_rho", "rho"), ("bid_modes", "modes")),
+    "temporal_ensemble": (("ensemble_m", "m"),),
+}
+
+
+def _non_default_settings(cfg: EvalConfig, executor: str) -> list[str]:
+    """The settings of the methods in use that differ from their defaults (e.g. w0.3 for
+    --steer sg --sg-weight 0.3), so that a sweep's evaluations land in folders of their own."""
+    from chunkrl.steering.methods import parse_methods
+
+    defaults = {f.name: f.default for f in fields(EvalConfig)}
+    parts = []
+    for method in (*parse_methods(cfg.steer), executor):
+        for name, letters in _NAMED_SETTINGS.get(method, ()):
+            value = getattr(cfg, name)
+            if value != defaults[name]:
+                parts.append(f"{letters}{value:g}")
+    return parts
 
 
 def _digest(text: str) -> str:
