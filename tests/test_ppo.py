@@ -471,6 +471,13 @@ def test_learning_curve_has_training_success_and_evaluation_points(weak_bc, tmp_
     assert sum(timing[p] for p in (*phases, "other")) == pytest.approx(timing["total"])
     tags = _tb_tags(tmp_path / "c/tb")
     assert {"time/rollout_share", "time/update_s", "time/eval_s"} <= tags
+    # TensorBoard's evaluation curve is the learning curve's, its step-0 point included
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "c/tb"))
+    acc.Reload()
+    logged = [[e.step, e.value] for e in acc.Scalars("eval/success")]
+    assert logged == [[p["env_steps"], p["success"]] for p in curve["eval"]]
 
 
 def _tb_tags(tb_dir) -> set[str]:

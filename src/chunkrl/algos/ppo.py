@@ -125,6 +125,7 @@ def _train(cfg: PPOConfig, run, p: PPOParts, inputs: PPOInputs, evals, s: _Progr
     if not curve["eval"] and every:
         with run.clock.phase("eval"):
             curve["eval"].append(eval_point(evals(p.ac, cfg.eval.episodes), 0))
+        run.log({"eval/success": curve["eval"][0]["success"]}, 0)  # the curve's first point
     next_eval = (s.env_steps // every + 1) * every if every else None
     first = True
     while s.env_steps < cfg.ppo.steps:
