@@ -193,7 +193,9 @@ def test_results_md_has_a_score_column_only_where_episodes_are_graded(tmp_path):
     from chunkrl.eval import markdown_table, summarize_results
 
     binary = summarize_results(_episodes({"reach-v3": [True, False]}))
-    assert "score" not in markdown_table(binary)
+    assert "score" not in markdown_table(binary) and "mean row" not in markdown_table(binary)
+    two = markdown_table(summarize_results(_episodes({"a": [True], "b": [False, False]})))
+    assert two.splitlines()[-1].startswith("The mean row's success averages the tasks")
     graded = _episodes({"pusht": [True, False]})
     graded[1].score = 0.5  # Push-T: the best coverage over 0.95, short of success
     table = markdown_table(summarize_results(graded))

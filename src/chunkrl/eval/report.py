@@ -75,6 +75,13 @@ def markdown_table(summary: dict, title: str | None = None, graded: bool = False
             f"{_f(m['length_shortest10_mean'], 1)} | {_f(m.get('evaluations_per_step'), 2)} | "
             f"{_f(m.get('policy_ms_per_step'), 2)} |"
         )
+    if len(summary["tasks"]) > 1:  # what the mean row's columns average
+        lines += [
+            "",
+            "The mean row's success averages the tasks (each weighs the same); its other "
+            "columns, the 95 % CI included, pool the episodes of every task (the lengths: "
+            "the successful ones).",
+        ]
     return "\n".join(lines)
 
 
