@@ -11,6 +11,9 @@
         --seeds 0 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen ddim30 --updates 240000 --seeds S
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-past --updates 240000 --seeds 0 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-weight --weights 0.3 0.5 1 2.23 \
+        --seeds S                                                   # S = 0 and 2, side by side
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-weight --weights 0.1 0.3 --seeds 1
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
@@ -35,16 +38,25 @@ sg-past:  SG+AC (w 0.1, tau 0.99, DDPM-30) at P = 0 and 1 on the `--updates` pol
           once self-guidance's past condition c_{t-1} is normalised with c_t's slot statistics
           (it had its own slots'), and DP at P = 0 on the first seed (what the change leaves
           alone: it must repeat the updates screen's cell)
+sg-weight: SG+AC (tau 0.99, DDPM-30) at w 0.1 / 0.3 / 0.5 / 1 / 2.23 (So et al.'s stochastic
+          Push-T weight), or `--weights`, at P = 0, 1, 2 on the table's policies
+          (runs/bench/pusht/dp_seed*): w 0.1 was chosen while the past condition had its own
+          slots' statistics (see sg-past); seed 1, trained again after the screen of seeds 0
+          and 2, checks the choice on a seed that did not make it
 Policies missing under runs/bench/pusht/ are trained first (pusht_sg_ac.py's `train`).
 100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
-are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune: its own file).
+are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune and sg-weight: their
+own files, pusht_retune_120k.json and pusht_sg_weight.json).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import time
+from datetime import date
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +73,7 @@ from chunkrl.steering.executors import EXECUTORS, AdaptiveChunking
 
 OUT = Path("benchmarks/results/pusht_sampler_screen.json")
 RETUNE_OUT = Path("benchmarks/results/pusht_retune_120k.json")
+SG_WEIGHT_OUT = Path("benchmarks/results/pusht_sg_weight.json")
 METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     "DP": (0.0, "closed_loop", {}),
     "SG 0.25+AC 0.97": (0.25, "adaptive", {"tau": 0.97}),
@@ -79,10 +92,16 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     # the sg-past screen: the same settings, measured again after a change of the code
     "DP, rerun": (0.0, "closed_loop", {}),
     "SG 0.1+AC 0.99, c_t-1 in c_t's units": (0.1, "adaptive", {"tau": 0.99}),
+    # the sg-weight screen: larger weights, now that the past condition is right
+    "SG 0.3+AC 0.99": (0.3, "adaptive", {"tau": 0.99}),
+    "SG 0.5+AC 0.99": (0.5, "adaptive", {"tau": 0.99}),
+    "SG 1+AC 0.99": (1.0, "adaptive", {"tau": 0.99}),
+    "SG 2.23+AC 0.99": (2.23, "adaptive", {"tau": 0.99}),
 }
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
 RETUNE = ["SG 0.1+AC 0.995", "SG 0.1+AC 0.98", "SG 0.05+AC 0.99"]
+SG_WEIGHTS = {w: f"SG {w:g}+AC 0.99" for w in (0.1, 0.3, 0.5, 1.0, 2.23)}
 AC_MOTION = [(m, 0.0) for m in METHODS if "counted" in m or "motion" in m]
 AC_MOTION.append(("SG 0.1+AC-motion 0.99", 1.0))
 NORM_BINS = (0.0, 0.5, 1.0, 2.0, np.inf)
@@ -132,7 +151,7 @@ class MotionAC(CountedAC):
 EXECUTORS.update(adaptive_counted=CountedAC, adaptive_motion=MotionAC)  # this process only
 
 
-def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
+def cells(screen: str, seeds: list[int], updates: int = 120_000, weights=()) -> list[tuple]:
     if screen == "sampler":
         return [
             (s, m, sampler, n)
@@ -148,6 +167,13 @@ def cells(screen: str, seeds: list[int], updates: int = 120_000) -> list[tuple]:
         run, sg = f"dp{updates // 1000}k", "SG 0.1+AC 0.99, c_t-1 in c_t's units"
         cells = [(s, sg, "ddpm", 30, run, p) for s in seeds for p in (0.0, 1.0)]
         return [(seeds[0], "DP, rerun", "ddpm", 30, run, 0.0), *cells]
+    if screen == "sg-weight":
+        return [
+            (s, SG_WEIGHTS[w], "ddpm", 30, "dp", p)
+            for p in (0.0, 1.0, 2.0)
+            for w in weights or SG_WEIGHTS
+            for s in seeds
+        ]
     if screen == "ac-motion":
         run = f"dp{updates // 1000}k"
         return [(s, m, "ddpm", 30, run, p) for s in seeds for m, p in AC_MOTION]
@@ -197,7 +223,7 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> 
         progress=False,
     )
     m = summarize_results(results)["mean"]
-    extra = {} if run == "dp" else {"policy": run, "perturb": perturb}
+    extra = {} if run == "dp" and perturb == 0 else {"policy": run, "perturb": perturb}
     if source is not None and hasattr(source, "executor"):
         extra["replaced_share"] = source.executor.replaced_share()
     return {
@@ -226,6 +252,15 @@ def _agent_telling_source(policy):
     return source
 
 
+def _where_and_when() -> dict:
+    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    model = next(
+        (x.split(":", 1)[1].strip() for x in cpuinfo.splitlines() if "model name" in x), ""
+    )
+    cores = os.cpu_count()
+    return {"date": str(date.today()), "machine": f"{platform.machine()} ({model}), {cores} cores"}
+
+
 def _key(seed, method, sampler, steps, run="dp", perturb=0.0) -> tuple:
     return seed, method, sampler, steps, run, float(perturb)
 
@@ -235,7 +270,16 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument(
         "--screen",
-        choices=["sampler", "steering", "updates", "retune", "ac-motion", "ddim30", "sg-past"],
+        choices=[
+            "sampler",
+            "steering",
+            "updates",
+            "retune",
+            "ac-motion",
+            "ddim30",
+            "sg-past",
+            "sg-weight",
+        ],
         required=True,
     )
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
@@ -243,8 +287,11 @@ def main() -> None:
         "--updates", type=int, default=120_000, help="the updates and ac-motion screens' policies"
     )
     ap.add_argument("--train-threads", type=int, default=0)
+    ap.add_argument(
+        "--weights", nargs="*", type=float, default=[], help="sg-weight: these (default: all)"
+    )
     args = ap.parse_args()
-    out = RETUNE_OUT if args.screen == "retune" else OUT
+    out = {"retune": RETUNE_OUT, "sg-weight": SG_WEIGHT_OUT}.get(args.screen, OUT)
     rows = json.loads(out.read_text()) if out.exists() else []
     done = {
         _key(
@@ -257,10 +304,12 @@ def main() -> None:
         )
         for r in rows
     }
-    for cell in cells(args.screen, args.seeds, args.updates):
+    for cell in cells(args.screen, args.seeds, args.updates, args.weights):
         if _key(*cell) in done:
             continue
         row = run_cell(*cell, threads=args.train_threads)
+        if args.screen == "sg-weight":
+            row = {"policy": "dp", "perturb": cell[5], **row, **_where_and_when()}
         print(json.dumps(row), flush=True)
         upsert_row(out, row)  # seeds may run as parallel processes on the same file
 
