@@ -11,9 +11,9 @@ Rows (Push-T score = max over the episode of min(coverage / 0.95, 1), and succes
 `--episodes` held-out starts per cell; the perturbation moves the block (P, P) px a step):
   table:    closed loop (a new chunk every step), P = 0..3, methods vanilla DP, EMA
             (lambda 0.5), BID (N = 15 and 15 weak samples, 3 modes, decay 0.5: the reference's
-            Push-T settings), SG (w 0.1), AC (tau 0.99),
+            Push-T settings), SG (w 0.3), AC (tau 0.99),
             SG+AC — So et al.'s stochastic setting; every method samples with DDPM-30
-  static:   open loop, 8 of the 16 actions per chunk, P = 0: DP vs SG+AC (w 0.1, tau 0.99)
+  static:   open loop, 8 of the 16 actions per chunk, P = 0: DP vs SG+AC (w 0.3, tau 0.99)
   compute:  network evaluations and policy latency per control step at batch 1
 Each cell appends to benchmarks/results/pusht_sg_ac.json; `--table` prints mean ± std over
 seeds.
@@ -49,12 +49,14 @@ WEAK_STEP = 2000
 SAMPLING = {"sampler": "ddpm", "sample_steps": 30}
 """Every method samples with DDPM-30 (the `pusht-dp` preset's sampler; the checkpoints trained
 before it carry DDIM-10, the sampler of benchmarks/results/pusht_sg_ac_ddim10.json)."""
-SG_WEIGHT = 0.1
+SG_WEIGHT = 0.3
 AC_TAU = 0.99
-"""Chosen under DDPM-30 on seeds 0 and 1 at P = 0 (benchmarks/pusht_sampler_screen.py
---screen steering): SG w 0.1 beats 0.25; AC tau 0.97, the DDIM-10 table's choice, costs
-0.03-0.05 under DDPM where 0.99 does not. (DDIM-10: w 0.25 from 0.1, 0.25, 0.5, 1, 2.23 and
-tau 0.97 from 0.95, 0.97, 0.99: benchmarks/results/pusht_sg_tuning.json.)"""
+"""w 0.3: SG+AC at w 0.1 / 0.3 / 0.5 / 1 / 2.23 under DDPM-30 on seeds 0 and 2, P = 0-2, checked
+at 0.1 / 0.3 on seed 1 (benchmarks/pusht_sampler_screen.py --screen sg-weight): 0.3 gains at
+P = 1 and 2 and loses a little at P = 0; 0.5 loses at P = 0, and from 1 up the policy fails.
+tau 0.99: under DDPM-30 on seeds 0 and 1 at P = 0 (--screen steering) AC tau 0.97, the DDIM-10
+table's choice, costs 0.03-0.05 where 0.99 does not. (DDIM-10: w 0.25 from 0.1, 0.25, 0.5, 1,
+2.23 and tau 0.97 from 0.95, 0.97, 0.99: benchmarks/results/pusht_sg_tuning.json.)"""
 METHODS = {  # name -> (executor, executor kwargs, self-guidance weight, BID)
     "DP": ("closed_loop", {}, 0.0, False),
     "EMA": ("ema", {"lam": 0.5}, 0.0, False),

@@ -17,13 +17,13 @@ _EXECUTOR_OF = {"ac": "adaptive", "ema": "ema", "bid": "replan"}
 
 @dataclass
 class SteeringConfig:
-    """Inference-time steering (`chunkrl eval --steer sg+ac --sg-weight 0.1 --ac-tau 0.99`)."""
+    """Inference-time steering (`chunkrl eval --steer sg+ac --sg-weight 0.3 --ac-tau 0.99`)."""
 
     steer: str = ""
     """Methods joined by "+": sg, ac, ema, bid ("" : none, the executor alone)."""
-    sg_weight: float = 0.1
-    """Self-guidance weight w (best measured on Push-T with DDPM-30, BENCHMARKS.md; the
-    paper's stochastic Push-T value 2.2 costs these policies more than half their score)."""
+    sg_weight: float = 0.3
+    """Self-guidance weight w (best measured on Push-T with DDPM-30, BENCHMARKS.md; from w = 1
+    up, the paper's stochastic Push-T value 2.23 included, these policies fail)."""
     ac_tau: float = 0.99
     """Adaptive chunking's cosine-similarity threshold (best measured on Push-T with DDPM-30;
     the paper's: 0.97 closed loop, 0.99 open loop)."""
