@@ -14,6 +14,8 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-weight --weights 0.3 0.5 1 2.23 \
         --seeds S                                                   # S = 0 and 2, side by side
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-weight --weights 0.1 0.3 --seeds 1
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-weight --weights 0.3 \
+        --taus 0.995 0.999 --seeds S                                # S = 0 and 2, side by side
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
@@ -39,7 +41,7 @@ sg-past:  SG+AC (w 0.1, tau 0.99, DDPM-30) at P = 0 and 1 on the `--updates` pol
           (it had its own slots'), and DP at P = 0 on the first seed (what the change leaves
           alone: it must repeat the updates screen's cell)
 sg-weight: SG+AC (tau 0.99, DDPM-30) at w 0.1 / 0.3 / 0.5 / 1 / 2.23 (So et al.'s stochastic
-          Push-T weight), or `--weights`, at P = 0, 1, 2 on the table's policies
+          Push-T weight), or `--weights` (and `--taus`), at P = 0, 1, 2 on the table's policies
           (runs/bench/pusht/dp_seed*): w 0.1 was chosen while the past condition had its own
           slots' statistics (see sg-past); seed 1, trained again after the screen of seeds 0
           and 2, checks the choice on a seed that did not make it
@@ -92,16 +94,16 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     # the sg-past screen: the same settings, measured again after a change of the code
     "DP, rerun": (0.0, "closed_loop", {}),
     "SG 0.1+AC 0.99, c_t-1 in c_t's units": (0.1, "adaptive", {"tau": 0.99}),
-    # the sg-weight screen: larger weights, now that the past condition is right
-    "SG 0.3+AC 0.99": (0.3, "adaptive", {"tau": 0.99}),
-    "SG 0.5+AC 0.99": (0.5, "adaptive", {"tau": 0.99}),
-    "SG 1+AC 0.99": (1.0, "adaptive", {"tau": 0.99}),
-    "SG 2.23+AC 0.99": (2.23, "adaptive", {"tau": 0.99}),
+}
+SG_WEIGHTS, AC_TAUS = (0.1, 0.3, 0.5, 1.0, 2.23), (0.99, 0.995, 0.999)
+# the sg-weight screen: larger weights now that the past condition is right, and at w 0.3
+# thresholds nearer 1 (tau 1: self-guidance alone)
+METHODS |= {
+    f"SG {w:g}+AC {tau:g}": (w, "adaptive", {"tau": tau}) for w in SG_WEIGHTS for tau in AC_TAUS
 }
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
 RETUNE = ["SG 0.1+AC 0.995", "SG 0.1+AC 0.98", "SG 0.05+AC 0.99"]
-SG_WEIGHTS = {w: f"SG {w:g}+AC 0.99" for w in (0.1, 0.3, 0.5, 1.0, 2.23)}
 AC_MOTION = [(m, 0.0) for m in METHODS if "counted" in m or "motion" in m]
 AC_MOTION.append(("SG 0.1+AC-motion 0.99", 1.0))
 NORM_BINS = (0.0, 0.5, 1.0, 2.0, np.inf)
@@ -151,7 +153,7 @@ class MotionAC(CountedAC):
 EXECUTORS.update(adaptive_counted=CountedAC, adaptive_motion=MotionAC)  # this process only
 
 
-def cells(screen: str, seeds: list[int], updates: int = 120_000, weights=()) -> list[tuple]:
+def cells(screen, seeds, updates=120_000, weights=(), taus=(0.99,)) -> list[tuple]:
     if screen == "sampler":
         return [
             (s, m, sampler, n)
@@ -169,9 +171,10 @@ def cells(screen: str, seeds: list[int], updates: int = 120_000, weights=()) -> 
         return [(seeds[0], "DP, rerun", "ddpm", 30, run, 0.0), *cells]
     if screen == "sg-weight":
         return [
-            (s, SG_WEIGHTS[w], "ddpm", 30, "dp", p)
+            (s, f"SG {w:g}+AC {tau:g}", "ddpm", 30, "dp", p)
             for p in (0.0, 1.0, 2.0)
             for w in weights or SG_WEIGHTS
+            for tau in taus
             for s in seeds
         ]
     if screen == "ac-motion":
@@ -290,6 +293,7 @@ def main() -> None:
     ap.add_argument(
         "--weights", nargs="*", type=float, default=[], help="sg-weight: these (default: all)"
     )
+    ap.add_argument("--taus", nargs="*", type=float, default=[0.99], help="sg-weight: AC's tau")
     args = ap.parse_args()
     out = {"retune": RETUNE_OUT, "sg-weight": SG_WEIGHT_OUT}.get(args.screen, OUT)
     rows = json.loads(out.read_text()) if out.exists() else []
@@ -304,7 +308,7 @@ def main() -> None:
         )
         for r in rows
     }
-    for cell in cells(args.screen, args.seeds, args.updates, args.weights):
+    for cell in cells(args.screen, args.seeds, args.updates, args.weights, args.taus):
         if _key(*cell) in done:
             continue
         row = run_cell(*cell, threads=args.train_threads)
