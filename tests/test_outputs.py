@@ -54,6 +54,12 @@ def test_eval_writes_each_checkpoint_of_a_run_to_its_own_folder(tmp_path, caplog
         )
     assert (run / "eval_ac_policy_0000010_reach-v3" / "results.json").exists()
     assert (run / "eval_ac_tau0.9_policy_0000010_reach-v3" / "results.json").exists()
+    from chunkrl.cli import EvalConfig, _non_default_settings
+
+    ema = EvalConfig(steer="ema", ema_lambda=0.3)  # a method that is its own executor: once
+    assert _non_default_settings(ema, "ema") == ["lam0.3"]
+    near = EvalConfig(steer="ac", ac_tau=0.9999999)  # not rounded into another value's folder
+    assert _non_default_settings(near, "adaptive") == ["tau0.9999999"]
     # evaluating a policy on another env than its own is allowed (zero-shot rows), and said
     said = [r.getMessage() for r in caplog.records if "was trained on" in r.getMessage()]
     assert len(said) == 1, said  # the early checkpoint is the policy's own, on its own env

@@ -74,7 +74,7 @@ class EvalConfig(SteeringConfig):
     """Replace an earlier evaluation in the output folder (its results and videos)."""
     out: Path | None = None
     """Output folder (default: eval_<method>[_<what differs>] in the checkpoint's run folder,
-    e.g. eval_sg_ac_w0.3_P1: one folder per checkpoint, env, tasks, n_exec, steering setting
+    e.g. eval_sg_ac_w0.5_P1: one folder per checkpoint, env, tasks, n_exec, steering setting
     other than its default, perturbation and sampler)."""
     progress: bool = True
 
@@ -210,7 +210,7 @@ def _eval_folder(
     if kwargs.get("n_exec") not in (None, policy.chunk_size):
         parts.append(f"n{kwargs['n_exec']}")
     if cfg.perturb:
-        parts.append(f"P{cfg.perturb:g}")
+        parts.append(f"P{cfg.perturb:.15g}")
     if cfg.sampler or cfg.sample_steps:
         parts.append(f"{cfg.sampler or ''}{cfg.sample_steps or ''}")
     return _run_folder(ckpt) / f"eval_{'_'.join(parts)}"
@@ -226,17 +226,17 @@ _NAMED_SETTINGS = {  # a method or executor -> its settings, by the letters a fo
 
 
 def _non_default_settings(cfg: EvalConfig, executor: str) -> list[str]:
-    """The settings of the methods in use that differ from their defaults (e.g. w0.3 for
-    --steer sg --sg-weight 0.3), so that a sweep's evaluations land in folders of their own."""
+    """The settings of the methods in use that differ from their defaults (e.g. w0.5 for
+    --steer sg --sg-weight 0.5), so that a sweep's evaluations land in folders of their own."""
     from chunkrl.steering.methods import parse_methods
 
     defaults = {f.name: f.default for f in fields(EvalConfig)}
     parts = []
-    for method in (*parse_methods(cfg.steer), executor):
+    for method in dict.fromkeys((*parse_methods(cfg.steer), executor)):  # ema: both
         for name, letters in _NAMED_SETTINGS.get(method, ()):
             value = getattr(cfg, name)
             if value != defaults[name]:
-                parts.append(f"{letters}{value:g}")
+                parts.append(f"{letters}{value:.15g}")  # 0.9999999 is not 1
     return parts
 
 
