@@ -26,7 +26,7 @@ updates:  DP and SG+AC (w 0.1, tau 0.99) at P = 0 and 1 under DDPM-30, and BID (
           pusht-dp --optim.steps N`, into runs/bench/pusht/dp<N/1000>k_seed*): 120 000 against
           the 60 000-update table, 240 000 against the 120 000-update one
 retune:   under DDPM-30, closed loop, P = 0, on the 120 000-update `pusht-dp` policies: SG+AC
-          around the table's w 0.1 / tau 0.99 (RETUNE), into pusht_retune_120k.json
+          around the table's w 0.1 of then / tau 0.99 (RETUNE), into pusht_retune_120k.json
 ac-motion: under DDPM-30 on the `--updates` policies, SG 0.1 with adaptive chunking that
           compares the two first actions as motions from the agent's position (`MotionAC`,
           this script only): tau 0.9 / 0.97 / 0.99 at P = 0, 0.99 at P = 1; and the library's
@@ -34,7 +34,7 @@ ac-motion: under DDPM-30 on the `--updates` policies, SG 0.1 with adaptive chunk
           in normalised units (Push-T's actions are target positions, so the library's cosine
           compares points of the arena, not motions)
 ddim30:   the paper's sampler (DDIM-30, eta 0) on the `--updates` policies: DP, SG+AC at the
-          table's w 0.1 / tau 0.99 and at w 0.25 / tau 0.97, and BID (weak policy sampled
+          table's w 0.1 / tau 0.99 of then and at w 0.25 / tau 0.97, and BID (weak policy sampled
           the same way), at P = 0, then the three cheap methods at P = 1
 sg-past:  SG+AC (w 0.1, tau 0.99, DDPM-30) at P = 0 and 1 on the `--updates` policies again,
           once self-guidance's past condition c_{t-1} is normalised with c_t's slot statistics
@@ -170,6 +170,9 @@ def cells(screen, seeds, updates=120_000, weights=(), taus=(0.99,)) -> list[tupl
         cells = [(s, sg, "ddpm", 30, run, p) for s in seeds for p in (0.0, 1.0)]
         return [(seeds[0], "DP, rerun", "ddpm", 30, run, 0.0), *cells]
     if screen == "sg-weight":
+        for w in weights:  # a value off the grid too
+            for tau in taus:
+                METHODS.setdefault(f"SG {w:g}+AC {tau:g}", (w, "adaptive", {"tau": tau}))
         return [
             (s, f"SG {w:g}+AC {tau:g}", "ddpm", 30, "dp", p)
             for p in (0.0, 1.0, 2.0)
