@@ -187,8 +187,7 @@ def _eval_folder(
     """--out, or in the checkpoint's run folder eval_<method>, then what sets this
     evaluation apart: a steering setting other than its default, another checkpoint of the
     run, another env than the policy's, a task subset, k other than the chunk, a perturbation,
-    a sampler. `steered`: --steer picked
-    the executor (ac, ema, bid), so its name says it."""
+    a sampler. `steered`: --steer picked the executor (ac, ema, bid), so its name says it."""
     from chunkrl.envs import get_suite
 
     if cfg.out is not None:
