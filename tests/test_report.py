@@ -101,6 +101,7 @@ def test_report_page_is_self_contained_and_shows_the_run(ppo_run):
     for text in ("reach-v3", "push-v3", ">0.750<", ">0.250<", ">0.500<", ">8<", ">55.0<"):
         assert text in page, text
     assert "score" not in page.split("Final evaluation")[1].split("</table>")[0]  # = success
+    assert "The mean row's success (and stage 4) averages the tasks" in page  # 2 tasks
     assert "eval_closed_loop" in page  # the other evaluation's row
     assert "loss/value" in page and "task_envs/reach-v3" not in page.split("Configuration")[0]
     assert "<details open><summary>config.json</summary>" in page

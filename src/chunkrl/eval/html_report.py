@@ -272,7 +272,13 @@ def evaluation_section(parts: RunParts) -> str:
     if len(summary["tasks"]) > 1:  # one task: the table says it all
         png = _plot_png(lambda f: plot_success(summary, f))
         bars = _img(png, "success per task", "success per task (95 % CI)")
-    note = f'<p class="note">from {_esc(parts.eval_dir / "results.json")}</p>'
+    pooled = (  # what the mean row's columns average, as results.md says
+        " The mean row's success (and stage 4) averages the tasks; its other columns pool their "
+        "episodes."
+        if len(summary["tasks"]) > 1
+        else ""
+    )
+    note = f'<p class="note">from {_esc(parts.eval_dir / "results.json")}.{pooled}</p>'
     return f"<h2>Final evaluation</h2>{results_table(parts.results)}{note}{bars}"
 
 
