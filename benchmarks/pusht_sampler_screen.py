@@ -55,14 +55,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from datetime import date
 from pathlib import Path
 
 import numpy as np
 import torch
+from bench_setup import machine
 from pusht_sg_ac import WEAK_STEP, train  # the table's policies (benchmarks/ is on the path)
 from rows_file import upsert_row
 
@@ -95,12 +94,9 @@ METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     "DP, rerun": (0.0, "closed_loop", {}),
     "SG 0.1+AC 0.99, c_t-1 in c_t's units": (0.1, "adaptive", {"tau": 0.99}),
 }
-SG_WEIGHTS, AC_TAUS = (0.1, 0.3, 0.5, 1.0, 2.23), (0.99, 0.995, 0.999)
-# the sg-weight screen: larger weights now that the past condition is right, and at w 0.3
-# thresholds nearer 1 (tau 1: self-guidance alone)
-METHODS |= {
-    f"SG {w:g}+AC {tau:g}": (w, "adaptive", {"tau": tau}) for w in SG_WEIGHTS for tau in AC_TAUS
-}
+SG_WEIGHTS = (0.1, 0.3, 0.5, 1.0, 2.23)
+"""The sg-weight screen's default weights (larger ones now that the past condition is right);
+its cells are named "SG <w>+AC <tau>" and added to METHODS as they are asked for."""
 SAMPLERS = [("ddim", 10), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddpm", 100)]
 STEERING = ["AC 0.97", "SG 0.1", "SG 0.1+AC 0.97", "SG 0.1+AC 0.99"]
 RETUNE = ["SG 0.1+AC 0.995", "SG 0.1+AC 0.98", "SG 0.05+AC 0.99"]
@@ -170,14 +166,13 @@ def cells(screen, seeds, updates=120_000, weights=(), taus=(0.99,)) -> list[tupl
         cells = [(s, sg, "ddpm", 30, run, p) for s in seeds for p in (0.0, 1.0)]
         return [(seeds[0], "DP, rerun", "ddpm", 30, run, 0.0), *cells]
     if screen == "sg-weight":
-        for w in weights:  # a value off the grid too
-            for tau in taus:
-                METHODS.setdefault(f"SG {w:g}+AC {tau:g}", (w, "adaptive", {"tau": tau}))
+        grid = [(w, tau) for w in weights or SG_WEIGHTS for tau in taus]
+        for w, tau in grid:
+            METHODS.setdefault(f"SG {w:g}+AC {tau:g}", (w, "adaptive", {"tau": tau}))
         return [
             (s, f"SG {w:g}+AC {tau:g}", "ddpm", 30, "dp", p)
             for p in (0.0, 1.0, 2.0)
-            for w in weights or SG_WEIGHTS
-            for tau in taus
+            for w, tau in grid
             for s in seeds
         ]
     if screen == "ac-motion":
@@ -258,15 +253,6 @@ def _agent_telling_source(policy):
     return source
 
 
-def _where_and_when() -> dict:
-    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    model = next(
-        (x.split(":", 1)[1].strip() for x in cpuinfo.splitlines() if "model name" in x), ""
-    )
-    cores = os.cpu_count()
-    return {"date": str(date.today()), "machine": f"{platform.machine()} ({model}), {cores} cores"}
-
-
 def _key(seed, method, sampler, steps, run="dp", perturb=0.0) -> tuple:
     return seed, method, sampler, steps, run, float(perturb)
 
@@ -316,7 +302,8 @@ def main() -> None:
             continue
         row = run_cell(*cell, threads=args.train_threads)
         if args.screen == "sg-weight":
-            row = {"policy": "dp", "perturb": cell[5], **row, **_where_and_when()}
+            row = {"policy": "dp", "perturb": cell[5], **row, "date": str(date.today())}
+            row["machine"] = machine()
         print(json.dumps(row), flush=True)
         upsert_row(out, row)  # seeds may run as parallel processes on the same file
 
