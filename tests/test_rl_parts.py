@@ -214,14 +214,17 @@ def test_demo_buffer_admission_and_eviction():
     c = lambda n: (np.zeros((n, 6)), np.zeros((n, 4, 2)), np.ones((n, 4), bool))  # noqa: E731
     assert not buf.add_episode(0, False, 12, *c(3))  # failure
     assert not buf.add_episode(1, True, 11, *c(3))  # success but longer than limit 10
+    # within the length limit, but its 8 windows cannot sit beside the 60 expert ones: refused,
+    # not counted as admitted and evicted at once
+    assert not buf.add_episode(0, True, 30, *c(8))
+    assert len(buf) == 60 and buf.agent_fraction == 0 and buf.admitted == 0
+    buf.capacity = 70
     assert buf.add_episode(0, True, 30, *c(8))  # at the limit: admitted
     # over capacity: oldest agent episode evicted, expert demos kept
-    assert len(buf) == 60 and buf.agent_fraction == 0
-    buf.capacity = 70
     assert buf.add_episode(1, True, 10, *c(3)) and buf.add_episode(0, True, 5, *c(2))
     assert len(buf) == 65
-    assert buf.add_episode(0, True, 5, *c(6))  # 71 > 70: drops the first agent episode (3)
-    assert len(buf) == 68 and (buf.admitted, buf.rejected, buf.rejected_too_long) == (4, 2, 1)
+    assert buf.add_episode(0, True, 5, *c(6))  # 71 > 70: drops the oldest agent episode (3)
+    assert len(buf) == 68 and (buf.admitted, buf.rejected, buf.rejected_too_long) == (4, 3, 1)
     obs, chunks, mask = buf.sample(16, torch.Generator().manual_seed(0))
     assert obs.shape == (16, 6) and chunks.shape == (16, 4, 2) and mask.shape == (16, 4)
     state = buf.state_tensors()

@@ -94,6 +94,9 @@ class DemoBuffer:
             self.rejected += 1
             self.rejected_too_long += int(success)
             return False
+        if self._expert_size + len(obs) > self.capacity:  # it would evict itself at once
+            self.rejected += 1
+            return False
         self._agent.append(
             (
                 obs.astype(np.float32),

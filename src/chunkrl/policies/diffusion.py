@@ -290,7 +290,8 @@ class DiffusionPolicy(ChunkPolicy):
 
     @torch.no_grad()
     def after_update(self) -> None:
-        """EMA of the weights, with diffusion_policy-style warm-up of the decay."""
+        """EMA of the weights; the decay warms up as `(1 + n) / (10 + n)` (diffusers' `EMAModel`
+        form, not diffusion_policy's power-0.75 one: both reach the 0.999 cap near 10^4 updates)."""
         n = int(self.ema_updates)
         decay = min(self.config.ema_decay, (1 + n) / (10 + n))
         for p_ema, p in zip(self.ema_net.parameters(), self.net.parameters()):
