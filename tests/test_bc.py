@@ -360,6 +360,9 @@ def test_resume_takes_the_same_paths_however_spelled_and_refuses_a_damaged_state
     save_tensors(state, {k: v for k, v in tensors.items() if not k.startswith("optim.")}, meta)
     with pytest.raises(CheckpointError, match="holds 0 of its \\d+ optimiser tensors of 'opt'"):
         train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200, resume=True))
+    (tmp_path / "b/config.json").write_text("[1]")  # valid JSON of another kind
+    with pytest.raises(ConfigError, match="b/config.json is not a JSON object$"):
+        train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200, resume=True))
     (tmp_path / "b/config.json").unlink()
     with pytest.raises(ConfigError, match="b/config.json not found"):
         train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200, resume=True))

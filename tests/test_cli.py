@@ -255,6 +255,14 @@ def test_cli_eval_keeps_an_earlier_evaluation_and_refuses_bad_settings(
     )
     assert "is not a free body placed where it is observed" in _one_line_error(capsys, rc)
     assert (tmp_path / "e" / "results.json").exists()  # a failed --overwrite keeps the earlier one
+    from chunkrl.core.io import load_tensors, save_tensors
+
+    tensors, meta = load_tensors(run / "policy.safetensors")
+    meta["config"]["env"] = "metaworld/nope-v3"  # e.g. a plugin's env, CHUNKRL_PLUGINS unset
+    save_tensors(tmp_path / "plugin.safetensors", tensors, meta)
+    rc = main(["eval", "--checkpoint", str(tmp_path / "plugin.safetensors"), "--episodes", "1"])
+    err = _one_line_error(capsys, rc)
+    assert "plugin.safetensors was trained on metaworld/nope-v3, not an env here: " in err
 
 
 def test_cli_refuses_overwrite_of_existing_demos(tmp_path, capsys):

@@ -338,6 +338,15 @@ def test_a_killed_collect_resumes_to_the_demos_an_uninterrupted_one_writes(tmp_p
         ConfigError, match=r"other settings .*: action_noise \(it had 0.1\), seed \(it had 0\)$"
     ):
         collect_demos(replace(cfg, out=out, resume=True, seed=7, action_noise=0.2))
+    from chunkrl.core import DatasetError
+
+    for name, damage in (("reach-v3_0.json", '{"kept": "3"}'), ("settings.json", "[1]")):
+        state = partial_dir(out) / name
+        kept = state.read_text()
+        state.write_text(damage)  # valid JSON of the wrong kind: one line naming the file
+        with pytest.raises(DatasetError, match=f"--resume: .*{name} is damaged .*; delete "):
+            collect_demos(replace(cfg, out=out, resume=True))
+        state.write_text(kept)
     collect_demos(replace(cfg, out=out, resume=True))
     resumed, _ = read_episodes(out)
     assert [e.seed for e in resumed] == [e.seed for e in through]
@@ -579,12 +588,26 @@ def _edit(path, fn):
     return path
 
 
+def _actions_as(values):
+    """An edit that gives demo_1 these actions (another writer's dtype)."""
+
+    def put(d):
+        shape = d["demo_1/actions"].shape
+        del d["demo_1/actions"]
+        d["demo_1/actions"] = np.broadcast_to(values, shape)
+
+    return put
+
+
 @pytest.mark.parametrize(
     ("edit", "says"),
     [
         (lambda d: d.attrs.__setitem__("env_args", "[1, 2]"), "env_args is not a JSON object"),
         (lambda d: d["demo_1"].attrs.__setitem__("success", "False"), "success 'False' is not"),
         (lambda d: d["demo_1/dones"].__setitem__(0, np.nan), "non-finite values in dones"),
+        (lambda d: d["demo_1/dones"].__setitem__(0, 0.5), "demo_1 dones must be 0 or 1"),
+        (_actions_as(np.float64(1e39)), "values beyond float32's range in actions"),
+        (_actions_as(np.complex64(1 + 1j)), "demo_1 actions has non-numeric dtype complex64"),
         (lambda d: d.move("demo_1", "demo_9") or d.create_group("demo_1"), "data/demo_1 is inc"),
         (lambda d: d["demo_1"].attrs.__setitem__("seed", "x"), "demo_1 seed 'x' is not an int"),
         (lambda d: d["demo_1"].attrs.__setitem__("success", [1, 0]), r"success array\(\[1, 0\]"),

@@ -309,6 +309,14 @@ def _truncate(path: Path) -> None:
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
 
+def _flip_bytes(path: Path) -> None:
+    """Damage inside the data pages (they start after the 4-byte magic): parsable, wrong."""
+    data = bytearray(path.read_bytes())
+    for i in range(len(data) // 4, len(data) // 4 + 64):
+        data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
 def _drop_chunkrl_entry(path: Path) -> None:
     info = json.loads(path.read_text())
     del info["chunkrl"]
@@ -349,6 +357,7 @@ def _bad_pandas_metadata(path: Path) -> None:
         ("meta/episodes/chunk-000/file-000.parquet", _truncate, "not a readable parquet"),
         ("data/chunk-000/file-000.parquet", _remove, "is missing"),
         ("data/chunk-000/file-000.parquet", _garble, "not a readable parquet"),
+        ("data/chunk-000/file-000.parquet", _flip_bytes, "not a readable parquet.*checksum"),
     ],
 )
 def test_missing_or_corrupt_files_are_refused(exported, tmp_path, capsys, file, damage, message):
@@ -443,6 +452,25 @@ def test_inconsistent_episode_rows_and_columns_are_refused(
         read_lerobot(folder)
 
 
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("total_episodes", "two", "meta/info.json's total_episodes 'two' is no count$"),
+        ("features", None, r"gives observation.state the shape \[10\], its data files hold"),
+    ],
+)
+def test_info_totals_and_shapes_must_match_the_data(exported, tmp_path, key, value, message):
+    folder = _copy(exported, tmp_path / "info")
+    info = json.loads((folder / "meta/info.json").read_text())
+    if key == "features":
+        info["features"]["observation.state"]["shape"] = [10]
+    else:
+        info[key] = value
+    (folder / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=message):
+        read_lerobot(folder)
+
+
 def test_frames_no_episode_claims_are_refused_when_the_totals_agree(exported, tmp_path):
     folder = _copy(exported, tmp_path / "unclaimed")
     _rewrite(folder / EPISODES_FILE, _drop_episode_row)
@@ -498,6 +526,10 @@ def test_a_bad_data_path_and_repeated_task_indices_are_refused(exported, tmp_pat
     info["data_path"] = "data/{episode_chunk:03d}/x.parquet"
     (folder / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(DatasetError, match="data_path .* is not a pattern of chunk_index"):
+        read_lerobot(folder)
+    info["data_path"] = 5
+    (folder / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match="data_path must be a text pattern, got 5$"):
         read_lerobot(folder)
     folder = _copy(exported, tmp_path / "tasks")
     _rewrite(folder / "meta/tasks.parquet", lambda t: _set_column(t, "task_index", [0] * len(t)))

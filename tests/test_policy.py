@@ -238,6 +238,14 @@ def test_corrupt_missing_and_old_checkpoints(tmp_path):
     ):
         load_policy(alien)
     name = next(k for k, v in tensors.items() if v.is_floating_point())
+    odd = tmp_path / "odd.safetensors"
+    save_tensors(odd, tensors, {**meta, "actor_critic": [1]})
+    with pytest.raises(CheckpointError, match="odd.safetensors: bad actor_critic settings"):
+        load_policy(odd)
+    misfit = tmp_path / "misfit.safetensors"
+    save_tensors(misfit, {**tensors, name: torch.zeros(1, 1, 1)}, meta)
+    with pytest.raises(CheckpointError, match=f"misfit.safetensors does not match.*{name}"):
+        load_policy(misfit)
     diverged = tmp_path / "nan.safetensors"
     save_tensors(diverged, {**tensors, name: tensors[name] * float("nan")}, meta)
     with pytest.raises(CheckpointError, match=f"nan.safetensors has non-finite values in {name}$"):
@@ -258,6 +266,22 @@ def test_a_training_state_with_non_finite_weights_is_refused(tmp_path):
     with pytest.raises(
         CheckpointError, match="state.safetensors has non-finite values in module.net.bias"
     ):
+        load_training_state(path, {"net": net}, {"opt": opt}, {})
+
+
+def test_a_training_state_whose_optimiser_moments_do_not_fit_is_refused_in_one_line(tmp_path):
+    from chunkrl.algos.training_state import load_training_state, save_training_state
+
+    net = torch.nn.Linear(3, 2)
+    opt = torch.optim.AdamW(net.parameters())
+    net(torch.ones(1, 3)).sum().backward()
+    opt.step()
+    path = tmp_path / "state.safetensors"
+    save_training_state(path, {"net": net}, {"opt": opt}, {}, {"step": 1})
+    tensors, meta = load_tensors(path)
+    tensors["optim.opt.0.exp_avg"] = torch.zeros(2, 2)  # the weight is (2, 3)
+    save_tensors(path, tensors, meta)
+    with pytest.raises(CheckpointError, match=r"optim.opt.0.exp_avg has shape \(2, 2\)"):
         load_training_state(path, {"net": net}, {"opt": opt}, {})
 
 

@@ -303,6 +303,8 @@ def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
         ({"bc": {"coef": -0.1}}, "bc.coef must be >= 0"),
         ({"bc": {"length_limit": 0}}, "bc.length_limit must be >= 1"),
         ({"ppo": {"init_log_std": float("inf")}}, "ppo.init_log_std must be finite"),
+        ({"bc": {"max_demos_per_task": 0}}, "bc.max_demos_per_task must be >= 1, got 0"),
+        ({"env": {"tasks": ("reach-v3", "reach-v3")}}, "env.tasks names a task twice"),
     ]
     for groups, message in bad:
         with pytest.raises(ConfigError, match=message):

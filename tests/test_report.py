@@ -167,6 +167,10 @@ def test_cli_report_writes_the_page(ppo_run, tmp_path, capsys):
     out = tmp_path / "sub" / "r.html"
     assert main(["report", str(ppo_run / "eval"), "--out", str(out)]) == 0
     assert "Final evaluation" in out.read_text()
+    capsys.readouterr()
+    assert main(["report", str(ppo_run), "--out", str(tmp_path)]) == 2  # a folder, not a file
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: out {tmp_path} is a folder; give the path of a file to write"
 
 
 def test_cli_report_of_a_non_run_folder_is_one_line(tmp_path, capsys):
@@ -177,6 +181,10 @@ def test_cli_report_of_a_non_run_folder_is_one_line(tmp_path, capsys):
         assert err.startswith("error: ") and "\n" not in err and str(folder) in err and says in err
     with pytest.raises(CheckpointError, match=r"config.json is missing or not valid JSON"):
         (tmp_path / "config.json").write_text("{")
+        build_html_report(tmp_path)
+    (tmp_path / "config.json").write_text("{}")
+    (tmp_path / "learning_curve.json").write_text("[1, 2]")
+    with pytest.raises(CheckpointError, match=r"learning_curve.json is not a JSON object$"):
         build_html_report(tmp_path)
 
 

@@ -19,7 +19,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from chunkrl.core.errors import ChunkRLError, ConfigError, WorkerDiedError
+from chunkrl.core.errors import ChunkRLError, ConfigError, EnvError, WorkerDiedError
 from chunkrl.core.validation import as_paths, check_output_dir, require_at_least
 from chunkrl.steering.methods import SteeringConfig
 
@@ -245,6 +245,16 @@ def _digest(text: str) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:8]
 
 
+def _check_recorded_env(checkpoint: Path, env: str) -> None:
+    """The env a checkpoint names exists here (a plugin's env needs its CHUNKRL_PLUGINS)."""
+    from chunkrl.envs import get_suite
+
+    try:
+        get_suite(env)
+    except EnvError as e:
+        raise EnvError(f"{checkpoint} was trained on {env}, not an env here: {e}") from None
+
+
 def run_eval(cfg: EvalConfig) -> dict:
     from chunkrl.eval import evaluate, write_report
     from chunkrl.experts import ScriptedPolicy
@@ -258,6 +268,8 @@ def run_eval(cfg: EvalConfig) -> dict:
     )
     cfg = _with_checkpoint_guidance(cfg, policy)
     env = cfg.env or policy.config.env
+    if not cfg.env:
+        _check_recorded_env(cfg.checkpoint, env)
     trained_on = getattr(policy.config, "env", "")
     steering = plan_steering(cfg)
     executor, kwargs = _executor_settings(cfg, steering, _recorded_eval(cfg))

@@ -169,6 +169,10 @@ class PPOConfig:
         require_at_least(p, ("steps", "rollout_chunks", "epochs", "minibatch_size"), "ppo")
         require_at_least(b, ("batch_size", "capacity"), "bc")
         require_at_least(b, ("extra_steps", "coef"), "bc", minimum=0)
+        if b.max_demos_per_task is not None:
+            require_at_least(b, ("max_demos_per_task",), "bc")
+        if len(set(e.tasks)) != len(e.tasks):
+            raise ConfigError(f"env.tasks names a task twice: {' '.join(e.tasks)}")
         if b.length_limit is not None:
             require_at_least(b, ("length_limit",), "bc")
         if not math.isfinite(p.init_log_std):

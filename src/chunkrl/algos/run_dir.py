@@ -193,6 +193,8 @@ def start_run(cfg, inputs: tuple = ()) -> IO:
         if not (run_dir / "config.json").exists():
             raise ConfigError(f"--run.resume: {run_dir}/config.json not found")
         saved = read_json(run_dir / "config.json")
+        if not isinstance(saved, dict):
+            raise ConfigError(f"--run.resume: {run_dir}/config.json is not a JSON object")
         now, before = _flatten(current), _flatten(saved)
         paths, base = path_fields(cfg), Path(saved.get(WORKING_DIR, Path.cwd()))
         changed = sorted(

@@ -100,6 +100,7 @@ def load_training_state(
                 if k.startswith(p):
                     pid, key = k[len(p) :].split(".", 1)
                     state.setdefault(int(pid), {})[key] = v
+            _check_optimizer_shapes(opt, state, name)
             opt.load_state_dict({"state": state, "param_groups": meta["optim"][name]})
         for name, g in generators.items():
             g.set_state(tensors[f"generator.{name}"])
@@ -109,6 +110,20 @@ def load_training_state(
         ) from None
     extra = {k[6:]: v for k, v in tensors.items() if k.startswith("extra.")}
     return meta, extra
+
+
+def _check_optimizer_shapes(opt, state: dict[int, dict[str, torch.Tensor]], name: str) -> None:
+    """Each stored moment has its parameter's shape (torch would fail at the next step)."""
+    params = [p for group in opt.param_groups for p in group["params"]]
+    for pid, moments in state.items():
+        if not 0 <= pid < len(params):
+            raise ValueError(f"optim.{name}.{pid}: the optimiser has {len(params)} parameters")
+        for key, v in moments.items():
+            if v.dim() > 0 and v.shape != params[pid].shape:
+                raise ValueError(
+                    f"optim.{name}.{pid}.{key} has shape {tuple(v.shape)}, its parameter "
+                    f"{tuple(params[pid].shape)}"
+                )
 
 
 def latest_state(run_dir: str | os.PathLike) -> Path | None:

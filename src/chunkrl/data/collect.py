@@ -215,11 +215,22 @@ def _load_job(job: _Job, rng) -> tuple[list[Episode], int, bool]:
     if not path.exists():
         return [], 0, False
     state = read_json(path)
-    kept = (
-        read_episodes(job.partial / f"{job.name}.h5")[0][: state["kept"]] if state["kept"] else []
-    )
-    rng.bit_generator.state = state["rng"]
-    return kept, state["attempts"], state["done"]
+    try:
+        n, attempts, done = state["kept"], state["attempts"], state["done"]
+        if not (_is_count(n) and _is_count(attempts) and isinstance(done, bool)):
+            raise ValueError("kept and attempts must be counts, done true or false")
+        rng.bit_generator.state = state["rng"]
+    except (KeyError, TypeError, ValueError) as e:
+        raise DatasetError(
+            f"collect --resume: {path} is damaged ({type(e).__name__}: {e}); delete "
+            f"{job.partial} to collect from the start"
+        ) from None
+    kept = read_episodes(job.partial / f"{job.name}.h5")[0][:n] if n else []
+    return kept, attempts, done
+
+
+def _is_count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 def partial_dir(out: Path) -> Path:
@@ -246,6 +257,12 @@ def _open_partial(cfg: CollectConfig, max_steps: int, shards: int):
     lock = _lock(partial)
     if cfg.resume:
         saved = read_json(partial / "settings.json")
+        if not isinstance(saved, dict) or not isinstance(saved.get("shards"), int):
+            lock.close()
+            raise DatasetError(
+                f"collect --resume: {partial / 'settings.json'} is damaged (no settings object "
+                f"with a shard count); delete {partial} to collect from the start"
+            )
         changed = sorted(k for k in settings if saved.get(k) != settings[k])
         if changed:
             lock.close()

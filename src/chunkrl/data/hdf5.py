@@ -32,6 +32,7 @@ import numpy as np
 
 from chunkrl.core.errors import ChunkRLError, ConfigError, DatasetError, EnvError
 from chunkrl.core.io import fsync_tree, remove_stale_temps, temp_beside
+from chunkrl.core.validation import FLOAT32_MAX
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 
 log = logging.getLogger(__name__)
@@ -392,11 +393,18 @@ def _check_finite(path, key: str, ep) -> None:
         arr = ep.get(name) if isinstance(ep, dict) else getattr(ep, name)
         if arr is None:
             continue
-        if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        real = np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+        if not (real or arr.dtype == bool):  # complex values would lose their imaginary part
             raise DatasetError(f"dataset {path}: {key} {name} has non-numeric dtype {arr.dtype}")
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            raise DatasetError(
-                f"dataset {path}: {key} has non-finite values in {name} "
-                f"(first at step {int(np.argwhere(bad)[0, 0])})"
-            )
+        # training runs in float32: a float64 value past its range would turn inf there
+        for bad, what in (
+            (~np.isfinite(arr), "non-finite values"),
+            (np.abs(arr) > FLOAT32_MAX, "values beyond float32's range"),
+        ):
+            if bad.any():
+                raise DatasetError(
+                    f"dataset {path}: {key} has {what} in {name} "
+                    f"(first at step {int(np.argwhere(bad)[0, 0])})"
+                )
+        if name == "dones" and arr.dtype != bool and not np.isin(arr, (0, 1)).all():
+            raise DatasetError(f"dataset {path}: {key} dones must be 0 or 1 (true or false)")

@@ -292,7 +292,8 @@ def _info(features: dict, lengths: list[int], tasks: int, fps: int, robot: str |
 
 def _write_parquet(path: Path, table: pa.Table) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(table, path, compression="snappy")
+    # page checksums: a flipped byte in the data is an error on reading, not silent noise
+    pq.write_table(table, path, compression="snappy", write_page_checksum=True)
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -372,6 +373,10 @@ def _check_totals(root: Path, info: dict, episodes: list[Episode], frames_read: 
         "total_frames": (info.get("total_frames"), claimed, "frames"),
     }
     for key, (want, got, what) in counts.items():
+        if want is not None and type(want) is not int:
+            raise DatasetError(
+                f"LeRobot dataset {root}: meta/info.json's {key} {want!r} is no count"
+            )
         if type(want) is int and want != got:
             raise DatasetError(
                 f"LeRobot dataset {root}: meta/info.json's {key} is {want}, meta/episodes/ "
@@ -382,6 +387,14 @@ def _check_totals(root: Path, info: dict, episodes: list[Episode], frames_read: 
             f"LeRobot dataset {root}: the data files hold {frames_read} frames, its episodes "
             f"claim {claimed} (meta/episodes/ has lost or doubled rows)"
         )
+    widths = {STATE: episodes[0].obs.shape[1], ACTION: episodes[0].actions.shape[1]}
+    for key, width in widths.items():
+        shape = (info["features"].get(key) or {}).get("shape")
+        if shape is not None and list(shape) != [width]:
+            raise DatasetError(
+                f"LeRobot dataset {root}: meta/info.json gives {key} the shape {shape}, its "
+                f"data files hold {width} values a frame"
+            )
 
 
 def _episode(frames: dict, rows: slice, ep: dict, task: str) -> Episode:
@@ -516,7 +529,7 @@ def _read_parquet(file: Path, columns: list[str] | None = None) -> pa.Table:
     if missing:
         raise DatasetError(f"LeRobot dataset file {file} has no column {', '.join(missing)}")
     try:
-        return pq.read_table(file, columns=columns)
+        return pq.read_table(file, columns=columns, page_checksum_verification=True)
     except (OSError, ValueError, pa.ArrowException) as e:
         raise _unreadable(file, e) from None
 
@@ -593,6 +606,11 @@ def _read_task_names(root: Path) -> dict[int, str]:
 def _read_frames(root: Path, info: dict, eps: list[dict], columns: list[str]) -> dict:
     """`columns` of every data file the episodes name, as numpy, sorted by frame `index`."""
     pattern = info.get("data_path") or DATA_PATH
+    if not isinstance(pattern, str):
+        raise DatasetError(
+            f"LeRobot dataset file {root / INFO_PATH}: data_path must be a text pattern, "
+            f"got {pattern!r}"
+        )
     files = dict.fromkeys((int(e["data/chunk_index"]), int(e["data/file_index"])) for e in eps)
     tables = []
     for chunk, file in files:

@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from chunkrl.core import ConfigError, atomic_write_bytes, read_json
+from chunkrl.core import CheckpointError, ConfigError, atomic_write_bytes, read_json
+from chunkrl.core.validation import check_output_file
 from chunkrl.eval.report import plot_learning_curve, plot_loss_curve, plot_success, suite_grades
 
 log = logging.getLogger(__name__)
@@ -93,7 +94,12 @@ class RunParts:
 
 
 def _read_json_file(path: Path) -> dict | None:
-    return read_json(path) if path.exists() else None
+    if not path.exists():
+        return None
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{path} is not a JSON object")
+    return data
 
 
 def find_run_parts(run_dir: str | Path) -> RunParts:
@@ -553,7 +559,8 @@ def build_html_report(run_dir: str | Path) -> str:
 
 def write_html_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     """Write the report page of `run_dir` to `out` (default `run_dir/report.html`)."""
-    page = build_html_report(run_dir)
     path = Path(out) if out is not None else Path(run_dir) / "report.html"
+    check_output_file(path, overwrite=True)  # a page is rebuilt in place; a folder is refused
+    page = build_html_report(run_dir)
     atomic_write_bytes(path, page.encode("utf-8"))
     return path

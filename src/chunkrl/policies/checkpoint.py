@@ -135,7 +135,7 @@ def _wrap(path, policy: ChunkPolicy, settings: dict[str, Any]) -> ActorCritic:
     """`policy` inside the RL heads a file's `actor_critic` settings describe."""
     try:
         return ActorCritic(policy, **{k: _canonical(v) for k, v in settings.items()})
-    except (ChunkRLError, TypeError) as e:
+    except (ChunkRLError, TypeError, AttributeError) as e:  # AttributeError: not an object
         raise CheckpointError(f"checkpoint {path}: bad actor_critic settings ({e})") from None
 
 
@@ -144,7 +144,7 @@ def _restore(module: torch.nn.Module, tensors: dict[str, torch.Tensor], path):
         module.load_state_dict(tensors)
     except RuntimeError as e:
         raise CheckpointError(
-            f"checkpoint {path} does not match its config: {str(e).splitlines()[0]}"
+            f"checkpoint {path} does not match its config: {' '.join(str(e).split())[:400]}"
         ) from None
     return module.eval()
 

@@ -104,8 +104,11 @@ class DiffusionPolicyConfig(PolicyConfig, DiffusionSettings):
                 f"policy.sample_steps must be in [1, train_steps={self.train_steps}], "
                 f"got {self.sample_steps}"
             )
-        if self.eta < 0 or self.sg_weight < 0 or self.clip_sample <= 0:
-            raise ConfigError("policy.eta and policy.sg_weight must be >= 0, clip_sample > 0")
+        for name, low in (("eta", 0.0), ("sg_weight", 0.0), ("clip_sample", None)):
+            value = float(getattr(self, name))
+            if not math.isfinite(value) or (value < low if low is not None else value <= 0):
+                bound = f">= {low:g}" if low is not None else "> 0"
+                raise ConfigError(f"policy.{name} must be finite and {bound}, got {value}")
         if not 0 <= self.ema_decay < 1:
             raise ConfigError(f"policy.ema_decay must be in [0, 1), got {self.ema_decay}")
 
