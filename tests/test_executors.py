@@ -17,8 +17,10 @@ def test_open_loop_runs_n_exec_then_queries():
     np.testing.assert_array_equal(ex.needs_query(), [False, True])
     plan, lengths = ex.plan()
     assert lengths[0] == 2 and plan[0, 0, 0] == 1
-    for bad in (0, 5, "2", 2.0):  # a checkpoint's record may hold any JSON value
-        with pytest.raises(ConfigError, match=f"n_exec must be in \\[1, 4\\], got {bad}$"):
+    for bad in (0, 5, "2", 2.0, True):  # a checkpoint's record may hold any JSON value
+        with pytest.raises(
+            ConfigError, match=rf"n_exec must be an integer in \[1, 4\], got {bad!r}$"
+        ):
             OpenLoop(1, chunk_size=4, action_dim=1, n_exec=bad)
 
 

@@ -428,6 +428,10 @@ def _task_index_as_float(t):
     return _set_column(t, "chunkrl/task_index", [0.7] * len(t))
 
 
+def _done_as_a_half(t):  # another writer's float column
+    return _set_column(t, "next.done", [0.5] * len(t))
+
+
 def _state_as_text(t):
     return _set_column(t, "observation.state", [str(v) for v in t.column("observation.state")])
 
@@ -440,6 +444,7 @@ def _state_as_text(t):
         (EPISODES_FILE, _success_as_text, "chunkrl/success holds 'no' .*not a boolean"),
         (EPISODES_FILE, _task_index_as_float, "chunkrl/task_index holds 0.7 .*not an integer"),
         (DATA_FILE, _state_as_text, "column observation.state holds .* not numbers"),
+        (DATA_FILE, _done_as_a_half, "episode 0 dones must be 0 or 1"),
     ],
 )
 def test_inconsistent_episode_rows_and_columns_are_refused(

@@ -304,7 +304,7 @@ def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
         ({"bc": {"length_limit": 0}}, "bc.length_limit must be >= 1"),
         ({"ppo": {"init_log_std": float("inf")}}, "ppo.init_log_std must be finite"),
         ({"bc": {"max_demos_per_task": 0}}, "bc.max_demos_per_task must be >= 1, got 0"),
-        ({"env": {"tasks": ("reach-v3", "reach-v3")}}, "env.tasks names a task twice"),
+        ({"env": {"tasks": ("reach-v3", "reach-v3")}}, "env.tasks names reach-v3 more than once"),
     ]
     for groups, message in bad:
         with pytest.raises(ConfigError, match=message):

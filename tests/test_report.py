@@ -175,7 +175,10 @@ def test_cli_report_writes_the_page(ppo_run, tmp_path, capsys):
 
 def test_cli_report_of_a_non_run_folder_is_one_line(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("x")
-    for folder, says in ((tmp_path, "is not a run folder"), (tmp_path / "nope", "does not exist")):
+    cases = [(tmp_path, "is not a run folder"), (tmp_path / "nope", "does not exist")]
+    notes = tmp_path / "notes.txt"  # the folder's error, not --out's: no --out was given
+    cases.append((notes, f"error: run folder {notes} is a file, not a folder"))
+    for folder, says in cases:
         assert main(["report", str(folder)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and "\n" not in err and str(folder) in err and says in err

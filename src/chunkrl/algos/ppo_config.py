@@ -171,8 +171,9 @@ class PPOConfig:
         require_at_least(b, ("extra_steps", "coef"), "bc", minimum=0)
         if b.max_demos_per_task is not None:
             require_at_least(b, ("max_demos_per_task",), "bc")
-        if len(set(e.tasks)) != len(e.tasks):
-            raise ConfigError(f"env.tasks names a task twice: {' '.join(e.tasks)}")
+        twice = sorted({t for t in e.tasks if e.tasks.count(t) > 1})
+        if twice:
+            raise ConfigError(f"env.tasks names {', '.join(twice)} more than once")
         if b.length_limit is not None:
             require_at_least(b, ("length_limit",), "bc")
         if not math.isfinite(p.init_log_std):

@@ -355,9 +355,10 @@ def read_lerobot(
         if not own:
             ep = {**ep, **_foreign_episode_attrs(root, env_args["tasks"], task, frames, rows)}
             task = env_args["tasks"][ep["chunkrl/task_index"]]
-        episode = _episode(frames, rows, ep, task)
-        _check_finite(root, f"episode {i}", episode)
-        episodes.append(episode)
+        columns = {"obs": STATE, "actions": ACTION, "rewards": REWARD, "dones": DONE}
+        stored = {k: frames[c][rows] for k, c in columns.items() if c in frames}
+        _check_finite(root, f"episode {i}", stored)  # as stored: before the float32 / bool casts
+        episodes.append(_episode(frames, rows, ep, task))
     _check_totals(root, info, episodes, len(frames["index"]))
     if not own:
         _check_sizes(root, env_args["env"], episodes[0])
@@ -389,8 +390,9 @@ def _check_totals(root: Path, info: dict, episodes: list[Episode], frames_read: 
         )
     widths = {STATE: episodes[0].obs.shape[1], ACTION: episodes[0].actions.shape[1]}
     for key, width in widths.items():
-        shape = (info["features"].get(key) or {}).get("shape")
-        if shape is not None and list(shape) != [width]:
+        entry = info["features"].get(key)
+        shape = entry.get("shape") if isinstance(entry, dict) else None
+        if shape is not None and (not isinstance(shape, (list, tuple)) or list(shape) != [width]):
             raise DatasetError(
                 f"LeRobot dataset {root}: meta/info.json gives {key} the shape {shape}, its "
                 f"data files hold {width} values a frame"

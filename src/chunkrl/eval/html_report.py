@@ -559,8 +559,9 @@ def build_html_report(run_dir: str | Path) -> str:
 
 def write_html_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     """Write the report page of `run_dir` to `out` (default `run_dir/report.html`)."""
+    if out is not None:  # before the work: a page is rebuilt in place, a folder refused
+        check_output_file(Path(out), overwrite=True)
+    page = build_html_report(run_dir)  # a RUN_DIR that is no run folder: its own error
     path = Path(out) if out is not None else Path(run_dir) / "report.html"
-    check_output_file(path, overwrite=True)  # a page is rebuilt in place; a folder is refused
-    page = build_html_report(run_dir)
     atomic_write_bytes(path, page.encode("utf-8"))
     return path

@@ -43,8 +43,11 @@ class OpenLoop(Executor):
     def __init__(self, num_envs: int, chunk_size: int, action_dim: int, n_exec: int | None = None):
         super().__init__(num_envs, chunk_size, action_dim)
         self.n_exec = chunk_size if n_exec is None else n_exec
-        if not isinstance(self.n_exec, (int, np.integer)) or not 1 <= self.n_exec <= chunk_size:
-            raise ConfigError(f"n_exec must be in [1, {chunk_size}], got {self.n_exec}")
+        whole = isinstance(self.n_exec, (int, np.integer)) and not isinstance(self.n_exec, bool)
+        if not whole or not 1 <= self.n_exec <= chunk_size:
+            raise ConfigError(
+                f"n_exec must be an integer in [1, {chunk_size}], got {self.n_exec!r}"
+            )
         self.queue = np.zeros((num_envs, chunk_size, action_dim), np.float32)
         self.remaining = np.zeros(num_envs, np.int64)
 
