@@ -246,7 +246,9 @@ def main() -> None:
     )
     ap.add_argument("--seeds", nargs="*", type=int, default=[0])
     ap.add_argument("--episodes", type=int, default=100)
-    ap.add_argument("--bid-episodes", type=int, default=50, help="BID costs 30x: fewer episodes")
+    ap.add_argument(
+        "--bid-episodes", type=int, default=100, help="BID costs 30x: fewer episodes, if need be"
+    )
     ap.add_argument("--perturb", nargs="*", type=float, default=[0, 1, 2, 3])
     ap.add_argument("--methods", nargs="*", default=list(METHODS))
     ap.add_argument(
