@@ -16,6 +16,8 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-weight --weights 0.1 0.3 --seeds 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-weight --weights 0.3 \
         --taus 0.995 0.999 --seeds S                                # S = 0 and 2, side by side
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen bid-parts --seeds S \
+        --methods "BID, keep half (7 of 15)" "BID, pick by contrast alone"    # S = 0 and 2
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
@@ -45,6 +47,15 @@ sg-weight: SG+AC (tau 0.99, DDPM-30) at w 0.1 / 0.3 / 0.5 / 1 / 2.23 (So et al.'
           (runs/bench/pusht/dp_seed*): w 0.1 was chosen while the past condition had its own
           slots' statistics (see sg-past); seed 1, trained again after the screen of seeds 0
           and 2, checks the choice on a seed that did not make it
+bid-parts: BID as in the table (the reference sampler's rule) with one of the four choices in
+          which chunkrl's first BID departed from it put back (`BID_PARTS`, this script only):
+          keep half the samples (7 of 15, not 15 // 3 = 5); pick by forward contrast alone (no
+          coherence cost); distance as one norm over the whole chunk (not the mean of per-step
+          ones: about sqrt(h) times larger, so the coherence cost, still per step, weighs less
+          in the pick); coherence weights 0.9^t (not 0.5^t); P = 1, on the table's policies,
+          50 episodes a cell (the reference's 50-episode cells of 2026-12-21 are its baseline:
+          the same evaluation), into pusht_bid_parts.json; `--methods` picks some of them. The fifth departure (an arbitrary half dropped at an
+          episode's first step) is not screened
 Policies missing under runs/bench/pusht/ are trained first (pusht_sg_ac.py's `train`).
 100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
 are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune and sg-weight: their
@@ -75,6 +86,7 @@ from chunkrl.steering.executors import EXECUTORS, AdaptiveChunking
 OUT = Path("benchmarks/results/pusht_sampler_screen.json")
 RETUNE_OUT = Path("benchmarks/results/pusht_retune_120k.json")
 SG_WEIGHT_OUT = Path("benchmarks/results/pusht_sg_weight.json")
+BID_PARTS_OUT = Path("benchmarks/results/pusht_bid_parts.json")
 METHODS = {  # name -> (self-guidance weight, executor, executor kwargs)
     "DP": (0.0, "closed_loop", {}),
     "SG 0.25+AC 0.97": (0.25, "adaptive", {"tau": 0.97}),
@@ -149,6 +161,39 @@ class MotionAC(CountedAC):
 EXECUTORS.update(adaptive_counted=CountedAC, adaptive_motion=MotionAC)  # this process only
 
 
+class _ContrastOnlyBID(BIDSource):
+    """The pick by forward contrast alone: the kept samples' coherence costs are dropped."""
+
+    def most_coherent(self, samples, prior, valid):
+        kept, cost = super().most_coherent(samples, prior, valid)
+        return kept, torch.zeros_like(cost)
+
+
+class _WholeChunkNormBID(BIDSource):
+    """Forward contrast with a chunk distance of one norm over the flattened chunk."""
+
+    @staticmethod
+    def forward_contrast(strong, weak):
+        flat_s, flat_w = strong.flatten(2), weak.flatten(2)
+        k = max(1, strong.shape[1] // 2)
+        d_pos = torch.cdist(flat_s, flat_s).sort(-1).values[..., 1 : k + 1]  # not itself
+        d_neg = torch.cdist(flat_s, flat_w).sort(-1).values[..., :k]
+        return d_pos.mean(-1) - d_neg.mean(-1)
+
+
+BID_PARTS_EPISODES = (
+    50  # BID costs 30x: the reference's own 50-episode cells of 2026-12-21 to compare
+)
+BID_PARTS = {  # name -> (BIDSource class, its kwargs): the reference with one choice put back
+    "BID, keep half (7 of 15)": (BIDSource, {"modes": 2}),
+    "BID, pick by contrast alone": (_ContrastOnlyBID, {}),
+    "BID, whole-chunk norm": (_WholeChunkNormBID, {}),
+    "BID, decay 0.9": (BIDSource, {"rho": 0.9}),
+}
+for _name in BID_PARTS:
+    METHODS[_name] = (0.0, "replan", {})
+
+
 def cells(screen, seeds, updates=120_000, weights=(), taus=(0.99,)) -> list[tuple]:
     if screen == "sampler":
         return [
@@ -175,6 +220,8 @@ def cells(screen, seeds, updates=120_000, weights=(), taus=(0.99,)) -> list[tupl
             for w, tau in grid
             for s in seeds
         ]
+    if screen == "bid-parts":
+        return [(s, m, "ddpm", 30, "dp", 1.0) for m in BID_PARTS for s in seeds]
     if screen == "ac-motion":
         run = f"dp{updates // 1000}k"
         return [(s, m, "ddpm", 30, run, p) for s in seeds for m, p in AC_MOTION]
@@ -191,7 +238,7 @@ def cells(screen, seeds, updates=120_000, weights=(), taus=(0.99,)) -> list[tupl
     ] + bid
 
 
-def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> dict:
+def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0, episodes=100) -> dict:
     """One cell; `threads`: torch threads for a policy it trains (0: every core; 1 for seeds
     trained side by side, which on 2 threads each ran 7x slower)."""
     w, executor, kwargs = METHODS[method]
@@ -201,10 +248,11 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> 
     policy = load_policy(run_dir / "policy.safetensors").eval()
     policy.set_sampling(sg_weight=w, sampler=sampler, sample_steps=steps)
     source = None
-    if method == "BID":
+    if method == "BID" or method in BID_PARTS:
         weak = load_policy(run_dir / "checkpoints" / f"policy_{WEAK_STEP:07d}.safetensors").eval()
         weak.set_sampling(sampler=sampler, sample_steps=steps)
-        source = BIDSource(policy, weak, samples=15)
+        cls, bid_kwargs = BID_PARTS.get(method, (BIDSource, {}))
+        source = cls(policy, weak, samples=15, **bid_kwargs)
     if executor in ("adaptive_counted", "adaptive_motion"):
         kwargs.update(
             action_mean=policy.normalizer.act_mean.numpy(),
@@ -215,7 +263,7 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> 
     results = evaluate(
         policy,
         "pusht/pusht",
-        100,
+        episodes,
         executor=executor,
         executor_kwargs=dict(kwargs),
         envs_per_task=50,
@@ -231,6 +279,7 @@ def run_cell(seed, method, sampler, steps, run="dp", perturb=0.0, threads=0) -> 
         **extra,
         "seed": seed,
         "method": method,
+        "episodes": episodes,
         "sampler": sampler,
         "steps": steps,
         "score": m["score"],
@@ -271,6 +320,7 @@ def main() -> None:
             "ddim30",
             "sg-past",
             "sg-weight",
+            "bid-parts",
         ],
         required=True,
     )
@@ -283,8 +333,10 @@ def main() -> None:
         "--weights", nargs="*", type=float, default=[], help="sg-weight: these (default: all)"
     )
     ap.add_argument("--taus", nargs="*", type=float, default=[0.99], help="sg-weight: AC's tau")
+    ap.add_argument("--methods", nargs="*", default=[], help="only these cells' methods")
     args = ap.parse_args()
-    out = {"retune": RETUNE_OUT, "sg-weight": SG_WEIGHT_OUT}.get(args.screen, OUT)
+    out = {"retune": RETUNE_OUT, "sg-weight": SG_WEIGHT_OUT, "bid-parts": BID_PARTS_OUT}
+    out = out.get(args.screen, OUT)
     rows = json.loads(out.read_text()) if out.exists() else []
     done = {
         _key(
@@ -298,10 +350,11 @@ def main() -> None:
         for r in rows
     }
     for cell in cells(args.screen, args.seeds, args.updates, args.weights, args.taus):
-        if _key(*cell) in done:
+        if _key(*cell) in done or (args.methods and cell[1] not in args.methods):
             continue
-        row = run_cell(*cell, threads=args.train_threads)
-        if args.screen == "sg-weight":
+        episodes = BID_PARTS_EPISODES if args.screen == "bid-parts" else 100
+        row = run_cell(*cell, threads=args.train_threads, episodes=episodes)
+        if args.screen in ("sg-weight", "bid-parts"):
             row = {"policy": "dp", "perturb": cell[5], **row, "date": str(date.today())}
             row["machine"] = machine()
         print(json.dumps(row), flush=True)
