@@ -150,9 +150,11 @@ def test_sampling_settings_are_checked():
     with pytest.raises(ConfigError, match="unknown sampling"):
         policy.set_sampling(guidance=1.0)
     for name, bad in (("sg_weight", float("nan")), ("eta", float("inf")), ("eta", -1)):
-        with pytest.raises(ConfigError, match=f"^policy.{name} must be finite and >= 0"):
+        with pytest.raises(ConfigError, match=f"^policy.{name} must be >= 0, got {bad}$"):
             policy.set_sampling(**{name: bad})
-    with pytest.raises(ConfigError, match="^policy.clip_sample must be finite and > 0, got inf"):
+    with pytest.raises(
+        ConfigError, match="^policy.clip_sample must be a finite number > 0, got inf"
+    ):
         DiffusionPolicyConfig(
             obs_dim=12, raw_obs_dim=4, obs_frames=3, action_dim=2, clip_sample=float("inf")
         ).validate()

@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from chunkrl.core.errors import ConfigError
-from chunkrl.core.validation import require_at_least
+from chunkrl.core.validation import require_at_least, require_positive
 from chunkrl.policies.base import ChunkPolicy, PolicyConfig, masked_step_mean
 from chunkrl.policies.checkpoint import register_family
 
@@ -104,11 +104,8 @@ class DiffusionPolicyConfig(PolicyConfig, DiffusionSettings):
                 f"policy.sample_steps must be in [1, train_steps={self.train_steps}], "
                 f"got {self.sample_steps}"
             )
-        for name, low in (("eta", 0.0), ("sg_weight", 0.0), ("clip_sample", None)):
-            value = float(getattr(self, name))
-            if not math.isfinite(value) or (value < low if low is not None else value <= 0):
-                bound = f">= {low:g}" if low is not None else "> 0"
-                raise ConfigError(f"policy.{name} must be finite and {bound}, got {value}")
+        require_at_least(self, ("eta", "sg_weight"), "policy", minimum=0)  # NaN and inf too
+        require_positive(self, ("clip_sample",), "policy")
         if not 0 <= self.ema_decay < 1:
             raise ConfigError(f"policy.ema_decay must be in [0, 1), got {self.ema_decay}")
 
