@@ -238,6 +238,12 @@ def test_corrupt_missing_and_old_checkpoints(tmp_path):
     ):
         load_policy(alien)
     name = next(k for k, v in tensors.items() if v.is_floating_point())
+    flipped = tmp_path / "flipped.safetensors"  # a byte of tensor data, the file still parses
+    data = bytearray(good.read_bytes())
+    data[-3] ^= 0xFF
+    flipped.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="flipped.safetensors is corrupt: its tensors do not"):
+        load_policy(flipped)
     odd = tmp_path / "odd.safetensors"
     save_tensors(odd, tensors, {**meta, "actor_critic": [1]})
     with pytest.raises(CheckpointError, match="odd.safetensors: bad actor_critic settings"):

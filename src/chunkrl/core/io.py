@@ -14,6 +14,7 @@ import shutil
 import tempfile
 import threading
 import weakref
+import zlib
 from collections import deque
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
@@ -274,7 +275,25 @@ def save_tensors(
     from safetensors.torch import save as st_save
 
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
-    _write(path, st_save(tensors, metadata={"chunkrl": json.dumps(meta)}), writer)
+    header = {"chunkrl": json.dumps(meta), CRC_KEY: str(tensor_crc32(tensors))}
+    _write(path, st_save(tensors, metadata=header), writer)
+
+
+CRC_KEY = "chunkrl_crc32"
+"""The file's own checksum of its tensors (safetensors has none): a flipped byte in the data
+is an error on loading, not a silently different policy. Files without one load unchecked."""
+
+
+def tensor_crc32(tensors: dict[str, torch.Tensor]) -> int:
+    """CRC-32 over the names and raw bytes of `tensors`, in name order."""
+    import torch
+
+    crc = 0
+    for name in sorted(tensors):
+        flat = tensors[name].detach().contiguous().cpu().reshape(-1)
+        crc = zlib.crc32(name.encode(), crc)
+        crc = zlib.crc32(flat.view(torch.uint8).numpy() if flat.numel() else b"", crc)
+    return crc
 
 
 def load_tensors(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -300,7 +319,8 @@ def _read_tensor_file(path: Path, tensors: bool) -> tuple[dict[str, torch.Tensor
         )
     try:
         with safe_open(str(path), framework="pt") as f:
-            meta = json.loads((f.metadata() or {}).get("chunkrl", "null"))
+            header = f.metadata() or {}
+            meta = json.loads(header.get("chunkrl", "null"))
             out = {k: f.get_tensor(k) for k in f.keys()} if tensors else {}
     except Exception as e:  # safetensors raises several types for truncated/garbled files
         raise CheckpointError(
@@ -308,6 +328,10 @@ def _read_tensor_file(path: Path, tensors: bool) -> tuple[dict[str, torch.Tensor
         ) from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint {path} has no chunkrl metadata")
+    if tensors and CRC_KEY in header and header[CRC_KEY] != str(tensor_crc32(out)):
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt: its tensors do not match their checksum"
+        )
     return out, meta
 
 
