@@ -16,8 +16,9 @@
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-weight --weights 0.1 0.3 --seeds 1
     .venv/bin/python benchmarks/pusht_sampler_screen.py --screen sg-weight --weights 0.3 \
         --taus 0.995 0.999 --seeds S                                # S = 0 and 2, side by side
-    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen bid-parts --seeds S \
-        --methods "BID, keep half (7 of 15)" "BID, pick by contrast alone"    # S = 0 and 2
+    .venv/bin/python benchmarks/pusht_sampler_screen.py --screen bid-parts --seeds S  # S = 0 and 2
+        (run as two halves side by side: --methods "BID, keep half (7 of 15)" "BID, pick by
+        contrast alone", then --methods "BID, whole-chunk norm" "BID, decay 0.9")
 
 sampler:  vanilla DP and SG+AC (w 0.25, tau 0.97: the DDIM-10 table's settings), closed
           loop, P = 0, with DDIM (eta 0) or DDPM (eta 1) over 10 / 30 / 100 of the 100 steps
@@ -54,8 +55,9 @@ bid-parts: BID as in the table (the reference sampler's rule) with one of the fo
           ones: about sqrt(h) times larger, so the coherence cost, still per step, weighs less
           in the pick); coherence weights 0.9^t (not 0.5^t); P = 1, on the table's policies,
           50 episodes a cell (the reference's 50-episode cells of 2026-12-21 are its baseline:
-          the same evaluation), into pusht_bid_parts.json; `--methods` picks some of them. The fifth departure (an arbitrary half dropped at an
-          episode's first step) is not screened
+          the same evaluation), into pusht_bid_parts.json; `--methods` picks some of them.
+          The fifth departure (an arbitrary half dropped at an episode's first step) is not
+          screened
 Policies missing under runs/bench/pusht/ are trained first (pusht_sg_ac.py's `train`).
 100 episodes a cell (evaluation seeds 1 000 000 + j), 50 envs; cells already in the output
 are skipped. Rows: benchmarks/results/pusht_sampler_screen.json (retune and sg-weight: their
@@ -181,9 +183,8 @@ class _WholeChunkNormBID(BIDSource):
         return d_pos.mean(-1) - d_neg.mean(-1)
 
 
-BID_PARTS_EPISODES = (
-    50  # BID costs 30x: the reference's own 50-episode cells of 2026-12-21 to compare
-)
+# BID costs 30x: 50 episodes, compared with the reference's own 50-episode cells of 2026-12-21
+BID_PARTS_EPISODES = 50
 BID_PARTS = {  # name -> (BIDSource class, its kwargs): the reference with one choice put back
     "BID, keep half (7 of 15)": (BIDSource, {"modes": 2}),
     "BID, pick by contrast alone": (_ContrastOnlyBID, {}),
