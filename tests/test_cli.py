@@ -135,6 +135,9 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
     ):
         rc = main(["eval", "--checkpoint", str(tmp_path / "none.safetensors"), flag, value])
         assert says in _one_line_error(capsys, rc)
+    for empty in (["--out", ""], ["--out="]):  # would have been the path ".", the cwd
+        rc = main(["eval", "--checkpoint", str(tmp_path / "none.safetensors"), *empty])
+        assert "--out is given an empty value" in _one_line_error(capsys, rc)
 
 
 def test_cli_flag_parse_errors_are_one_line(capsys):

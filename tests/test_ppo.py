@@ -302,7 +302,8 @@ def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
         ({"ppo": {"vf_coef": float("nan")}}, "ppo.vf_coef must be >= 0, got nan"),
         ({"bc": {"coef": -0.1}}, "bc.coef must be >= 0"),
         ({"bc": {"length_limit": 0}}, "bc.length_limit must be >= 1"),
-        ({"ppo": {"init_log_std": float("inf")}}, "ppo.init_log_std must be finite"),
+        ({"ppo": {"init_log_std": float("inf")}}, r"ppo.init_log_std must be in \[-5.0, 1.0\]"),
+        ({"ppo": {"init_log_std": 100.0}}, r"ppo.init_log_std must be in \[-5.0, 1.0\], got 100"),
         ({"bc": {"max_demos_per_task": 0}}, "bc.max_demos_per_task must be >= 1, got 0"),
         ({"env": {"tasks": ("reach-v3", "reach-v3")}}, "env.tasks names reach-v3 more than once"),
     ]

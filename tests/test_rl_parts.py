@@ -218,6 +218,7 @@ def test_demo_buffer_admission_and_eviction():
     # not counted as admitted and evicted at once
     assert not buf.add_episode(0, True, 30, *c(8))
     assert len(buf) == 60 and buf.agent_fraction == 0 and buf.admitted == 0
+    assert (buf.rejected, buf.rejected_too_long, buf.rejected_no_room) == (3, 1, 1)
     buf.capacity = 70
     assert buf.add_episode(0, True, 30, *c(8))  # at the limit: admitted
     # over capacity: oldest agent episode evicted, expert demos kept
@@ -232,17 +233,20 @@ def test_demo_buffer_admission_and_eviction():
     other.add_expert([_ep(0, 20), _ep(0, 30), _ep(1, 10)])
     other.load_state_tensors(state)
     assert len(other) == len(buf) and (other.admitted, other.rejected_too_long) == (4, 1)
+    assert other.rejected_no_room == 1
     for got, want in zip(other.tensors(), buf.tensors()):  # every sample, in order
         assert torch.equal(got, want)
     assert len(state) == 7  # the agent episodes end to end: one tensor per field
     n = int(state["counters"][2])  # checkpoints written before: four tensors per episode
     ends = np.cumsum(state["agent.lengths"].numpy())[:-1]
     old = {k: v for k, v in state.items() if not k.startswith("agent.")}
+    old["counters"] = old["counters"][:4]  # before the no-room count
     for field in ("obs", "chunks", "mask", "task"):
         for i, part in enumerate(np.split(state[f"agent.{field}"].numpy(), ends)):
             old[f"agent.{i}.{field}"] = torch.as_tensor(part)
     other.load_state_tensors(old)
     assert n == 2 and all(torch.equal(a, b) for a, b in zip(other.tensors(), buf.tensors()))
+    assert other.rejected_no_room == 0
     fresh = DemoBuffer(6, 4, 2, capacity=70)  # no agent episodes yet
     fresh.add_expert([_ep(0, 20)])
     other.load_state_tensors(fresh.state_tensors())

@@ -502,8 +502,19 @@ def _pop_preset(args: list[str]) -> tuple[str | None, list[str]]:
     return None, args
 
 
+def _refuse_empty_values(args: list[str]) -> None:
+    """`--out ""` would parse as the path "." (the current folder): no flag takes an empty value."""
+    for i, a in enumerate(args):
+        flag = a.split("=", 1)[0] if a.startswith("--") and "=" in a else None
+        if flag is None and a == "" and i > 0 and args[i - 1].startswith("--"):
+            flag = args[i - 1]
+        if flag is not None and (a == "" or a.endswith("=")):
+            raise ConfigError(f"{flag} is given an empty value; give one, or leave the flag out")
+
+
 def _parse(name: str, cls, presets: dict, args: list[str]):
     """The command's config: a preset (default: the defaults) with the flags applied on top."""
+    _refuse_empty_values(args)
     preset, args = _pop_preset(args)
     default = None
     if preset is not None:

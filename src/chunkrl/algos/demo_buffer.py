@@ -41,6 +41,7 @@ class DemoBuffer:
         self.admitted = 0
         self.rejected = 0
         self.rejected_too_long = 0  # successes turned away by the length rule
+        self.rejected_no_room = 0  # successes too big to sit beside the expert demos
         self._cache: tuple[torch.Tensor, ...] | None = None
 
     # --- filling --------------------------------------------------------------------------
@@ -96,6 +97,7 @@ class DemoBuffer:
             return False
         if self._expert_size + len(obs) > self.capacity:  # it would evict itself at once
             self.rejected += 1
+            self.rejected_no_room += 1
             return False
         self._agent.append(
             (
@@ -145,7 +147,13 @@ class DemoBuffer:
         so a checkpoint holds a handful of tensors, not four per episode."""
         out = {
             "counters": torch.tensor(
-                [self.admitted, self.rejected, len(self._agent), self.rejected_too_long]
+                [
+                    self.admitted,
+                    self.rejected,
+                    len(self._agent),
+                    self.rejected_too_long,
+                    self.rejected_no_room,
+                ]
             ),
             "agent.lengths": torch.tensor([len(ep[0]) for ep in self._agent], dtype=torch.long),
         }
@@ -162,6 +170,7 @@ class DemoBuffer:
         counters = [int(x) for x in tensors["counters"]]
         self.admitted, self.rejected, n = counters[:3]
         self.rejected_too_long = counters[3]
+        self.rejected_no_room = counters[4] if len(counters) > 4 else 0  # not counted before
         while self._agent:
             self._drop_oldest()
         fields = ("obs", "chunks", "mask", "task")

@@ -7,7 +7,6 @@ documented result needs it (BENCHMARKS.md). A preset is data, not a code path.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -15,6 +14,7 @@ from typing import Literal
 from chunkrl.algos.run_dir import RunConfig
 from chunkrl.core.errors import ConfigError
 from chunkrl.core.validation import as_paths, require_at_least, require_positive
+from chunkrl.policies.heads import LOG_STD_RANGE
 
 
 @dataclass
@@ -176,8 +176,9 @@ class PPOConfig:
             raise ConfigError(f"env.tasks names {', '.join(twice)} more than once")
         if b.length_limit is not None:
             require_at_least(b, ("length_limit",), "bc")
-        if not math.isfinite(p.init_log_std):
-            raise ConfigError(f"ppo.init_log_std must be finite, got {p.init_log_std}")
+        low, high = LOG_STD_RANGE
+        if not low <= p.init_log_std <= high:  # outside, the clamp leaves it without gradient
+            raise ConfigError(f"ppo.init_log_std must be in [{low}, {high}], got {p.init_log_std}")
         require_positive(p, ("actor_lr", "critic_lr", "clip"), "ppo")
         require_positive(p, ("max_grad_norm",), "ppo", allow_inf=True)
         require_at_least(p, ("vf_coef", "ent_coef", "kl_coef", "warmup_steps"), "ppo", minimum=0)

@@ -34,6 +34,7 @@ def ppo_scalars(stats, batch, rollout, ends, parts, raw_sps, names, staged=False
         "buffer/agent_fraction": buffer.agent_fraction,
         "buffer/admitted": buffer.admitted,
         "buffer/rejected_too_long": buffer.rejected_too_long,
+        "buffer/rejected_no_room": buffer.rejected_no_room,
         "perf/rollout_steps_per_s": sps,
         # includes auto-resets and the bookkeeping for the demo buffer
         "perf/rollout_over_raw_sim": sps / raw_sps,

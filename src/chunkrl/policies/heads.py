@@ -43,6 +43,10 @@ class TaskHeads(nn.Module):
         return torch.einsum("bi,bio->bo", x, w) + task_onehot @ self.bias
 
 
+# the log-std is clamped into this range; a parameter outside it gets no gradient
+LOG_STD_RANGE = (-5.0, 1.0)
+
+
 class GaussianChunkHead(nn.Module):
     """Diagonal Gaussian over the flattened `h * action_dim` chunk, state-independent log-std.
 
@@ -55,13 +59,11 @@ class GaussianChunkHead(nn.Module):
         chunk_size: int,
         action_dim: int,
         init_log_std: float = -1.0,
-        min_log_std: float = -5.0,
-        max_log_std: float = 1.0,
     ):
         super().__init__()
         self.shape = (chunk_size, action_dim)
         self.log_std = nn.Parameter(torch.full((chunk_size, action_dim), float(init_log_std)))
-        self.min_log_std, self.max_log_std = min_log_std, max_log_std
+        self.min_log_std, self.max_log_std = LOG_STD_RANGE
 
     def distribution(self, mean: torch.Tensor) -> Normal:
         """`mean` `(B, k, A)`, `k <= h` -> Normal with the same shape."""
