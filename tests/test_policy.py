@@ -101,6 +101,24 @@ def test_chunk_log_prob_is_sum_over_all_dims():
     assert head.log_prob(dist, x, mask).item() == pytest.approx(expected * 4 / 6, rel=1e-6)
 
 
+def test_the_log_std_stays_inside_its_clamp_and_can_come_back():
+    from chunkrl.algos.training_state import clipped_step
+
+    head = GaussianChunkHead(2, 1, init_log_std=-4.9)
+    opt = torch.optim.AdamW(head.parameters(), lr=0.05)
+    x = torch.zeros(64, 2, 1)
+    for _ in range(20):  # a wide std is unlikely for samples at the mean: it shrinks
+        loss = -head.log_prob(head.distribution(torch.zeros(64, 2, 1)), x).mean()
+        assert clipped_step(head, opt, loss, 1.0) is None
+    # momentum would carry the parameter past -5, where the clamp passes no gradient
+    assert head.log_std.min().item() == -5.0
+    far = torch.full((64, 2, 1), 3.0)
+    for _ in range(20):  # samples far from the mean ask for a wider std: it comes back
+        loss = -head.log_prob(head.distribution(torch.zeros(64, 2, 1)), far).mean()
+        assert clipped_step(head, opt, loss, 1.0) is None
+    assert head.log_std.min().item() > -4.8
+
+
 def test_plain_policy_round_trip(tmp_path):
     """A policy alone saves no RL heads and loads back as itself."""
     p = _policy()
@@ -245,13 +263,19 @@ def test_corrupt_missing_and_old_checkpoints(tmp_path):
     with pytest.raises(CheckpointError, match="flipped.safetensors is corrupt: its tensors do not"):
         load_policy(flipped)
     odd = tmp_path / "odd.safetensors"
-    save_tensors(odd, tensors, {**meta, "actor_critic": [1]})
-    with pytest.raises(CheckpointError, match="odd.safetensors: bad actor_critic settings"):
-        load_policy(odd)
+    for settings in ([1], {"init_log_std": "x"}):  # not an object; a number that is text
+        save_tensors(odd, tensors, {**meta, "actor_critic": settings})
+        with pytest.raises(CheckpointError, match="odd.safetensors: bad actor_critic settings"):
+            load_policy(odd)
     misfit = tmp_path / "misfit.safetensors"
     save_tensors(misfit, {**tensors, name: torch.zeros(1, 1, 1)}, meta)
     with pytest.raises(CheckpointError, match=f"misfit.safetensors does not match.*{name}"):
         load_policy(misfit)
+    for name_std, value in (("normalizer.act_std", 0.0), ("normalizer.obs_std", -1.0)):
+        flat = tmp_path / "flat.safetensors"  # a std of 0 or below loaded as a policy
+        save_tensors(flat, {**tensors, name_std: tensors[name_std] * 0 + value}, meta)
+        with pytest.raises(CheckpointError, match=f"flat.safetensors: {name_std} has values <= 0"):
+            load_policy(flat)
     diverged = tmp_path / "nan.safetensors"
     save_tensors(diverged, {**tensors, name: tensors[name] * float("nan")}, meta)
     with pytest.raises(CheckpointError, match=f"nan.safetensors has non-finite values in {name}$"):

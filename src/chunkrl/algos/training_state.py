@@ -12,6 +12,7 @@ from torch import nn
 
 from chunkrl.core.errors import CheckpointError
 from chunkrl.core.io import WriteBehind, load_tensors, require_finite, save_tensors
+from chunkrl.policies.heads import GaussianChunkHead
 
 
 def adamw(params, **kwargs) -> torch.optim.AdamW:
@@ -40,6 +41,9 @@ def clipped_step(
     if not torch.isfinite(norm):
         return "grad_norm", norm.item()
     opt.step()
+    for part in module.modules():
+        if isinstance(part, GaussianChunkHead):
+            part.keep_in_range()
     return None
 
 

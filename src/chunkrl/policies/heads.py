@@ -65,6 +65,12 @@ class GaussianChunkHead(nn.Module):
         self.log_std = nn.Parameter(torch.full((chunk_size, action_dim), float(init_log_std)))
         self.min_log_std, self.max_log_std = LOG_STD_RANGE
 
+    @torch.no_grad()
+    def keep_in_range(self) -> None:
+        """After an optimiser step: AdamW's momentum can carry the log-std past the clamp,
+        where it gets no gradient and would stay for the rest of the run."""
+        self.log_std.clamp_(self.min_log_std, self.max_log_std)
+
     def distribution(self, mean: torch.Tensor) -> Normal:
         """`mean` `(B, k, A)`, `k <= h` -> Normal with the same shape."""
         log_std = self.log_std[: mean.shape[1]].clamp(self.min_log_std, self.max_log_std)
