@@ -55,6 +55,7 @@ def test_chunked_env_discounted_sum_full_chunk():
     np.testing.assert_allclose(info["rewards"], [1, 2, 3, 4])
     assert r == pytest.approx(1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 4)
     assert obs[0] == 4
+    assert (env.task, env.task_index) == ("a", 0)  # still looks like a task env
 
 
 def test_chunked_env_stops_at_termination_mid_chunk():
@@ -285,6 +286,57 @@ def test_demo_start_replays_a_demos_first_actions_before_the_episode():
         again = venv.reset_envs([0, 1], [ResetSpec(5, actions), 9])  # an int is a seed
         np.testing.assert_allclose(again[0], expected)
         np.testing.assert_allclose(again[1], s.obs[1])
+
+
+def test_push_t_replays_a_start_and_an_env_that_ignores_replay_is_refused():
+    env = make_env("pusht/pusht")
+    actions = np.random.default_rng(0).uniform(100, 400, (30, 2))
+    env.reset(seed=5)
+    for a in actions:
+        expected, *_ = env.step(a)
+    start, info = env.reset(seed=5, options={"replay_actions": actions})
+    np.testing.assert_allclose(start, expected)
+    assert info["replayed_steps"] == 30 and env.reset(seed=5)[1]["replayed_steps"] == 0
+    env.close()
+    # CountingEnv ignores the option: its demo starts would be plain episodes, mislabelled
+    with ChunkVecEnv([CountingEnv], num_workers=0) as venv:
+        venv.reset([0])
+        with pytest.raises(EnvError, match=r"CountingEnv did not replay a start's actions"):
+            venv.reset_envs([0], [ResetSpec(5, np.zeros((3, 2)))])
+        venv.reset_envs([0], [ResetSpec(5)])  # without a replay it is fine
+
+
+def test_vector_env_steps_beside_never_reset_envs_and_checks_lengths_and_next_resets():
+    fns = [lambda: CountingEnv(trunc_at=3)] * 4
+    with ChunkVecEnv(fns, num_workers=2) as venv:  # worker 0's first env is never reset
+        venv.reset_envs([1, 3], [0, 0])
+        s = venv.step(np.zeros((4, 2, 2)), active=np.array([False, True, False, True]))
+        np.testing.assert_array_equal(s.steps, [0, 2, 0, 2])
+        np.testing.assert_array_equal(s.obs[:, 0], [0, 2, 0, 2])
+        for lengths in ([1, 0, 1, 1], [1, -1, 1, 1], [1, 3, 1, 1], [2, 2]):
+            with pytest.raises(EnvError, match=r"lengths must be \(4,\) with 1..2 actions"):
+                venv.step(np.zeros((4, 2, 2)), lengths=np.array(lengths))
+        # an int in next_reset is a seed (0 included), as in reset_envs
+        s = venv.step(
+            np.zeros((4, 2, 2)),
+            active=np.array([False, True, False, True]),
+            next_reset=[None, 0, None, 7],
+        )
+        assert s.truncated[1] and s.truncated[3]
+
+
+class _FilmedEnv(CountingEnv):
+    def render(self):
+        return np.full((2, 2, 3), self.t, np.uint8)  # a frame shows the step it follows
+
+
+def test_a_video_begins_with_the_episodes_first_frame():
+    with ChunkVecEnv([lambda: _FilmedEnv(trunc_at=5)], num_workers=0) as venv:
+        venv.reset_envs([0], [0])
+        first = venv.step(np.zeros((1, 3, 2)), render=[0]).frames[0]
+        then = venv.step(np.zeros((1, 3, 2)), render=[0]).frames[0]  # truncates at step 5
+    assert [int(f[0, 0, 0]) for f in first] == [0, 1, 2, 3]  # the reset, then each step
+    assert [int(f[0, 0, 0]) for f in then] == [4, 5]
 
 
 def test_vector_env_partial_lengths_and_inactive():

@@ -175,6 +175,11 @@ def test_an_actor_that_stops_answering_is_replaced_then_stops_the_run(monkeypatc
     assert any("sent no reply in 1 s: replacing it" in r.message for r in caplog.records)
 
 
-def test_an_actor_that_cannot_start_says_why_in_one_line():
+def test_an_actor_that_cannot_start_says_why_in_one_line(monkeypatch):
+    import ray
+
+    killed, kill = [], ray.kill
+    monkeypatch.setattr(ray, "kill", lambda actor, **kw: (killed.append(actor), kill(actor, **kw)))
     with pytest.raises(EnvError, match="could not start: .*No module named 'test_ray'"):
         ChunkVecEnv([_CrashingEnv], num_workers=1, backend="ray")  # pickled by reference
+    assert len(killed) == 1  # its actor is not left running

@@ -274,11 +274,13 @@ class AlohaEnv(gym.Env):
         goal_seed = self.goal_seed = episode_seed(seed, options, self.np_random)
         self.sim.reset(sample_object_pose(self.task, goal_seed))
         prefix = options.get("replay_actions")
-        for a in np.zeros((0, JOINT_DIM)) if prefix is None else np.asarray(prefix):
+        prefix = np.zeros((0, JOINT_DIM)) if prefix is None else np.asarray(prefix)
+        for a in prefix:
             if not self.sim.step_joints(self._clip(a)):
                 raise EnvError(f"replaying the start's actions diverged on seed {goal_seed}")
         self._steps = 0
         info = {"task": self.task, "task_index": self.task_index, "goal_seed": goal_seed}
+        info["replayed_steps"] = len(prefix)
         self._last_obs = self._obs()
         return self._last_obs, info
 

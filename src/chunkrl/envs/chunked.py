@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 
 from chunkrl.core.errors import EnvError
+from chunkrl.envs.wrappers import TaskEnvWrapper
 
 
 @dataclass
@@ -31,7 +32,7 @@ def discounted_sum(rewards: np.ndarray, gamma: float) -> float:
     return float(np.sum(np.asarray(rewards) * gamma ** np.arange(len(rewards))))
 
 
-class ChunkedEnv(gym.Wrapper):
+class ChunkedEnv(TaskEnvWrapper):
     """Runs each chunk until it ends or the episode terminates/truncates.
 
     `step(chunk)` follows gymnasium's 5-tuple: the reward is the discounted in-chunk sum

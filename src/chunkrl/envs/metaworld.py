@@ -177,6 +177,7 @@ class MetaWorldEnv(gym.Env):
                 state, *_ = self._env.step(np.clip(a, -1.0, 1.0))
         self._steps = 0
         info = {"task": self.task, "task_index": self.task_index, "goal_seed": goal_seed}
+        info["replayed_steps"] = len(prefix)
         return self._obs(state), info
 
     def step(self, action):

@@ -84,12 +84,19 @@ class PushTEnv(gym.Env):
         options = options or {}
         state = options.get("state")
         if state is not None:
+            self.goal_seed = None  # a state, not a seed, starts it
             self.sim.reset(options={"reset_to_state": np.asarray(state, np.float64)})
         else:
             self.goal_seed = episode_seed(seed, options, self.np_random)
             self.sim.reset(seed=self.goal_seed)
+        # a demo start: a demo's first actions on its seed; the episode begins where they end
+        prefix = options.get("replay_actions")
+        prefix = np.zeros((0, 2)) if prefix is None else np.asarray(prefix, np.float64)
+        for a in prefix:
+            self.sim.step(np.clip(a, 0.0, ARENA))
         self._steps = 0
-        return self._obs(), {"task": self.task, "task_index": 0, "goal_seed": self.goal_seed}
+        info = {"task": self.task, "task_index": 0, "goal_seed": self.goal_seed}
+        return self._obs(), {**info, "replayed_steps": len(prefix)}
 
     def step(self, action):
         a = np.asarray(action, np.float64)

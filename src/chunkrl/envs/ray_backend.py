@@ -93,8 +93,12 @@ class RayGroups:
         self._fn_groups, self._gamma, self._autoreset = fn_groups, gamma, autoreset
         self._refs: dict[int, object] = {}
         self._actors = [self._spawn(g) for g in range(len(fn_groups))]
-        for g in range(len(fn_groups)):
-            self._ready(g)
+        try:
+            for g in range(len(fn_groups)):
+                self._ready(g)
+        except BaseException:  # the caller gets no groups to close: the actors would stay
+            self.close()
+            raise
 
     def _spawn(self, g: int):
         actor = self._actor_cls.options(num_cpus=self._cpus)

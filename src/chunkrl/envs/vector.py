@@ -155,7 +155,13 @@ class _EnvGroup:
             seed = None if spec.seed is None else int(spec.seed)
             replay = spec.replay_actions
             options = None if replay is None else {"replay_actions": replay}
-            o, _ = self.envs[i].reset(seed=seed, options=options)
+            o, info = self.envs[i].reset(seed=seed, options=options)
+            if replay is not None and info.get("replayed_steps") != len(replay):
+                raise EnvError(
+                    f"{type(self.envs[i]).__name__} did not replay a start's actions (reset's "
+                    'options["replay_actions"], reported as info["replayed_steps"]), which '
+                    "demo starts need: pass --starts.demo-starts 0"
+                )
             self.ep_return[i] = 0.0
             self.ep_length[i] = 0
             self.ep_success[i] = False
@@ -179,14 +185,15 @@ class _EnvGroup:
         out = self._empty_out(n, h)
         for i in range(n):
             if not active[i]:
-                out["obs"][i] = out["final_obs"][i] = self.last_obs[i]
+                if self.last_obs[i] is not None:  # else never reset: zeros
+                    out["obs"][i] = out["final_obs"][i] = self.last_obs[i]
                 continue
             next_i = None if next_reset is None else next_reset[i]
             self._step_env(i, chunks[i], int(lengths[i]), i in render, next_i, out)
         return out
 
     def _empty_out(self, n: int, h: int) -> dict:
-        obs_dim = self.last_obs[0].shape[0]
+        obs_dim = self.envs[0].observation_space.shape[0]  # env 0 may never have been reset
         return {
             "obs": np.zeros((n, obs_dim), np.float32),
             "final_obs": np.zeros((n, obs_dim), np.float32),
@@ -214,6 +221,11 @@ class _EnvGroup:
         env = self.envs[i]
         frames = [] if render else None
         t0, cpu0, render_s, render_cpu = time.perf_counter(), time.thread_time(), 0.0, 0.0
+        if frames is not None and self.ep_length[i] == 0:  # a video starts at the reset
+            t_render, cpu_render = time.perf_counter(), time.thread_time()
+            frames.append(env.render())
+            render_s += time.perf_counter() - t_render
+            render_cpu += time.thread_time() - cpu_render
         obs, term, trunc, k = self.last_obs[i], False, False, 0
         for k in range(length):
             out["step_obs"][i, k] = obs
@@ -560,9 +572,15 @@ class ChunkVecEnv:
         n, h, _ = chunks.shape
         lengths = np.full(n, h) if lengths is None else np.asarray(lengths)
         active = np.ones(n, bool) if active is None else np.asarray(active, bool)
+        run = lengths[active] if lengths.shape == (n,) and active.shape == (n,) else None
+        if run is None or ((run < 1) | (run > h)).any():
+            raise EnvError(f"lengths must be ({n},) with 1..{h} actions for each active env")
         render = set(render)
         if next_reset is not None:
-            next_reset = list(next_reset)
+            # an int is a goal seed, as in reset_envs
+            next_reset = [
+                r if isinstance(r, str) and r == HOLD else _as_spec(r) for r in next_reset
+            ]
             if len(next_reset) != n:
                 raise EnvError(
                     f"next_reset must have one entry per env ({n}), got {len(next_reset)}"
