@@ -306,6 +306,7 @@ def test_ppo_bad_inputs_write_nothing(weak_bc, tmp_path):
         ({"ppo": {"init_log_std": 100.0}}, r"ppo.init_log_std must be in \[-5.0, 1.0\], got 100"),
         ({"bc": {"max_demos_per_task": 0}}, "bc.max_demos_per_task must be >= 1, got 0"),
         ({"env": {"tasks": ("reach-v3", "reach-v3")}}, "env.tasks names reach-v3 more than once"),
+        ({"eval": {"every": 1000, "episodes": 0}}, "eval.episodes is 0 with eval.every 1000"),
     ]
     for groups, message in bad:
         with pytest.raises(ConfigError, match=message):

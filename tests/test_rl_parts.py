@@ -471,7 +471,7 @@ def test_collector_hands_each_env_its_next_start_and_reports_every_outcome():
         assert seeds[: len(mine)] == mine and seeds[len(mine)] == collector.now[env].seed
     # a restore restarts the current episodes from their starts
     log.clear()
-    collector.restore(collector.state())
+    collector.restore(collector.parse_state(collector.state()))
     assert [(t, s) for t, s, _ in log] == [(0, collector.now[0].seed), (1, collector.now[1].seed)]
     venv.close()
 

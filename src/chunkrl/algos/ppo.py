@@ -71,7 +71,7 @@ def finetune(cfg: PPOConfig, halt_at: int | None = None) -> dict:
                 progress.sim_cpu_seconds = float(sim.get("cpu_seconds", 0.0))
                 p.load_state(*resumed)
                 if not p.scheduler.boundary(progress.iteration):
-                    progress.restore = meta["collector"]
+                    progress.restore = p.collector.parse_state(meta["collector"])
         run.open_logs(progress.env_steps)
         # a resumed run's generators are where the checkpoint left them: the probe (an ACT in
         # train mode draws dropout masks) must not move them

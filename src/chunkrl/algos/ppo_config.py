@@ -190,6 +190,11 @@ class PPOConfig:
         require_positive(e.reward, ("scale",), "env.reward")
         require_at_least(e.reward, ("success_bonus",), "env.reward", minimum=0)
         require_at_least(self.eval, ("every", "episodes", "final_episodes"), "eval", minimum=0)
+        if self.eval.every and not self.eval.episodes:  # its points would be NaN
+            raise ConfigError(
+                f"eval.episodes is 0 with eval.every {self.eval.every}: pass --eval.every 0 "
+                "for no periodic evaluation"
+            )
         if self.eval.max_episode_steps is not None:
             require_at_least(self.eval, ("max_episode_steps",), "eval")
         if not 0 < p.gamma <= 1 or not 0 <= p.gae_lambda <= 1:

@@ -140,7 +140,7 @@ def build_parts(cfg: PPOConfig, inputs: PPOInputs, k: int) -> PPOParts:
         aux=aux,
         kl=kl,
         venv=venv,
-        scheduler=_scheduler(cfg, venv, len(inputs.tasks), k),
+        scheduler=_scheduler(cfg, venv, inputs, k),
         starts=starts,
         collector=ChunkRolloutCollector(venv, starts, rng, k),
     )
@@ -264,21 +264,26 @@ def _train_env_fns(cfg: PPOConfig, env_name: str, tasks: list[str]) -> list:
     return fns
 
 
-def _scheduler(cfg: PPOConfig, venv: ChunkVecEnv, num_tasks: int, k: int):
+def _scheduler(cfg: PPOConfig, venv: ChunkVecEnv, inputs: PPOInputs, k: int):
     e = cfg.env
     if e.task_sampling == "uniform":
         return AllEnvs(venv.num_envs)
     period = cfg.ppo.rollout_chunks * k * e.reschedule_every
-    if period < e.episode_steps:
+    limit = train_episode_steps(cfg, inputs.env_name)
+    if period < limit:
         log.warning(
             "re-divisions every %d steps per env cut episodes shorter than the %d-step limit: "
             "raise --env.reschedule-every or --ppo.rollout-chunks",
             period,
-            e.episode_steps,
+            limit,
         )
     workers = np.array([venv.worker_of(i) for i in range(venv.num_envs)])
     return AdaptiveTasks(
-        venv.task_indices, workers, e.envs_per_task * num_tasks, e.task_floor, e.reschedule_every
+        venv.task_indices,
+        workers,
+        e.envs_per_task * len(inputs.tasks),
+        e.task_floor,
+        e.reschedule_every,
     )
 
 

@@ -2,6 +2,9 @@
 
     loss = beta_t * (L_clip - c_ent * H) + c_v * L_value + sum_j aux_j(minibatch)
 
+`L_value` is CleanRL's `0.5 * mean((V - R)^2)` (SB3 leaves out the 0.5), so `c_v = 0.5` weighs
+the squared error by 0.25.
+
 `SelfBC` adds `c_bc * L_BC` on a minibatch of the demo buffer (`L_BC = -log pi(chunk | o)` per
 action dimension), `KLAnchor` adds `beta_KL * KL(pi || pi_0)` to a frozen copy of the initial
 policy, decayed each iteration. A new auxiliary loss is a new class with `loss(ac, obs, dist)`.

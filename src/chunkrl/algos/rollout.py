@@ -103,13 +103,18 @@ class ChunkRolloutCollector:
             "next": [s.to_json() for s in self.next],
         }
 
-    def restore(self, state: dict) -> None:
-        """Resume between two reschedules: the interrupted episodes start again from their
-        starts (same goals, same demo prefixes), so a resumed run is the same in distribution,
-        not bit for bit."""
+    @staticmethod
+    def parse_state(state: dict) -> tuple[np.ndarray, list[Start], list[Start]]:
+        """`state()`'s record read back: active envs, their current and next starts."""
         now = [Start.from_json(x) for x in state["now"]]
         nxt = [Start.from_json(x) for x in state["next"]]
-        self._restart(np.asarray(state["active"], int), now, nxt)
+        return np.asarray(state["active"], int), now, nxt
+
+    def restore(self, parsed: tuple[np.ndarray, list[Start], list[Start]]) -> None:
+        """Resume between two reschedules from `parse_state`'s result: the interrupted
+        episodes start again from their starts (same goals, same demo prefixes), so a resumed
+        run is the same in distribution, not bit for bit."""
+        self._restart(*parsed)
 
     def collect(self, ac, num_chunks: int) -> tuple[Rollout, list[EpisodeEnd]]:
         """`num_chunks` decisions of every active env with the sampling policy `ac`.

@@ -45,8 +45,9 @@ class RunConfig:
     on another thread count: 1 reproduces a number measured on one thread."""
     resume: bool = False
     """Continue from run_dir/checkpoints/last_state.safetensors. BC resumes bit for bit, and
-    so does PPO from a checkpoint at a task re-division (`env.reschedule_every`); from one in
-    between, the episodes running at the checkpoint start again on the same goals."""
+    so does PPO from a checkpoint at a task re-division (`env.reschedule_every`, adaptive task
+    sampling only); from one in between, and always under uniform task sampling (the ALOHA
+    presets), the episodes running at the checkpoint start again on the same goals."""
     overwrite: bool = False
     """Delete an existing run_dir first."""
     progress: bool = True
