@@ -321,8 +321,8 @@ def test_act_refuses_task_heads_and_a_negative_kl_weight():
     """ACT has one action head for all tasks: task heads would be silently ignored."""
     with pytest.raises(ConfigError, match="^policy.task_heads: the ACT family has one action head"):
         _act(task_heads=True, tasks=("transfer_cube", "insertion"))
-    for bad in (-1.0, float("nan")):
-        with pytest.raises(ConfigError, match="policy.kl_weight must be >= 0"):
+    for bad in (-1.0, float("nan"), float("inf")):  # inf: NaN losses at the first update
+        with pytest.raises(ConfigError, match="policy.kl_weight must be a finite number >= 0"):
             _act(kl_weight=bad)
 
 

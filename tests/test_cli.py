@@ -137,7 +137,10 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
         assert says in _one_line_error(capsys, rc)
     for empty in (["--out", ""], ["--out="]):  # would have been the path ".", the cwd
         rc = main(["eval", "--checkpoint", str(tmp_path / "none.safetensors"), *empty])
-        assert "--out is given an empty value" in _one_line_error(capsys, rc)
+        assert "--out is given an empty path" in _one_line_error(capsys, rc)
+    # an empty string is a value where it means something: obs-features "" is "none"
+    rc = main(["train", "--dataset", str(tmp_path / "no.h5"), "--policy.obs-features", ""])
+    assert "no.h5 does not exist" in _one_line_error(capsys, rc)
 
 
 def test_cli_flag_parse_errors_are_one_line(capsys):
@@ -242,6 +245,9 @@ def test_cli_eval_keeps_an_earlier_evaluation_and_refuses_bad_settings(
         (["--sample-steps", "0"], "sample_steps must be >= 1"),
         (["--steer", "ac", "--executor", "closed_loop"], "--steer ac runs the adaptive executor"),
         (["--ray-address", "auto"], "--ray-address is used only with --backend ray"),
+        (["--sg-weight", "0.5"], "--sg-weight 0.5 is used only with --steer sg"),
+        (["--steer", "sg", "--ac-tau", "0.9"], "--ac-tau 0.9 is used only with --steer ac"),
+        (["--bid-rho", "0.9"], "--bid-rho 0.9 is used only with --steer bid"),
     ]:
         assert says in _one_line_error(capsys, main([*ev, "--episodes", "1", *bad]))
     rc = main(

@@ -71,6 +71,10 @@ def test_corrupt_dataset(tmp_path):
         f.create_group("other")
     with pytest.raises(DatasetError, match="no group data/"):
         read_episodes(q)
+    with h5py.File(q, "w") as f:
+        f["data"] = np.zeros(3)  # a dataset named data, not the group
+    with pytest.raises(DatasetError, match="no group data/"):
+        read_episodes(q)
 
 
 def test_a_flipped_bit_in_a_demo_is_an_error_not_other_numbers(tmp_path):
@@ -89,6 +93,12 @@ def test_malformed_demos_name_their_fields(tmp_path):
     path = tmp_path / "d.h5"
     write_episodes(path, [_ep(5)], {"env": "x", "tasks": ["a"]})
     with h5py.File(path, "r+") as f:
+        f["data/demo_0"].attrs["num_samples"] = 99
+    with pytest.raises(DatasetError, match=r"data/demo_0 num_samples 99 but 5 steps"):
+        read_episodes(path)
+    with h5py.File(path, "r+") as f:
+        f["data/demo_0"].attrs["num_samples"] = 5
+    with h5py.File(path, "r+") as f:
         del f["data/demo_0/rewards"]
         f["data/demo_0/rewards"] = np.ones(4, np.float32)
     with pytest.raises(DatasetError, match=r"differ in steps \(actions 5, rewards 4, dones 5"):
@@ -98,6 +108,12 @@ def test_malformed_demos_name_their_fields(tmp_path):
         f.create_group("data/demo_0/actions")
     with pytest.raises(DatasetError, match="data/demo_0/actions is not a dataset"):
         read_episodes(path)
+    for odd in ("abc", h5py.Empty("f4")):  # h5py reads these as bytes and h5py.Empty
+        with h5py.File(path, "r+") as f:
+            del f["data/demo_0/actions"]
+            f.create_dataset("data/demo_0/actions", data=odd)
+        with pytest.raises(DatasetError, match=r"data/demo_0 actions is no array \((bytes|Empty)"):
+            read_episodes(path)
 
 
 def _poisoned(tmp_path, field="actions", value=np.nan):

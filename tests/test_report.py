@@ -189,6 +189,15 @@ def test_cli_report_of_a_non_run_folder_is_one_line(tmp_path, capsys):
     (tmp_path / "learning_curve.json").write_text("[1, 2]")
     with pytest.raises(CheckpointError, match=r"learning_curve.json is not a JSON object$"):
         build_html_report(tmp_path)
+    (tmp_path / "learning_curve.json").unlink()
+    task = {"episodes": 2, "success_ci95": [0, 1]}  # no success: hand-edited, or older
+    for folder in (tmp_path, tmp_path / "eval_sg"):  # the final evaluation, another one
+        folder.mkdir(exist_ok=True)
+        summary = {"tasks": {"a": task}, "mean": task}
+        (folder / "results.json").write_text(json.dumps({"summary": summary}))
+        with pytest.raises(CheckpointError, match=r"results.json lacks a field .*'success'"):
+            build_html_report(tmp_path)
+        (folder / "results.json").unlink()
 
 
 def test_evaluation_summary_counts_episodes_a_physics_error_cut_off(tmp_path, caplog):

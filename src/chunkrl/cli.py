@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import io
 import logging
 import math
 import os
 import re
 import sys
+import typing
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Annotated, Literal
@@ -21,7 +23,17 @@ import tyro
 
 from chunkrl.core.errors import ChunkRLError, ConfigError, EnvError, WorkerDiedError
 from chunkrl.core.validation import as_paths, check_output_dir, require_at_least
-from chunkrl.steering.methods import SteeringConfig
+from chunkrl.steering.methods import SteeringConfig, parse_methods
+
+# each steering setting, and the method that reads it
+STEERING_SETTINGS = {
+    "sg_weight": "sg",
+    "ac_tau": "ac",
+    "ema_lambda": "ema",
+    "bid_samples": "bid",
+    "bid_rho": "bid",
+    "bid_modes": "bid",
+}
 
 log = logging.getLogger("chunkrl")
 
@@ -99,11 +111,25 @@ class EvalConfig(SteeringConfig):
             raise ConfigError("--steer bid needs --bid-weak (an earlier, weaker checkpoint)")
         if self.bid_weak is not None and "bid" not in self.steer:
             raise ConfigError("--bid-weak is used only with --steer bid")
+        self._refuse_unused_steering()
         require_at_least(self, ("num_workers",), minimum=0)
         if self.ray_address is not None and self.backend != "ray":
             raise ConfigError("--ray-address is used only with --backend ray")
         if self.out is not None:
             check_output_dir(self.out)
+
+    def _refuse_unused_steering(self) -> None:
+        """A steering setting given without its method would be ignored without a word."""
+        methods = parse_methods(self.steer)
+        defaults = SteeringConfig()
+        for name, method in STEERING_SETTINGS.items():
+            value = getattr(self, name)
+            if value != getattr(defaults, name) and method not in methods:
+                flag = "--" + name.replace("_", "-")
+                raise ConfigError(
+                    f"{flag} {value} is used only with --steer {method} (or a combination "
+                    f"with it, e.g. sg+ac); add it to --steer, or leave {flag} out"
+                )
 
     def _validate_numbers(self) -> None:
         """The steering settings as flags (a NaN weight used to reach the simulator as NaN
@@ -135,8 +161,8 @@ def _recorded_eval(cfg: EvalConfig) -> dict:
 
     if cfg.expert:
         return {}
-    extra = read_tensor_meta(cfg.checkpoint).get("extra", {})
-    if "executor" in extra:
+    extra = read_tensor_meta(cfg.checkpoint).get("extra")
+    if isinstance(extra, dict) and "executor" in extra:
         return extra
     saved_path = _run_folder(cfg.checkpoint) / "config.json"
     try:
@@ -319,8 +345,6 @@ def _with_checkpoint_guidance(cfg: EvalConfig, policy) -> EvalConfig:
     """A diffusion policy trained with a self-guidance weight samples with it unless --steer
     says sg: such an evaluation is an sg one, at the checkpoint's weight, and is named and
     recorded so (it was labelled as the bare executor)."""
-    from chunkrl.steering.methods import parse_methods
-
     weight = float((getattr(policy, "sampling", None) or {}).get("sg_weight", 0.0))
     methods = parse_methods(cfg.steer)
     if weight <= 0 or "sg" in methods:
@@ -502,19 +526,33 @@ def _pop_preset(args: list[str]) -> tuple[str | None, list[str]]:
     return None, args
 
 
-def _refuse_empty_values(args: list[str]) -> None:
-    """`--out ""` would parse as the path "." (the current folder): no flag takes an empty value."""
+def _path_flags(cls, prefix: str = "--") -> set[str]:
+    """The flags of `cls`'s Path fields (nested configs included), spelled as tyro spells them."""
+    out: set[str] = set()
+    for name, hint in typing.get_type_hints(cls).items():
+        flag = prefix + name.replace("_", "-")
+        kinds = typing.get_args(hint) or (hint,)
+        if Path in kinds:
+            out.add(flag)
+        elif dataclasses.is_dataclass(hint):
+            out |= _path_flags(hint, flag + ".")
+    return out
+
+
+def _refuse_empty_paths(cls, args: list[str]) -> None:
+    """`--out ""` would parse as the path "." (the current folder): a path is never empty."""
+    paths = _path_flags(cls)
     for i, a in enumerate(args):
-        flag = a.split("=", 1)[0] if a.startswith("--") and "=" in a else None
-        if flag is None and a == "" and i > 0 and args[i - 1].startswith("--"):
-            flag = args[i - 1]
-        if flag is not None and (a == "" or a.endswith("=")):
-            raise ConfigError(f"{flag} is given an empty value; give one, or leave the flag out")
+        flag, _, value = a.partition("=") if a.startswith("--") and "=" in a else ("", "", "")
+        if not flag and a == "" and i > 0:
+            flag, value = args[i - 1], a
+        if flag.replace("_", "-") in paths and value == "":
+            raise ConfigError(f"{flag} is given an empty path; give one, or leave the flag out")
 
 
 def _parse(name: str, cls, presets: dict, args: list[str]):
     """The command's config: a preset (default: the defaults) with the flags applied on top."""
-    _refuse_empty_values(args)
+    _refuse_empty_paths(cls, args)
     preset, args = _pop_preset(args)
     default = None
     if preset is not None:

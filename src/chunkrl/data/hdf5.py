@@ -107,7 +107,7 @@ def _open(path: str | os.PathLike):
         f = h5py.File(path, "r")
     except OSError as e:
         raise DatasetError(f"dataset {path} is not a readable HDF5 file ({e})") from None
-    if "data" not in f:
+    if not isinstance(f.get("data"), h5py.Group):  # missing, or a dataset of that name
         f.close()
         raise DatasetError(
             f"dataset {path} has no group data/ — was it written by `chunkrl collect`?"
@@ -236,6 +236,10 @@ def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
     except (KeyError, OSError, TypeError, ValueError) as e:
         raise DatasetError(f"dataset {path}: data/{key} is incomplete or corrupt ({e})") from None
     for name, arr in arrays.items():
+        if not isinstance(arr, np.ndarray):  # a string (bytes) or h5py.Empty
+            raise DatasetError(
+                f"dataset {path}: data/{key} {name} is no array ({type(arr).__name__})"
+            )
         if arr.ndim != (1 if name in ("rewards", "dones") else 2):
             raise DatasetError(f"dataset {path}: data/{key} {name} has shape {arr.shape}")
     lengths = {len(a) for a in arrays.values()}
@@ -244,6 +248,12 @@ def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
         raise DatasetError(f"dataset {path}: data/{key} arrays differ in steps ({steps})")
     if lengths == {0}:
         raise DatasetError(f"dataset {path}: data/{key} has no steps")
+    told = g.attrs.get("num_samples")  # robomimic sizes a demo by it
+    if told is not None and (not _is_int(told) or int(told) != len(arrays["actions"])):
+        raise DatasetError(
+            f"dataset {path}: data/{key} num_samples {_shown(told)} but "
+            f"{len(arrays['actions'])} steps"
+        )
     _check_finite(path, key, arrays)
     arrays["dones"] = arrays["dones"].astype(bool)
     return Episode(**arrays, **attrs)
@@ -304,6 +314,11 @@ def _demo_attrs(path, attrs, key: str, meta: dict[str, Any]) -> dict[str, Any]:
     if not (isinstance(success, (bool, np.bool_)) or _is_int(success) and success in (0, 1)):
         raise DatasetError(f"dataset {path}: data/{key} success {success!r} is not a boolean")
     return {"task": task, "task_index": index, "seed": seed, "success": bool(success)}
+
+
+def _shown(value) -> str:
+    """An attribute as the file holds it, without numpy's repr (np.int64(99))."""
+    return str(value.item() if isinstance(value, np.generic) else value)
 
 
 def _is_int(value) -> bool:

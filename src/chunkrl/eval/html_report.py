@@ -11,6 +11,7 @@ lacks (no TensorBoard events, no videos, no learning curve) are left out of the 
 from __future__ import annotations
 
 import base64
+import contextlib
 import datetime
 import fnmatch
 import html
@@ -18,6 +19,7 @@ import io
 import json
 import logging
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,6 +93,17 @@ class RunParts:
     results: dict | None
     eval_dir: Path | None
     tb_dir: Path | None
+
+
+@contextlib.contextmanager
+def _reading(path: Path) -> Iterator[None]:
+    """Building a section from `path`: a field it lacks, or of the wrong kind, is one line."""
+    try:
+        yield
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+        raise CheckpointError(
+            f"{path} lacks a field or holds one of the wrong kind ({e!r})"
+        ) from None
 
 
 def _read_json_file(path: Path) -> dict | None:
@@ -270,9 +283,7 @@ def results_table(results: dict) -> str:
     return "<table>" + "".join(lines) + "</table>"
 
 
-def evaluation_section(parts: RunParts) -> str:
-    if not parts.results or "summary" not in parts.results:
-        return ""
+def _evaluation_section(parts: RunParts) -> str:
     summary = parts.results["summary"]
     bars = ""
     if len(summary["tasks"]) > 1:  # one task: the table says it all
@@ -288,22 +299,30 @@ def evaluation_section(parts: RunParts) -> str:
     return f"<h2>Final evaluation</h2>{results_table(parts.results)}{note}{bars}"
 
 
+def evaluation_section(parts: RunParts) -> str:
+    if not parts.results or "summary" not in parts.results:
+        return ""
+    with _reading(parts.eval_dir / "results.json"):
+        return _evaluation_section(parts)
+
+
 def other_evaluations_section(parts: RunParts) -> str:
     """One row per other evaluation folder of the run (`chunkrl eval` writes eval_<method>/)."""
     rows = []
     for path in sorted(parts.root.glob("eval_*/results.json")):
-        res = _read_json_file(path) or {}
-        m = (res.get("summary") or {}).get("mean")
-        if not m:
-            continue
-        score = f"{_num(m['score'])} {_ci(m.get('score_ci95'))}" if "score" in m else "—"
-        rows.append(
-            f"<tr><td>{_esc(path.parent.name)}</td>"
-            f"<td>{_esc((res.get('meta') or {}).get('title', ''))}</td>"
-            f'<td class="num">{m["episodes"]}</td>'
-            f'<td class="num">{_num(m["success"])} {_ci(m.get("success_ci95"))}</td>'
-            f'<td class="num">{score}</td></tr>'
-        )
+        with _reading(path):
+            res = _read_json_file(path) or {}
+            m = (res.get("summary") or {}).get("mean")
+            if not m:
+                continue
+            score = f"{_num(m['score'])} {_ci(m.get('score_ci95'))}" if "score" in m else "—"
+            rows.append(
+                f"<tr><td>{_esc(path.parent.name)}</td>"
+                f"<td>{_esc((res.get('meta') or {}).get('title', ''))}</td>"
+                f'<td class="num">{m["episodes"]}</td>'
+                f'<td class="num">{_num(m["success"])} {_ci(m.get("success_ci95"))}</td>'
+                f'<td class="num">{score}</td></tr>'
+            )
     if not rows:
         return ""
     head = "<tr><th>folder</th><th>title</th><th>episodes</th><th>success [95 % CI]</th>"

@@ -14,6 +14,7 @@ deterministic and the policy can be the mean of ACT-RL's Gaussian.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -65,8 +66,10 @@ class ACTPolicyConfig(PolicyConfig, ACTSettings):
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"policy.dropout must be in [0, 1), got {self.dropout}")
-        if not self.kl_weight >= 0:
-            raise ConfigError(f"policy.kl_weight must be >= 0, got {self.kl_weight}")
+        if not 0 <= self.kl_weight < math.inf:
+            raise ConfigError(
+                f"policy.kl_weight must be a finite number >= 0, got {self.kl_weight}"
+            )
         if self.task_heads:
             raise ConfigError(
                 "policy.task_heads: the ACT family has one action head for all tasks (a "

@@ -127,7 +127,8 @@ def _build(path, meta: dict[str, Any]) -> ChunkPolicy:
     """The file's policy, freshly initialised (weights not loaded yet)."""
     try:
         return build_policy(meta.get("family", ""), meta.get("config") or {})
-    except (ChunkRLError, TypeError) as e:
+    # TypeError, ValueError, AttributeError: a config field of the wrong kind or shape
+    except (ChunkRLError, TypeError, ValueError, AttributeError) as e:
         raise CheckpointError(f"checkpoint {path}: {e}") from None
 
 
@@ -135,7 +136,8 @@ def _wrap(path, policy: ChunkPolicy, settings: dict[str, Any]) -> ActorCritic:
     """`policy` inside the RL heads a file's `actor_critic` settings describe."""
     try:
         return ActorCritic(policy, **{k: _canonical(v) for k, v in settings.items()})
-    except (ChunkRLError, TypeError, AttributeError) as e:  # AttributeError: not an object
+    # AttributeError: not an object; ValueError: a number that is text
+    except (ChunkRLError, TypeError, ValueError, AttributeError) as e:
         raise CheckpointError(f"checkpoint {path}: bad actor_critic settings ({e})") from None
 
 
@@ -146,6 +148,9 @@ def _restore(module: torch.nn.Module, tensors: dict[str, torch.Tensor], path):
         raise CheckpointError(
             f"checkpoint {path} does not match its config: {' '.join(str(e).split())[:400]}"
         ) from None
+    for name, value in module.named_buffers():  # a std of 0 gives inf, a negative one flips
+        if name.split(".")[-1] in ("obs_std", "act_std") and not (value > 0).all():
+            raise CheckpointError(f"checkpoint {path}: {name} has values <= 0")
     return module.eval()
 
 
