@@ -10,8 +10,9 @@ Parts (a row per part, task, executor and P into benchmarks/results/steering_bey
   act: the Transfer Cube ACT (`aloha-act`, seed 0, h = 20, runs/bench/aloha/) on Transfer
        Cube, 50 held-out episodes, P = 0, 0.1 and 0.5 mm a step (the cube moved); strict success.
   dp:  a diffusion policy with the `pusht-dp` settings trained 20 000 updates on 100 scripted
-       push-v3 demos (runs/bench/steering/); DP, SG (w 0.1), AC (tau 0.99), SG+AC, every step
-       closed loop with DDPM-30, 50 held-out goals, P = 0, 0.5 and 2 mm.
+       push-v3 demos (runs/bench/steering/); DP, SG (w 0.3, as in the Push-T table), AC
+       (tau 0.99), SG+AC, every step closed loop with DDPM-30, 50 held-out goals, P = 0, 0.5
+       and 2 mm.
 Executors: open loop (each chunk whole), closed loop (the first action of a new chunk every
 step), adaptive chunking, chunk EMA (lambda 0.5) and, for ACT, its temporal ensembling.
 """
@@ -64,9 +65,9 @@ PARTS = {  # part -> (env, tasks, episodes per task, envs per task, P values, ex
         (0.0, 0.5, 2.0),
         {
             "DP": ("closed_loop", {}, 0.0),
-            "SG": ("closed_loop", {}, 0.1),
+            "SG": ("closed_loop", {}, 0.3),
             "AC": ("adaptive", {"tau": 0.99}, 0.0),
-            "SG+AC": ("adaptive", {"tau": 0.99}, 0.1),
+            "SG+AC": ("adaptive", {"tau": 0.99}, 0.3),
         },
     ),
 }
