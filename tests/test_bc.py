@@ -8,7 +8,7 @@ import torch
 
 from chunkrl.algos import BCConfig, RunConfig, train_bc
 from chunkrl.algos.bc import BCEvalConfig, BCOptimConfig, BCPolicyConfig
-from chunkrl.core import ConfigError, EnvError
+from chunkrl.core import ConfigError, EnvError, TrainingError
 from chunkrl.core.io import load_tensors
 from chunkrl.eval import evaluate
 from chunkrl.policies import MLPChunkPolicy, load_policy
@@ -152,7 +152,7 @@ def test_refuses_to_overwrite_and_bad_config(mt10_demos, tmp_path):
     with pytest.raises(ConfigError, match=r"optim.grad_clip must be a number > 0 \(inf: no"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", grad_clip=float("nan")))
     train_bc(_cfg(mt10_demos, tmp_path / "noclip", steps=5, grad_clip=float("inf")))  # no clip
-    with pytest.raises(ConfigError, match="loss must be mse or l1, got 'nll'"):
+    with pytest.raises(ConfigError, match="policy.loss must be one of mse, l1, got 'nll'"):
         train_bc(_cfg(mt10_demos, tmp_path / "c", loss="nll"))
     assert not (tmp_path / "c").exists()
 
@@ -175,6 +175,21 @@ def test_a_run_that_stopped_before_its_first_checkpoint_says_how_to_rerun(mt10_d
     (other / "todo.txt").write_text("x")
     with pytest.raises(ConfigError, match="notes exists and is not a chunkrl run folder; pick"):
         train_bc(_cfg(mt10_demos, other, steps=50))
+
+
+def test_settings_typed_as_choices_and_an_overflowing_lr_are_one_line(mt10_demos, tmp_path):
+    """The CLI's types check choices; a config from Python got cosine for "linear" (and a bad
+    executor failed after training)."""
+    for kw, says in (
+        ({"lr_schedule": "linear"}, "optim.lr_schedule must be one of cosine, constant, got 'li"),
+        ({"executor": "closed-loop"}, "eval.executor must be one of open_loop, closed_loop, te"),
+    ):
+        with pytest.raises(ConfigError, match=says):
+            train_bc(_cfg(mt10_demos, tmp_path / "r", **kw))
+        assert not (tmp_path / "r").exists()
+    # AdamW's first step overflows float32 (a traceback from torch before): a stopped run
+    with pytest.raises(TrainingError, match=r"non-finite optimizer step at update 1"):
+        train_bc(_cfg(mt10_demos, tmp_path / "big", steps=5, lr=1e38))
 
 
 @pytest.mark.parametrize(
@@ -349,8 +364,10 @@ def test_resume_takes_the_same_paths_however_spelled_and_refuses_a_damaged_state
     assert str(relative) != str(mt10_demos)
     stale = tmp_path / "a/checkpoints/.last_state.safetensors.x1y2.tmp"  # a write a kill cut
     stale.write_bytes(b"partial")
+    root_stale = tmp_path / "a/.config.json.12345.x1y2.tmp"  # beside the checkpoints too
+    root_stale.write_bytes(b"{")
     train_bc(_cfg(relative, Path("a"), steps=200, resume=True))  # the same run, spelled anew
-    assert not stale.exists()
+    assert not stale.exists() and not root_stale.exists()
     train_bc(_cfg(mt10_demos, tmp_path / "b", steps=200), halt_at=100)
     state = tmp_path / "b/checkpoints/last_state.safetensors"
     tensors, meta = load_tensors(state)

@@ -135,8 +135,17 @@ class BCConfig:
         require_at_least(self.eval, ("every", "episodes", "video"), "eval", minimum=0)
         if self.eval.every > 0:
             require_at_least(self.eval, ("episodes_during",), "eval")
-        if self.policy.loss not in ("mse", "l1"):
-            raise ConfigError(f"policy.loss must be mse or l1, got {self.policy.loss!r}")
+        # the CLI's types say these; a config built in Python is checked here, before training
+        for group, name, valid in (
+            ("policy", "loss", ("mse", "l1")),
+            ("optim", "lr_schedule", ("cosine", "constant")),
+            ("eval", "executor", ("open_loop", "closed_loop", "temporal_ensemble")),
+        ):
+            value = getattr(getattr(self, group), name)
+            if value not in valid:
+                raise ConfigError(
+                    f"{group}.{name} must be one of {', '.join(valid)}, got {value!r}"
+                )
         if self.max_demos_per_task is not None:
             require_at_least(self, ("max_demos_per_task",))
 

@@ -263,12 +263,14 @@ class RunLifecycle:
             "clock": self.clock.split(),
         }
         w = self.writer
-        save_training_state(self.state_path, modules, optimizers, generators, meta, extra, w)
         last = self.dir / "checkpoints" / "last.safetensors"
         save_policy(policy, last, extra=policy_extra, writer=w)
         if self.rc.keep_checkpoints and step is not None:
             name = f"policy_{int(step):07d}.safetensors"
             save_policy(policy, self.dir / "checkpoints" / name, extra=policy_extra, writer=w)
+        # the state last (the writer keeps the order): a kill before it leaves the previous
+        # state, whose resumption writes these policy files again, bit for bit
+        save_training_state(self.state_path, modules, optimizers, generators, meta, extra, w)
 
     def halted(self, i: int) -> bool:
         return self.halt_at is not None and i >= self.halt_at
@@ -301,14 +303,16 @@ class RunLifecycle:
         return {"policy": str(final), "run_dir": str(self.dir), "report": report, "timing": split}
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-        if self.tb is not None:
-            self.tb.close()
-        self.writer.flush()  # the checkpoints handed over are on disk before the run returns
-        if self.lock is not None:
-            self.lock.close()
-            self.lock = None
+        try:
+            if self.bar is not None:
+                self.bar.close()
+            if self.tb is not None:
+                self.tb.close()
+            self.writer.flush()  # the checkpoints handed over are on disk before it returns
+        finally:  # a write that failed still frees the folder
+            if self.lock is not None:
+                self.lock.close()
+                self.lock = None
 
 
 def usable_cores() -> int:

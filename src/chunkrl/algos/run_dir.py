@@ -209,8 +209,9 @@ def start_run(cfg, inputs: tuple = ()) -> IO:
                 f"{', '.join(changed)}"
             )
         lock = _lock(run_dir)
-        for tmp in (run_dir / "checkpoints").glob(".*.tmp"):  # a write a kill cut short
-            tmp.unlink()
+        for folder in (run_dir, run_dir / "checkpoints"):  # writes a kill cut short
+            for tmp in folder.glob(".*.tmp"):
+                shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
     elif run_dir.exists() and any(p.name != LOCK for p in run_dir.iterdir()):
         if not cfg.run.overwrite:
             if not _is_run_folder(run_dir):

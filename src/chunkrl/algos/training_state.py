@@ -3,6 +3,7 @@ safetensors file (+ JSON metadata inside it). Written atomically; never pickled.
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -40,7 +41,12 @@ def clipped_step(
     norm = torch.nn.utils.clip_grad_norm_(module.parameters(), max_norm)
     if not torch.isfinite(norm):
         return "grad_norm", norm.item()
-    opt.step()
+    try:
+        opt.step()
+    except RuntimeError as e:  # AdamW's step overflowed float32 (a learning rate near 1e38)
+        if "overflow" not in str(e):
+            raise
+        return "optimizer step", math.inf
     for part in module.modules():
         if isinstance(part, GaussianChunkHead):
             part.keep_in_range()

@@ -127,6 +127,12 @@ def fsync_tree(path: str | os.PathLike) -> None:
         _fsync(p)
 
 
+def fsync_parent(path: str | os.PathLike) -> None:
+    """After the rename that published `path`: the folder entry on disk too (else a power cut
+    can bring back the old file, or none)."""
+    _fsync(Path(path).parent)
+
+
 def _fsync(p: Path) -> None:
     fd = os.open(p, os.O_RDONLY)
     try:
@@ -141,8 +147,12 @@ def _fsync(p: Path) -> None:
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write `data` to `path` via a temp file in the same folder and `os.replace`."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    if not path.parent.is_dir():  # a new folder (a run's checkpoints/): its entry on disk too
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fsync_parent(path.parent)
+    # `temp_beside`'s names: a killed writer's temp is known by its pid (remove_stale_temps)
+    prefix = f".{path.name}.{os.getpid()}."
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=".tmp")
     try:
         try:
             os.fchmod(fd, 0o666 & ~_umask())
@@ -153,7 +163,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-        _fsync(path.parent)  # the rename itself: else a power cut can bring back the old file
+        fsync_parent(path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
