@@ -363,6 +363,13 @@ def test_a_killed_collect_resumes_to_the_demos_an_uninterrupted_one_writes(tmp_p
         with pytest.raises(DatasetError, match=f"--resume: .*{name} is damaged .*; delete "):
             collect_demos(replace(cfg, out=out, resume=True))
         state.write_text(kept)
+    state = partial_dir(out) / "reach-v3_0.json"
+    kept = state.read_text()
+    record = json.loads(kept)
+    state.write_text(json.dumps({**record, "kept": record["kept"] + 5}))  # more than the .h5 has
+    with pytest.raises(DatasetError, match=r"reach-v3_0.json names \d+ demos in \d+ attempts"):
+        collect_demos(replace(cfg, out=out, resume=True))
+    state.write_text(kept)
     collect_demos(replace(cfg, out=out, resume=True))
     resumed, _ = read_episodes(out)
     assert [e.seed for e in resumed] == [e.seed for e in through]
@@ -502,6 +509,9 @@ def test_collect_seeds_stay_below_the_evaluation_seeds_with_shards(tmp_path):
     CollectConfig(**cfg, seed=999_977).validate()  # up to 999 999
     with pytest.raises(ConfigError, match="seed range up to 1000001 overlaps evaluation seeds"):
         CollectConfig(**cfg, seed=999_979).validate()
+    # a multi-task suite runs each task as one shard whatever --shards: seeds seed .. seed + 3
+    mt10 = dict(env="metaworld/mt10", out=tmp_path / "m.h5", episodes_per_task=1, shards=2)
+    CollectConfig(**mt10, seed=999_995).validate()  # up to 999 998 (it said 1 000 001)
 
 
 def test_collect_if_missing_collects_once(tmp_path):

@@ -432,6 +432,18 @@ def _done_as_a_half(t):  # another writer's float column
     return _set_column(t, "next.done", [0.5] * len(t))
 
 
+def _frame_task_as_float(t):
+    return _set_column(t, "task_index", [0.7] * len(t))
+
+
+def _frames_repeated(t):
+    return _set_column(t, "frame_index", [7] * len(t))
+
+
+def _no_frames(t):
+    return t.slice(0, 0)
+
+
 def _state_as_text(t):
     return _set_column(t, "observation.state", [str(v) for v in t.column("observation.state")])
 
@@ -445,6 +457,9 @@ def _state_as_text(t):
         (EPISODES_FILE, _task_index_as_float, "chunkrl/task_index holds 0.7 .*not an integer"),
         (DATA_FILE, _state_as_text, "column observation.state holds .* not numbers"),
         (DATA_FILE, _done_as_a_half, "episode 0 dones must be 0 or 1"),
+        (DATA_FILE, _frame_task_as_float, "episode 0 has a task_index that is not a whole"),
+        (DATA_FILE, _frames_repeated, r"episode 0's frame_index is not 0 \.\. \d+ in the order"),
+        (DATA_FILE, _no_frames, "file-000.parquet has no frames$"),
     ],
 )
 def test_inconsistent_episode_rows_and_columns_are_refused(

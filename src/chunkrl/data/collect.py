@@ -65,8 +65,10 @@ class CollectConfig:
 
     def _last_goal_seed(self) -> int:
         """The highest goal seed any attempt can draw: shard w of s (a single-task suite) tries
-        seeds `seed + w + s j`, up to `factor * quota_w` of them."""
-        n, s, f = self.episodes_per_task, self.shards, self.max_attempts_factor
+        seeds `seed + w + s j`, up to `factor * quota_w` of them; a task of a multi-task suite
+        is one shard."""
+        n, f = self.episodes_per_task, self.max_attempts_factor
+        s = self.shards if len(get_suite(self.env).tasks) == 1 else 1
         quotas = [n // s + (w < n % s) for w in range(s)]
         return max(self.seed + w + s * (f * q - 1) for w, q in enumerate(quotas) if q)
 
@@ -226,6 +228,11 @@ def _load_job(job: _Job, rng) -> tuple[list[Episode], int, bool]:
             f"{job.partial} to collect from the start"
         ) from None
     kept = read_episodes(job.partial / f"{job.name}.h5")[0][:n] if n else []
+    if len(kept) != n or attempts < n:  # the file holds fewer; more kept than tried
+        raise DatasetError(
+            f"collect --resume: {path} names {n} demos in {attempts} attempts, its .h5 holds "
+            f"{len(kept)}; delete {job.partial} to collect from the start"
+        )
     return kept, attempts, done
 
 

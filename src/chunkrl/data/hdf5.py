@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from chunkrl.core.errors import ChunkRLError, ConfigError, DatasetError, EnvError
-from chunkrl.core.io import fsync_tree, remove_stale_temps, temp_beside
+from chunkrl.core.io import fsync_parent, fsync_tree, remove_stale_temps, temp_beside
 from chunkrl.core.validation import FLOAT32_MAX
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 
@@ -62,6 +62,7 @@ def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: d
                 _write_demo(data.create_group(f"demo_{i}"), ep)
         fsync_tree(tmp)
         os.replace(tmp, path)
+        fsync_parent(path)
     finally:
         if tmp.exists():
             tmp.unlink()

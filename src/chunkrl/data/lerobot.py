@@ -45,7 +45,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from chunkrl.core.errors import ConfigError, DatasetError
-from chunkrl.core.io import fsync_tree, remove_stale_temps, temp_beside
+from chunkrl.core.io import fsync_parent, fsync_tree, remove_stale_temps, temp_beside
 from chunkrl.core.validation import as_paths, check_output_file, check_output_folder
 from chunkrl.data.episodes import UNKNOWN_SEED, Episode
 from chunkrl.data.hdf5 import (
@@ -313,12 +313,14 @@ def _replace(tmp: Path, path: Path) -> None:
         except BaseException:
             os.replace(aside / "dataset", path)  # the old dataset back where it was
             raise
+        fsync_parent(path)
         shutil.rmtree(aside, ignore_errors=True)
         return
     if path.exists():
         path.unlink()
     path.parent.mkdir(parents=True, exist_ok=True)
     os.replace(tmp, path)
+    fsync_parent(path)
 
 
 # --- reading ---------------------------------------------------------------------------------
@@ -340,7 +342,9 @@ def read_lerobot(
     env_args, own = _env_args(root, info, env), _written_by_chunkrl(info)
     eps = _read_episodes_meta(root, own)
     names = _read_task_names(root)
-    optional = [c for c in (REWARD, DONE, SUCCESS, EXECUTED) if c in info["features"]]
+    optional = [
+        c for c in (REWARD, DONE, SUCCESS, EXECUTED, "frame_index") if c in info["features"]
+    ]
     frames = _read_frames(root, info, eps, [*REQUIRED_FRAME_COLUMNS, *optional])
     episodes = []
     for i, ep in enumerate(eps):
@@ -623,7 +627,10 @@ def _read_frames(root: Path, info: dict, eps: list[dict], columns: list[str]) ->
                 f"LeRobot dataset file {root / INFO_PATH}: data_path {pattern!r} is not a "
                 f"pattern of chunk_index and file_index ({type(e).__name__}: {e})"
             ) from None
-        tables.append((path, _read_parquet(path, columns)))
+        table = _read_parquet(path, columns)
+        if table.num_rows == 0:
+            raise DatasetError(f"LeRobot dataset file {path} has no frames")
+        tables.append((path, table))
     frames = {}
     for c in columns:
         parts = [_numpy_column(p, t, c) for p, t in tables]
@@ -674,6 +681,18 @@ def _episode_rows(root: Path, frames: dict, ep: dict) -> slice:
         raise DatasetError(
             f"LeRobot dataset {root}: episode {ep['episode_index']}'s frames {lo}..{hi} are "
             "not all in its data file (truncated or corrupt data/)"
+        )
+    task = frames["task_index"][start:stop]
+    if (task != np.round(task)).any():  # int() would turn 0.7 into task 0
+        raise DatasetError(
+            f"LeRobot dataset {root}: episode {ep['episode_index']} has a task_index that is "
+            "not a whole number"
+        )
+    steps = frames.get("frame_index")
+    if steps is not None and not np.array_equal(steps[start:stop], np.arange(stop - start)):
+        raise DatasetError(
+            f"LeRobot dataset {root}: episode {ep['episode_index']}'s frame_index is not "
+            f"0 .. {stop - start - 1} in the order of index (frames missing or out of order)"
         )
     return slice(int(start), int(stop))
 

@@ -39,6 +39,8 @@ class _Stub(metaclass=_StubMeta):
         return _Stub()
 
     def __getattr__(self, name):
+        if name.startswith("__"):  # as the module and class stubs: no protocol faked
+            raise AttributeError(name)
         return _Stub()
 
 

@@ -46,9 +46,9 @@ enough that the expert turns the T early rather than parking it on the goal mis-
 FINE_ERROR = 12.0
 """Below this pose error a primitive is scored by the goal coverage it leaves."""
 STEP_COST = 0.05
+"""Per control step, as a fraction of the error before the push."""
 STALL, STALL_WIDEN = 0.02, 3
 """A decision whose best primitive gains less than 2 % redraws 3x the candidates."""
-"""Per control step, as a fraction of the error before the push."""
 
 
 def rot(theta: float) -> np.ndarray:
