@@ -192,6 +192,21 @@ def test_settings_typed_as_choices_and_an_overflowing_lr_are_one_line(mt10_demos
         train_bc(_cfg(mt10_demos, tmp_path / "big", steps=5, lr=1e38))
 
 
+def test_an_act_on_mt10_sees_the_whole_observation_the_task_one_hot_included(mt10_demos, tmp_path):
+    """Its tokens came from MetaWorld's position slices: 12 of 49 columns, no task one-hot."""
+    cfg = _cfg(mt10_demos, tmp_path / "act", steps=2)
+    cfg.policy = BCPolicyConfig(family="act", act=ACTSettings(d_model=32, heads=2, enc_layers=1))
+    policy = load_policy(train_bc(cfg)["policy"]).eval()
+    covered = sorted(i for lo, hi in policy.config.token_slices.values() for i in range(lo, hi))
+    assert covered == list(range(49))
+    obs = torch.zeros(2, 49)
+    obs[:, 39] = 1.0
+    other = obs.clone()
+    other[:, 39], other[:, 45] = 0.0, 1.0  # another task
+    with torch.no_grad():
+        assert not torch.equal(policy.mean(obs), policy.mean(other))
+
+
 @pytest.mark.parametrize(
     ("policy", "says"),
     [

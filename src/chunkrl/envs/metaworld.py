@@ -25,6 +25,9 @@ from chunkrl.envs.registry import Suite, offscreen_gl_defaults, register_suite, 
 STATE_DIM = 39
 # where the positions sit in the 39-d state (the previous frame's copy follows at 18:36)
 POSITION_SLICES = {"hand": (0, 3), "object": (4, 7), "object2": (11, 14), "goal": (36, 39)}
+# the whole observation in groups (an ACT's tokens): hand and gripper, both objects' poses,
+# the previous frame's hand and objects, the goal; a multi-task suite adds its task one-hot
+OBS_GROUPS = {"hand": (0, 4), "objects": (4, 18), "previous": (18, 36), "goal": (36, 39)}
 ACTION_DIM = 4
 MAX_EPISODE_STEPS = 500
 
@@ -323,6 +326,7 @@ def metaworld_suite(rest: str) -> Suite:
         multitask,
         MAX_EPISODE_STEPS,
         obs_slices=dict(POSITION_SLICES),
+        obs_groups={**OBS_GROUPS, **({"task": (39, 39 + len(tasks))} if multitask else {})},
         obs_features={"metaworld_relative": RELATIVE_FEATURES},
         demo_max_steps=200,  # the scripts succeed well within it; a slower attempt is dropped
         control_fps=80,
