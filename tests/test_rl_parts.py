@@ -319,6 +319,15 @@ def test_demo_start_curriculum_moves_back_after_successes_and_stops_at_the_start
     again = DemoStartCurriculum(1.0, demos, stride=5, window=2)
     again.load_state(saved)
     assert again.back == {0: 10} and again.starts == 5
+    # an outcome of a start drawn before the last move does not count at the new level: the
+    # collector draws each env's next start an episode ahead
+    stale = again.next(0, rng)
+    assert stale.level == 10 and Start.from_json(stale.to_json()).level == 10
+    again.record(0, True, level=10)
+    again.record(0, True, level=10)  # 2 of 2 at back 10: back 15
+    again.record(0, True, level=10)
+    again.record(0, True, level=10)  # drawn at 10: would have moved it on to 20
+    assert again.back[0] == 15 and again.outcomes[0] == []
     with pytest.raises(ConfigError, match="demo_starts"):
         DemoStartCurriculum(0.0, demos)
 

@@ -8,7 +8,9 @@ first `L - back` actions (MetaWorld is deterministic, so this reaches the demo's
 a state restore) — and the agent plays from there. Per task, `back` starts at `stride` steps
 before the demo's end; once `threshold` of the last `window` demo starts at this `back`
 succeed, it moves `stride` steps earlier, until it covers the whole demo and the task's demo
-starts stop (its episodes start from the reset, like any other).
+starts stop (its episodes start from the reset, like any other). Only starts drawn at the current
+`back` count: the collector draws an env's next start an episode ahead, so without that the
+outcomes of the previous level would decide the next move.
 
 The replayed actions are not env steps of the run (no policy decision, no reward, no sample):
 like a state restore, only simulator time.
@@ -60,14 +62,17 @@ class DemoStartCurriculum:
 
     def next(self, task: int, rng: np.random.Generator) -> Start | None:
         start = self.next_start(task, rng)
-        return None if start is None else Start(start[0], "demo", start[1])
+        return None if start is None else Start(start[0], "demo", start[1], self.back[task])
 
     def on_episode_end(self, task: int, start: Start, success: bool) -> None:
         if start.from_demo:
-            self.record(task, success)
+            self.record(task, success, start.level)
 
-    def record(self, task: int, success: bool) -> None:
-        """The outcome of a demo start of `task`; every `window` of them decides the next move."""
+    def record(self, task: int, success: bool, level: int | None = None) -> None:
+        """The outcome of a demo start of `task` drawn at `level` (None: the current one);
+        every `window` outcomes at the current level decide the next move."""
+        if level is not None and level != self.back[task]:
+            return  # drawn before the last move
         out = self.outcomes[task]
         out.append(bool(success))
         if len(out) >= self.window:

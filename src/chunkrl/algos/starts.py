@@ -32,6 +32,8 @@ class Start:
     """fresh | replay | demo."""
     replay_actions: np.ndarray | None = None
     """Demo actions the env steps right after its reset (demo starts)."""
+    level: int | None = None
+    """A demo start's curriculum level when it was drawn (steps before the demo's end)."""
 
     @property
     def from_demo(self) -> bool:
@@ -42,12 +44,13 @@ class Start:
 
     def to_json(self) -> list:
         actions = None if self.replay_actions is None else self.replay_actions.tolist()
-        return [self.seed, self.source, actions]
+        return [self.seed, self.source, actions, self.level]
 
     @staticmethod
     def from_json(x: list) -> Start:
         actions = None if x[2] is None else np.asarray(x[2], np.float32)
-        return Start(int(x[0]), x[1], actions)
+        level = None if len(x) < 4 or x[3] is None else int(x[3])  # older states: none
+        return Start(int(x[0]), x[1], actions, level)
 
 
 class EpisodeStarts(Protocol):
