@@ -34,7 +34,7 @@ class FailedGoalReplay:
         # task -> {goal seed: failed replays so far}; dicts keep insertion order
         self.goals: dict[int, dict[int, int]] = {}
         self.replayed = 0  # episodes that replayed a stored goal
-        self.solved = 0  # stored goals later solved by a replay
+        self.solved = 0  # stored goals later solved (by a replay, or a fresh draw of that seed)
         self.dropped = 0  # stored goals given up after max_tries failed replays, or evicted
 
     def __len__(self) -> int:
