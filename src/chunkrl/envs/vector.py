@@ -123,6 +123,15 @@ _EPISODE_KEYS = (
 )
 
 
+def _render_into(env, frames: list, spent: list[float]) -> None:
+    """Append `env`'s frame to `frames`, adding the wall-clock and CPU seconds it took to
+    `spent` (rendering is not simulation)."""
+    t, cpu = time.perf_counter(), time.thread_time()
+    frames.append(env.render())
+    spent[0] += time.perf_counter() - t
+    spent[1] += time.thread_time() - cpu
+
+
 class _EnvGroup:
     """A list of envs stepped chunk by chunk; the unit a worker process owns."""
 
@@ -220,12 +229,10 @@ class _EnvGroup:
         """Run env i's chunk (its first `length` actions) and write row i of `out`."""
         env = self.envs[i]
         frames = [] if render else None
-        t0, cpu0, render_s, render_cpu = time.perf_counter(), time.thread_time(), 0.0, 0.0
+        t0, cpu0 = time.perf_counter(), time.thread_time()
+        rendering = [0.0, 0.0]  # wall-clock, CPU seconds
         if frames is not None and self.ep_length[i] == 0:  # a video starts at the reset
-            t_render, cpu_render = time.perf_counter(), time.thread_time()
-            frames.append(env.render())
-            render_s += time.perf_counter() - t_render
-            render_cpu += time.thread_time() - cpu_render
+            _render_into(env, frames, rendering)
         obs, term, trunc, k = self.last_obs[i], False, False, 0
         for k in range(length):
             out["step_obs"][i, k] = obs
@@ -240,10 +247,7 @@ class _EnvGroup:
                 if not self.ep_first_success[i]:
                     self.ep_first_success[i] = self.ep_length[i] + k + 1
             if frames is not None:
-                t_render, cpu_render = time.perf_counter(), time.thread_time()
-                frames.append(env.render())
-                render_s += time.perf_counter() - t_render
-                render_cpu += time.thread_time() - cpu_render
+                _render_into(env, frames, rendering)
             if term or trunc:
                 break
         steps = k + 1
@@ -261,8 +265,8 @@ class _EnvGroup:
                 out[f"episode_{key}"][i] = getattr(self, f"ep_{key}")[i]
             if self.autoreset and not (isinstance(next_reset, str) and next_reset == HOLD):
                 obs = self.reset([i], [next_reset])[0]
-        out["sim_seconds"][i] = time.perf_counter() - t0 - render_s
-        out["sim_cpu_seconds"][i] = time.thread_time() - cpu0 - render_cpu
+        out["sim_seconds"][i] = time.perf_counter() - t0 - rendering[0]
+        out["sim_cpu_seconds"][i] = time.thread_time() - cpu0 - rendering[1]
         self.last_obs[i] = obs
         out["obs"][i] = obs
 
