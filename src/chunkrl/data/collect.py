@@ -41,7 +41,8 @@ class CollectConfig:
     seed: int = 0
     """First goal seed; attempt j of a task uses goal seed `seed + j`."""
     max_attempts_factor: int = 4
-    """Give up on a task after `factor * episodes_per_task` attempts."""
+    """Give up on a task after `factor * episodes_per_task` attempts (a single-task suite's
+    shards: each after `factor` times its own share, unused attempts not passed on)."""
     num_workers: int = 2
     """Processes collecting tasks in parallel (0 = in-process); the demos do not depend on it."""
     shards: int = 2
