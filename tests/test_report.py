@@ -195,7 +195,9 @@ def test_cli_report_of_a_non_run_folder_is_one_line(tmp_path, capsys):
         folder.mkdir(exist_ok=True)
         summary = {"tasks": {"a": task}, "mean": task}
         (folder / "results.json").write_text(json.dumps({"summary": summary}))
-        with pytest.raises(CheckpointError, match=r"results.json lacks a field .*'success'"):
+        with pytest.raises(
+            CheckpointError, match=r"results.json is incomplete or corrupt .*'success'"
+        ):
             build_html_report(tmp_path)
         (folder / "results.json").unlink()
 

@@ -16,6 +16,7 @@ the last good one. `halt_at` (tests) stops after a checkpoint, as if the process
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import math
@@ -31,7 +32,6 @@ from chunkrl.algos.tensorboard_log import TensorBoardLog
 from chunkrl.algos.timing import PhaseClock
 from chunkrl.algos.training_state import latest_state, load_training_state, save_training_state
 from chunkrl.core import (
-    CheckpointError,
     ConfigError,
     NonFiniteError,
     TrainingError,
@@ -41,6 +41,7 @@ from chunkrl.core import (
     seed_everything,
     set_rng_state,
 )
+from chunkrl.core.io import reading
 from chunkrl.core.progress import ProgressBar
 from chunkrl.eval import write_report
 from chunkrl.eval.report import plot_learning_curve, plot_loss_curve
@@ -171,17 +172,10 @@ class RunLifecycle:
     def update_threads(self) -> int:
         return self.rc.num_threads or usable_cores()
 
-    @contextmanager
-    def reading_state(self) -> Iterator[None]:
-        """Reading a resumed state's metadata: a field that is missing or of the wrong kind (a
-        damaged or hand-edited file) is one line naming the file."""
-        try:
-            yield
-        except (KeyError, TypeError, AttributeError, ValueError, IndexError) as e:
-            raise CheckpointError(
-                f"training state {self.state_path} is incomplete or corrupt ({e!r}); "
-                "start over with --run.overwrite"
-            ) from None
+    def reading_state(self) -> contextlib.AbstractContextManager:
+        """Reading a resumed state's metadata (a context): a field that is missing or of the
+        wrong kind is one line naming the file."""
+        return reading(f"training state {self.state_path}", "start over with --run.overwrite")
 
     def open_logs(self, step: int) -> None:
         # a resumed run drops what was logged after its checkpoint at `step`: the scalars of

@@ -3,6 +3,7 @@ Tensors go to safetensors files with JSON metadata inside them; never pickle."""
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import glob
@@ -16,6 +17,7 @@ import threading
 import weakref
 import zlib
 from collections import deque
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -262,6 +264,18 @@ def _finish_writes_before_fork() -> None:
 
 
 os.register_at_fork(before=_finish_writes_before_fork)
+
+
+@contextlib.contextmanager
+def reading(what: str, then: str = "") -> Iterator[None]:
+    """Reading the fields of a parsed file (`what` names it): one that is missing or of the
+    wrong kind (a damaged or hand-edited file) is one line naming the file, and `then`."""
+    try:
+        yield
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as e:
+        raise CheckpointError(
+            f"{what} is incomplete or corrupt ({e!r}){'; ' + then if then else ''}"
+        ) from None
 
 
 def read_json(path: str | os.PathLike) -> Any:

@@ -11,7 +11,6 @@ lacks (no TensorBoard events, no videos, no learning curve) are left out of the 
 from __future__ import annotations
 
 import base64
-import contextlib
 import datetime
 import fnmatch
 import html
@@ -19,13 +18,13 @@ import io
 import json
 import logging
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from chunkrl.core import CheckpointError, ConfigError, atomic_write_bytes, read_json
+from chunkrl.core.io import reading
 from chunkrl.core.validation import check_output_file
 from chunkrl.eval.report import plot_learning_curve, plot_loss_curve, plot_success, suite_grades
 
@@ -93,17 +92,6 @@ class RunParts:
     results: dict | None
     eval_dir: Path | None
     tb_dir: Path | None
-
-
-@contextlib.contextmanager
-def _reading(path: Path) -> Iterator[None]:
-    """Building a section from `path`: a field it lacks, or of the wrong kind, is one line."""
-    try:
-        yield
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
-        raise CheckpointError(
-            f"{path} lacks a field or holds one of the wrong kind ({e!r})"
-        ) from None
 
 
 def _read_json_file(path: Path) -> dict | None:
@@ -302,7 +290,7 @@ def _evaluation_section(parts: RunParts) -> str:
 def evaluation_section(parts: RunParts) -> str:
     if not parts.results or "summary" not in parts.results:
         return ""
-    with _reading(parts.eval_dir / "results.json"):
+    with reading(str(parts.eval_dir / "results.json")):
         return _evaluation_section(parts)
 
 
@@ -310,7 +298,7 @@ def other_evaluations_section(parts: RunParts) -> str:
     """One row per other evaluation folder of the run (`chunkrl eval` writes eval_<method>/)."""
     rows = []
     for path in sorted(parts.root.glob("eval_*/results.json")):
-        with _reading(path):
+        with reading(str(path)):
             res = _read_json_file(path) or {}
             m = (res.get("summary") or {}).get("mean")
             if not m:
