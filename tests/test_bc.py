@@ -486,3 +486,94 @@ def test_resume_from_another_folder_reads_the_relative_paths_the_run_started_wit
     shutil.copy(mt10_demos, tmp_path / "d.h5")  # another file of the same name, here
     with pytest.raises(ConfigError, match="differs from .* in: dataset"):
         train_bc(_cfg(Path("d.h5"), Path("start/run"), steps=200, resume=True))
+
+
+TINY_FAMILIES = {
+    "act": lambda: BCPolicyConfig(
+        family="act", act=ACTSettings(d_model=32, heads=2, enc_layers=1, ff_dim=64)
+    ),
+    "diffusion": lambda: BCPolicyConfig(
+        family="diffusion", diffusion=DiffusionSettings(mlp_hidden=(64, 64), time_dim=16)
+    ),
+}
+
+
+def _tiny(family, demos, run_dir, **kw):
+    cfg = _cfg(demos, run_dir, steps=30, checkpoint_every=10, log_every=10, **kw)
+    cfg.policy = TINY_FAMILIES[family]()
+    return cfg
+
+
+@pytest.mark.parametrize("family", sorted(TINY_FAMILIES))
+def test_other_families_stop_on_an_infinite_gradient_with_the_last_good_checkpoint(
+    family, mt10_demos, tmp_path, monkeypatch
+):
+    """As the MLP's test above, for ACT (dropout, CVAE) and diffusion (EMA weights): update 15
+    takes no step, and the checkpoint of update 10 holds finite weights, EMA ones included."""
+    from chunkrl.policies import FAMILIES
+
+    cls = FAMILIES[family]
+    calls, real = {"n": 0}, cls.loss
+
+    def spiky(self, batch):
+        calls["n"] += torch.is_grad_enabled()
+        loss = real(self, batch)
+        w = next(self.parameters())
+        return loss + torch.sqrt(w - w.detach()).sum() if calls["n"] == 15 else loss
+
+    monkeypatch.setattr(cls, "loss", spiky)
+    with pytest.raises(TrainingError, match=r"non-finite grad_norm at update 15 .*last good"):
+        train_bc(_tiny(family, mt10_demos, tmp_path / "g"))
+    tensors, meta = load_tensors(tmp_path / "g/checkpoints/last_state.safetensors")
+    assert meta["step"] == 10
+    weights = {k: v for k, v in tensors.items() if k.startswith("module.")}
+    assert all(torch.isfinite(v).all() for v in weights.values())
+    if family == "diffusion":
+        assert any(".ema_net." in k for k in weights)
+    assert not (tmp_path / "g/policy.safetensors").exists()
+
+
+@pytest.mark.parametrize("family", sorted(TINY_FAMILIES))
+def test_other_families_are_deterministic_and_resume_identically(family, mt10_demos, tmp_path):
+    """ACT draws dropout masks and CVAE noise from the global generator, diffusion its steps
+    and noise: two runs with one seed give the same weights, and so does a run halted at
+    update 15 (between checkpoints 10 and 20: it resumes from its halt) and resumed."""
+    a = train_bc(_tiny(family, mt10_demos, tmp_path / "a"))
+    b = train_bc(_tiny(family, mt10_demos, tmp_path / "b"))
+    train_bc(_tiny(family, mt10_demos, tmp_path / "c"), halt_at=15)
+    c = train_bc(_tiny(family, mt10_demos, tmp_path / "c", resume=True))
+    ta = load_tensors(a["policy"])[0]
+    for other in (b, c):
+        tb = load_tensors(other["policy"])[0]
+        assert ta.keys() == tb.keys()
+        for k in ta:
+            torch.testing.assert_close(ta[k], tb[k], rtol=0, atol=0)
+
+
+def test_a_family_that_stacks_observations_trains_on_stacked_windows(mt10_demos, tmp_path):
+    """A family (e.g. a plugin's) whose config stacks two observations by default gets
+    two-frame windows and keeps obs_frames 2 in its checkpoint (BC reset it to 1)."""
+    from dataclasses import dataclass
+
+    from chunkrl.policies import FAMILIES, MLPPolicyConfig, register_family
+
+    @dataclass
+    class TwoFrames(MLPPolicyConfig):
+        obs_frames: int = 2
+
+    class Stacked(MLPChunkPolicy):
+        family = "test-two-frames"
+        config_cls = TwoFrames
+
+    saved = dict(FAMILIES)
+    register_family(Stacked)
+    try:
+        cfg = _cfg(mt10_demos, tmp_path / "s", steps=5, family="test-two-frames")
+        policy = load_policy(train_bc(cfg)["policy"])
+        assert type(policy) is Stacked and policy.config.obs_frames == 2
+        assert policy.config.obs_dim == 2 * 49
+    finally:
+        FAMILIES.clear()
+        FAMILIES.update(saved)
+    with pytest.raises(ConfigError, match=r"'test-two-frames' unknown; .*CHUNKRL_PLUGINS"):
+        train_bc(_cfg(mt10_demos, tmp_path / "t", steps=5, family="test-two-frames"))

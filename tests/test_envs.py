@@ -487,6 +487,60 @@ def test_suite_registry_takes_a_new_family(monkeypatch):
     del gym.registry["chunkrl/counting-a"]
 
 
+class _StillExpert:
+    def act(self, obs):
+        return np.zeros(2, np.float32)
+
+
+class _NoSuccess(CountingEnv):
+    def step(self, action):
+        obs, r, term, trunc, _ = super().step(action)
+        return obs, r, term, trunc, {}
+
+
+class _NoTask(CountingEnv):
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        del self.task, self.task_index
+
+
+def test_a_suite_env_that_breaks_the_contract_gets_a_one_line_error(monkeypatch, tmp_path):
+    """docs/adding.md step 3: `info["success"]` on every step (else an evaluation counts
+    0 % and `collect` failed on a KeyError), `task` and `task_index` attributes (else an
+    evaluation failed on `KeyError: None`); a TypeError inside the env's own code is its
+    traceback, not a "make_env" keyword error."""
+    from chunkrl.data.collect import CollectConfig, collect_demos
+    from chunkrl.experts import registry as expert_registry
+
+    monkeypatch.setattr(env_registry, "_FAMILIES", dict(env_registry._FAMILIES))
+    monkeypatch.setitem(expert_registry.EXPERTS, "faulty", lambda task, fixes: _StillExpert())
+    kinds = {"nosuccess": _NoSuccess, "notask": _NoTask}
+
+    def make(suite, task_index, max_episode_steps=100, **kw):
+        if suite.name == "faulty/typeerror":
+            return np.zeros(2) + "a"  # a bug in the env's code
+        return kinds[suite.name.split("/")[1]](trunc_at=max_episode_steps, **kw)
+
+    names = ["faulty/nosuccess", "faulty/notask", "faulty/typeerror"]
+
+    @env_registry.register_suite("faulty", make=make, names=lambda: names)
+    def resolve(rest):
+        return Suite(f"faulty/{rest}", ("a",), False, 5)
+
+    venv = ChunkVecEnv(task_env_fns("faulty/nosuccess"), num_workers=0)
+    venv.reset(seeds=[0])
+    with pytest.raises(EnvError, match=r"^_NoSuccess.step's info has no 'success' \(docs"):
+        venv.step(np.zeros((1, 2, 2), np.float32))
+    venv.close()
+    out = tmp_path / "d.h5"
+    with pytest.raises(EnvError, match=r"^_NoSuccess.step's info has no 'success'"):
+        collect_demos(CollectConfig(env="faulty/nosuccess", out=out, episodes_per_task=1))
+    with pytest.raises(EnvError, match=r"^_NoTask has no `task` and `task_index` attributes"):
+        ChunkVecEnv(task_env_fns("faulty/notask"), num_workers=0)
+    with pytest.raises(TypeError, match="ufunc"):
+        make_env("faulty/typeerror")
+
+
 PLUGIN = """
 import gymnasium as gym
 import numpy as np

@@ -22,6 +22,7 @@ from chunkrl.algos.lifecycle import RunLifecycle, finite_output, resumed_curve
 from chunkrl.algos.run_dir import RunConfig
 from chunkrl.algos.training_state import adamw, clipped_step
 from chunkrl.core import ConfigError
+from chunkrl.core.plugins import plugin_hint
 from chunkrl.core.validation import as_paths, require_at_least, require_positive
 from chunkrl.data import make_chunk_windows, read_episodes
 from chunkrl.data.episodes import Episode
@@ -61,8 +62,13 @@ class BCPolicyConfig:
 
     def obs_frames(self) -> int:
         """Observations stacked per input: a diffusion policy's history plus the one frame
-        self-guidance conditions on (policies/diffusion.py); 1 otherwise."""
-        return self.diffusion.obs_history + 1 if self.family == "diffusion" else 1
+        self-guidance conditions on (policies/diffusion.py); another family's own config
+        default (1 for MLP and ACT; a plugin family may stack more)."""
+        if self.family == "diffusion":
+            return self.diffusion.obs_history + 1
+        family = FAMILIES.get(self.family)
+        own = family.config_cls.__dataclass_fields__["obs_frames"].default if family else 1
+        return own if isinstance(own, int) else 1
 
     def warn_unused_groups(self) -> None:
         """Another family's settings, changed from their defaults, are not used: say so."""
@@ -224,7 +230,9 @@ def _policy_config(cfg: BCConfig, windows, meta: dict) -> PolicyConfig:
     before anything is written. `policy.*` settings the family's config lacks are ignored."""
     p, tasks = cfg.policy, tuple(meta["tasks"])
     if p.family not in FAMILIES:
-        raise ConfigError(f"policy.family {p.family!r} unknown; registered: {', '.join(FAMILIES)}")
+        raise ConfigError(
+            f"policy.family {p.family!r} unknown; registered: {', '.join(FAMILIES)}{plugin_hint()}"
+        )
     spec = get_suite(meta["env"]).feature_spec(p.obs_features) if p.obs_features else {}
     if p.task_heads and not _ends_with_onehot(windows.obs, len(tasks)):
         raise ConfigError(

@@ -20,6 +20,7 @@ from chunkrl.core.validation import as_paths, check_output_file, require_at_leas
 from chunkrl.data.episodes import Episode
 from chunkrl.data.hdf5 import read_episodes, write_episodes
 from chunkrl.envs import get_suite, make_env
+from chunkrl.envs.chunked import step_success
 from chunkrl.experts import make_expert
 
 log = logging.getLogger(__name__)
@@ -184,7 +185,7 @@ def _attempt(env, expert, job: _Job, goal_seed: int, rng) -> Episode | None:
         obs, r, term, trunc, info = env.step(executed)
         rew_l.append(r)
         done_l.append(term)
-        if info["success"]:
+        if step_success(env, info):
             success = True
         if term or trunc:
             break

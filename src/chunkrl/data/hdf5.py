@@ -391,9 +391,7 @@ def check_suite_sizes(path, env: str, episode: Episode) -> None:
     try:
         want = space_sizes(env)
     except EnvError as e:
-        raise DatasetError(
-            f"dataset {path}: env_args.env {env!r} is not a suite here ({e})"
-        ) from None
+        raise DatasetError(f"dataset {path}: env_args.env {env!r}: {e}") from None
     for name, label in (("obs", "observations"), ("actions", "actions")):
         got = getattr(episode, name).shape[1]
         if got != want[name]:

@@ -32,6 +32,17 @@ def discounted_sum(rewards: np.ndarray, gamma: float) -> float:
     return float(np.sum(np.asarray(rewards) * gamma ** np.arange(len(rewards))))
 
 
+def step_success(env: gym.Env, info: dict) -> bool:
+    """A suite env's step reports `info["success"]` (docs/adding.md, step 3); without it an
+    evaluation would count 0 % and PPO never pay its success bonus, so it is an error."""
+    if "success" not in info:
+        raise EnvError(
+            f"{type(env.unwrapped).__name__}.step's info has no 'success' "
+            "(docs/adding.md, step 3: every step reports it)"
+        )
+    return bool(info["success"])
+
+
 class ChunkedEnv(TaskEnvWrapper):
     """Runs each chunk until it ends or the episode terminates/truncates.
 

@@ -175,6 +175,8 @@ def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env
     try:
         env = family.make(suite, index, **kwargs)
     except TypeError as e:  # an unknown keyword: say which env refused it
+        if "keyword argument" not in str(e):  # a bug inside the env: its own traceback
+            raise
         raise EnvError(f"make_env({name!r}): {e}") from None
     if perturb:
         env = Perturbation(env, perturb)

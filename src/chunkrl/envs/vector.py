@@ -23,7 +23,7 @@ import numpy as np
 
 from chunkrl.core.errors import EnvError, WorkerDiedError
 from chunkrl.core.jobs import exit_status
-from chunkrl.envs.chunked import discounted_sum
+from chunkrl.envs.chunked import discounted_sum, step_success
 
 log = logging.getLogger(__name__)
 
@@ -151,10 +151,13 @@ class _EnvGroup:
 
     def spaces(self):
         env = self.envs[0]
-        attrs = [
-            {"task": getattr(e, "task", None), "task_index": getattr(e, "task_index", 0)}
-            for e in self.envs
-        ]
+        for e in self.envs:
+            if not hasattr(e, "task") or not hasattr(e, "task_index"):
+                raise EnvError(
+                    f"{type(e.unwrapped).__name__} has no `task` and `task_index` attributes "
+                    "(docs/adding.md, step 3; a wrapper forwards them as a TaskEnvWrapper)"
+                )
+        attrs = [{"task": e.task, "task_index": e.task_index} for e in self.envs]
         return env.observation_space, env.action_space, attrs
 
     def reset(self, ids: Sequence[int], specs: Sequence[ResetSpec | None]):
@@ -167,7 +170,7 @@ class _EnvGroup:
             o, info = self.envs[i].reset(seed=seed, options=options)
             if replay is not None and info.get("replayed_steps") != len(replay):
                 raise EnvError(
-                    f"{type(self.envs[i]).__name__} did not replay a start's actions (reset's "
+                    f"{type(self.envs[i].unwrapped).__name__} did not replay a start's actions (reset's "
                     'options["replay_actions"], reported as info["replayed_steps"]), which '
                     "demo starts need: pass --starts.demo-starts 0"
                 )
@@ -237,12 +240,13 @@ class _EnvGroup:
         for k in range(length):
             out["step_obs"][i, k] = obs
             obs, r, term, trunc, info = env.step(chunk[k])
+            success = step_success(env, info)
             out["rewards"][i, k] = r
             self.ep_max_stage[i] = max(self.ep_max_stage[i], info.get("stage", 0))
-            score = info.get("score", float(info.get("success", False)))
+            score = info.get("score", float(success))
             self.ep_score[i] = max(self.ep_score[i], score)
             self.ep_physics_error[i] |= bool(info.get("physics_error", False))
-            if info.get("success", False):
+            if success:
                 out["success"][i] = True
                 if not self.ep_first_success[i]:
                     self.ep_first_success[i] = self.ep_length[i] + k + 1
