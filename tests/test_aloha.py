@@ -343,3 +343,49 @@ def test_an_act_trained_whole_by_ppo_runs_without_dropout():
     out = ppo_losses(ac, obs, chunks, logp, values, torch.randn(16), values, 0.2, None)
     assert out["clipfrac"] == 0.0 and abs(out["approx_kl"]) < 1e-6
     assert any(p.requires_grad for p in act.parameters())  # still trained, just no dropout
+
+
+def test_act_rl_finetunes_end_to_end_with_the_kl_anchor(cube_demos, tmp_path):
+    """`finetune` from a saved ACT on ALOHA with a residual and the KL anchor on: the ACT's
+    own weights come back bit for bit, the residual has moved, and the run logs the staged
+    reward's stage and the anchor's KL."""
+    from dataclasses import replace
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from chunkrl.algos import PPO_PRESETS, finetune
+    from chunkrl.core.io import load_tensors
+
+    cfg = BCConfig(
+        dataset=cube_demos,
+        run=RunConfig(run_dir=tmp_path / "act", seed=0, num_workers=0, progress=False),
+        policy=BCPolicyConfig(family="act", chunk_size=10),
+        optim=BCOptimConfig(steps=20, batch_size=16),
+        eval=BCEvalConfig(episodes=0),
+    )
+    cfg.policy.act.d_model, cfg.policy.act.heads, cfg.policy.act.enc_layers = 32, 2, 1
+    cfg.policy.act.ff_dim = 64
+    init = train_bc(cfg)["policy"]
+    rl = PPO_PRESETS["aloha-residual"]
+    rl = replace(
+        rl,
+        init=init,
+        run=replace(rl.run, run_dir=tmp_path / "rl", num_workers=0, progress=False),
+        env=replace(rl.env, envs_per_task=1, episode_steps=30),
+        ppo=replace(rl.ppo, steps=80, chunk=5, rollout_chunks=8, minibatch_size=4),
+        eval=replace(rl.eval, every=0, final_episodes=0),
+    )
+    assert rl.ppo.trainable == "residual" and rl.ppo.kl_coef > 0
+    out = finetune(rl)
+    before, after = load_tensors(init)[0], load_tensors(out["policy"])[0]
+    backbone = [k for k in before if not k.startswith("normalizer")]
+    assert backbone and all(torch.equal(before[k], after[f"policy.{k}"]) for k in backbone)
+    last = max(int(k.split(".")[1]) for k in after if k.startswith("residual."))
+    # the residual's output layer starts at zero: non-zero, it has learned something
+    assert after[f"residual.{last}.weight"].abs().sum() > 0
+    acc = EventAccumulator(str(tmp_path / "rl" / "tb"))
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    assert {"train/max_stage", "loss/kl_prior"} <= set(tags)
+    kl = [e.value for e in acc.Scalars("loss/kl_prior")]
+    assert all(math.isfinite(v) and v >= 0 for v in kl) and any(v > 0 for v in kl)

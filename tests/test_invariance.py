@@ -5,6 +5,7 @@ tests/invariance.py records it; re-record only for an intended change of behavio
 
 import json
 import math
+import warnings
 
 import pytest
 from invariance import EXPECTED, cpu_kind, record
@@ -48,7 +49,9 @@ def test_reshaped_ppo_reproduces_the_recorded_run(tmp_path):
             assert got["scalars"][tag] == points, tag
         assert got["weights"] == expected["weights"]
         return
-    print(f"recorded on {expected['cpu']}, running on {cpu_kind()}: comparing within 1e-4")
+    # a visible downgrade (`-ra` lists it), not a silent one
+    where = f"recorded on {expected['cpu']}, running on {cpu_kind()}"
+    warnings.warn(f"{where}: comparing within 1e-4", stacklevel=1)
     for tag, points in expected["scalars"].items():
         assert [p[0] for p in got["scalars"][tag]] == [p[0] for p in points], tag
         for (_, want), (_, value) in zip(points, got["scalars"][tag]):

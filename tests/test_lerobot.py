@@ -444,6 +444,12 @@ def _no_frames(t):
     return t.slice(0, 0)
 
 
+def _state_with_a_nan(t):
+    values = [list(v.as_py()) for v in t.column("observation.state")]
+    values[3][2] = float("nan")
+    return _set_column(t, "observation.state", values, t.schema.field("observation.state").type)
+
+
 def _state_as_text(t):
     return _set_column(t, "observation.state", [str(v) for v in t.column("observation.state")])
 
@@ -456,6 +462,7 @@ def _state_as_text(t):
         (EPISODES_FILE, _success_as_text, "chunkrl/success holds 'no' .*not a boolean"),
         (EPISODES_FILE, _task_index_as_float, "chunkrl/task_index holds 0.7 .*not an integer"),
         (DATA_FILE, _state_as_text, "column observation.state holds .* not numbers"),
+        (DATA_FILE, _state_with_a_nan, r"episode 0 has non-finite values in obs"),
         (DATA_FILE, _done_as_a_half, "episode 0 dones must be 0 or 1"),
         (DATA_FILE, _frame_task_as_float, "episode 0 has a task_index that is not a whole"),
         (DATA_FILE, _frames_repeated, r"episode 0's frame_index is not 0 \.\. \d+ in the order"),

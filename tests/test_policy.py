@@ -508,3 +508,40 @@ def test_every_family_counts_its_network_evaluations():
                 max_episode_steps=20,
             )
             assert summarize_results(runs)["mean"]["evaluations_per_step"] == per_step
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_a_save_that_fails_before_its_rename_leaves_the_old_file_whole(
+    tmp_path, monkeypatch, background
+):
+    """A write that dies before `os.replace` (a kill, a full disk) leaves the previous
+    checkpoint loadable bit for bit and no temp file; in the background (`WriteBehind`) the
+    failure comes back from the next flush."""
+    import os
+
+    import chunkrl.core.io as io
+
+    path = tmp_path / "policy.safetensors"
+    first = _policy()
+    save_policy(first, path)
+    before = path.read_bytes()
+    second = _policy()
+    with torch.no_grad():
+        for w in second.parameters():
+            w.add_(1.0)
+    assert not all(torch.equal(a, b) for a, b in zip(first.parameters(), second.parameters()))
+
+    def refused(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(io.os, "replace", refused)
+    writer = WriteBehind() if background else None
+    with pytest.raises(OSError, match="No space left"):
+        save_tensors(path, second.state_dict(), {"n": 2}, writer)
+        if writer is not None:
+            writer.flush()
+    monkeypatch.setattr(io.os, "replace", os.replace)
+    assert path.read_bytes() == before
+    loaded = load_policy(path)
+    assert all(torch.equal(a, b) for a, b in zip(first.parameters(), loaded.parameters()))
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["policy.json", path.name]

@@ -4,6 +4,7 @@ for bit against the pre-refactor code: tests/test_invariance.py."""
 
 import json
 import os
+import re
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -333,14 +334,25 @@ def test_inputs_that_do_not_fit_together_are_refused_before_anything_is_written(
     assert not (tmp_path / "x").exists()
 
 
-def test_a_frozen_family_trains_only_its_heads(weak_bc, tmp_path):
+def test_a_frozen_family_trains_only_its_heads(weak_bc, tmp_path, monkeypatch):
     """`--ppo.trainable heads` (a pretrained backbone kept as it is): the policy's weights
     come out exactly as they went in, the log-std and value head move."""
+    import chunkrl.algos.ppo as ppo
+
+    real, first = ppo.ppo_update, {}
+
+    def recording(ac, *args, **kw):  # the value head as built, before any update
+        first.setdefault("value", {k: v.clone() for k, v in ac.value_head.state_dict().items()})
+        return real(ac, *args, **kw)
+
+    monkeypatch.setattr(ppo, "ppo_update", recording)
     r = finetune(_ppo(weak_bc, tmp_path / "h", ppo={"trainable": "heads", "steps": 400}))
     before, after = load_tensors(weak_bc)[0], load_tensors(r["policy"])[0]
     for key, value in before.items():
         torch.testing.assert_close(after[f"policy.{key}"], value, rtol=0, atol=0)
     assert not torch.all(after["gaussian.log_std"] == -1.0)
+    moved = [not torch.equal(after[f"value_head.{k}"], v) for k, v in first["value"].items()]
+    assert moved and all(moved)
 
 
 def test_training_envs_get_the_configured_reward_and_episode_limit():
@@ -374,14 +386,16 @@ def test_a_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(
     def poisoned(*args, **kw):
         calls["n"] += 1
         stats = real(*args, **kw)
-        return {**stats, "loss/policy": float("nan")} if calls["n"] == 3 else stats
+        return {**stats, "loss/policy": float("nan")} if calls["n"] == 4 else stats
 
     monkeypatch.setattr(ppo, "ppo_update", poisoned)
-    with pytest.raises(TrainingError, match=r"non-finite loss/policy at iteration 3 .*last good"):
+    # iteration 4 is due a checkpoint: the check must come before it is written
+    with pytest.raises(TrainingError, match=r"non-finite loss/policy at iteration 4 .*last good"):
         finetune(_ppo(weak_bc, tmp_path / "n", run={"checkpoint_every": 2}))
     meta = load_tensors(tmp_path / "n/checkpoints/last_state.safetensors")[1]
     assert meta["iteration"] == 2  # written before the bad update, never after it
     assert not (tmp_path / "n/policy.safetensors").exists()
+    assert not list((tmp_path / "n/checkpoints").glob("*4*"))
 
 
 def test_a_loss_that_blows_up_mid_update_takes_no_step_and_stops_the_run(
@@ -415,8 +429,19 @@ def test_weights_that_diverge_stop_the_run_in_one_line_before_the_next_rollout(w
     cfg = _ppo(
         weak_bc, tmp_path / "d", ppo={"actor_lr": 1e10, "anneal_lr": False, "warmup_steps": 0}
     )
-    with pytest.raises(TrainingError, match=r"^non-finite .* at iteration \d+ of .*last good"):
+    with pytest.raises(
+        TrainingError, match=r"^non-finite .* at iteration (\d+) of .*last good"
+    ) as e:
         finetune(cfg)
+    failed = int(re.search(r"at iteration (\d+)", str(e.value)).group(1))
+    assert not (tmp_path / "d/policy.safetensors").exists()
+    state = tmp_path / "d/checkpoints/last_state.safetensors"
+    if state.exists():  # every 2 iterations: none if it failed before the second
+        tensors, meta = load_tensors(state)
+        assert meta["iteration"] < failed
+        assert all(torch.isfinite(v).all() for k, v in tensors.items() if k.startswith("module."))
+    else:
+        assert failed < 2
 
 
 def _changed(preset) -> dict:
@@ -444,6 +469,42 @@ def test_presets_are_configs_that_differ_only_where_a_result_needs_it():
         "starts.goal_replay": 0.0,
         "starts.demo_starts": 0.5,
     }
+    # the ACT-RL presets as the README's table gives them
+    shared = {
+        "env.task_sampling": "uniform",
+        "env.episode_steps": 400,
+        "env.reward.scale": 0.0125,
+        "ppo.minibatch_size": 64,
+        "ppo.gamma": 0.995,
+        "ppo.clip": 0.1,
+        "ppo.warmup_steps": 0,
+        "ppo.init_log_std": -4.0,
+        "ppo.value_task_heads": False,
+        "ppo.kl_coef": 1e-4,
+        "ppo.kl_decay": 0.995,
+        "bc.enabled": False,
+        "starts.goal_replay": 0.0,
+        "eval.max_episode_steps": 400,
+    }
+    frozen = {**shared, "ppo.steps": 1_000_000, "ppo.actor_lr": 3e-5, "ppo.trainable": "heads"}
+    assert _changed(PPO_PRESETS["aloha-chunk"]) == {
+        **frozen,
+        "ppo.chunk": 8,
+        "ppo.rollout_chunks": 64,
+    }
+    assert _changed(PPO_PRESETS["aloha-action"]) == {
+        **frozen,
+        "ppo.chunk": 1,
+        "ppo.rollout_chunks": 512,
+    }
+    assert _changed(PPO_PRESETS["aloha-residual"]) == {
+        **shared,
+        "ppo.steps": 2_000_000,
+        "ppo.chunk": 20,
+        "ppo.rollout_chunks": 26,
+        "ppo.trainable": "residual",
+    }
+    assert PPOConfig().env.reward.success_bonus == 10.0 and PPOConfig().ppo.actor_lr == 1e-4
 
 
 def test_cli_presets_and_flags_on_top(capsys):
