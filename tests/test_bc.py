@@ -577,3 +577,36 @@ def test_a_family_that_stacks_observations_trains_on_stacked_windows(mt10_demos,
         FAMILIES.update(saved)
     with pytest.raises(ConfigError, match=r"'test-two-frames' unknown; .*CHUNKRL_PLUGINS"):
         train_bc(_cfg(mt10_demos, tmp_path / "t", steps=5, family="test-two-frames"))
+
+
+def test_a_run_killed_between_checkpoints_resumes_as_the_straight_run(
+    mt10_demos, tmp_path, monkeypatch
+):
+    """Killed at update 170 (checkpoints every 100, logs every 50: TensorBoard already holds
+    the point of update 150, past the checkpoint): the resumed run redoes 101-170, and its
+    weights, losses and TensorBoard steps are the straight run's."""
+    import json
+
+    import chunkrl.algos.bc as bc
+
+    straight = train_bc(_cfg(mt10_demos, tmp_path / "a"))
+    real, calls = bc._bc_update, {"n": 0}
+
+    def killed(*args, **kw):
+        calls["n"] += 1
+        if calls["n"] == 171:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(bc, "_bc_update", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_bc(_cfg(mt10_demos, tmp_path / "b"))
+    monkeypatch.setattr(bc, "_bc_update", real)
+    assert load_tensors(tmp_path / "b/checkpoints/last_state.safetensors")[1]["step"] == 100
+    resumed = train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))
+    ta, tb = load_tensors(straight["policy"])[0], load_tensors(resumed["policy"])[0]
+    for k in ta:
+        torch.testing.assert_close(ta[k], tb[k], rtol=0, atol=0)
+    curves = [json.loads((tmp_path / d / "learning_curve.json").read_text()) for d in "ab"]
+    assert curves[0]["loss"] == curves[1]["loss"]
+    assert _tb_steps(tmp_path / "b" / "tb", "bc/loss") == [50, 100, 150, 200, 250, 300]

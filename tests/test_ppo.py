@@ -206,6 +206,12 @@ def test_resume_between_re_divisions_restarts_the_interrupted_episodes(
     run_resets = [s for s in seeds if s not in (None, 0, 1)]
     assert run_resets[:2] == [s[0] for s in saved["now"]]
     assert b["env_steps"] >= 1_000
+    # the restore path is deterministic: another run halted there and resumed ends on the
+    # same weights
+    monkeypatch.setattr(metaworld.MetaWorldEnv, "reset", original)
+    finetune(_ppo(weak_bc, tmp_path / "c", **kw), halt_at=2)
+    c = finetune(_ppo(weak_bc, tmp_path / "c", run={"resume": True}, **kw))
+    _same_weights(b["policy"], c["policy"])
 
 
 @pytest.mark.slow
