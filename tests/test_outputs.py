@@ -189,3 +189,27 @@ def test_eval_reads_the_run_folder_of_a_checkpoint_written_before_the_record(tmp
     assert r["episodes"][0]["queries"] == 3  # 12 steps of whole 4-action chunks
     rc = main(["eval", "--checkpoint", str(BC), "--executor", "closed_loop", "--n-exec", "2"])
     assert "--n-exec sets the open-loop executor; closed_loop runs" in _one_line_error(capsys, rc)
+
+
+def test_a_run_without_a_progress_bar_logs_each_tenth(caplog):
+    """`--run.no-progress` (output to a file, a cluster job): one log line per tenth of the
+    run, with the bar's last postfix, from where a resumed run starts; none with the bar."""
+    import logging
+
+    from chunkrl.core.progress import ProgressBar
+
+    caplog.set_level(logging.INFO, logger="chunkrl")
+    bar = ProgressBar(total=1000, initial=250, desc="ppo k=4", disable=True, log_tenths=True)
+    for i in range(25):
+        bar.set_postfix(succ=f"{i / 100:.2f}")
+        bar.update(30)  # 250 -> 1000
+    bar.close()
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[0] == "ppo k=4: 310 / 1000 its, succ=0.01"  # 300 is the first tenth past 250
+    assert len(lines) == 8 and lines[-1] == "ppo k=4: 1000 / 1000 its, succ=0.24"
+    caplog.clear()
+    with open(os.devnull, "w") as devnull:
+        shown = ProgressBar(total=10, desc="x", disable=False, log_tenths=True, file=devnull)
+        shown.update(10)
+        shown.close()
+    assert not caplog.records

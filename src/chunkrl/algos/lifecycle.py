@@ -187,6 +187,7 @@ class RunLifecycle:
             desc=self.desc,
             unit=self.unit,
             disable=not self.rc.progress,
+            log_tenths=True,
         )
 
     def log(self, scalars: dict[str, float], step: int) -> None:
