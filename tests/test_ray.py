@@ -122,6 +122,7 @@ class _CrashingEnv(gym.Env):
 
     observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
     action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    task, task_index = "crash", 0
 
     def reset(self, *, seed=None, options=None):
         self.t = 0
@@ -131,7 +132,7 @@ class _CrashingEnv(gym.Env):
         self.t += 1
         if self.t == 3:
             os._exit(1)
-        return np.zeros(1, np.float32), 0.0, False, False, {}
+        return np.zeros(1, np.float32), 0.0, False, False, {"success": False}
 
 
 def test_an_actor_that_dies_on_every_try_stops_the_run():
