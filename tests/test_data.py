@@ -685,7 +685,9 @@ def test_bc_on_a_dataset_of_an_unknown_suite_names_the_file_and_field(tmp_path):
     path = tmp_path / "other.h5"
     write_episodes(path, [_ep(5)], {"env": "robosuite/Lift", "tasks": ["a"]})
     cfg = BCConfig(dataset=path, run=RunConfig(run_dir=tmp_path / "run", progress=False))
-    with pytest.raises(DatasetError, match=f"^dataset {path}: env_args.env 'robosuite/Lift' is"):
+    with pytest.raises(
+        DatasetError, match=f"^dataset {path}: env_args.env 'robosuite/Lift': unknown env"
+    ):
         train_bc(cfg)
 
 
