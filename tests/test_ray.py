@@ -156,7 +156,7 @@ class _HangingEnv(_CrashingEnv):
         self.t += 1
         if self.t == 3:
             time.sleep(3600)
-        return np.zeros(1, np.float32), 0.0, False, False, {}
+        return np.zeros(1, np.float32), 0.0, False, False, {"success": False}
 
 
 def test_an_actor_that_stops_answering_is_replaced_then_stops_the_run(monkeypatch, caplog):
