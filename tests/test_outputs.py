@@ -213,3 +213,22 @@ def test_a_run_without_a_progress_bar_logs_each_tenth(caplog):
         shown.update(10)
         shown.close()
     assert not caplog.records
+
+
+def test_the_command_sets_openmps_wait_policy_before_torch_loads(monkeypatch):
+    """`chunkrl` (entry.py) makes torch's idle threads sleep, not spin, unless the user chose;
+    it must do so before torch is imported, or OpenMP never reads it."""
+    import subprocess
+    import sys
+
+    import chunkrl.entry as entry
+
+    code = "import sys, chunkrl.entry; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+    monkeypatch.setattr(cli, "main", lambda: 0)
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    assert entry.main() == 0 and os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    entry.main()
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"

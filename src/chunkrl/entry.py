@@ -1,0 +1,18 @@
+"""The `chunkrl` command: the process's OpenMP wait policy, then `cli.main`.
+
+OpenMP reads `OMP_WAIT_POLICY` once, when torch loads it, so it is set here, before anything
+imports torch. PASSIVE: a torch thread with nothing to do sleeps instead of spinning, so an
+update on two threads does not fight another process for the cores (two runs side by side,
+env workers). Measured on 2 cores (BENCHMARKS.md § Where a run's wall-clock goes): 200 BC
+updates beside two busy processes 23.0 s spinning, 9.8 s sleeping; on idle cores the two
+within 3-4 %. An OMP_WAIT_POLICY already set is kept.
+"""
+
+import os
+
+
+def main() -> int:
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from chunkrl.cli import main as cli_main
+
+    return cli_main()
