@@ -34,12 +34,14 @@ Y_RANGE = (0.4, 0.6)  # gym-aloha's y range for both the peg and the socket
 
 
 def stored_successes(runs: list[str]) -> tuple[list[str], np.ndarray]:
-    """(`run seed` labels, successes `(policies, episodes)`) of the stored re-evaluations."""
-    rows = [
-        r
+    """(`run seed` labels, successes `(policies, episodes)`) of the stored re-evaluations; a
+    run measured again (another date or machine) counts once, by its latest row."""
+    latest = {
+        (r["run"].removeprefix("screen_"), r["reeval_of_seed"]): r
         for r in json.loads(PILOTS.read_text())["runs"]
         if "reeval_of_seed" in r and r["run"].removeprefix("screen_") in runs
-    ]
+    }
+    rows = list(latest.values())
     if not rows:
         raise SystemExit(f"no --reeval rows for {runs} in {PILOTS}")
     n = min(len(r["episode_success"]) for r in rows)
