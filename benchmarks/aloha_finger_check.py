@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections import deque
 from pathlib import Path
 
-import numpy as np
 from bench_setup import write_record
 
 from chunkrl.core.seeding import EVAL_SEED_BASE
@@ -54,9 +54,10 @@ def both_fingers(task: str, pairs: set) -> bool:
 
 
 def finger_contacts(task: str, pairs: set) -> dict[str, bool]:
-    """Which of the four fingers touch the object their arm holds at the end."""
-    objects = {"left": SOCKET, "right": ("red_peg",)} if task == "insertion" else None
-    if objects is None:
+    """Which of the four fingers touch the object of their arm's part of the task."""
+    if task == "insertion":
+        objects = {"left": SOCKET, "right": ("red_peg",)}
+    else:
         objects = {"left": ("red_box",), "right": ("red_box",)}
     return {f: touching(pairs, objects[arm], f) for arm in FINGERS for f in FINGERS[arm]}
 
@@ -79,7 +80,6 @@ def check(policy_path: Path, task: str, episodes: int, k: int, window: int) -> d
                 if info["success"]:
                     success += 1
                     strict_both += both_fingers(task, pairs)
-                    # insertion: every finger should touch (transfer cube: the right ones not)
                     recent_both += all(any(step[f] for step in recent) for f in recent[-1])
                     for finger, on in recent[-1].items():
                         missing[finger] = missing.get(finger, 0) + (not on)
@@ -94,8 +94,9 @@ def check(policy_path: Path, task: str, episodes: int, k: int, window: int) -> d
         "strict_success": success / episodes,
         "both_fingers_success": strict_both / episodes,
         "strict_successes_with_both_fingers": strict_both / success if success else None,
+        # insertion only: on Transfer Cube the right fingers must be off the cube
         f"strict_successes_with_each_finger_on_within_{window}_steps": (
-            recent_both / success if success else None
+            recent_both / success if success and task == "insertion" else None
         ),
         "successes_without_each_finger_on_its_object": missing,
     }
@@ -115,8 +116,7 @@ def main() -> None:
         row = check(path, args.task, args.episodes, args.k, args.window)
         print(json.dumps(row), flush=True)
         rows.append(row)
-    rate = np.mean([r["both_fingers_success"] for r in rows])
-    write_record({"rows": rows, "mean_both_fingers_success": float(rate)}, args.out)
+    write_record({"rows": rows, "command": " ".join(sys.argv)}, args.out)
 
 
 if __name__ == "__main__":
