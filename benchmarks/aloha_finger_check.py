@@ -42,17 +42,6 @@ def touching(pairs: set, objects: tuple[str, ...], finger: str) -> bool:
     return any((o, finger) in pairs or (finger, o) in pairs for o in objects)
 
 
-def both_fingers(task: str, pairs: set) -> bool:
-    """The stricter reading of a strict success (module docstring)."""
-    if task == "insertion":
-        right = all(touching(pairs, ("red_peg",), f) for f in FINGERS["right"])
-        left = all(touching(pairs, SOCKET, f) for f in FINGERS["left"])
-        return right and left
-    left = all(touching(pairs, ("red_box",), f) for f in FINGERS["left"])
-    right = any(touching(pairs, ("red_box",), f) for f in FINGERS["right"])
-    return left and not right
-
-
 def finger_contacts(task: str, pairs: set) -> dict[str, bool]:
     """Which of the four fingers touch the object of their arm's part of the task."""
     if task == "insertion":
@@ -60,6 +49,13 @@ def finger_contacts(task: str, pairs: set) -> dict[str, bool]:
     else:
         objects = {"left": ("red_box",), "right": ("red_box",)}
     return {f: touching(pairs, objects[arm], f) for arm in FINGERS for f in FINGERS[arm]}
+
+
+def both_fingers(task: str, contacts: dict[str, bool]) -> bool:
+    """The stricter reading of a strict success (module docstring)."""
+    left = all(contacts[f] for f in FINGERS["left"])
+    right = [contacts[f] for f in FINGERS["right"]]
+    return left and (all(right) if task == "insertion" else not any(right))
 
 
 def check(policy_path: Path, task: str, episodes: int, k: int, window: int) -> dict:
@@ -74,12 +70,11 @@ def check(policy_path: Path, task: str, episodes: int, k: int, window: int) -> d
         while not done:
             for action in policy.predict(obs[None])[0][:k]:
                 obs, _, term, trunc, info = env.step(action)
-                pairs = env.unwrapped.sim.contacts()
-                recent.append(finger_contacts(task, pairs))
+                recent.append(finger_contacts(task, env.unwrapped.sim.contacts()))
                 done = term or trunc
                 if info["success"]:
                     success += 1
-                    strict_both += both_fingers(task, pairs)
+                    strict_both += both_fingers(task, recent[-1])
                     recent_both += all(any(step[f] for step in recent) for f in recent[-1])
                     for finger, on in recent[-1].items():
                         missing[finger] = missing.get(finger, 0) + (not on)
