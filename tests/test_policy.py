@@ -1,4 +1,5 @@
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -7,7 +8,7 @@ import torch
 from torch import nn
 
 from chunkrl.core import CheckpointError, ConfigError, EnvError, WriteBehind
-from chunkrl.core.io import load_tensors, save_tensors
+from chunkrl.core.io import load_tensors, read_tensor_meta, save_tensors
 from chunkrl.data import Episode, make_chunk_windows
 from chunkrl.policies import (
     FAMILIES,
@@ -545,3 +546,34 @@ def test_a_save_that_fails_before_its_rename_leaves_the_old_file_whole(
     loaded = load_policy(path)
     assert all(torch.equal(a, b) for a, b in zip(first.parameters(), loaded.parameters()))
     assert sorted(f.name for f in tmp_path.iterdir()) == ["policy.json", path.name]
+
+
+def test_a_checkpoint_is_read_through_one_open_of_its_file(tmp_path, monkeypatch):
+    """A run replaces its checkpoints (atomic renames) while `chunkrl eval` or a report reads
+    them: a reader that opens the path twice (safetensors' `safe_open`: header, then data)
+    can get one file's checksum with the next one's tensors and call a good file corrupt.
+    Here the file is replaced between any two opens: the read must see only the first."""
+    import builtins
+
+    from chunkrl.core import io as core_io
+
+    path, other = tmp_path / "live.safetensors", tmp_path / "next.safetensors"
+    save_tensors(path, {"x": torch.zeros(64)}, {"step": 1})
+    save_tensors(other, {"x": torch.ones(64)}, {"step": 2})
+    opens = []
+
+    def open_then_replace(file, *args, **kwargs):
+        handle = builtins.open(file, *args, **kwargs)
+        if Path(file) == path and not opens:
+            opens.append(file)
+            os.replace(other, path)  # the run's next checkpoint lands now
+        return handle
+
+    monkeypatch.setattr(core_io, "open", open_then_replace, raising=False)
+    tensors, meta = load_tensors(path)
+    assert opens and meta == {"step": 1} and torch.equal(tensors["x"], torch.zeros(64))
+    assert load_tensors(path)[1] == {"step": 2}  # the next read: the new file, whole
+    truncated = tmp_path / "short.safetensors"
+    truncated.write_bytes(path.read_bytes()[:12])
+    with pytest.raises(CheckpointError, match="short.safetensors is corrupt or not a safetensors"):
+        read_tensor_meta(truncated)

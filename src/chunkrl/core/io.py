@@ -331,7 +331,7 @@ def read_tensor_meta(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def _read_tensor_file(path: Path, tensors: bool) -> tuple[dict[str, torch.Tensor], dict]:
-    from safetensors import safe_open
+    from safetensors.torch import load as st_load
 
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
@@ -342,11 +342,15 @@ def _read_tensor_file(path: Path, tensors: bool) -> tuple[dict[str, torch.Tensor
             + (f"; did you mean {hint}?" if hint.exists() else "; give a .safetensors file")
         )
     try:
-        with safe_open(str(path), framework="pt") as f:
-            header = f.metadata() or {}
-            meta = json.loads(header.get("chunkrl", "null"))
-            out = {k: f.get_tensor(k) for k in f.keys()} if tensors else {}
-    except Exception as e:  # safetensors raises several types for truncated/garbled files
+        # one read of one open file: safetensors' own `safe_open` reads the header and the
+        # tensors through two opens of the path, so a run replacing the file in between (its
+        # next checkpoint) gave one file's offsets and checksum with the other's data
+        with open(path, "rb") as f:
+            data = f.read() if tensors else _header_bytes(f)
+        header = _safetensors_metadata(data)
+        meta = json.loads(header.get("chunkrl", "null"))
+        out = st_load(data) if tensors else {}
+    except Exception as e:  # truncated or garbled files fail in several ways
         raise CheckpointError(
             f"checkpoint {path} is corrupt or not a safetensors file ({e})"
         ) from None
@@ -357,6 +361,30 @@ def _read_tensor_file(path: Path, tensors: bool) -> tuple[dict[str, torch.Tensor
             f"checkpoint {path} is corrupt: its tensors do not match their checksum"
         )
     return out, meta
+
+
+# safetensors' layout: an 8-byte little-endian header length, then the JSON header
+_MAX_HEADER = 100_000_000
+
+
+def _header_bytes(f) -> bytes:
+    """The length prefix and JSON header of an open safetensors file (no tensor data)."""
+    prefix = f.read(8)
+    n = int.from_bytes(prefix, "little") if len(prefix) == 8 else 0
+    return prefix + f.read(min(n, _MAX_HEADER))
+
+
+def _safetensors_metadata(data: bytes) -> dict[str, str]:
+    """The `__metadata__` of a safetensors file's bytes (or of its `_header_bytes`)."""
+    if len(data) < 8:
+        raise ValueError(f"{len(data)} bytes, shorter than the header's length")
+    n = int.from_bytes(data[:8], "little")
+    if not 0 < n <= min(_MAX_HEADER, len(data) - 8):
+        raise ValueError(f"header length {n} does not fit the file's {len(data)} bytes")
+    header = json.loads(data[8 : 8 + n])
+    if not isinstance(header, dict):
+        raise ValueError("the header is not a JSON object")
+    return header.get("__metadata__") or {}
 
 
 def require_finite(tensors: dict[str, torch.Tensor], path: str | os.PathLike) -> None:
