@@ -1,3 +1,4 @@
+import json
 import os
 from dataclasses import replace
 from pathlib import Path
@@ -361,8 +362,16 @@ def test_evaluation_envs_kept_between_evaluations_give_the_same_episodes():
 
 def test_resume_refuses_a_changed_config(mt10_demos, tmp_path):
     train_bc(_cfg(mt10_demos, tmp_path / "a"), halt_at=100)
-    with pytest.raises(ConfigError, match="differs from .* in: optim.lr"):
+    with pytest.raises(
+        ConfigError,
+        match=r"differs from .* in: optim.lr \(a resume may change "
+        r"the run.\* runtime settings, eval.episodes, eval.video\)",
+    ):
         train_bc(_cfg(mt10_demos, tmp_path / "a", resume=True, lr=5e-4))
+    # the final evaluation's settings may change (nothing learned depends on them), and the
+    # folder's config.json then records the new ones
+    train_bc(_cfg(mt10_demos, tmp_path / "a", resume=True, video=2), halt_at=200)
+    assert json.loads((tmp_path / "a/config.json").read_text())["eval"]["video"] == 2
     with pytest.raises(ConfigError, match="last_state.safetensors not found"):
         train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))
 

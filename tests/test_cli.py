@@ -71,6 +71,18 @@ def test_cli_end_to_end(tmp_path, capsys, monkeypatch):
     extra = read_tensor_meta(ppo / "policy.safetensors")["extra"]
     assert (extra["executor"], extra["n_exec"]) == ("open_loop", 4)
     assert extra["dataset"] == str(demos.resolve())  # a finetune may run from elsewhere
+    # a trainer's results.json says how its evaluation ran, as `chunkrl eval`'s does
+    bc_meta = json.loads((run / "eval/results.json").read_text())["meta"]
+    ppo_meta = json.loads((ppo / "eval/results.json").read_text())["meta"]
+    assert (bc_meta["seed_base"], bc_meta["max_episode_steps"], len(bc_meta["tasks"])) == (
+        1_000_000,
+        500,
+        10,
+    )
+    assert ppo_meta["tasks"] == ["reach-v3"] and ppo_meta["executor_kwargs"] == {"n_exec": 4}
+    # a BC run's learning curve is against updates, a finetune's against env steps
+    assert json.loads((run / "learning_curve.json").read_text())["x"] == "update"
+    assert "x" not in json.loads((ppo / "learning_curve.json").read_text())
     demos.rename(tmp_path / "moved.h5")
     rc = main(
         ["finetune", "--init", str(run / "policy.safetensors"), "--run.no-progress"]

@@ -55,3 +55,66 @@ def test_pooled_success_ci_is_the_interval_of_the_summed_counts():
 
     assert pooled_success_ci([0.58, 0.52, 0.72], [50, 50, 50]) == success_ci(91, 150)
     assert pooled_success_ci([0.5, 1.0], [10, 40]) == success_ci(45, 50)
+
+
+def test_the_mean_rows_ci_resamples_each_task_within_the_task():
+    """The mean row's success is the mean of per-task rates; its CI must be that mean's under
+    resampling within each task: a task at 10 / 10 and one at 0 / 10 always average 0.5."""
+    from chunkrl.eval import EpisodeResult, stratified_success_ci, summarize_results
+
+    assert stratified_success_ci([10, 0], [10, 10]) == (0.5, 0.5)
+    assert stratified_success_ci([45], [50]) == success_ci(45, 50)  # one task: the plain CI
+    # exact (a convolution) against the bootstrap it stands for, 3 tasks at 0.9 / 0.1 / 0.5
+    k, n = np.array([18, 2, 10]), 20
+    rng = np.random.default_rng(1)
+    mc = (rng.binomial(n, k / n, (200_000, 3)) / n).mean(1)
+    lo, hi = stratified_success_ci(k, [n] * 3)
+    assert abs(lo - np.quantile(mc, 0.025)) <= 1 / 60 + 1e-9
+    assert abs(hi - np.quantile(mc, 0.975)) <= 1 / 60 + 1e-9
+    assert hi - lo < np.subtract(*success_ci(30, 60)[::-1])  # narrower than pooling episodes
+    uneven = stratified_success_ci([9, 1], [10, 20])  # seeded draws: the same every call
+    assert uneven == stratified_success_ci([9, 1], [10, 20]) and uneven[0] < 0.475 < uneven[1]
+    with pytest.raises(ValueError, match=r"successes \[11\] are not within 0..episodes \[10\]"):
+        stratified_success_ci([11], [10])
+
+    def episode(task, k, success):
+        return EpisodeResult(task, k, success, 0.0, 10, 1, 0.1)
+
+    results = [episode("a", k, True) for k in range(10)] + [
+        episode("b", k, False) for k in range(10)
+    ]
+    mean = summarize_results(results)["mean"]
+    assert mean["success"] == 0.5 and mean["success_ci95"] == [0.5, 0.5]
+
+
+def test_a_staged_suite_reports_its_stages_when_no_episode_leaves_stage_0():
+    from chunkrl.eval import EpisodeResult, summarize_results
+    from chunkrl.eval.report import eval_point
+
+    failed = [EpisodeResult("t", k, False, 0.0, 400, 20, 1.0, staged=True) for k in range(4)]
+    assert summarize_results(failed)["mean"]["stage4"] == 0.0
+    assert eval_point(failed, 100)["max_stage"] == 0.0
+    unstaged = [EpisodeResult("t", k, False, 0.0, 500, 20, 1.0) for k in range(4)]
+    assert "stage4" not in summarize_results(unstaged)["mean"]
+
+
+def test_episode_seconds_share_the_evaluations_wall_clock_among_envs_side_by_side():
+    """`ms_per_step` is wall-clock per env step: with 3 envs stepping side by side, the
+    episodes' seconds must add up to the evaluation's wall-clock, not to 3 times it."""
+    import time
+
+    from chunkrl.eval import eval_venv, evaluate, summarize_results
+    from chunkrl.experts import ScriptedPolicy
+
+    expert = ScriptedPolicy("metaworld/mt10")
+    venv = eval_venv(expert, "metaworld/mt10", ["reach-v3"], envs_per_task=3, num_workers=0)
+    try:  # the envs built first: their construction is no evaluation's wall-clock
+        t0 = time.perf_counter()
+        results = evaluate(expert, "metaworld/mt10", 6, tasks=["reach-v3"], venv=venv)
+        wall = time.perf_counter() - t0
+    finally:
+        venv.close()
+    total = sum(r.seconds for r in results)
+    assert 0.5 * wall < total <= wall
+    steps = sum(r.length for r in results)
+    assert summarize_results(results)["mean"]["ms_per_step"] == pytest.approx(1000 * total / steps)

@@ -14,14 +14,14 @@ import re
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import torch
 
 from chunkrl.algos.lifecycle import RunLifecycle, finite_output, resumed_curve
 from chunkrl.algos.run_dir import RunConfig
 from chunkrl.algos.training_state import adamw, clipped_step
-from chunkrl.core import ConfigError
+from chunkrl.core import EVAL_SEED_BASE, ConfigError
 from chunkrl.core.plugins import plugin_hint
 from chunkrl.core.validation import as_paths, require_at_least, require_positive
 from chunkrl.data import make_chunk_windows, read_episodes
@@ -115,6 +115,8 @@ class BCEvalConfig:
 @dataclass
 class BCConfig:
     """`chunkrl train`: behaviour cloning of a chunk policy (the family's own loss)."""
+
+    RESUME_MAY_CHANGE: ClassVar[tuple[str, ...]] = ("eval.episodes", "eval.video")
 
     dataset: Path = Path("runs/demos/mt10_10.h5")
     """HDF5 demos written by `chunkrl collect`, or a LeRobot folder (`chunkrl export`)."""
@@ -298,11 +300,12 @@ def _train(cfg: BCConfig, run: RunLifecycle, pcfg, windows, episodes, meta) -> d
     policy.normalizer.fit(windows.obs, windows.actions[windows.mask])
     opt = adamw(policy.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     gens = {"batches": torch.Generator().manual_seed(cfg.run.seed)}
-    start, curve, loss_acc = 0, {"train": [], "eval": [], "loss": []}, 0.0
+    # a BC curve's points are at updates (their "env_steps" key: the update count)
+    start, curve, loss_acc = 0, {"x": "update", "train": [], "eval": [], "loss": []}, 0.0
     resumed = run.resume({"policy": policy}, {"opt": opt}, gens)
     if resumed is not None:
         with run.reading_state():
-            start, curve = int(resumed[0]["step"]), resumed_curve(resumed[0])
+            start, curve = int(resumed[0]["step"]), {"x": "update", **resumed_curve(resumed[0])}
             # the losses summed since the last log line (a checkpoint between two of them)
             loss_acc = float(resumed[0].get("loss_acc", 0.0))
     run.open_logs(start)
@@ -352,8 +355,10 @@ def _train(cfg: BCConfig, run: RunLifecycle, pcfg, windows, episodes, meta) -> d
     if results:  # the curve ends where TensorBoard's eval/success does
         curve["eval"].append(eval_point(results, cfg.optim.steps))
     title = f"BC h={cfg.policy.chunk_size} on {cfg.dataset.name}, seed {cfg.run.seed}"
+    suite = get_suite(meta["env"])
     meta_out = {"executor": cfg.eval.executor, "episodes_per_task": cfg.eval.episodes}
-    meta_out["env"] = meta["env"]
+    meta_out |= {"env": meta["env"], "tasks": list(suite.tasks), "envs_per_task": 1}
+    meta_out |= {"max_episode_steps": suite.max_episode_steps, "seed_base": EVAL_SEED_BASE}
     extra = {**data_info, "step": cfg.optim.steps, "executor": cfg.eval.executor}
     return run.finish(policy, extra, results, title, meta_out, curve, cfg.optim.steps)
 

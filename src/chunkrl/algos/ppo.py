@@ -39,6 +39,7 @@ from chunkrl.algos.ppo_setup import (
 from chunkrl.algos.ppo_update import ppo_update
 from chunkrl.algos.schedules import linear, ppo_weight
 from chunkrl.algos.train_logging import ppo_scalars, throughput_probe
+from chunkrl.core import EVAL_SEED_BASE
 from chunkrl.eval import eval_venv, evaluate
 from chunkrl.eval.report import eval_point
 
@@ -273,6 +274,13 @@ def _finish(cfg, run, p: PPOParts, inputs: PPOInputs, evals, k: int, env_steps: 
             "env_steps": env_steps,
             "episodes_per_task": cfg.eval.final_episodes,
             "env": inputs.env_name,
+            # how the evaluation ran, as `chunkrl eval` records it
+            "tasks": list(inputs.tasks),
+            "executor": "open_loop",
+            "executor_kwargs": {"n_exec": k},
+            "max_episode_steps": eval_episode_steps(cfg, inputs.env_name),
+            "envs_per_task": 1,
+            "seed_base": EVAL_SEED_BASE,
         },
         curve,
         env_steps,

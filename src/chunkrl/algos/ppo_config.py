@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 from chunkrl.algos.run_dir import RunConfig
 from chunkrl.core.errors import ConfigError
@@ -150,6 +150,8 @@ class PPOEvalConfig:
 @dataclass
 class PPOConfig:
     """`chunkrl finetune`: chunk- or action-level PPO with self-BC from a BC checkpoint."""
+
+    RESUME_MAY_CHANGE: ClassVar[tuple[str, ...]] = ("eval.final_episodes",)
 
     init: Path = Path("runs/bc/policy.safetensors")
     """Checkpoint to start from (a BC policy, or a fine-tuned one)."""

@@ -178,6 +178,9 @@ def start_run(cfg, inputs: tuple = ()) -> IO:
     """Prepare `cfg.run.run_dir` for a new or resumed run and write `config.json` into it;
     the folder's lock (close it when the run ends)."""
     run_dir: Path = cfg.run.run_dir
+    # fields the config class lets a resume change: the final evaluation's, which nothing
+    # learned depends on
+    may_change = tuple(getattr(cfg, "RESUME_MAY_CHANGE", ()))
     current = json.loads(json.dumps(asdict(cfg), default=str))
     check_output_dir(run_dir, "run_dir")
     if cfg.run.resume:
@@ -201,12 +204,15 @@ def start_run(cfg, inputs: tuple = ()) -> IO:
         changed = sorted(
             k
             for k in now
-            if k not in RUNTIME_FIELDS and not _same(before.get(k), now[k], k in paths, base)
+            if k not in RUNTIME_FIELDS | set(may_change)
+            and not _same(before.get(k), now[k], k in paths, base)
         )
         if changed:
             raise ConfigError(
                 f"--run.resume with a config that differs from {run_dir}/config.json in: "
-                f"{', '.join(changed)}"
+                f"{', '.join(changed)} (a resume may change the run.* runtime settings"
+                + "".join(f", {k}" for k in may_change)
+                + ")"
             )
         lock = _lock(run_dir)
         for folder in (run_dir, run_dir / "checkpoints"):  # writes a kill cut short

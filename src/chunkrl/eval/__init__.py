@@ -1,6 +1,12 @@
 """Rollouts over fixed seeds, metrics, tables, plots and videos."""
 
-from chunkrl.eval.metrics import bootstrap_ci, shortest_fraction_mean, success_ci, summarize
+from chunkrl.eval.metrics import (
+    bootstrap_ci,
+    shortest_fraction_mean,
+    stratified_success_ci,
+    success_ci,
+    summarize,
+)
 from chunkrl.eval.report import markdown_table, summarize_results, write_report
 from chunkrl.eval.rollout import EpisodeResult, eval_venv, evaluate
 
@@ -12,6 +18,7 @@ __all__ = [
     "evaluate",
     "markdown_table",
     "shortest_fraction_mean",
+    "stratified_success_ci",
     "summarize",
     "summarize_results",
     "write_report",

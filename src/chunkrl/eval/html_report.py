@@ -26,7 +26,13 @@ import numpy as np
 from chunkrl.core import CheckpointError, ConfigError, atomic_write_bytes, read_json
 from chunkrl.core.io import reading
 from chunkrl.core.validation import check_output_file
-from chunkrl.eval.report import plot_learning_curve, plot_loss_curve, plot_success, suite_grades
+from chunkrl.eval.report import (
+    curve_axis,
+    plot_learning_curve,
+    plot_loss_curve,
+    plot_success,
+    suite_grades,
+)
 
 log = logging.getLogger(__name__)
 
@@ -321,7 +327,7 @@ def other_evaluations_section(parts: RunParts) -> str:
 # ---------------------------------------------------------------- learning curves
 
 
-def _plot_task_curves(points: list[dict], path, title: str = "") -> None:
+def _plot_task_curves(points: list[dict], path, x_label: str, title: str = "") -> None:
     """Evaluation success of each task against env steps (multi-task runs)."""
     import matplotlib
 
@@ -335,7 +341,7 @@ def _plot_task_curves(points: list[dict], path, title: str = "") -> None:
         xs = [p["env_steps"] for p in points if task in p.get("tasks", {})]
         ys = [p["tasks"][task] for p in points if task in p.get("tasks", {})]
         ax.plot(xs, ys, marker=".", lw=1, color=cmap(i % cmap.N), label=task.removesuffix("-v3"))
-    ax.set_xlabel("env steps")
+    ax.set_xlabel(x_label)
     ax.set_ylabel("evaluation success")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title, fontsize=9)
@@ -354,15 +360,16 @@ def learning_curves_section(curve: dict | None) -> str:
     figures = [
         _img(
             _plot_png(lambda f: plot_learning_curve(curve, f, "")),
-            "success against env steps",
-            "success against env steps (training: running mean over 10 iterations)",
+            f"success against {curve_axis(curve)}",
+            f"success against {curve_axis(curve)}"
+            + (" (training: running mean over 10 iterations)" if curve.get("train") else ""),
         )
     ]
     points = curve.get("eval") or []
     if len(points) >= 2 and len({t for p in points for t in p.get("tasks", {})}) > 1:
         figures.append(
             _img(
-                _plot_png(lambda f: _plot_task_curves(points, f)),
+                _plot_png(lambda f: _plot_task_curves(points, f, curve_axis(curve))),
                 "per-task evaluation success",
                 "evaluation success per task",
             )

@@ -30,19 +30,48 @@ def success_ci(successes: int, episodes: int, level: float = 0.95) -> tuple[floa
     if not 0 <= successes <= episodes:
         raise ValueError(f"successes={successes} is not within 0..episodes={episodes}")
     p, n = successes / episodes, episodes
-    j = np.arange(n + 1)
     if p in (0.0, 1.0):
         return (p, p)
+    cdf = np.cumsum(_binomial_pmf(n, p))
+    alpha = (1 - level) / 2
+    lo = int(np.searchsorted(cdf, alpha))
+    hi = int(np.searchsorted(cdf, 1 - alpha))
+    return (lo / n, min(hi, n) / n)
+
+
+def _binomial_pmf(n: int, p: float) -> np.ndarray:
+    if p in (0.0, 1.0):
+        return np.eye(n + 1)[int(p * n)]
+    j = np.arange(n + 1)
     log_pmf = (
         np.array([math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) for i in j])
         + j * math.log(p)
         + (n - j) * math.log1p(-p)
     )
-    cdf = np.cumsum(np.exp(log_pmf))
+    return np.exp(log_pmf)
+
+
+def stratified_success_ci(successes, episodes, level: float = 0.95) -> tuple[float, float]:
+    """The bootstrap CI of a mean over tasks of per-task success rates, each task's episodes
+    resampled within the task (the task list is fixed: a resample never trades one task's
+    episodes for another's). Exact where every task has as many episodes (the sum of the
+    tasks' successes is then a convolution of binomials); else 100 000 seeded draws."""
+    k, n = np.asarray(successes, np.int64), np.asarray(episodes, np.int64)
+    if len(k) == 0 or (n <= 0).any():
+        return (math.nan, math.nan)
+    if ((k < 0) | (k > n)).any():
+        raise ValueError(f"successes {k.tolist()} are not within 0..episodes {n.tolist()}")
     alpha = (1 - level) / 2
-    lo = int(np.searchsorted(cdf, alpha))
-    hi = int(np.searchsorted(cdf, 1 - alpha))
-    return (lo / n, min(hi, n) / n)
+    if (n == n[0]).all():
+        pmf = np.ones(1)
+        for kt in k:
+            pmf = np.convolve(pmf, _binomial_pmf(int(n[0]), kt / n[0]))
+        cdf, total = np.cumsum(pmf), len(k) * int(n[0])
+        lo, hi = int(np.searchsorted(cdf, alpha)), int(np.searchsorted(cdf, 1 - alpha))
+        return (lo / total, min(hi, total) / total)
+    draws = np.random.default_rng(0).binomial(n, k / n, (100_000, len(k))) / n
+    means = draws.mean(1)
+    return (float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha)))
 
 
 def pooled_success_ci(rates, episodes) -> tuple[float, float]:
@@ -71,13 +100,14 @@ def summarize(
     scores=None,
     evaluations=None,
     policy_seconds=None,
+    staged: bool | None = None,
 ) -> dict:
     """Per-group metrics. `lengths` are episode lengths (steps to success for successes);
     `stages` each episode's highest reward stage (staged suites: the mean, and the rate of
     reaching stage 4, which is gym-aloha's own success); `scores` each episode's score
     (Push-T's max coverage ratio) -> mean with a bootstrap CI; `evaluations` and
     `policy_seconds` each episode's network evaluations and policy time -> per control
-    step."""
+    step. `staged`: whether the suite has stages (None: where any episode got past stage 0)."""
     s = np.asarray(successes, bool)
     lengths = np.asarray(lengths, dtype=np.float64)
     ok = lengths[s]
@@ -93,7 +123,9 @@ def summarize(
     }
     if queries is not None:
         out["queries_per_episode"] = float(np.mean(queries))
-    if stages is not None and len(stages) and max(stages) > 0:
+    if staged is None:
+        staged = stages is not None and len(stages) > 0 and max(stages) > 0
+    if staged and stages is not None and len(stages):
         st = np.asarray(stages, dtype=np.float64)
         out["max_stage"] = float(st.mean())
         out["stage4"] = float((st >= 4).mean())

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from chunkrl.core.io import atomic_write_json
-from chunkrl.eval.metrics import summarize
+from chunkrl.eval.metrics import stratified_success_ci, summarize
 from chunkrl.eval.rollout import EpisodeResult
 
 log = logging.getLogger(__name__)
@@ -17,13 +17,20 @@ log = logging.getLogger(__name__)
 
 def summarize_results(results: list[EpisodeResult]) -> dict:
     """`{"tasks": {task: metrics}, "mean": metrics}`. The mean row averages per-task success
-    (tasks weigh equally) and pools lengths across tasks."""
+    (tasks weigh equally; its CI resamples each task's episodes within the task) and pools
+    the other columns across tasks (lengths: every task's successful episodes)."""
     tasks: dict[str, list[EpisodeResult]] = {}
     for r in results:
         tasks.setdefault(r.task, []).append(r)
     per_task = {t: _summ(rs) for t, rs in tasks.items()}
     pooled = _summ(results)
     pooled["success"] = float(np.mean([m["success"] for m in per_task.values()]))
+    pooled["success_ci95"] = list(
+        stratified_success_ci(
+            [sum(r.success for r in rs) for rs in tasks.values()],
+            [len(rs) for rs in tasks.values()],
+        )
+    )
     if all("stage4" in m for m in per_task.values()):  # staged suites: tasks weigh equally
         pooled["stage4"] = float(np.mean([m["stage4"] for m in per_task.values()]))
     pooled["physics_errors"] = sum(r.physics_error for r in results)
@@ -45,6 +52,7 @@ def _summ(rs: list[EpisodeResult]) -> dict:
         scores=[r.score for r in rs],
         evaluations=[r.evaluations for r in rs],
         policy_seconds=[r.policy_seconds for r in rs],
+        staged=any(r.staged for r in rs) or None,
     )
 
 
@@ -78,9 +86,10 @@ def markdown_table(summary: dict, title: str | None = None, graded: bool = False
     if len(summary["tasks"]) > 1:  # what the mean row's columns average
         lines += [
             "",
-            "The mean row's success averages the tasks (each weighs the same); its other "
-            "columns, the 95 % CI included, pool the episodes of every task (the lengths: "
-            "the successful ones).",
+            "The mean row's success averages the tasks (each weighs the same), and its 95 % CI "
+            "resamples each task's episodes within the task; its other columns pool the "
+            "episodes of every task (the lengths: the successful ones, so a task weighs by "
+            "its successes).",
         ]
     return "\n".join(lines)
 
@@ -220,6 +229,11 @@ def eval_point(results: list[EpisodeResult], env_steps: int) -> dict:
     }
 
 
+def curve_axis(curve: dict) -> str:
+    """What a learning curve's points are at: "env steps" (RL), or "update" (BC)."""
+    return curve.get("x", "env steps")
+
+
 def plot_learning_curve(curve: dict, path: Path, title: str) -> None:
     """Training success per iteration (sampled policy) and evaluation points (deterministic).
 
@@ -244,7 +258,7 @@ def plot_learning_curve(curve: dict, path: Path, title: str) -> None:
             marker="o",
             label="evaluation (deterministic, held-out goals)",
         )
-    ax.set_xlabel("env steps")
+    ax.set_xlabel(curve_axis(curve))
     ax.set_ylabel("success")
     ax.set_ylim(0, 1.02)
     ax.set_title(title, fontsize=9)

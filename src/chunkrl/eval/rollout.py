@@ -31,6 +31,10 @@ class EpisodeResult:
     length: int
     queries: int
     seconds: float
+    """Wall-clock of the episode: its env's equal share of each round of the evaluation loop
+    (a batched query and a vector step) it ran in, so the episodes' seconds add up to the
+    evaluation's (resets aside) and `ms_per_step` is its wall-clock per env step, however many
+    envs run side by side."""
     max_stage: int = 0
     """Highest reward stage reached (staged suites: ALOHA's 0-4; 0 elsewhere)."""
     score: float = 0.0
@@ -42,6 +46,9 @@ class EpisodeResult:
     """Wall-clock of the policy calls, this env's share of each batched call."""
     physics_error: bool = False
     """The simulator diverged and the env cut the episode off (ALOHA): a failure, flagged."""
+    staged: bool = False
+    """The suite pays reward stages (ALOHA): its stages are reported even where every episode
+    stays at stage 0."""
     frames: list = field(default_factory=list, repr=False)
 
 
@@ -78,7 +85,8 @@ def evaluate(
     evaluates often saves building them each time); then the envs, not the arguments, decide
     envs per task, step limit, perturbation, rendering and workers.
     """
-    tasks = list(get_suite(env_name).tasks) if tasks is None else list(tasks)
+    suite = get_suite(env_name)
+    tasks = list(suite.tasks) if tasks is None else list(tasks)
     owned = venv is None
     if owned:
         envs_per_task = max(1, min(envs_per_task, episodes_per_task))
@@ -101,6 +109,7 @@ def evaluate(
         _check_obs_size(policy, venv, env_name)
         ex = _executor(policy, executor, executor_kwargs, venv.num_envs)
         book = _Episodes(venv, ex, envs_per_task, episodes_per_task, seed_base, video_episodes)
+        book.staged = suite.reward_stages > 0
         chunk_source, counter = _seeded_source(policy, chunk_source, seed_base, deterministic)
         bar = ProgressBar(
             total=len(tasks) * episodes_per_task,
@@ -143,6 +152,7 @@ def _run_episodes(venv, ex, book, chunk_source, counter, bar) -> list[EpisodeRes
     start each finished env's next episode, until every env has retired."""
     results: list[EpisodeResult] = []
     while book.active.any():
+        t_round, running = time.perf_counter(), np.nonzero(book.active)[0]
         ask = book.active & ex.needs_query()
         if ask.any():
             ids = np.nonzero(ask)[0]
@@ -160,6 +170,7 @@ def _run_episodes(venv, ex, book, chunk_source, counter, bar) -> list[EpisodeRes
         render = np.nonzero(book.active & book.recording)[0].tolist()
         out = venv.step(plan, lengths=lengths, active=book.active, render=render)
         finished = book.advance(out)
+        book.wall_seconds[running] += (time.perf_counter() - t_round) / len(running)
         results += [book.result(i, out) for i in finished]
         bar.update(len(finished))
         book.start(finished)
@@ -250,14 +261,14 @@ class _Episodes:
             envs_per_task,
             episodes_per_task,
         )
-        self.seed_base, self.video = seed_base, video
+        self.seed_base, self.video, self.staged = seed_base, video, False
         self.next_k = np.arange(n) % envs_per_task
         self.current_k = np.full(n, -1)
         self.active = self.next_k < episodes_per_task
         self.queries = np.zeros(n, np.int64)
         self.evaluations = np.zeros(n)
         self.policy_seconds = np.zeros(n)
-        self.t_start = np.zeros(n)
+        self.wall_seconds = np.zeros(n)
         self.obs = np.zeros((n, venv.single_observation_space.shape[0]), np.float32)
         self.recording = np.zeros(n, bool)
         self.frames: dict[int, list] = {}
@@ -278,7 +289,7 @@ class _Episodes:
             self.current_k[i] = self.next_k[i]
             self.next_k[i] += self.step_k
             self.queries[i] = self.evaluations[i] = self.policy_seconds[i] = 0
-            self.t_start[i] = time.perf_counter()
+            self.wall_seconds[i] = 0
             self.recording[i] = self.current_k[i] < self.video
             self.frames[i] = []
         self.ex.reset(ids)
@@ -305,11 +316,12 @@ class _Episodes:
             ret=float(out.episode_return[i]),
             length=int(out.episode_length[i]),
             queries=int(self.queries[i]),
-            seconds=time.perf_counter() - self.t_start[i],
+            seconds=float(self.wall_seconds[i]),
             max_stage=int(out.episode_max_stage[i]),
             score=float(out.episode_score[i]),
             evaluations=float(self.evaluations[i]),
             policy_seconds=float(self.policy_seconds[i]),
             physics_error=bool(out.episode_physics_error[i]),
+            staged=self.staged,
             frames=self.frames[i] if self.recording[i] else [],
         )
