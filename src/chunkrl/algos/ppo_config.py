@@ -68,6 +68,9 @@ class PPOCoreConfig:
     """Decisions per env per iteration."""
     epochs: int = 4
     minibatch_size: int = 128
+    """Chunks a minibatch. Each epoch takes floor(batch / this) minibatches of a fresh
+    permutation: a remainder sits out that epoch, a different one each epoch (aloha-residual:
+    40 of 104; using every chunk in every epoch scored lower, BENCHMARKS.md § ACT-RL)."""
     actor_lr: float = 1e-4
     critic_lr: float = 1e-3
     anneal_lr: bool = True
@@ -84,7 +87,9 @@ class PPOCoreConfig:
     """End an iteration's update at the first minibatch whose approx-KL to the rollout's
     policy exceeds this, before that minibatch's step (SB3 checks 1.5 x its target_kl)."""
     warmup_steps: float = 40_000
-    """T_warmup of beta_t = tanh(t / T_warmup), t in env steps (0: beta = 1)."""
+    """T_warmup of beta_t = tanh(t / T_warmup), t in env steps after the iteration's rollout
+    (0: beta = 1). beta weighs the PPO term against self-BC and the KL anchor: AdamW's steps
+    do not scale with a loss, so with neither of those on it barely changes an update."""
     init_log_std: float = -1.0
     """Log-std of the Gaussian head when the checkpoint has none (a BC policy)."""
     value_task_heads: bool = True
