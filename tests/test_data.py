@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 import os
 import re
 
@@ -253,9 +254,19 @@ def test_collected_demos_are_successful_and_capped(mt10_demos):
         env = make_env(meta["env"], task=ep.task, max_episode_steps=200)
         obs, _ = env.reset(seed=ep.seed)
         np.testing.assert_allclose(obs, ep.obs[0], rtol=0, atol=1e-6)
-        infos = [env.step(a)[4] for a in ep.actions]
+        steps = [env.step(a) for a in ep.actions]
         env.close()
-        assert any(i["success"] for i in infos)
+        assert any(step[4]["success"] for step in steps)
+        # robomimic's next_obs: each step's observation after its action, the last one kept
+        np.testing.assert_allclose(steps[-1][0], ep.final_obs, rtol=0, atol=1e-6)
+        with h5py.File(mt10_demos) as f:
+            demo = next(
+                g
+                for g in f["data"].values()
+                if (g.attrs["task"], g.attrs["seed"]) == (ep.task, ep.seed)
+            )
+            np.testing.assert_array_equal(demo["next_obs/state"][()], ep.next_obs)
+        np.testing.assert_array_equal(ep.next_obs[:-1], ep.obs[1:])
 
 
 def test_reach_expert_aims_the_tcp_unless_run_as_shipped():
@@ -720,3 +731,30 @@ def test_a_collect_worker_that_dies_is_one_line_that_says_how_to_resume(
     monkeypatch.setattr(collect, "_attempt", real)
     assert main([*args, "--num-workers", "0", "--out", str(out), "--resume"]) == 0
     assert [e.seed for e in read_episodes(out)[0]] == list(range(6))
+
+
+def test_next_obs_must_follow_obs(tmp_path):
+    """next_obs (robomimic's) is obs one step on, then the episode's last observation; a file
+    where it is not is refused, naming the step; without it an episode has no final_obs."""
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((5, 3)).astype(np.float32)
+    ep = Episode(
+        obs=obs,
+        actions=rng.standard_normal((5, 2)).astype(np.float32),
+        rewards=np.zeros(5, np.float32),
+        dones=np.eye(5)[-1].astype(bool),
+        task="a",
+        task_index=0,
+        seed=3,
+        success=True,
+        final_obs=np.full(3, 7.0, np.float32),
+    )
+    path = tmp_path / "d.h5"
+    write_episodes(path, [ep, replace(ep, final_obs=None)], {"env": "x/y", "tasks": ["a"]})
+    (back, none), _ = read_episodes(path)
+    np.testing.assert_array_equal(back.final_obs, ep.final_obs)
+    assert none.final_obs is None and none.next_obs is None
+    with h5py.File(path, "r+") as f:
+        f["data/demo_0/next_obs/state"][2] += 1.0
+    with pytest.raises(DatasetError, match=r"demo_0 next_obs\[2\] is not obs\[3\]"):
+        read_episodes(path)

@@ -79,6 +79,7 @@ def _noisy_demos(path: Path) -> Path:
                 seed=7 + i,
                 success=bool(i),
                 executed_actions=actions + np.float32(0.1) if ran else None,
+                final_obs=rng.standard_normal(3).astype(np.float32) if ran else None,
             )
         )
     write_episodes(path, eps, {"env": "metaworld/mt10", "tasks": ["a", "b"], "noise": 0.1})
@@ -101,6 +102,10 @@ def test_hdf5_lerobot_hdf5_round_trip_is_exact(source, tmp_path):
     assert meta["num_episodes"] == len(episodes)
     if source == "noisy":
         assert episodes[0].executed_actions is not None and episodes[1].executed_actions is None
+        # the last observation (HDF5's next_obs) crosses LeRobot in chunkrl's episode column
+        assert episodes[0].final_obs is not None and episodes[1].final_obs is None
+        with h5py.File(back) as b:
+            assert "next_obs" in b["data/demo_0"] and "next_obs" not in b["data/demo_1"]
 
 
 def test_layout_is_lerobot_v30(exported):
@@ -173,6 +178,19 @@ def test_lerobots_loader_reads_the_export(lerobot_dataset_cls, exported):
     all_actions = np.concatenate([e.actions for e in episodes])
     np.testing.assert_allclose(ds.meta.stats["action"]["mean"], all_actions.mean(0), atol=1e-6)
     assert list(ds.meta.episodes["length"]) == [e.length for e in episodes]
+
+
+def test_lerobots_loader_reads_an_export_with_final_observations(lerobot_dataset_cls, tmp_path):
+    """chunkrl's extra episode column (the last observation, null where unknown) leaves
+    LeRobot's loader as it was: the same frames and episodes."""
+    folder = tmp_path / "lr"
+    src = _noisy_demos(tmp_path / "noisy.h5")
+    assert main(["export", "--dataset", str(src), "--out", str(folder)]) == 0
+    ds = lerobot_dataset_cls(repo_id="chunkrl/noisy", root=folder)
+    episodes, _ = read_episodes(src)
+    assert (len(ds), ds.num_episodes) == (sum(e.length for e in episodes), 2)
+    assert list(ds.meta.episodes["length"]) == [e.length for e in episodes]
+    np.testing.assert_array_equal(ds[0]["observation.state"].numpy(), episodes[0].obs[0])
 
 
 def test_big_datasets_split_into_several_data_files(lerobot_dataset_cls, tmp_path, monkeypatch):

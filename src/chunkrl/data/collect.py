@@ -201,6 +201,7 @@ def _attempt(env, expert, job: _Job, goal_seed: int, rng) -> Episode | None:
         seed=goal_seed,
         success=True,
         executed_actions=np.stack(exe_l) if job.noise > 0 else None,
+        final_obs=np.asarray(obs, np.float32),  # after the last action: robomimic's next_obs
     )
 
 

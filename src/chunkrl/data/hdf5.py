@@ -8,6 +8,9 @@ data/                      attrs: env_args (JSON), total, chunkrl_version
     dones    (T,)          uint8
     executed_actions (T, act_dim) float32  only in demos collected with injected noise:
                            what the env ran; `actions` holds the expert's clean labels
+    next_obs/state (T, obs_dim) float32  the observation each action led to (obs/state one
+                           step on, then the episode's last observation): robomimic's
+                           next_obs; absent where the last one is not known
 
 env_args holds robomimic's keys (env_name: the suite's gymnasium id, type 2: a gym env,
 env_kwargs) beside chunkrl's (env: the suite, tasks: its task list). A robomimic file from
@@ -41,7 +44,7 @@ FORMAT_VERSION = 2
 OBS_KEY = "state"
 ROBOMIMIC_GYM_TYPE = 2  # robomimic's EnvType.GYM_TYPE
 _DEMO = re.compile(r"demo_(\d+)")
-DEMO_MEMBERS = ("obs", "actions", "rewards", "dones", "executed_actions")
+DEMO_MEMBERS = ("obs", "actions", "rewards", "dones", "executed_actions", "next_obs")
 
 
 def write_episodes(path: str | os.PathLike, episodes: list[Episode], env_args: dict[str, Any]):
@@ -77,6 +80,8 @@ def _write_demo(g, ep: Episode) -> None:
     put("dones", data=ep.dones.astype(np.uint8))
     if ep.executed_actions is not None:
         put("executed_actions", data=ep.executed_actions.astype(np.float32))
+    if ep.final_obs is not None:
+        put(f"next_obs/{OBS_KEY}", data=ep.next_obs.astype(np.float32), compression="gzip")
     g.attrs.update(
         num_samples=ep.length,
         task=ep.task,
@@ -213,7 +218,7 @@ def _read_hdf5_file(path, env: str | None) -> tuple[list[Episode], dict[str, Any
             log.warning("dataset %s: mask/ filter keys %s not applied", path, sorted(f["mask"]))
         episodes = [_read_demo(path, data[k], k, meta) for k in keys]
         unread = sorted({m for k in keys for m in data[k]} - set(DEMO_MEMBERS))
-    if unread:  # robomimic's states, next_obs, ...: not carried into what chunkrl writes
+    if unread:  # robomimic's states, ...: not carried into what chunkrl writes
         log.warning("dataset %s: demo members %s are not read", path, unread)
     return episodes, meta
 
@@ -231,6 +236,8 @@ def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
         arrays["obs"] = _obs(path, g, key, foreign="source" in meta)
         if "executed_actions" in g:
             arrays["executed_actions"] = g["executed_actions"][()]
+        if "next_obs" in g:
+            arrays["next_obs"] = _obs(path, g, key, foreign="source" in meta, member="next_obs")
         attrs = _demo_attrs(path, g.attrs, key, meta)
     except DatasetError:
         raise
@@ -257,34 +264,54 @@ def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
         )
     _check_finite(path, key, arrays)
     arrays["dones"] = arrays["dones"].astype(bool)
+    if "next_obs" in arrays:
+        arrays["final_obs"] = _final_obs(path, key, arrays.pop("next_obs"), arrays["obs"])
     return Episode(**arrays, **attrs)
 
 
-def _obs(path, g, key: str, foreign: bool) -> np.ndarray:
-    """A demo's observations: the dataset `obs` (format 1), or robomimic's obs/<key> group:
-    chunkrl's `state`, or every key of a file from elsewhere side by side in key order."""
+def _final_obs(path, key: str, next_obs: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """The episode's last observation from its next_obs, which must be obs one step on."""
+    if next_obs.shape != obs.shape:
+        raise DatasetError(
+            f"dataset {path}: data/{key} next_obs has shape {next_obs.shape}, obs {obs.shape}"
+        )
+    if not np.array_equal(next_obs[:-1], obs[1:]):
+        step = int(np.nonzero((next_obs[:-1] != obs[1:]).any(axis=1))[0][0])
+        raise DatasetError(
+            f"dataset {path}: data/{key} next_obs[{step}] is not obs[{step + 1}]: next_obs "
+            "must be the observation each action led to"
+        )
+    return next_obs[-1]
+
+
+def _obs(path, g, key: str, foreign: bool, member: str = "obs") -> np.ndarray:
+    """A demo's observations (`member` "next_obs": those each action led to): the dataset
+    `obs` (format 1), or robomimic's obs/<key> group: chunkrl's `state`, or every key of a
+    file from elsewhere side by side in key order."""
     import h5py
 
-    node = g["obs"]
+    node = g[member]
     if isinstance(node, h5py.Dataset):
         return node[()]
     if not foreign:
         return node[OBS_KEY][()]
     names = sorted(node)
     if not names or not all(isinstance(node[n], h5py.Dataset) for n in names):
-        raise DatasetError(f"dataset {path}: data/{key}/obs must hold observation datasets only")
+        raise DatasetError(
+            f"dataset {path}: data/{key}/{member} must hold observation datasets only"
+        )
     # robomimic's camera keys (agentview_image, ..._depth) hold (T, H, W, C) frames
     images = [n for n in names if node[n].ndim >= 4 or n.endswith(("image", "rgb", "depth"))]
     if images:
         raise DatasetError(
-            f"dataset {path}: data/{key}/obs/{images[0]} holds image frames "
+            f"dataset {path}: data/{key}/{member}/{images[0]} holds image frames "
             f"{node[images[0]].shape}; image observations are not supported yet (chunkrl "
             "reads low-dimensional obs/<key> datasets)"
         )
     parts = [node[n][()] for n in names]
     if any(p.ndim == 0 or len(p) != len(parts[0]) for p in parts):
         raise DatasetError(
-            f"dataset {path}: data/{key}/obs datasets {names} differ in steps "
+            f"dataset {path}: data/{key}/{member} datasets {names} differ in steps "
             f"({[p.shape for p in parts]})"
         )
     return np.concatenate([p.reshape(len(p), -1) for p in parts], axis=1)
@@ -376,6 +403,12 @@ def _check_shapes(path, i: int, ep: Episode, first: Episode) -> None:
                 f"dataset {path}: episode {i}'s {name} has shape {arr.shape}, not "
                 f"({len(ep.obs)},): one value a step"
             )
+    final = ep.final_obs
+    if final is not None and final.shape != (ep.obs.shape[1],):
+        raise DatasetError(
+            f"dataset {path}: episode {i}'s final observation has shape {final.shape}, its "
+            f"observations {ep.obs.shape[1]} values a step"
+        )
     exe = ep.executed_actions
     if exe is not None and exe.shape != ep.actions.shape:
         raise DatasetError(
@@ -403,7 +436,7 @@ def check_suite_sizes(path, env: str, episode: Episode) -> None:
 def _check_finite(path, key: str, ep) -> None:
     """A NaN or inf in a demo would poison the normaliser and every loss that sees it; a
     non-numeric array is no demo. `ep`: an Episode or a dict of its arrays."""
-    for name in ("obs", "actions", "rewards", "dones", "executed_actions"):
+    for name in ("obs", "actions", "rewards", "dones", "executed_actions", "next_obs"):
         arr = ep.get(name) if isinstance(ep, dict) else getattr(ep, name)
         if arr is None:
             continue

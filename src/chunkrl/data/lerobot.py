@@ -11,7 +11,9 @@ DIR/meta/episodes/chunk-000/file-000.parquet
                         dataset_to_index), its stats (stats/<feature>/<stat>), and chunkrl's
                         episode attrs: chunkrl/task_index (the suite's), chunkrl/seed,
                         chunkrl/success, chunkrl/executed_actions (whether the episode's
-                        executed_action column is its own or a copy of action)
+                        executed_action column is its own or a copy of action), and
+                        chunkrl/final_observation (the observation after the last action,
+                        where known: the HDF5 file's next_obs; LeRobot has no place for it)
 DIR/data/chunk-000/file-000.parquet  (a new file past 100 MB)
                         one row per frame: observation.state (obs), action (actions),
                         next.reward (rewards), next.done (dones), executed_action (only when a
@@ -93,6 +95,7 @@ CHUNKRL_EPISODE_COLUMNS = (
     "chunkrl/success",
     "chunkrl/executed_actions",
 )
+FINAL_OBS = "chunkrl/final_observation"  # optional: absent, or null for an episode without
 KNOWN_FEATURES = {*FRAME_COLUMNS, EXECUTED, SUCCESS, "timestamp", "frame_index"}
 
 
@@ -238,7 +241,11 @@ def _episodes_table(episodes: list[Episode], cols: dict, offsets, file_numbers) 
     rows["chunkrl/seed"] = [int(e.seed) for e in episodes]
     rows["chunkrl/success"] = [bool(e.success) for e in episodes]
     rows["chunkrl/executed_actions"] = [e.executed_actions is not None for e in episodes]
-    return pa.table(rows)
+    table = pa.table(rows)
+    if any(e.final_obs is not None for e in episodes):
+        final = [None if e.final_obs is None else e.final_obs.tolist() for e in episodes]
+        table = table.append_column(FINAL_OBS, pa.array(final, pa.list_(pa.float32())))
+    return table
 
 
 def _tasks_table(names: list[str]) -> pa.Table:
@@ -361,6 +368,8 @@ def read_lerobot(
             task = env_args["tasks"][ep["chunkrl/task_index"]]
         columns = {"obs": STATE, "actions": ACTION, "rewards": REWARD, "dones": DONE}
         stored = {k: frames[c][rows] for k, c in columns.items() if c in frames}
+        if ep.get(FINAL_OBS) is not None:
+            stored["next_obs"] = np.asarray(ep[FINAL_OBS], np.float64)[None]
         _check_finite(root, f"episode {i}", stored)  # as stored: before the float32 / bool casts
         episodes.append(_episode(frames, rows, ep, task))
     _check_totals(root, info, episodes, len(frames["index"]))
@@ -409,6 +418,7 @@ def _episode(frames: dict, rows: slice, ep: dict, task: str) -> Episode:
     own = bool(ep["chunkrl/executed_actions"]) and EXECUTED in frames
     rewards = _scalars(frames[REWARD][rows]) if REWARD in frames else np.zeros(n)
     dones = _scalars(frames[DONE][rows]) if DONE in frames else np.arange(n) == n - 1
+    final = ep.get(FINAL_OBS)
     return Episode(
         obs=frames[STATE][rows].astype(np.float32, copy=False),
         actions=frames[ACTION][rows].astype(np.float32, copy=False),
@@ -419,6 +429,7 @@ def _episode(frames: dict, rows: slice, ep: dict, task: str) -> Episode:
         seed=int(ep["chunkrl/seed"]),
         success=bool(ep["chunkrl/success"]),
         executed_actions=frames[EXECUTED][rows].astype(np.float32, copy=False) if own else None,
+        final_obs=None if final is None else np.asarray(final, np.float32),
     )
 
 
@@ -524,7 +535,8 @@ def _load_info(root: Path) -> dict:
     return info
 
 
-def _read_parquet(file: Path, columns: list[str] | None = None) -> pa.Table:
+def _read_parquet(file: Path, columns: list[str] | None = None, optional=()) -> pa.Table:
+    """`columns` (all, when None) and those of `optional` the file has."""
     if not file.is_file():
         raise DatasetError(f"LeRobot dataset file {file} is missing")
     try:  # the schema first: pyarrow's error for a missing column lists the whole schema
@@ -534,6 +546,8 @@ def _read_parquet(file: Path, columns: list[str] | None = None) -> pa.Table:
     missing = [c for c in columns or [] if c not in names]
     if missing:
         raise DatasetError(f"LeRobot dataset file {file} has no column {', '.join(missing)}")
+    if columns is not None:
+        columns = [*columns, *(c for c in optional if c in names)]
     try:
         return pq.read_table(file, columns=columns, page_checksum_verification=True)
     except (OSError, ValueError, pa.ArrowException) as e:
@@ -552,7 +566,7 @@ def _read_episodes_meta(root: Path, own: bool) -> list[dict]:
         first = root / EPISODES_PATH.format(chunk_index=0, file_index=0)
         raise DatasetError(f"LeRobot dataset file {first} is missing")
     columns = [*LEROBOT_EPISODE_COLUMNS, *(CHUNKRL_EPISODE_COLUMNS if own else ())]
-    tables = [_read_parquet(f, columns) for f in files]
+    tables = [_read_parquet(f, columns, optional=(FINAL_OBS,) if own else ()) for f in files]
     try:
         rows = pa.concat_tables(tables).to_pylist()
     except pa.ArrowException as e:  # files of other schemas
@@ -575,6 +589,14 @@ def _check_episode_row(root: Path, row: dict) -> None:
     """Integers where LeRobot and chunkrl store indices and seeds, booleans for chunkrl's
     flags: a bare int() or bool() would turn 0.7 into 0 and "no" into True."""
     for name, value in row.items():
+        if name == FINAL_OBS:
+            numbers = isinstance(value, list) and all(isinstance(v, float) for v in value)
+            if value is not None and not numbers:
+                raise DatasetError(
+                    f"LeRobot dataset {root}: meta/episodes/ column {name} holds {value!r} "
+                    f"(episode_index {row.get('episode_index')!r}), not a list of numbers"
+                )
+            continue
         flag = name in ("chunkrl/success", "chunkrl/executed_actions")
         ok = isinstance(value, bool) if flag else type(value) is int
         if not ok:
