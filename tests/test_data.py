@@ -1,7 +1,7 @@
 import json
-from dataclasses import replace
 import os
 import re
+from dataclasses import replace
 
 import h5py
 import numpy as np
