@@ -771,3 +771,53 @@ def test_metaworld_perturb_is_one_placing_a_step_bit_for_bit():
     finally:
         pushed.close()
         plain.close()
+
+
+class FailsAtEnv(CountingEnv):
+    """Raises inside its step at step `fail_at` (a simulator's own error)."""
+
+    def __init__(self, fail_at):
+        super().__init__()
+        self.fail_at = fail_at
+
+    def step(self, action):
+        if self.t + 1 >= self.fail_at:
+            raise ValueError("the simulator broke")
+        return super().step(action)
+
+
+def test_after_a_workers_error_the_next_call_gets_its_own_replies():
+    """Worker 0 fails a step while worker 1 answers it: that answer must not be read as the
+    reply to the next call (a reset returned step dicts, or a KeyError)."""
+    fns = [lambda: FailsAtEnv(2), CountingEnv]
+    with ChunkVecEnv(fns, num_workers=2, autoreset=False) as venv:
+        venv.reset()
+        with pytest.raises(EnvError, match="the simulator broke"):
+            venv.step(np.zeros((2, 3, 2)))
+        obs = venv.reset()
+        np.testing.assert_array_equal(obs, np.zeros((2, 1)))
+        s = venv.step(np.zeros((2, 1, 2)))  # both fresh: one step each, no stale reply
+        np.testing.assert_array_equal(s.obs[:, 0], [1, 1])
+
+
+def test_an_env_stepped_after_its_episode_ended_is_an_error_until_reset():
+    with ChunkVecEnv([lambda: CountingEnv(trunc_at=2)], num_workers=0, autoreset=False) as venv:
+        venv.reset()
+        assert venv.step(np.zeros((1, 3, 2))).truncated[0]
+        with pytest.raises(EnvError, match="stepped after its episode ended; reset it"):
+            venv.step(np.zeros((1, 1, 2)))
+        venv.reset()
+        assert venv.step(np.zeros((1, 1, 2))).steps[0] == 1
+
+
+def test_a_held_env_keeps_its_episode_for_a_workers_replay():
+    """HOLD leaves an env at its episode's end: what a replacement worker replays is still
+    that episode (its start and every chunk), not a start named "hold"."""
+    from chunkrl.envs import HOLD
+
+    with ChunkVecEnv([lambda: CountingEnv(trunc_at=3)], num_workers=0) as venv:
+        venv._groups.restartable = True  # the tracking a Ray pool does
+        venv.reset([7])
+        venv.step(np.zeros((1, 2, 2)), next_reset=[HOLD])
+        venv.step(np.zeros((1, 2, 2)), next_reset=[HOLD])  # the episode ends, held
+        assert venv._episode_start[0].seed == 7 and len(venv._episode_chunks[0]) == 2

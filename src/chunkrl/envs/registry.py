@@ -197,7 +197,9 @@ def gym_id(name: str) -> str:
 def register_gym_ids(names: list[str]) -> None:
     """Make suites reachable through `gymnasium.make(gym_id(name), **make_env_kwargs)`
     (`register_suite` calls it for each family). No TimeLimit from gymnasium: each suite
-    enforces its own episode limit."""
+    enforces its own episode limit. gymnasium keeps a `max_episode_steps` given to its `make`
+    for a TimeLimit of its own inside that limit, so it can shorten episodes, not lengthen
+    them; `make_env(name, max_episode_steps=n)` sets the suite's own."""
     for name in names:
         if gym_id(name) not in gym.registry:
             gym.register(

@@ -8,6 +8,7 @@ each of them; the policy is queried once per chunk for all envs in one batch.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import os
@@ -147,6 +148,7 @@ class _EnvGroup:
         self.ep_max_stage = np.zeros(n, np.int64)
         self.ep_score = np.zeros(n)
         self.ep_physics_error = np.zeros(n, bool)
+        self.ended = np.zeros(n, bool)  # an episode ended and no reset since (no autoreset)
         self.last_obs = [None] * n
 
     def spaces(self):
@@ -181,6 +183,7 @@ class _EnvGroup:
             self.ep_max_stage[i] = 0
             self.ep_score[i] = 0.0
             self.ep_physics_error[i] = False
+            self.ended[i] = False
             self.last_obs[i] = o
             obs.append(o)
         return np.stack(obs)
@@ -231,6 +234,11 @@ class _EnvGroup:
     def _step_env(self, i: int, chunk, length: int, render: bool, next_reset, out: dict) -> None:
         """Run env i's chunk (its first `length` actions) and write row i of `out`."""
         env = self.envs[i]
+        if self.ended[i]:  # a simulator stepped past its episode's end: silent or a crash
+            raise EnvError(
+                f"an env of task {env.task!r} was stepped after its episode ended; reset it "
+                "first (the vector env runs without autoreset, or held it at the end)"
+            )
         frames = [] if render else None
         t0, cpu0 = time.perf_counter(), time.thread_time()
         rendering = [0.0, 0.0]  # wall-clock, CPU seconds
@@ -267,6 +275,7 @@ class _EnvGroup:
         if term or trunc:
             for key in _EPISODE_KEYS:
                 out[f"episode_{key}"][i] = getattr(self, f"ep_{key}")[i]
+            self.ended[i] = True  # until a reset: the autoreset's below, or the caller's
             if self.autoreset and not (isinstance(next_reset, str) and next_reset == HOLD):
                 obs = self.reset([i], [next_reset])[0]
         out["sim_seconds"][i] = time.perf_counter() - t0 - rendering[0]
@@ -479,10 +488,20 @@ class ChunkVecEnv:
         self.task_indices = np.array([a["task_index"] for a in attrs])
 
     def _call(self, calls: dict[int, tuple[str, tuple]]) -> dict[int, Any]:
-        """Send each group its call, then gather the replies (the groups run side by side)."""
+        """Send each group its call, then gather the replies (the groups run side by side).
+        Every reply is read before the first error is raised: one left in its pipe would be
+        read as the answer to the next call."""
         for g, (cmd, args) in calls.items():
             self._groups.submit(g, cmd, args)
-        return {g: self._result(g, cmd, args) for g, (cmd, args) in calls.items()}
+        replies, error = {}, None
+        for g, (cmd, args) in calls.items():
+            try:
+                replies[g] = self._result(g, cmd, args)
+            except EnvError as e:
+                error = error or e
+        if error is not None:
+            raise error
+        return replies
 
     def _result(self, g: int, cmd: str, args: tuple, tries: int = 0):
         try:
@@ -519,8 +538,9 @@ class ChunkVecEnv:
 
     def _track_step(self, chunks, out: VecChunkStep, active, next_reset) -> None:
         for i in np.nonzero(active)[0]:
-            if out.done[i] and self.autoreset:
-                spec = None if next_reset is None else next_reset[i]
+            spec = None if next_reset is None else next_reset[i]
+            held = isinstance(spec, str) and spec == HOLD  # waits at its end: still that episode
+            if out.done[i] and self.autoreset and not held:
                 self._track_resets([i], [spec])
             else:
                 self._episode_chunks[i].append(chunks[i, : out.steps[i]].copy())
@@ -649,7 +669,14 @@ class ChunkVecEnv:
         several have): `(worker, its reply)`; `merge` joins a call's replies."""
         g = self._groups.ready(self._in_flight)
         self._in_flight.remove(g)
-        return g, self._groups.result(g)
+        try:
+            return g, self._groups.result(g)
+        except EnvError:
+            for other in self._in_flight:  # their replies would answer the next calls
+                with contextlib.suppress(EnvError):
+                    self._groups.result(other)
+            self._in_flight.clear()
+            raise
 
     def close(self):
         if self._closed:
