@@ -60,6 +60,8 @@ def test_every_suite_is_reachable_through_gymnasium_make():
         np.testing.assert_array_equal(obs, ref)  # the same env, not a look-alike
         step = env.step(env.action_space.sample())
         assert step[0].shape == env.observation_space.shape
+        # SB3's Monitor and EvalCallback read success as `is_success`
+        assert step[4]["is_success"] is step[4]["success"]
         env.close()
         ours.close()
     # make_env's keywords pass through gymnasium.make

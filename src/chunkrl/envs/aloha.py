@@ -300,6 +300,7 @@ class AlohaEnv(gym.Env):
         truncated = (not terminated) and self._steps >= self.max_episode_steps
         info = {
             "success": strict,
+            "is_success": strict,  # SB3's name (Monitor, EvalCallback)
             "stage": stage,
             "task": self.task,
             "task_index": self.task_index,
@@ -319,7 +320,8 @@ class AlohaEnv(gym.Env):
             self.goal_seed,
             self._steps,
         )
-        info = {"success": False, "stage": 0, "task": self.task, "task_index": self.task_index}
+        info = {"success": False, "is_success": False, "stage": 0, "task": self.task}
+        info["task_index"] = self.task_index
         return self._last_obs, 0.0, False, True, {**info, "physics_error": True}
 
     def perturb(self, p: float) -> None:

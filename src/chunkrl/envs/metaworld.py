@@ -194,6 +194,7 @@ class MetaWorldEnv(gym.Env):
         truncated = (not terminated) and self._steps >= self.max_episode_steps
         out = {
             "success": success,
+            "is_success": success,  # SB3's name (Monitor, EvalCallback)
             "task": self.task,
             "task_index": self.task_index,
             "dense_reward": float(reward),

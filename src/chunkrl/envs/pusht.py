@@ -109,7 +109,7 @@ class PushTEnv(gym.Env):
         success = coverage > SUCCESS_COVERAGE
         truncated = (not success) and self._steps >= self.max_episode_steps
         info = {"success": success, "coverage": coverage, "score": score, "task": self.task}
-        info["task_index"] = 0
+        info["task_index"], info["is_success"] = 0, success  # SB3's name for success
         return self._obs(), score, success, truncated, info
 
     def perturb(self, p: float) -> None:
