@@ -85,8 +85,7 @@ def evaluate(
     evaluates often saves building them each time); then the envs, not the arguments, decide
     envs per task, step limit, perturbation, rendering and workers.
     """
-    suite = get_suite(env_name)
-    tasks = list(suite.tasks) if tasks is None else list(tasks)
+    tasks = list(get_suite(env_name).tasks) if tasks is None else list(tasks)
     owned = venv is None
     if owned:
         envs_per_task = max(1, min(envs_per_task, episodes_per_task))
@@ -109,7 +108,7 @@ def evaluate(
         _check_obs_size(policy, venv, env_name)
         ex = _executor(policy, executor, executor_kwargs, venv.num_envs)
         book = _Episodes(venv, ex, envs_per_task, episodes_per_task, seed_base, video_episodes)
-        book.staged = suite.reward_stages > 0
+        book.staged = _staged(env_name)
         chunk_source, counter = _seeded_source(policy, chunk_source, seed_base, deterministic)
         bar = ProgressBar(
             total=len(tasks) * episodes_per_task,
@@ -247,6 +246,15 @@ def _check_obs_size(policy, venv: ChunkVecEnv, env_name: str) -> None:
             f"({env_obs_dim}) — evaluate it on the env it was trained on "
             f"({policy.config.env or 'unknown'})"
         )
+
+
+def _staged(env_name: str) -> bool:
+    """Whether the suite pays reward stages (False for envs no suite names: a `venv` of the
+    caller's own)."""
+    try:
+        return get_suite(env_name).reward_stages > 0
+    except EnvError:
+        return False
 
 
 class _Episodes:
