@@ -821,3 +821,15 @@ def test_a_held_env_keeps_its_episode_for_a_workers_replay():
         venv.step(np.zeros((1, 2, 2)), next_reset=[HOLD])
         venv.step(np.zeros((1, 2, 2)), next_reset=[HOLD])  # the episode ends, held
         assert venv._episode_start[0].seed == 7 and len(venv._episode_chunks[0]) == 2
+
+
+def test_a_task_is_named_or_indexed_by_any_integer():
+    suite = get_suite("metaworld/mt10")
+    by_name = make_env("metaworld/mt10", task="push-v3")
+    by_index = make_env("metaworld/mt10", task=np.int64(suite.tasks.index("push-v3")))
+    assert by_name.task == by_index.task == "push-v3"
+    by_name.close(), by_index.close()
+    with pytest.raises(EnvError, match=r"task index 10 outside \[0, 10\) for metaworld/mt10"):
+        make_env("metaworld/mt10", task=10)
+    with pytest.raises(EnvError, match="task 'push' not in metaworld/mt10"):
+        make_env("metaworld/mt10", task="push")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import operator
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -169,7 +170,10 @@ def make_env(name: str, task: str | int | None = None, **kwargs: Any) -> gym.Env
     frames = int(kwargs.pop("obs_frames", 1))
     index = None
     if task is not None:
-        index = task if isinstance(task, int) else _task_index(suite, task)
+        try:  # an int, or one from numpy (a vector env's task_indices)
+            index = operator.index(task)
+        except TypeError:
+            index = _task_index(suite, task)
         if not 0 <= index < len(suite.tasks):
             raise EnvError(f"task index {index} outside [0, {len(suite.tasks)}) for {name}")
     try:
