@@ -603,6 +603,11 @@ def test_a_robomimic_file_from_elsewhere_is_read_for_a_named_suite(tmp_path, cap
         env_args = json.loads(f["data"].attrs["env_args"])
     assert (env_args["env_name"], env_args["env_kwargs"]) == ("chunkrl/metaworld-reach-v3", {})
     assert env_args["source_env_args"]["env_name"] == "Reach"  # the file's own, kept aside
+    with h5py.File(path, "r+") as f:  # its next_obs, whatever it holds: the last row is taken
+        for k in ("goal", "robot"):
+            f[f"data/demo_1/next_obs/{k}"] = f[f"data/demo_1/obs/{k}"][()][::-1]
+    final = read_episodes(path, env="metaworld/reach-v3")[0][1].final_obs
+    np.testing.assert_array_equal(final, obs[0])
     with h5py.File(path, "r+") as f:  # a file that records no env_args at all: the same
         del f["data"].attrs["env_args"]
     with pytest.raises(DatasetError, match=r"other.h5 \(no env_args\) names no chunkrl env"):

@@ -265,12 +265,17 @@ def _read_demo(path, g, key: str, meta: dict[str, Any]) -> Episode:
     _check_finite(path, key, arrays)
     arrays["dones"] = arrays["dones"].astype(bool)
     if "next_obs" in arrays:
-        arrays["final_obs"] = _final_obs(path, key, arrays.pop("next_obs"), arrays["obs"])
+        next_obs, own = arrays.pop("next_obs"), "source" not in meta
+        arrays["final_obs"] = _final_obs(path, key, next_obs, arrays["obs"], strict=own)
     return Episode(**arrays, **attrs)
 
 
-def _final_obs(path, key: str, next_obs: np.ndarray, obs: np.ndarray) -> np.ndarray:
-    """The episode's last observation from its next_obs, which must be obs one step on."""
+def _final_obs(path, key: str, next_obs, obs, strict: bool) -> np.ndarray | None:
+    """The episode's last observation from its next_obs, which in chunkrl's own files must be
+    obs one step on; a file from elsewhere gives its last row where the shapes agree (else
+    none: chunkrl writes next_obs again from obs)."""
+    if not strict:
+        return next_obs[-1] if next_obs.shape == obs.shape else None
     if next_obs.shape != obs.shape:
         raise DatasetError(
             f"dataset {path}: data/{key} next_obs has shape {next_obs.shape}, obs {obs.shape}"
