@@ -153,6 +153,32 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
     # an empty string is a value where it means something: obs-features "" is "none"
     rc = main(["train", "--dataset", str(tmp_path / "no.h5"), "--policy.obs-features", ""])
     assert "no.h5 does not exist" in _one_line_error(capsys, rc)
+    rc = main(["report", ""])  # a positional path too: not the current folder
+    assert "a path is given as an empty string" in _one_line_error(capsys, rc)
+    # flags that would be accepted and then ignored, or contradict each other
+    none = str(tmp_path / "none.safetensors")
+    rc = main(["eval", "--checkpoint", none, "--no-expert-fixes"])
+    assert "--no-expert-fixes is used only with --expert" in _one_line_error(capsys, rc)
+    train = ["train", "--dataset", str(tmp_path / "no.h5")]
+    rc = main([*train, "--run.resume", "--run.overwrite"])
+    assert "run.resume and run.overwrite: pick one" in _one_line_error(capsys, rc)
+    rc = main([*train, "--eval.episodes", "0", "--eval.video", "2"])
+    assert "eval.video records final-evaluation episodes: eval.episodes is 0" in _one_line_error(
+        capsys, rc
+    )
+
+
+def test_an_executor_setting_for_another_executor_is_refused(tmp_path, capsys):
+    from chunkrl.policies import MLPChunkPolicy, save_policy
+    from chunkrl.policies.mlp import MLPPolicyConfig
+
+    ckpt = tmp_path / "p.safetensors"
+    cfg = MLPPolicyConfig(obs_dim=39, action_dim=4, chunk_size=4, env="metaworld/reach-v3")
+    save_policy(MLPChunkPolicy(cfg), ckpt)
+    rc = main(["eval", "--checkpoint", str(ckpt), "--ensemble-m", "0.5", "--no-progress"])
+    assert "--ensemble-m 0.5 is used only by --executor temporal_ensemble; open_loop runs" in (
+        _one_line_error(capsys, rc)
+    )
 
 
 def test_cli_flag_parse_errors_are_one_line(capsys):

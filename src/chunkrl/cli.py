@@ -107,6 +107,8 @@ class EvalConfig(SteeringConfig):
             raise ConfigError("give either --checkpoint or --expert")
         if self.expert and (self.env is None or self.out is None):
             raise ConfigError("--expert needs --env and --out")
+        if not self.expert and not self.expert_fixes:
+            raise ConfigError("--no-expert-fixes is used only with --expert")
         if "bid" in self.steer and self.bid_weak is None:
             raise ConfigError("--steer bid needs --bid-weak (an earlier, weaker checkpoint)")
         if self.bid_weak is not None and "bid" not in self.steer:
@@ -200,6 +202,11 @@ def _executor_settings(cfg: EvalConfig, steering, recorded: dict) -> tuple[str, 
         kwargs["n_exec"] = cfg.n_exec or (recorded.get("n_exec") if same else None)
     elif executor == "temporal_ensemble":
         kwargs["m"] = cfg.ensemble_m
+    if executor != "temporal_ensemble" and cfg.ensemble_m != EvalConfig.ensemble_m:
+        raise ConfigError(
+            f"--ensemble-m {cfg.ensemble_m} is used only by --executor temporal_ensemble; "
+            f"{executor} runs instead"
+        )
     return executor, kwargs
 
 
@@ -544,8 +551,10 @@ def _refuse_empty_paths(cls, args: list[str]) -> None:
     paths = _path_flags(cls)
     for i, a in enumerate(args):
         flag, _, value = a.partition("=") if a.startswith("--") and "=" in a else ("", "", "")
-        if not flag and a == "" and i > 0:
+        if not flag and a == "" and i > 0 and args[i - 1].startswith("--"):
             flag, value = args[i - 1], a
+        elif not flag and a == "":  # a positional path (report's RUN_DIR)
+            raise ConfigError("a path is given as an empty string; give one")
         if flag.replace("_", "-") in paths and value == "":
             raise ConfigError(f"{flag} is given an empty path; give one, or leave the flag out")
 

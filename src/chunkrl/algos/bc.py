@@ -141,6 +141,8 @@ class BCConfig:
         require_positive(self.optim, ("grad_clip",), "optim", allow_inf=True)
         require_at_least(self.optim, ("weight_decay",), "optim", minimum=0)
         require_at_least(self.eval, ("every", "episodes", "video"), "eval", minimum=0)
+        if self.eval.video and not self.eval.episodes:
+            raise ConfigError("eval.video records final-evaluation episodes: eval.episodes is 0")
         if self.eval.every > 0:
             require_at_least(self.eval, ("episodes_during",), "eval")
         # the CLI's types say these; a config built in Python is checked here, before training

@@ -61,6 +61,8 @@ class RunConfig:
             raise ConfigError(f"run.backend must be 'process' or 'ray', got {self.backend!r}")
         if self.backend == "ray" and self.num_workers < 1:
             raise ConfigError("run.backend ray needs run.num_workers >= 1 (one Ray actor each)")
+        if self.resume and self.overwrite:
+            raise ConfigError("run.resume and run.overwrite: pick one (continue, or start again)")
         if not 0 <= self.seed < 2**63:  # what torch, numpy and Python's generators all take
             raise ConfigError(f"run.seed must be in [0, 2**63), got {self.seed}")
 
