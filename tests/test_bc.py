@@ -168,8 +168,8 @@ def test_a_run_that_stopped_before_its_first_checkpoint_says_how_to_rerun(mt10_d
     resumed = replace(cfg, run=replace(cfg.run, resume=True))
     with pytest.raises(ConfigError, match="before its first checkpoint: rerun with --run.overw"):
         train_bc(resumed)
-    with pytest.raises(ConfigError, match="rerun with --run.overwrite instead of --run.resume"):
-        train_bc(replace(resumed, run=replace(resumed.run, overwrite=True)))  # resume first: said
+    with pytest.raises(ConfigError, match="run.resume and run.overwrite: pick one"):
+        train_bc(replace(resumed, run=replace(resumed.run, overwrite=True)))
     train_bc(replace(cfg, run=replace(cfg.run, overwrite=True)))
     other = tmp_path / "notes"  # a folder that is no run: nothing to start again there
     other.mkdir()
@@ -370,8 +370,8 @@ def test_resume_refuses_a_changed_config(mt10_demos, tmp_path):
         train_bc(_cfg(mt10_demos, tmp_path / "a", resume=True, lr=5e-4))
     # the final evaluation's settings may change (nothing learned depends on them), and the
     # folder's config.json then records the new ones
-    train_bc(_cfg(mt10_demos, tmp_path / "a", resume=True, video=2), halt_at=200)
-    assert json.loads((tmp_path / "a/config.json").read_text())["eval"]["video"] == 2
+    train_bc(_cfg(mt10_demos, tmp_path / "a", resume=True, episodes=1), halt_at=200)
+    assert json.loads((tmp_path / "a/config.json").read_text())["eval"]["episodes"] == 1
     with pytest.raises(ConfigError, match="last_state.safetensors not found"):
         train_bc(_cfg(mt10_demos, tmp_path / "b", resume=True))
 
