@@ -154,7 +154,7 @@ def test_cli_invalid_config_value(mt10_demos, tmp_path, capsys):
     rc = main(["train", "--dataset", str(tmp_path / "no.h5"), "--policy.obs-features", ""])
     assert "no.h5 does not exist" in _one_line_error(capsys, rc)
     rc = main(["report", ""])  # a positional path too: not the current folder
-    assert "a path is given as an empty string" in _one_line_error(capsys, rc)
+    assert "an empty argument is given (as a path it would be" in _one_line_error(capsys, rc)
     # flags that would be accepted and then ignored, or contradict each other
     none = str(tmp_path / "none.safetensors")
     rc = main(["eval", "--checkpoint", none, "--no-expert-fixes"])

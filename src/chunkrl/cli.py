@@ -554,7 +554,9 @@ def _refuse_empty_paths(cls, args: list[str]) -> None:
         if not flag and a == "" and i > 0 and args[i - 1].startswith("--"):
             flag, value = args[i - 1], a
         elif not flag and a == "":  # a positional path (report's RUN_DIR)
-            raise ConfigError("a path is given as an empty string; give one")
+            raise ConfigError(
+                "an empty argument is given (as a path it would be the current folder)"
+            )
         if flag.replace("_", "-") in paths and value == "":
             raise ConfigError(f"{flag} is given an empty path; give one, or leave the flag out")
 
